@@ -1,0 +1,98 @@
+"""Shared CLI plumbing: consoles, JSON output, progress, the error guard.
+
+Conventions for every command: results / JSON on stdout; human tables, progress and messages on
+stderr (rich honours NO_COLOR and plain output when stderr is not a terminal). Exit codes: 0 ok,
+1 bad input (one line, no traceback), 2 usage (typer / click).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+stderr = Console(stderr=True, highlight=False)
+
+
+class Output:
+    """Per-invocation output settings: ``--json`` and ``--quiet``."""
+
+    def __init__(self, json_mode: bool = False, quiet: bool = False) -> None:
+        self.json_mode = json_mode
+        self.quiet = quiet
+
+    def table(self, renderable: Any) -> None:
+        """A human table on stderr (not with --quiet)."""
+        if not self.quiet:
+            stderr.print(renderable)
+
+    def info(self, text: str) -> None:
+        if not self.quiet:
+            stderr.print(text)
+
+    def json(self, doc: Any) -> None:
+        """Strict JSON on stdout (NaN / inf written as null)."""
+        sys.stdout.write(dumps_strict(doc) + "\n")
+        sys.stdout.flush()
+
+    @contextmanager
+    def progress(self, description: str, total: int | None, unit: str = "frames") -> Iterator[Callable[[int], None]]:
+        """A progress bar on stderr; yields ``advance(n)`` for the library's callback."""
+        if self.quiet or total is None:
+            yield lambda n=1: None
+            return
+        bar = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} " + unit),
+            TextColumn("{task.fields[rate]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=stderr,
+            transient=True,
+        )
+        with bar:
+            task = bar.add_task(description, total=total, rate="")
+
+            def advance(n: int = 1) -> None:
+                bar.advance(task, n)
+                t = bar.tasks[0]
+                if t.elapsed:
+                    bar.update(task, rate=f"{t.completed / t.elapsed:.1f} {unit}/s")
+
+            yield advance
+
+
+def _strict(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _strict(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        value = float(obj)
+        return value if math.isfinite(value) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def dumps_strict(doc: Any, indent: int | None = 2) -> str:
+    """JSON that strict parsers accept: NaN and infinities become null."""
+    return json.dumps(_strict(doc), indent=indent, allow_nan=False)
+
+
+def fail(message: str, code: int = 1) -> None:
+    """Print ``fpeval: error: MESSAGE`` on one line to stderr and exit."""
+    sys.stderr.write(f"fpeval: error: {' '.join(str(message).split())}\n")
+    sys.exit(code)

@@ -1,0 +1,562 @@
+"""The fpeval ``.npz`` format: one split of ground truth or predictions as flat columnar arrays.
+
+Layout (see docs/format.md for the full table):
+
+* ``meta``: a 0-d unicode array holding a JSON document (:class:`Meta`).
+* frame table, F rows: ``frame_id``, ``timestamp_us``, ``ego_pose``, ``lidar_to_ego``,
+  ``lidar_path`` (+ optional frame columns).
+* sweep table, CSR over frames by ``sweep_offsets`` (F+1): ``sweep_path``, ``sweep_to_lidar``,
+  ``sweep_time_lag``.
+* box table, N rows sorted by frame, CSR over frames by ``frame_offsets`` (F+1): ``center``,
+  ``size``, ``yaw``, ``velocity``, ``label``, ``score``, ``num_points``, ``num_radar_points``,
+  ``difficulty``, ``attribute``, ``track_id`` (+ optional box columns).
+* rack table (nuScenes bike racks), CSR over frames by ``rack_offsets``: ``rack_center``,
+  ``rack_size``, ``rack_rotation``.
+
+Nothing is pickled: strings are fixed-width unicode arrays, so ``np.load(allow_pickle=False)``
+reads every array. The schema below is data; :func:`validate` checks a :class:`Dataset` against
+it and raises one :class:`~fpeval.errors.FormatError` naming the file, array and first bad row.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from fpeval import __version__
+from fpeval.atomic import atomic_output
+from fpeval.errors import FormatError
+
+FORMAT_VERSION = 1
+KINDS = ("gt", "pred")
+DATASETS = ("waymo", "nuscenes", "custom")
+BOX_FRAMES = ("global", "ego", "lidar")
+
+
+@dataclass(frozen=True)
+class Column:
+    """One array of the format.
+
+    ``shape`` is the per-row shape (``()`` for a scalar per row); ``fill`` is the value used when
+    a producer does not supply the column; ``doc`` is what the column means.
+    """
+
+    dtype: str
+    shape: tuple[int, ...]
+    fill: object
+    doc: str
+    required: bool = True
+
+
+_EYE = "identity"  # fill marker: a 4x4 identity per row
+
+FRAME_COLUMNS: dict[str, Column] = {
+    "frame_id": Column("U", (), None, "unique frame key (Waymo: context_name + '_' + timestamp; nuScenes: sample token)"),
+    "timestamp_us": Column("int64", (), 0, "frame timestamp in microseconds"),
+    "ego_pose": Column("float64", (4, 4), _EYE, "ego -> global transform"),
+    "lidar_to_ego": Column("float64", (4, 4), _EYE, "lidar -> ego transform (calibration)"),
+    "lidar_path": Column("U", (), "", "path of the key-frame point cloud, relative to a dataroot"),
+    "context_name": Column("U", (), "", "Waymo segment context name", required=False),
+    "scene_name": Column("U", (), "", "nuScenes scene name", required=False),
+}
+
+SWEEP_COLUMNS: dict[str, Column] = {
+    "sweep_path": Column("U", (), "", "path of a previous sweep's point cloud"),
+    "sweep_to_lidar": Column("float64", (4, 4), _EYE, "sweep lidar -> key-frame lidar transform"),
+    "sweep_time_lag": Column("float64", (), 0.0, "key-frame time minus sweep time, seconds"),
+}
+
+BOX_COLUMNS: dict[str, Column] = {
+    "center": Column("float64", (3,), None, "box centre x, y, z in the box_frame, metres"),
+    "size": Column("float64", (3,), None, "length, width, height along the box's own x, y, z"),
+    "yaw": Column("float64", (), None, "angle of the length axis from +x, counter-clockwise about +z"),
+    "velocity": Column("float64", (2,), np.nan, "vx, vy in the box_frame, m/s; NaN = unknown"),
+    "label": Column("int16", (), None, "index into meta.class_names"),
+    "score": Column("float32", (), np.nan, "confidence (predictions; NaN in ground truth)"),
+    "num_points": Column("int32", (), -1, "lidar points in the box; -1 = unknown"),
+    "num_radar_points": Column("int32", (), -1, "radar points in the box; -1 = unknown"),
+    "difficulty": Column("int8", (), 0, "Waymo's raw detection_difficulty_level; 0 = unlabelled"),
+    "attribute": Column("int16", (), -1, "index into meta.attribute_names; -1 = none"),
+    "track_id": Column("U", (), "", "object / instance id; '' = unknown"),
+    "rotation": Column("float64", (4,), np.nan, "source quaternion w, x, y, z (nuScenes, kept verbatim for lossless export)", required=False),
+    "overlap_nlz": Column("bool", (), False, "Waymo prediction overlaps a no-label zone", required=False),
+    "in_bike_rack": Column("bool", (), False, "nuScenes: centre inside a bicycle rack of its sample", required=False),
+    "num_points_given": Column("bool", (), True, "nuScenes predictions: whether num_pts was present in the results JSON", required=False),
+}
+
+RACK_COLUMNS: dict[str, Column] = {
+    "rack_center": Column("float64", (3,), None, "bike-rack box centre (global)"),
+    "rack_size": Column("float64", (3,), None, "bike-rack length, width, height"),
+    "rack_rotation": Column("float64", (4,), None, "bike-rack quaternion w, x, y, z"),
+}
+
+OFFSET_NAMES = {"box": "frame_offsets", "sweep": "sweep_offsets", "rack": "rack_offsets"}
+TABLE_COLUMNS = {"frame": FRAME_COLUMNS, "sweep": SWEEP_COLUMNS, "box": BOX_COLUMNS, "rack": RACK_COLUMNS}
+
+
+@dataclass(frozen=True)
+class Meta:
+    """The ``meta`` JSON document.
+
+    ``extra`` holds dataset-specific facts (e.g. nuScenes ``version`` and ``split``, the results
+    file's own ``meta``); it must be JSON-serialisable.
+    """
+
+    kind: str
+    dataset: str
+    box_frame: str
+    class_names: tuple[str, ...]
+    attribute_names: tuple[str, ...] = ()
+    source: str = ""
+    allow_zero_size: bool = False
+    extra: Mapping[str, object] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+    fpeval_version: str = __version__
+
+    def to_json(self) -> str:
+        doc = asdict(self)
+        doc["class_names"] = list(self.class_names)
+        doc["attribute_names"] = list(self.attribute_names)
+        doc["extra"] = dict(self.extra)
+        return json.dumps(doc, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, path: str | None = None) -> Meta:
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise FormatError(path, f"not valid JSON ({exc.msg})", field="meta") from None
+        if not isinstance(doc, dict):
+            raise FormatError(path, "must be a JSON object", field="meta")
+        known = {f for f in cls.__dataclass_fields__}
+        for key in ("kind", "dataset", "box_frame", "class_names"):
+            if key not in doc:
+                raise FormatError(path, f"missing key '{key}'", field="meta")
+        unknown = sorted(set(doc) - known)
+        if unknown:
+            raise FormatError(path, f"unknown key '{unknown[0]}'", field="meta")
+        doc["class_names"] = tuple(doc["class_names"])
+        doc["attribute_names"] = tuple(doc.get("attribute_names", ()))
+        return cls(**doc)
+
+
+@dataclass
+class Dataset:
+    """One split in memory: ``meta`` plus four column tables.
+
+    ``frames``: F rows. ``boxes``: N rows, sorted by frame; boxes of frame ``f`` are rows
+    ``frame_offsets[f]:frame_offsets[f+1]``, in their source order (metrics break ties by it).
+    ``sweeps`` / ``racks``: CSR over frames by ``sweep_offsets`` / ``rack_offsets``.
+    Column names are the on-disk array names.
+    """
+
+    meta: Meta
+    frames: dict[str, np.ndarray]
+    boxes: dict[str, np.ndarray]
+    frame_offsets: np.ndarray
+    sweeps: dict[str, np.ndarray]
+    sweep_offsets: np.ndarray
+    racks: dict[str, np.ndarray]
+    rack_offsets: np.ndarray
+
+    # ---- sizes and common columns -------------------------------------------------------
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.frames["frame_id"]))
+
+    @property
+    def num_boxes(self) -> int:
+        return int(self.frame_offsets[-1])
+
+    @property
+    def frame_id(self) -> np.ndarray:
+        """(F,) str"""
+        return self.frames["frame_id"]
+
+    @property
+    def center(self) -> np.ndarray:
+        """(N, 3) float64"""
+        return self.boxes["center"]
+
+    @property
+    def size(self) -> np.ndarray:
+        """(N, 3) float64 [length, width, height]"""
+        return self.boxes["size"]
+
+    @property
+    def yaw(self) -> np.ndarray:
+        """(N,) float64"""
+        return self.boxes["yaw"]
+
+    @property
+    def label(self) -> np.ndarray:
+        """(N,) int16"""
+        return self.boxes["label"]
+
+    @property
+    def score(self) -> np.ndarray:
+        """(N,) float32"""
+        return self.boxes["score"]
+
+    def boxes7(self) -> np.ndarray:
+        """(N, 7) float64 [x, y, z, l, w, h, yaw]: the layout of ``metrics.iou``."""
+        return np.concatenate([self.center, self.size, self.yaw[:, None]], axis=1)
+
+    def box_frame_index(self) -> np.ndarray:
+        """(N,) int64: the frame row of every box."""
+        return np.repeat(np.arange(self.num_frames, dtype=np.int64), np.diff(self.frame_offsets))
+
+    def frame_boxes(self, f: int) -> slice:
+        """Row slice of the boxes of frame ``f``."""
+        return slice(int(self.frame_offsets[f]), int(self.frame_offsets[f + 1]))
+
+    def frame_index(self) -> dict[str, int]:
+        """frame_id -> frame row."""
+        return {fid: i for i, fid in enumerate(self.frame_id.tolist())}
+
+    # ---- derived datasets ----------------------------------------------------------------
+    def select_boxes(self, keep: np.ndarray) -> Dataset:
+        """A copy keeping the boxes where ``keep`` ((N,) bool) is true; frames are unchanged."""
+        keep = np.asarray(keep, dtype=bool)
+        kept_before = np.concatenate([[0], np.cumsum(keep, dtype=np.int64)])
+        offsets = kept_before[self.frame_offsets]
+        return replace(self, boxes={k: v[keep] for k, v in self.boxes.items()}, frame_offsets=offsets)
+
+    def with_meta(self, **changes: object) -> Dataset:
+        return replace(self, meta=replace(self.meta, **changes))
+
+
+# ---- construction ---------------------------------------------------------------------------
+def _fill_column(name: str, col: Column, n: int) -> np.ndarray:
+    if col.fill is None:
+        raise ValueError(f"column '{name}' has no default and must be given")
+    if col.fill is _EYE:
+        return np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    dtype = "<U1" if col.dtype == "U" else col.dtype
+    return np.full((n, *col.shape), col.fill, dtype=dtype)
+
+
+def _complete(table: str, given: Mapping[str, object], n: int) -> dict[str, np.ndarray]:
+    schema = TABLE_COLUMNS[table]
+    unknown = sorted(set(given) - set(schema))
+    if unknown:
+        raise ValueError(f"unknown {table} column '{unknown[0]}'")
+    out: dict[str, np.ndarray] = {}
+    for name, col in schema.items():
+        if name in given and given[name] is not None:
+            arr = np.asarray(given[name])
+            if col.dtype == "U":
+                arr = arr.astype(str) if arr.size else np.zeros(arr.shape, dtype="<U1")
+            else:
+                arr = arr.astype(col.dtype, copy=False)
+            out[name] = arr
+        elif col.required:
+            out[name] = _fill_column(name, col, n)
+    return out
+
+
+def offsets_from_counts(counts: Iterable[int] | np.ndarray) -> np.ndarray:
+    """(F,) counts -> (F+1,) int64 CSR offsets."""
+    counts = np.asarray(counts, dtype=np.int64)
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+
+def make_dataset(
+    meta: Meta,
+    frames: Mapping[str, object],
+    boxes: Mapping[str, object] | None = None,
+    box_frame: np.ndarray | None = None,
+    frame_offsets: np.ndarray | None = None,
+    sweeps: Mapping[str, object] | None = None,
+    sweep_offsets: np.ndarray | None = None,
+    racks: Mapping[str, object] | None = None,
+    rack_offsets: np.ndarray | None = None,
+) -> Dataset:
+    """Build a :class:`Dataset`, filling absent optional columns with their defaults.
+
+    Boxes are located either by ``frame_offsets`` (already sorted by frame) or by ``box_frame``
+    ((N,) int frame row of each box, any order): they are then stably sorted by frame, so the
+    source order within a frame is kept. Sweeps and racks take the same CSR offsets (default:
+    none). The result is not validated; :func:`save` and :func:`load` do that.
+    """
+    n_frames = len(np.asarray(frames["frame_id"]))
+    boxes = dict(boxes or {})
+    n_boxes = len(np.asarray(boxes["center"])) if "center" in boxes else 0
+    if box_frame is not None:
+        box_frame = np.asarray(box_frame, dtype=np.int64)
+        order = np.argsort(box_frame, kind="stable")
+        boxes = {k: np.asarray(v)[order] for k, v in boxes.items()}
+        frame_offsets = offsets_from_counts(np.bincount(box_frame, minlength=n_frames)[:n_frames])
+    elif frame_offsets is None:
+        if n_boxes:
+            raise ValueError("boxes need box_frame or frame_offsets")
+        frame_offsets = np.zeros(n_frames + 1, dtype=np.int64)
+    if n_boxes == 0:
+        boxes = {k: v for k, v in boxes.items() if v is not None}
+        for name in ("center", "size"):
+            boxes.setdefault(name, np.zeros((0, 3)))
+        boxes.setdefault("yaw", np.zeros(0))
+        boxes.setdefault("label", np.zeros(0, dtype=np.int16))
+
+    def csr(table: str, given, offsets):
+        if offsets is None:
+            offsets = np.zeros(n_frames + 1, dtype=np.int64)
+        offsets = np.asarray(offsets, dtype=np.int64)
+        given = dict(given or {})
+        schema = TABLE_COLUMNS[table]
+        if int(offsets[-1]) == 0:
+            for name, col in schema.items():
+                if col.required and name not in given:
+                    dtype = "<U1" if col.dtype == "U" else col.dtype
+                    given[name] = np.zeros((0, *col.shape), dtype=dtype)
+        return _complete(table, given, int(offsets[-1])), offsets
+
+    sweep_cols, sweep_offsets = csr("sweep", sweeps, sweep_offsets)
+    rack_cols, rack_offsets = csr("rack", racks, rack_offsets)
+    return Dataset(
+        meta=meta,
+        frames=_complete("frame", frames, n_frames),
+        boxes=_complete("box", boxes, int(frame_offsets[-1])),
+        frame_offsets=np.asarray(frame_offsets, dtype=np.int64),
+        sweeps=sweep_cols,
+        sweep_offsets=sweep_offsets,
+        racks=rack_cols,
+        rack_offsets=rack_offsets,
+    )
+
+
+# ---- validation -----------------------------------------------------------------------------
+def _first_bad(mask: np.ndarray) -> int:
+    """Row of the first True in ``mask`` reduced over its trailing axes."""
+    if mask.ndim > 1:
+        mask = mask.reshape(len(mask), -1).any(axis=1)
+    return int(np.flatnonzero(mask)[0])
+
+
+def _check_offsets(path: str | None, name: str, offsets: np.ndarray, n_frames: int, n_rows: int) -> None:
+    if offsets.dtype.kind not in "iu" or offsets.ndim != 1:
+        raise FormatError(path, f"must be 1-D integer, got {offsets.dtype} with shape {offsets.shape}", field=name)
+    if len(offsets) != n_frames + 1:
+        raise FormatError(path, f"has {len(offsets)} entries, expected frames + 1 = {n_frames + 1}", field=name)
+    if offsets[0] != 0:
+        raise FormatError(path, f"must start at 0, starts at {offsets[0]}", field=name, row=0)
+    steps = np.diff(offsets)
+    if (steps < 0).any():
+        raise FormatError(path, "decreases (offsets must be monotone)", field=name, row=_first_bad(steps < 0) + 1)
+    if offsets[-1] != n_rows:
+        raise FormatError(path, f"ends at {offsets[-1]} but the table has {n_rows} rows", field=name, row=n_frames)
+
+
+def _check_table(path: str | None, table: str, cols: Mapping[str, np.ndarray], n: int) -> None:
+    schema = TABLE_COLUMNS[table]
+    for name, col in schema.items():
+        if name not in cols:
+            if col.required:
+                raise FormatError(path, "missing array", field=name)
+            continue
+        arr = cols[name]
+        if arr.shape != (n, *col.shape):
+            raise FormatError(path, f"has shape {arr.shape}, expected {(n, *col.shape)}", field=name)
+        if col.dtype == "U":
+            if arr.dtype.kind != "U":
+                raise FormatError(path, f"must be a unicode string array, got {arr.dtype}", field=name)
+        elif arr.dtype != np.dtype(col.dtype):
+            raise FormatError(path, f"has dtype {arr.dtype}, expected {col.dtype}", field=name)
+    unknown = sorted(set(cols) - set(schema))
+    if unknown:
+        raise FormatError(path, f"unknown {table} array", field=unknown[0])
+
+
+def validate(ds: Dataset, path: str | None = None) -> None:
+    """Raise :class:`FormatError` at the first problem (file, array, first bad row)."""
+    m = ds.meta
+    if m.format_version != FORMAT_VERSION:
+        raise FormatError(path, f"format_version {m.format_version} is not supported (expected {FORMAT_VERSION})", field="meta")
+    for key, value, allowed in (("kind", m.kind, KINDS), ("dataset", m.dataset, DATASETS), ("box_frame", m.box_frame, BOX_FRAMES)):
+        if value not in allowed:
+            raise FormatError(path, f"{key} '{value}' is not one of {', '.join(allowed)}", field="meta")
+    if len(set(m.class_names)) != len(m.class_names) or not m.class_names:
+        raise FormatError(path, "class_names must be non-empty and unique", field="meta")
+
+    n_frames = len(ds.frames.get("frame_id", ()))
+    _check_table(path, "frame", ds.frames, n_frames)
+    for table, offsets, cols in (("box", ds.frame_offsets, ds.boxes), ("sweep", ds.sweep_offsets, ds.sweeps), ("rack", ds.rack_offsets, ds.racks)):
+        first = next(iter(TABLE_COLUMNS[table]))
+        n_rows = len(cols[first]) if first in cols else 0
+        _check_offsets(path, OFFSET_NAMES[table], np.asarray(offsets), n_frames, n_rows)
+        _check_table(path, table, cols, n_rows)
+
+    ids = ds.frames["frame_id"]
+    if n_frames:
+        order = np.argsort(ids, kind="stable")
+        dup = ids[order[1:]] == ids[order[:-1]]
+        if dup.any():
+            row = int(order[1:][dup].min())
+            raise FormatError(path, f"duplicate frame id '{ids[row]}'", field="frame_id", row=row)
+        if (ids == "").any():
+            raise FormatError(path, "empty frame id", field="frame_id", row=_first_bad(ids == ""))
+    for name in ("ego_pose", "lidar_to_ego"):
+        bad = ~np.isfinite(ds.frames[name])
+        if bad.any():
+            raise FormatError(path, "not finite", field=name, row=_first_bad(bad))
+
+    b = ds.boxes
+    for name in ("center", "yaw"):
+        bad = ~np.isfinite(b[name])
+        if bad.any():
+            raise FormatError(path, "not finite", field=name, row=_first_bad(bad))
+    size = b["size"]
+    bad = ~np.isfinite(size) | (size < 0) | ((size == 0) & (not m.allow_zero_size))
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"must be finite and > 0, got {size[row].tolist()}", field="size", row=row)
+    bad = np.isinf(b["velocity"])
+    if bad.any():
+        raise FormatError(path, "infinite (use NaN for unknown)", field="velocity", row=_first_bad(bad))
+    label = b["label"]
+    bad = (label < 0) | (label >= len(m.class_names))
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"label {label[row]} is outside 0..{len(m.class_names) - 1} (class_names)", field="label", row=row)
+    attr = b["attribute"]
+    bad = (attr < -1) | (attr >= len(m.attribute_names))
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"attribute {attr[row]} is outside -1..{len(m.attribute_names) - 1} (attribute_names)", field="attribute", row=row)
+    if m.kind == "pred":
+        bad = ~np.isfinite(b["score"])
+        if bad.any():
+            raise FormatError(path, "prediction score is not finite", field="score", row=_first_bad(bad))
+    for name in ("num_points", "num_radar_points"):
+        bad = b[name] < -1
+        if bad.any():
+            raise FormatError(path, "must be >= -1 (-1 = unknown)", field=name, row=_first_bad(bad))
+    bad = b["difficulty"] < 0
+    if bad.any():
+        raise FormatError(path, "must be >= 0", field="difficulty", row=_first_bad(bad))
+    if "rotation" in b:
+        q = b["rotation"]
+        given = ~np.isnan(q).all(axis=1)
+        bad = given & (~np.isfinite(q).all(axis=1) | (np.abs(q).sum(axis=1) == 0))
+        if bad.any():
+            raise FormatError(path, "quaternion must be finite and non-zero (or all NaN)", field="rotation", row=_first_bad(bad))
+    lag = ds.sweeps["sweep_time_lag"]
+    bad = ~np.isfinite(lag)
+    if bad.any():
+        raise FormatError(path, "not finite", field="sweep_time_lag", row=_first_bad(bad))
+
+
+# ---- files ----------------------------------------------------------------------------------
+def save(ds: Dataset, path: str | Path) -> None:
+    """Validate, then write ``path`` atomically with ``np.savez_compressed``."""
+    validate(ds, str(path))
+    arrays: dict[str, np.ndarray] = {"meta": np.array(ds.meta.to_json())}
+    arrays.update(ds.frames)
+    arrays["frame_offsets"] = ds.frame_offsets
+    arrays.update(ds.boxes)
+    arrays["sweep_offsets"] = ds.sweep_offsets
+    arrays.update(ds.sweeps)
+    arrays["rack_offsets"] = ds.rack_offsets
+    arrays.update(ds.racks)
+    with atomic_output(path) as handle:
+        np.savez_compressed(handle, **arrays)
+
+
+def load(path: str | Path) -> Dataset:
+    """Read and validate an fpeval ``.npz``; raise :class:`FormatError` on any problem."""
+    p = str(path)
+    try:
+        npz = np.load(p, allow_pickle=False)
+    except FileNotFoundError:
+        raise FormatError(p, "no such file") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise FormatError(p, f"not a readable .npz file ({type(exc).__name__}: {exc})") from None
+    with npz:
+        names = set(npz.files)
+        if "meta" not in names:
+            raise FormatError(p, "not an fpeval file: no 'meta' array", field="meta")
+        try:
+            arrays = {name: npz[name] for name in names}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise FormatError(p, f"truncated or corrupt .npz ({type(exc).__name__}: {exc})") from None
+    meta_arr = arrays.pop("meta")
+    if meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:
+        raise FormatError(p, "must be a 0-d unicode array holding JSON", field="meta")
+    meta = Meta.from_json(str(meta_arr), p)
+    tables: dict[str, dict[str, np.ndarray]] = {t: {} for t in TABLE_COLUMNS}
+    offsets: dict[str, np.ndarray] = {}
+    owner = {name: t for t, cols in TABLE_COLUMNS.items() for name in cols}
+    offset_owner = {v: k for k, v in OFFSET_NAMES.items()}
+    for name, arr in arrays.items():
+        if name in offset_owner:
+            offsets[offset_owner[name]] = arr
+        elif name in owner:
+            tables[owner[name]][name] = arr
+        else:
+            raise FormatError(p, "unknown array", field=name)
+    for table, name in OFFSET_NAMES.items():
+        if table not in offsets:
+            raise FormatError(p, "missing array", field=name)
+    ds = Dataset(
+        meta=meta,
+        frames=tables["frame"],
+        boxes=tables["box"],
+        frame_offsets=offsets["box"],
+        sweeps=tables["sweep"],
+        sweep_offsets=offsets["sweep"],
+        racks=tables["rack"],
+        rack_offsets=offsets["rack"],
+    )
+    validate(ds, p)
+    return ds
+
+
+def is_fpeval_file(path: str | Path) -> bool:
+    """Cheap sniff: a zip whose members include ``meta.npy``."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return "meta.npy" in zf.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def concatenate(parts: list[Dataset], names: list[str] | None = None) -> Dataset:
+    """Join datasets frame-wise (e.g. inference shards). Metas must agree except ``source``."""
+    if not parts:
+        raise ValueError("nothing to concatenate")
+    names = names or [f"part {i}" for i in range(len(parts))]
+    ref = parts[0].meta
+    for part, name in zip(parts[1:], names[1:], strict=True):
+        for key in ("kind", "dataset", "box_frame", "class_names", "attribute_names"):
+            if getattr(part.meta, key) != getattr(ref, key):
+                raise FormatError(name, f"{key} differs from {names[0]}", field="meta")
+
+    def cat(dicts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        keys = set().union(*dicts)
+        out = {}
+        for k in keys:
+            if not all(k in d for d in dicts):
+                raise FormatError(names[0], "optional array present in some parts only", field=k)
+            out[k] = np.concatenate([d[k] for d in dicts])
+        return out
+
+    def cat_offsets(offs: list[np.ndarray]) -> np.ndarray:
+        return offsets_from_counts(np.concatenate([np.diff(o) for o in offs]))
+
+    merged = Dataset(
+        meta=replace(ref, allow_zero_size=any(p.meta.allow_zero_size for p in parts)),
+        frames=cat([p.frames for p in parts]),
+        boxes=cat([p.boxes for p in parts]),
+        frame_offsets=cat_offsets([p.frame_offsets for p in parts]),
+        sweeps=cat([p.sweeps for p in parts]),
+        sweep_offsets=cat_offsets([p.sweep_offsets for p in parts]),
+        racks=cat([p.racks for p in parts]),
+        rack_offsets=cat_offsets([p.rack_offsets for p in parts]),
+    )
+    validate(merged, names[0])
+    return merged

@@ -1,0 +1,188 @@
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fpeval import dataset
+from fpeval.dataset import TABLE_COLUMNS, Meta, make_dataset
+from fpeval.errors import FormatError
+from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small_gt() -> dataset.Dataset:
+    return synthetic_ground_truth(SceneSpec(frames=5, gt_per_frame=8, seed=3))
+
+
+def test_round_trip_is_exact(tmp_path):
+    gt = small_gt()
+    pred = synthetic_predictions(gt, SceneSpec(frames=5, gt_per_frame=8, pred_per_frame=20, seed=3))
+    for ds, name in ((gt, "gt.npz"), (pred, "pred.npz")):
+        dataset.save(ds, tmp_path / name)
+        back = dataset.load(tmp_path / name)
+        assert back.meta == ds.meta
+        for table in ("frames", "boxes", "sweeps", "racks"):
+            a, b = getattr(ds, table), getattr(back, table)
+            assert a.keys() == b.keys()
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+                assert a[k].dtype == b[k].dtype
+        np.testing.assert_array_equal(back.frame_offsets, ds.frame_offsets)
+
+
+def test_file_holds_no_pickles(tmp_path):
+    dataset.save(small_gt(), tmp_path / "gt.npz")
+    with np.load(tmp_path / "gt.npz", allow_pickle=False) as npz:
+        for name in npz.files:
+            assert npz[name].dtype != object
+
+
+def test_make_dataset_sorts_by_frame_stably():
+    meta = Meta(kind="gt", dataset="custom", box_frame="ego", class_names=("a", "b"))
+    ds = make_dataset(
+        meta, frames={"frame_id": ["f0", "f1", "f2"]},
+        boxes={"center": np.arange(12.0).reshape(4, 3), "size": np.ones((4, 3)), "yaw": np.zeros(4), "label": [0, 1, 1, 0]},
+        box_frame=np.array([2, 0, 2, 0]),
+    )
+    np.testing.assert_array_equal(ds.frame_offsets, [0, 2, 2, 4])
+    np.testing.assert_array_equal(ds.center[:, 0], [3, 9, 0, 6])
+    kept = ds.select_boxes(np.array([False, True, True, True]))
+    np.testing.assert_array_equal(kept.frame_offsets, [0, 1, 1, 3])
+    np.testing.assert_array_equal(kept.box_frame_index(), [0, 2, 2])
+
+
+def _corrupt(tmp_path: Path, **changes) -> Path:
+    """Save a valid file, then rewrite some arrays directly (bypassing validation)."""
+    path = tmp_path / "x.npz"
+    dataset.save(small_gt(), path)
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    for k, v in changes.items():
+        if v is None:
+            del arrays[k]
+        else:
+            arrays[k] = v(arrays[k]) if callable(v) else v
+    np.savez(path, **arrays)
+    return path
+
+
+def _set(row: int, value, col: int | None = None):
+    def change(a):
+        a = a.copy()
+        if col is None:
+            a[row] = value
+        else:
+            a[row, col] = value
+        return a
+    return change
+
+
+@pytest.mark.parametrize(
+    "changes, field, row",
+    [
+        ({"center": _set(4, np.nan, 1)}, "center", 4),
+        ({"size": _set(7, -1.0, 2)}, "size", 7),
+        ({"size": _set(2, 0.0, 0)}, "size", 2),
+        ({"yaw": _set(3, np.inf)}, "yaw", 3),
+        ({"velocity": _set(5, np.inf, 0)}, "velocity", 5),
+        ({"label": _set(6, 9)}, "label", 6),
+        ({"label": _set(1, -1)}, "label", 1),
+        ({"attribute": _set(2, 4)}, "attribute", 2),
+        ({"num_points": _set(8, -5)}, "num_points", 8),
+        ({"frame_id": _set(3, "synthetic-0003-0000_1500000000000000")}, "frame_id", 3),
+        ({"frame_offsets": _set(2, 1000)}, "frame_offsets", 3),
+        ({"label": lambda a: a.astype(np.int64)}, "label", None),
+        ({"center": lambda a: a[:, :2].copy()}, "center", None),
+        ({"ego_pose": None}, "ego_pose", None),
+        ({"bogus": np.zeros(3)}, "bogus", None),
+    ],
+)
+def test_validation_names_file_field_and_row(tmp_path, changes, field, row):
+    path = _corrupt(tmp_path, **changes)
+    with pytest.raises(FormatError) as info:
+        dataset.load(path)
+    err = info.value
+    assert err.path == str(path)
+    assert err.field == field
+    if row is not None:
+        assert err.row == row
+    assert str(err).startswith(f"{path}: {field}")
+
+
+def test_prediction_scores_must_be_finite(tmp_path):
+    gt = small_gt()
+    pred = synthetic_predictions(gt, SceneSpec(frames=5, seed=3))
+    pred.boxes["score"][11] = np.nan
+    with pytest.raises(FormatError, match="score row 11"):
+        dataset.save(pred, tmp_path / "p.npz")
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_bad_meta_and_non_npz(tmp_path):
+    path = _corrupt(tmp_path, meta=np.array('{"kind": "gt"}'))
+    with pytest.raises(FormatError, match="meta: missing key 'dataset'"):
+        dataset.load(path)
+    path = _corrupt(tmp_path, meta=np.array('{"kind": "truth", "dataset": "waymo", "box_frame": "ego", "class_names": ["a"]}'))
+    with pytest.raises(FormatError, match="kind 'truth'"):
+        dataset.load(path)
+    (tmp_path / "t.npz").write_bytes(b"not a zip")
+    with pytest.raises(FormatError, match="not a readable .npz"):
+        dataset.load(tmp_path / "t.npz")
+    with pytest.raises(FormatError, match="no such file"):
+        dataset.load(tmp_path / "missing.npz")
+
+
+def test_truncated_file_is_rejected(tmp_path):
+    dataset.save(small_gt(), tmp_path / "gt.npz")
+    data = (tmp_path / "gt.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(FormatError):
+        dataset.load(tmp_path / "cut.npz")
+
+
+def test_failed_save_leaves_no_file(tmp_path):
+    ds = small_gt()
+    dataset.save(ds, tmp_path / "gt.npz")
+    before = (tmp_path / "gt.npz").read_bytes()
+    ds.boxes["center"][0, 0] = np.nan
+    with pytest.raises(FormatError):
+        dataset.save(ds, tmp_path / "gt.npz")
+    assert (tmp_path / "gt.npz").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gt.npz"]
+
+
+def test_concatenate_shards(tmp_path):
+    gt = small_gt()
+    a = gt.select_boxes(np.ones(gt.num_boxes, bool))
+    first = dataset.Dataset(**{**a.__dict__, "frames": {k: v[:2] for k, v in a.frames.items()},
+                               "boxes": {k: v[: a.frame_offsets[2]] for k, v in a.boxes.items()},
+                               "frame_offsets": a.frame_offsets[:3],
+                               "sweep_offsets": a.sweep_offsets[:3], "rack_offsets": a.rack_offsets[:3]})
+    rest = dataset.Dataset(**{**a.__dict__, "frames": {k: v[2:] for k, v in a.frames.items()},
+                              "boxes": {k: v[a.frame_offsets[2]:] for k, v in a.boxes.items()},
+                              "frame_offsets": a.frame_offsets[2:] - a.frame_offsets[2],
+                              "sweep_offsets": a.sweep_offsets[2:], "rack_offsets": a.rack_offsets[2:]})
+    merged = dataset.concatenate([first, rest])
+    np.testing.assert_array_equal(merged.frame_offsets, gt.frame_offsets)
+    np.testing.assert_array_equal(merged.center, gt.center)
+    with pytest.raises(FormatError, match="duplicate frame id"):
+        dataset.concatenate([first, first])
+
+
+def test_docs_list_every_column():
+    doc = (ROOT / "docs" / "format.md").read_text()
+    for cols in TABLE_COLUMNS.values():
+        for name in cols:
+            assert f"`{name}`" in doc, name
+
+
+def test_is_fpeval_file(tmp_path):
+    dataset.save(small_gt(), tmp_path / "gt.npz")
+    assert dataset.is_fpeval_file(tmp_path / "gt.npz")
+    with zipfile.ZipFile(tmp_path / "other.zip", "w") as zf:
+        zf.writestr("x.npy", b"")
+    assert not dataset.is_fpeval_file(tmp_path / "other.zip")
