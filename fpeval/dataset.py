@@ -77,7 +77,7 @@ BOX_COLUMNS: dict[str, Column] = {
     "yaw": Column("float64", (), None, "angle of the length axis from +x, counter-clockwise about +z"),
     "velocity": Column("float64", (2,), np.nan, "vx, vy in the box_frame, m/s; NaN = unknown"),
     "label": Column("int16", (), None, "index into meta.class_names"),
-    "score": Column("float32", (), np.nan, "confidence (predictions; NaN in ground truth)"),
+    "score": Column("float64", (), np.nan, "confidence (predictions; NaN in ground truth); float64 so nuScenes score ties are kept exactly as in the results JSON"),
     "num_points": Column("int32", (), -1, "lidar points in the box; -1 = unknown"),
     "num_radar_points": Column("int32", (), -1, "radar points in the box; -1 = unknown"),
     "difficulty": Column("int8", (), 0, "Waymo's raw detection_difficulty_level; 0 = unlabelled"),
@@ -200,7 +200,7 @@ class Dataset:
 
     @property
     def score(self) -> np.ndarray:
-        """(N,) float32"""
+        """(N,) float64"""
         return self.boxes["score"]
 
     def boxes7(self) -> np.ndarray:

@@ -129,7 +129,7 @@ def synthetic_predictions(gt: Dataset, spec: SceneSpec) -> Dataset:
         "size": np.concatenate([size, fp["size"]]),
         "yaw": np.concatenate([yaw, fp["yaw"]]),
         "label": np.concatenate([label, fp["label"]]),
-        "score": np.round(np.concatenate([score, fp["score"]]).astype(np.float32), 4),
+        "score": np.round(np.concatenate([score, fp["score"]]), 4).astype(np.float32).astype(np.float64),
     }
     box_frame = np.concatenate([frames, np.repeat(np.arange(gt.num_frames), n_fp)])
     # Shuffle within frames so predictions are not sorted by anything.
