@@ -1,0 +1,574 @@
+"""Waymo ``metrics_pb2.Objects`` ``.bin`` files <-> fpeval :class:`~fpeval.dataset.Dataset`.
+
+An Objects file is one serialized ``Objects`` message, i.e. the concatenation of its
+``repeated Object objects = 1`` records (tag byte, length varint, ``Object`` bytes). Files of
+the validation set exceed 2 GB, and the protobuf runtime refuses messages of that size, so the
+reader walks the outer fields itself (:func:`iter_objects`), reading the file ``chunk_bytes`` at
+a time, and hands each run of whole records (itself a valid ``Objects`` message) to the runtime:
+memory stays bounded by the chunk size plus the output columns.
+
+Mapping (``docs/waymo.md``):
+
+* frame: ``(context_name, frame_timestamp_micros)``; ``frame_id = f"{context_name}_{ts}"``,
+  frame columns ``context_name`` and ``timestamp_us``; frames in order of first appearance,
+  boxes in file order within a frame. ``ego_pose`` is unknown (identity) in Objects files.
+* box (vehicle frame, ``box_frame="ego"``): ``center`` = (center_x, center_y, center_z),
+  ``size`` = (length, width, height), ``yaw`` = heading; proto doubles, so exact.
+* ``label = type - 1`` with ``class_names = ("VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")``.
+  TYPE_UNKNOWN (0) objects are DROPPED (the metric ignores them under OBJECT_TYPE) and counted
+  in ``meta.extra["dropped_unknown_type"]`` and the ``warnings`` list; types > 4 are an error.
+* ``score`` (predictions; NaN for ground truth), ``overlap_nlz`` (predictions),
+  ``track_id`` = ``object.id``, ``difficulty`` = raw ``detection_difficulty_level`` (0 =
+  unlabelled), ``num_points`` = ``num_lidar_points_in_box`` (-1 when absent), ``velocity`` =
+  ``metadata.speed_x / speed_y`` (NaN when absent).
+* Other fields (tracking difficulty, camera-synced box, keypoints, accelerations, no-label-zone
+  objects) are not kept; no-label-zone objects are counted in the warnings.
+
+:func:`write_objects` writes these fields back (each only when it holds a value), so
+``.bin -> .npz -> .bin`` reproduces the same objects in the same order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from converters.waymo_protos import (
+    OBJECTS_FIELD_NO_LABEL_ZONES,
+    OBJECTS_FIELD_OBJECTS,
+    TYPE_CYCLIST,
+    TYPE_UNKNOWN,
+    messages,
+)
+from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.errors import InputError
+
+WAYMO_CLASS_NAMES = ("VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
+CHUNK_BYTES = 8 << 20  # how much of a .bin is read (and parsed) at a time
+MAX_SHARD_BYTES = 1.5e9  # official tools parse one Objects message per file: stay below 2 GB
+
+Progress = Callable[[int], None]
+
+_WIRE_VARINT, _WIRE_I64, _WIRE_LEN, _WIRE_I32 = 0, 1, 2, 5
+
+
+class _Incomplete(Exception):
+    """The buffer ends inside a record."""
+
+
+def _varint(buf: bytes | bytearray, pos: int) -> tuple[int, int]:
+    """Decode a varint at ``pos``; return (value, next position). Raises _Incomplete."""
+    result = 0
+    shift = 0
+    n = len(buf)
+    while True:
+        if pos >= n:
+            raise _Incomplete
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if b < 0x80:
+            return result, pos
+        shift += 7
+        if shift >= 70:
+            raise ValueError("varint longer than 10 bytes")
+
+
+def scan_fields(buf: bytes | bytearray, pos: int, end: int | None = None) -> Iterator[tuple[int, int, int, int]]:
+    """Walk top-level protobuf fields of ``buf[pos:end]``.
+
+    Yields ``(field_number, wire_type, start, stop)`` per field, ``start:stop`` being the whole
+    field (tag included); for length-delimited fields the payload is the tail after the length.
+    Stops before an incomplete trailing field (the caller reads more or reports truncation);
+    raises ValueError on a malformed tag.
+    """
+    end = len(buf) if end is None else end
+    while pos < end:
+        start = pos
+        try:
+            tag, p = _varint(buf, pos)
+            field, wire = tag >> 3, tag & 7
+            if field == 0:
+                raise ValueError("field number 0")
+            if wire == _WIRE_LEN:
+                length, p = _varint(buf, p)
+                p += length
+            elif wire == _WIRE_VARINT:
+                _, p = _varint(buf, p)
+            elif wire == _WIRE_I64:
+                p += 8
+            elif wire == _WIRE_I32:
+                p += 4
+            else:
+                raise ValueError(f"invalid wire type {wire} (field {field})")
+        except _Incomplete:
+            return
+        if p > end:
+            return
+        yield field, wire, start, p
+        pos = p
+
+
+def payload_start(buf: bytes | bytearray | memoryview, start: int) -> int:
+    """Offset of the payload of the length-delimited field whose tag starts at ``start``."""
+    _, p = _varint(buf, start)
+    _, p = _varint(buf, p)
+    return p
+
+
+class ObjectsStats:
+    """What :func:`iter_objects` saw besides the objects."""
+
+    def __init__(self) -> None:
+        self.records = 0
+        self.no_label_zones = 0
+        self.unknown_fields = 0
+        self.bytes = 0
+        self.largest_read = 0
+
+
+def iter_objects(
+    handle: IO[bytes],
+    path: str,
+    chunk_bytes: int = CHUNK_BYTES,
+    progress: Progress | None = None,
+    stats: ObjectsStats | None = None,
+) -> Iterator[tuple[int, object]]:
+    """Stream the ``Object`` records of an Objects file: yields ``(record index, Object)``.
+
+    Reads ``chunk_bytes`` at a time (more only to complete one record larger than that) and
+    parses each run of whole records with the protobuf runtime. ``progress(n)`` is called with
+    the number of bytes consumed. Raises :class:`InputError` (file, record) on truncation or a
+    record the runtime cannot parse.
+    """
+    m = messages()
+    stats = stats or ObjectsStats()
+    buf = bytearray()
+    offset = 0  # file offset of buf[0]
+    record = 0
+    eof = False
+    while not eof:
+        want = chunk_bytes
+        chunk = handle.read(want)
+        stats.largest_read = max(stats.largest_read, len(chunk))
+        if not chunk:
+            eof = True
+        buf += chunk
+        consumed = 0
+        batch: list[tuple[int, int]] = []
+        try:
+            for field, wire, start, stop in scan_fields(buf, 0):
+                consumed = stop
+                if field == OBJECTS_FIELD_OBJECTS and wire == _WIRE_LEN:
+                    batch.append((start, stop))
+                    continue
+                if field == OBJECTS_FIELD_NO_LABEL_ZONES:
+                    stats.no_label_zones += 1
+                elif field == OBJECTS_FIELD_OBJECTS:
+                    raise ValueError(f"field 1 (objects) has wire type {wire}, expected 2")
+                else:
+                    stats.unknown_fields += 1
+                yield from _parse_batch(m, buf, batch, record, path)
+                record += len(batch)
+                batch = []
+        except ValueError as exc:
+            raise InputError(path, f"not a Waymo Objects file: {exc} at byte {offset + consumed}", field="objects", row=record + len(batch)) from None
+        yield from _parse_batch(m, buf, batch, record, path)
+        record += len(batch)
+        if eof and consumed < len(buf):
+            need = _record_need(buf, consumed)
+            have = len(buf) - consumed
+            what = f"needs {need} bytes" if isinstance(need, int) else "has a cut header"
+            raise InputError(
+                path, f"truncated: the record at byte {offset + consumed} {what} but the file ends {have} byte(s) later",
+                field="objects", row=record,
+            )
+        del buf[:consumed]
+        offset += consumed
+        stats.bytes = offset
+        if progress is not None and consumed:
+            progress(consumed)
+        # A record longer than the buffer: read exactly what it still needs.
+        if buf and not eof:
+            need = _record_need(buf, 0)
+            if isinstance(need, int) and need > len(buf) + chunk_bytes:
+                rest = handle.read(need - len(buf) - chunk_bytes)
+                stats.largest_read = max(stats.largest_read, len(rest))
+                buf += rest
+    stats.records = record
+
+
+def _record_need(buf: bytearray, pos: int) -> int | str:
+    """Total size of the (incomplete) field starting at ``pos``, or '?' if the header is cut."""
+    try:
+        tag, p = _varint(buf, pos)
+        if tag & 7 == _WIRE_LEN:
+            length, p = _varint(buf, p)
+            return p - pos + length
+        return {1: 8, 5: 4}.get(tag & 7, "?")
+    except (_Incomplete, ValueError):
+        return "?"
+
+
+def _parse_batch(m, buf: bytearray, batch: list[tuple[int, int]], first_record: int, path: str):
+    if not batch:
+        return
+    data = bytes(buf[batch[0][0]:batch[-1][1]])  # consecutive records form an Objects message
+    try:
+        parsed = m.Objects.FromString(data)
+    except m.DecodeError:
+        for i, (start, stop) in enumerate(batch):  # find the bad record
+            try:
+                m.Objects.FromString(bytes(buf[start:stop]))
+            except m.DecodeError as exc:
+                raise InputError(path, f"not a valid Object message ({exc})", field="objects", row=first_record + i) from None
+        raise
+    for i, obj in enumerate(parsed.objects):
+        yield first_record + i, obj
+
+
+# ---- reading into a Dataset ----------------------------------------------------------------
+_ROW_FIELDS = (
+    "frame", "center_x", "center_y", "center_z", "length", "width", "height", "heading",
+    "type", "score", "has_score", "overlap_nlz", "id", "difficulty", "has_difficulty",
+    "num_points", "has_num_points", "speed_x", "speed_y", "has_box", "file", "record",
+)
+_FLUSH_ROWS = 1 << 16  # rows kept as Python tuples before they are packed into arrays
+
+
+class _Columns:
+    """Per-object values gathered while streaming: tuples, packed into arrays every 64 k rows."""
+
+    def __init__(self) -> None:
+        self.frame_of: dict[tuple[str, int], int] = {}
+        self.contexts: list[str] = []
+        self.timestamps: list[int] = []
+        self.rows: list[tuple] = []
+        self.chunks: list[dict[str, np.ndarray]] = []
+        self.dropped_unknown = 0
+
+    def add(self, file_index: int, record: int, obj) -> None:
+        lab = obj.object
+        key = (obj.context_name, obj.frame_timestamp_micros)
+        frame = self.frame_of.get(key)
+        if frame is None:
+            frame = self.frame_of[key] = len(self.contexts)
+            self.contexts.append(key[0])
+            self.timestamps.append(key[1])
+        typ = lab.type
+        if typ == TYPE_UNKNOWN:
+            self.dropped_unknown += 1
+            return
+        b = lab.box
+        md = lab.metadata if lab.HasField("metadata") else None
+        self.rows.append((
+            frame, b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
+            typ, obj.score, obj.HasField("score"), obj.overlap_with_nlz, lab.id,
+            lab.detection_difficulty_level, lab.HasField("detection_difficulty_level"),
+            lab.num_lidar_points_in_box, lab.HasField("num_lidar_points_in_box"),
+            md.speed_x if md is not None and md.HasField("speed_x") else math.nan,
+            md.speed_y if md is not None and md.HasField("speed_y") else math.nan,
+            lab.HasField("box"), file_index, record,
+        ))
+        if len(self.rows) >= _FLUSH_ROWS:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.rows:
+            cols = zip(*self.rows, strict=True)
+            self.chunks.append({name: np.asarray(v) for name, v in zip(_ROW_FIELDS, cols, strict=True)})
+            self.rows = []
+
+    def arrays(self) -> dict[str, np.ndarray] | None:
+        self.flush()
+        if not self.chunks:
+            return None
+        out = {name: np.concatenate([c[name] for c in self.chunks]) for name in _ROW_FIELDS}
+        self.chunks = []
+        return out
+
+
+def decide_kind(has_score: np.ndarray, has_gt_fields: np.ndarray, score: np.ndarray, path: str) -> str:
+    """'gt' or 'pred' from which fields the objects carry.
+
+    Predictions carry ``score`` and no ``num_lidar_points_in_box`` / ``detection_difficulty_level``;
+    ground truth the other way round (its score defaults to 1.0). If both kinds of field occur,
+    the file is ground truth only if every score present is exactly 1.0; otherwise (or if
+    neither occurs) the kind is ambiguous and must be given explicitly.
+    """
+    any_score, any_gt = bool(has_score.any()), bool(has_gt_fields.any())
+    if any_gt and (not any_score or bool((score[has_score] == 1.0).all())):
+        return "gt"
+    if any_score and not any_gt:
+        return "pred"
+    why = ("objects carry both scores and ground-truth fields (num_lidar_points_in_box / detection_difficulty_level)"
+           if any_score else "objects carry neither scores nor ground-truth fields")
+    raise InputError(path, f"cannot tell ground truth from predictions: {why}; pass the kind explicitly (--kind gt|pred)", field="objects")
+
+
+def _check(path_of: Callable[[int], tuple[str, int]], bad: np.ndarray, field: str, problem: Callable[[int], str]) -> None:
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        path, record = path_of(i)
+        raise InputError(path, problem(i), field=field, row=record)
+
+
+def read_objects(
+    paths: Iterable[str | os.PathLike[str]],
+    kind: str | None = None,
+    progress: Progress | None = None,
+    warnings: list[str] | None = None,
+    chunk_bytes: int = CHUNK_BYTES,
+) -> Dataset:
+    """Read Waymo Objects ``.bin`` files (e.g. the shards of one submission) into one Dataset.
+
+    ``kind``: 'gt', 'pred', or None to decide from the fields (:func:`decide_kind`).
+    ``progress(n)``: called with the bytes consumed. ``warnings``: messages (dropped UNKNOWN
+    objects, ignored no-label zones) are appended to it. Raises :class:`InputError` naming the
+    file, field and record (0-based object index in the file) on bad input: truncation,
+    unparsable records, type > 4, non-finite or negative boxes, scores outside [0, 1],
+    difficulty outside 0..2, negative point counts, an empty input.
+    """
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise InputError(None, "no input files given")
+    if kind not in (None, "gt", "pred"):
+        raise ValueError(f"kind must be 'gt', 'pred' or None, got {kind!r}")
+    cols = _Columns()
+    nlz = 0
+    for file_index, path in enumerate(paths):
+        stats = ObjectsStats()
+        try:
+            handle = open(path, "rb")
+        except FileNotFoundError:
+            raise InputError(str(path), "no such file") from None
+        except IsADirectoryError:
+            raise InputError(str(path), "is a folder, expected an Objects .bin file") from None
+        with handle:
+            for record, obj in iter_objects(handle, str(path), chunk_bytes, progress, stats):
+                cols.add(file_index, record, obj)
+        nlz += stats.no_label_zones
+    names = ", ".join(p.name for p in paths)
+    if not cols.rows and not cols.dropped_unknown:
+        raise InputError(str(paths[0]) if len(paths) == 1 else names, "no objects in the input (empty Objects file)", field="objects")
+    return _to_dataset(cols, paths, kind, nlz, warnings)
+
+
+def _to_dataset(cols: _Columns, paths: list[Path], kind: str | None, nlz: int, warnings: list[str] | None) -> Dataset:
+    arr = cols.arrays()
+    n = 0 if arr is None else len(arr["frame"])
+    src = str(paths[0]) if len(paths) == 1 else ", ".join(map(str, paths))
+    if arr is None:
+        empty_f = np.zeros(0)
+        empty_b = np.zeros(0, dtype=bool)
+        arr = {name: empty_f for name in _ROW_FIELDS}
+        arr.update({name: empty_b for name in ("has_score", "overlap_nlz", "has_difficulty", "has_num_points", "has_box")})
+        arr["id"] = np.zeros(0, dtype="<U1")
+
+    def path_of(i: int) -> tuple[str, int]:
+        return str(paths[int(arr["file"][i])]), int(arr["record"][i])
+
+    center = np.stack([arr["center_x"], arr["center_y"], arr["center_z"]], axis=1).astype(np.float64)
+    size = np.stack([arr["length"], arr["width"], arr["height"]], axis=1).astype(np.float64)
+    yaw = arr["heading"].astype(np.float64)
+    typ = arr["type"].astype(np.int64)
+    score = arr["score"].astype(np.float64)
+    has_score = arr["has_score"].astype(bool)
+    difficulty = arr["difficulty"].astype(np.int64)
+    has_points = arr["has_num_points"].astype(bool)
+    num_points = np.where(has_points, arr["num_points"], -1).astype(np.int64)
+    has_gt = has_points | arr["has_difficulty"].astype(bool)
+
+    _check(path_of, ~arr["has_box"].astype(bool), "object.box", lambda i: "missing (every object needs a box)")
+    _check(path_of, (typ < TYPE_UNKNOWN) | (typ > TYPE_CYCLIST), "object.type",
+           lambda i: f"unknown class id {typ[i]} (Label.Type is 0..4: UNKNOWN, VEHICLE, PEDESTRIAN, SIGN, CYCLIST)")
+    for k, name in enumerate(("center_x", "center_y", "center_z")):
+        _check(path_of, ~np.isfinite(center[:, k]), f"object.box.{name}", lambda i, k=k: f"not finite ({center[i, k]})")
+    for k, name in enumerate(("length", "width", "height")):
+        _check(path_of, ~np.isfinite(size[:, k]) | (size[:, k] < 0), f"object.box.{name}",
+               lambda i, k=k: f"must be finite and >= 0, got {size[i, k]}")
+    _check(path_of, ~np.isfinite(yaw), "object.box.heading", lambda i: f"not finite ({yaw[i]})")
+    _check(path_of, (difficulty < 0) | (difficulty > 2), "object.detection_difficulty_level",
+           lambda i: f"{difficulty[i]} is not 0 (UNKNOWN), 1 (LEVEL_1) or 2 (LEVEL_2)")
+    _check(path_of, has_points & (num_points < 0), "object.num_lidar_points_in_box", lambda i: f"negative ({num_points[i]})")
+    if kind is None:
+        kind = decide_kind(has_score, has_gt, score, src)
+    if kind == "pred":
+        _check(path_of, ~np.isfinite(score) | (score < 0) | (score > 1), "score",
+               lambda i: f"prediction score {score[i]} is outside [0, 1]")
+    frames = {
+        "frame_id": np.array([f"{c}_{t}" for c, t in zip(cols.contexts, cols.timestamps, strict=True)]),
+        "timestamp_us": np.asarray(cols.timestamps, dtype=np.int64),
+        "context_name": np.array(cols.contexts),
+    }
+    boxes: dict[str, object] = {
+        "center": center, "size": size, "yaw": yaw,
+        "label": (typ - 1).astype(np.int16),
+        "score": score if kind == "pred" else np.full(n, np.nan),
+        "num_points": num_points.astype(np.int32),
+        "difficulty": difficulty.astype(np.int8),
+        "track_id": arr["id"].astype(str),
+        "velocity": np.stack([arr["speed_x"], arr["speed_y"]], axis=1).astype(np.float64),
+    }
+    if kind == "pred":
+        boxes["overlap_nlz"] = arr["overlap_nlz"].astype(bool)
+    notes = []
+    if cols.dropped_unknown:
+        notes.append(f"dropped {cols.dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
+    if nlz:
+        notes.append(f"ignored {nlz} no-label-zone object(s)")
+    if warnings is not None:
+        warnings.extend(notes)
+    meta = Meta(
+        kind=kind, dataset="waymo", box_frame="ego", class_names=WAYMO_CLASS_NAMES, source=src,
+        allow_zero_size=bool((size == 0).any()),
+        extra={"source_format": "waymo_objects_bin", "dropped_unknown_type": cols.dropped_unknown, "ignored_no_label_zones": nlz},
+    )
+    return make_dataset(meta, frames=frames, boxes=boxes, box_frame=arr["frame"].astype(np.int64))
+
+
+# ---- writing -------------------------------------------------------------------------------
+def _frame_keys(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
+    """(context_name, timestamp) per frame, from the frame columns or the frame_id."""
+    ts = ds.frames["timestamp_us"].astype(np.int64).tolist()
+    if "context_name" in ds.frames:
+        ctx = ds.frames["context_name"].tolist()
+    else:
+        ctx = []
+        for i, (fid, t) in enumerate(zip(ds.frame_id.tolist(), ts, strict=True)):
+            name, sep, tail = fid.rpartition("_")
+            if not sep or tail != str(t):
+                raise InputError(path, f"frame id '{fid}' is not '<context_name>_<timestamp_us>' and there is no context_name column", field="frame_id", row=i)
+            ctx.append(name)
+    return ctx, ts
+
+
+def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
+    """The ``Object`` messages of ``ds`` serialized, in frame order then box order."""
+    m = messages("Writing Waymo .bin files")
+    meta = ds.meta
+    if meta.dataset != "waymo" or tuple(meta.class_names) != WAYMO_CLASS_NAMES:
+        raise InputError(path, f"not a Waymo file (dataset '{meta.dataset}', class_names {list(meta.class_names)})", field="meta")
+    if meta.box_frame != "ego":
+        raise InputError(path, f"boxes are in the '{meta.box_frame}' frame; Waymo Objects need the vehicle (ego) frame", field="meta")
+    ctx, ts = _frame_keys(ds, path)
+    b = ds.boxes
+    center, size, yaw = b["center"].tolist(), b["size"].tolist(), b["yaw"].tolist()
+    label = b["label"].tolist()
+    pred = meta.kind == "pred"
+    score = b["score"].tolist()
+    nlz = b["overlap_nlz"].tolist() if "overlap_nlz" in b else None
+    track = b["track_id"].tolist()
+    difficulty = b["difficulty"].tolist()
+    num_points = b["num_points"].tolist()
+    velocity = b["velocity"]
+    vel_given = np.isfinite(velocity)
+    velocity = velocity.tolist()
+    vel_given = vel_given.tolist()
+    offsets = ds.frame_offsets.tolist()
+    Object = m.Object
+    for f in range(ds.num_frames):
+        c, t = ctx[f], ts[f]
+        for i in range(offsets[f], offsets[f + 1]):
+            o = Object()
+            lab = o.object
+            bx = lab.box
+            bx.center_x, bx.center_y, bx.center_z = center[i]
+            bx.length, bx.width, bx.height = size[i]
+            bx.heading = yaw[i]
+            if vel_given[i][0]:
+                lab.metadata.speed_x = velocity[i][0]
+            if vel_given[i][1]:
+                lab.metadata.speed_y = velocity[i][1]
+            lab.type = label[i] + 1
+            if track[i]:
+                lab.id = track[i]
+            if difficulty[i]:
+                lab.detection_difficulty_level = difficulty[i]
+            if num_points[i] >= 0:
+                lab.num_lidar_points_in_box = num_points[i]
+            if pred:
+                o.score = score[i]
+            if nlz is not None and nlz[i]:
+                o.overlap_with_nlz = True
+            o.context_name = c
+            o.frame_timestamp_micros = t
+            yield o.SerializeToString()
+
+
+def _record_header(n: int) -> bytes:
+    out = bytearray([OBJECTS_FIELD_OBJECTS << 3 | _WIRE_LEN])
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def shard_names(path: Path, count: int) -> list[Path]:
+    """``preds.bin`` for one shard, else ``preds-00000-of-00003.bin`` ..."""
+    if count == 1:
+        return [path]
+    return [path.with_name(f"{path.stem}-{i:05d}-of-{count:05d}{path.suffix}") for i in range(count)]
+
+
+def write_objects(
+    ds: Dataset, path: str | os.PathLike[str], max_bytes: float = MAX_SHARD_BYTES, progress: Progress | None = None,
+) -> list[Path]:
+    """Write ``ds`` as Waymo Objects file(s); returns the files written.
+
+    A new shard starts before a record that would take the current one past ``max_bytes``
+    (each shard is one ``Objects`` message the official tools can parse). All shards are written
+    to temporary files first and renamed at the end, so a failure leaves no output.
+    ``progress(n)`` is called with the number of boxes written.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    temps: list[tuple[str, IO[bytes]]] = []
+
+    def new_shard() -> IO[bytes]:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        handle = os.fdopen(fd, "wb")
+        temps.append((tmp, handle))
+        return handle
+
+    try:
+        out = new_shard()
+        size = 0
+        done = 0
+        for payload in encode_objects(ds, str(path)):
+            record = _record_header(len(payload)) + payload
+            if size and size + len(record) > max_bytes:
+                out = new_shard()
+                size = 0
+            out.write(record)
+            size += len(record)
+            done += 1
+            if progress is not None and done % 4096 == 0:
+                progress(4096)
+        if progress is not None and done % 4096:
+            progress(done % 4096)
+        for _, handle in temps:
+            handle.flush()
+            os.fsync(handle.fileno())
+            handle.close()
+        names = shard_names(target, len(temps))
+        for (tmp, _), name in zip(temps, names, strict=True):
+            os.replace(tmp, name)
+        return names
+    except BaseException:
+        for tmp, handle in temps:
+            handle.close()
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
