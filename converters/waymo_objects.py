@@ -238,7 +238,7 @@ def _parse_batch(m, buf: bytearray, batch: list[tuple[int, int]], first_record: 
 _ROW_FIELDS = (
     "frame", "center_x", "center_y", "center_z", "length", "width", "height", "heading",
     "type", "score", "has_score", "overlap_nlz", "id", "difficulty", "has_difficulty",
-    "num_points", "has_num_points", "speed_x", "speed_y", "has_box", "file", "record",
+    "num_points", "has_num_points", "speed_x", "speed_y", "has_box", "file", "record", "item",
 )
 _FLUSH_ROWS = 1 << 16  # rows kept as Python tuples before they are packed into arrays
 
@@ -254,14 +254,23 @@ class _Columns:
         self.chunks: list[dict[str, np.ndarray]] = []
         self.dropped_unknown = 0
 
-    def add(self, file_index: int, record: int, obj) -> None:
-        lab = obj.object
-        key = (obj.context_name, obj.frame_timestamp_micros)
+    def frame(self, context_name: str, timestamp: int) -> int:
+        """Row of frame (context_name, timestamp), added on first appearance."""
+        key = (context_name, timestamp)
         frame = self.frame_of.get(key)
         if frame is None:
             frame = self.frame_of[key] = len(self.contexts)
-            self.contexts.append(key[0])
-            self.timestamps.append(key[1])
+            self.contexts.append(context_name)
+            self.timestamps.append(timestamp)
+        return frame
+
+    def add(self, file_index: int, record: int, obj) -> None:
+        """One ``Object`` of an Objects file."""
+        frame = self.frame(obj.context_name, obj.frame_timestamp_micros)
+        self.add_label(frame, obj.object, obj.score, obj.HasField("score"), obj.overlap_with_nlz, file_index, record, -1)
+
+    def add_label(self, frame: int, lab, score: float, has_score: bool, overlap_nlz: bool, file_index: int, record: int, item: int) -> None:
+        """One ``Label`` (of an Object, or of a Frame's laser_labels: ``item`` = its index)."""
         typ = lab.type
         if typ == TYPE_UNKNOWN:
             self.dropped_unknown += 1
@@ -270,12 +279,12 @@ class _Columns:
         md = lab.metadata if lab.HasField("metadata") else None
         self.rows.append((
             frame, b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
-            typ, obj.score, obj.HasField("score"), obj.overlap_with_nlz, lab.id,
+            typ, score, has_score, overlap_nlz, lab.id,
             lab.detection_difficulty_level, lab.HasField("detection_difficulty_level"),
             lab.num_lidar_points_in_box, lab.HasField("num_lidar_points_in_box"),
             md.speed_x if md is not None and md.HasField("speed_x") else math.nan,
             md.speed_y if md is not None and md.HasField("speed_y") else math.nan,
-            lab.HasField("box"), file_index, record,
+            lab.HasField("box"), file_index, record, item,
         ))
         if len(self.rows) >= _FLUSH_ROWS:
             self.flush()
@@ -313,11 +322,15 @@ def decide_kind(has_score: np.ndarray, has_gt_fields: np.ndarray, score: np.ndar
     raise InputError(path, f"cannot tell ground truth from predictions: {why}; pass the kind explicitly (--kind gt|pred)", field="objects")
 
 
-def _check(path_of: Callable[[int], tuple[str, int]], bad: np.ndarray, field: str, problem: Callable[[int], str]) -> None:
+Where = Callable[[int, str], tuple[str, str, int]]
+"""``where(row, label_field) -> (file, field as the source names it, record)`` for messages."""
+
+
+def _check(where: Where, bad: np.ndarray, field: str, problem: Callable[[int], str]) -> None:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        path, record = path_of(i)
-        raise InputError(path, problem(i), field=field, row=record)
+        path, name, record = where(i, field)
+        raise InputError(path, problem(i), field=name, row=record)
 
 
 def read_objects(
@@ -356,24 +369,63 @@ def read_objects(
                 cols.add(file_index, record, obj)
         nlz += stats.no_label_zones
     names = ", ".join(p.name for p in paths)
-    if not cols.rows and not cols.dropped_unknown:
+    if not cols.contexts:  # no object at all (frames appear with their first object)
         raise InputError(str(paths[0]) if len(paths) == 1 else names, "no objects in the input (empty Objects file)", field="objects")
-    return _to_dataset(cols, paths, kind, nlz, warnings)
-
-
-def _to_dataset(cols: _Columns, paths: list[Path], kind: str | None, nlz: int, warnings: list[str] | None) -> Dataset:
     arr = cols.arrays()
-    n = 0 if arr is None else len(arr["frame"])
-    src = str(paths[0]) if len(paths) == 1 else ", ".join(map(str, paths))
-    if arr is None:
-        empty_f = np.zeros(0)
-        empty_b = np.zeros(0, dtype=bool)
-        arr = {name: empty_f for name in _ROW_FIELDS}
-        arr.update({name: empty_b for name in ("has_score", "overlap_nlz", "has_difficulty", "has_num_points", "has_box")})
-        arr["id"] = np.zeros(0, dtype="<U1")
 
-    def path_of(i: int) -> tuple[str, int]:
-        return str(paths[int(arr["file"][i])]), int(arr["record"][i])
+    def where(i: int, name: str) -> tuple[str, str, int]:
+        return str(paths[int(arr["file"][i])]), name if name == "score" else f"object.{name}", int(arr["record"][i])
+
+    notes = []
+    if nlz:
+        notes.append(f"ignored {nlz} no-label-zone object(s)")
+    frames = frame_columns(cols.contexts, cols.timestamps)
+    return labels_to_dataset(
+        arr, frames, kind, where, source=", ".join(map(str, paths)), source_format="waymo_objects_bin",
+        dropped_unknown=cols.dropped_unknown, warnings=warnings, notes=notes, extra={"ignored_no_label_zones": nlz},
+    )
+
+
+def frame_columns(contexts: list[str], timestamps: list[int]) -> dict[str, np.ndarray]:
+    """Frame table columns from (context_name, timestamp) per frame."""
+    return {
+        "frame_id": np.array([f"{c}_{t}" for c, t in zip(contexts, timestamps, strict=True)]),
+        "timestamp_us": np.asarray(timestamps, dtype=np.int64),
+        "context_name": np.array(contexts),
+    }
+
+
+def empty_rows() -> dict[str, np.ndarray]:
+    """The row columns of :class:`_Columns` with no rows."""
+    arr = {name: np.zeros(0) for name in _ROW_FIELDS}
+    arr.update({name: np.zeros(0, dtype=bool) for name in ("has_score", "overlap_nlz", "has_difficulty", "has_num_points", "has_box")})
+    arr["id"] = np.zeros(0, dtype="<U1")
+    for name in ("frame", "type", "difficulty", "num_points", "file", "record", "item"):
+        arr[name] = np.zeros(0, dtype=np.int64)
+    return arr
+
+
+def labels_to_dataset(
+    arr: dict[str, np.ndarray] | None,
+    frames: dict[str, np.ndarray],
+    kind: str | None,
+    where: Where,
+    source: str,
+    source_format: str,
+    dropped_unknown: int = 0,
+    warnings: list[str] | None = None,
+    notes: list[str] | None = None,
+    extra: dict[str, object] | None = None,
+) -> Dataset:
+    """Validate the gathered label rows (see ``_ROW_FIELDS``) and build the Dataset.
+
+    Raises :class:`InputError` at the first bad value, located by ``where``. ``kind`` None:
+    decided by :func:`decide_kind`.
+    """
+    if arr is None:
+        arr = empty_rows()
+    n = len(arr["frame"])
+    src = source
 
     center = np.stack([arr["center_x"], arr["center_y"], arr["center_z"]], axis=1).astype(np.float64)
     size = np.stack([arr["length"], arr["width"], arr["height"]], axis=1).astype(np.float64)
@@ -386,28 +438,23 @@ def _to_dataset(cols: _Columns, paths: list[Path], kind: str | None, nlz: int, w
     num_points = np.where(has_points, arr["num_points"], -1).astype(np.int64)
     has_gt = has_points | arr["has_difficulty"].astype(bool)
 
-    _check(path_of, ~arr["has_box"].astype(bool), "object.box", lambda i: "missing (every object needs a box)")
-    _check(path_of, (typ < TYPE_UNKNOWN) | (typ > TYPE_CYCLIST), "object.type",
+    _check(where, ~arr["has_box"].astype(bool), "box", lambda i: "missing (every object needs a box)")
+    _check(where, (typ < TYPE_UNKNOWN) | (typ > TYPE_CYCLIST), "type",
            lambda i: f"unknown class id {typ[i]} (Label.Type is 0..4: UNKNOWN, VEHICLE, PEDESTRIAN, SIGN, CYCLIST)")
     for k, name in enumerate(("center_x", "center_y", "center_z")):
-        _check(path_of, ~np.isfinite(center[:, k]), f"object.box.{name}", lambda i, k=k: f"not finite ({center[i, k]})")
+        _check(where, ~np.isfinite(center[:, k]), f"box.{name}", lambda i, k=k: f"not finite ({center[i, k]})")
     for k, name in enumerate(("length", "width", "height")):
-        _check(path_of, ~np.isfinite(size[:, k]) | (size[:, k] < 0), f"object.box.{name}",
+        _check(where, ~np.isfinite(size[:, k]) | (size[:, k] < 0), f"box.{name}",
                lambda i, k=k: f"must be finite and >= 0, got {size[i, k]}")
-    _check(path_of, ~np.isfinite(yaw), "object.box.heading", lambda i: f"not finite ({yaw[i]})")
-    _check(path_of, (difficulty < 0) | (difficulty > 2), "object.detection_difficulty_level",
+    _check(where, ~np.isfinite(yaw), "box.heading", lambda i: f"not finite ({yaw[i]})")
+    _check(where, (difficulty < 0) | (difficulty > 2), "detection_difficulty_level",
            lambda i: f"{difficulty[i]} is not 0 (UNKNOWN), 1 (LEVEL_1) or 2 (LEVEL_2)")
-    _check(path_of, has_points & (num_points < 0), "object.num_lidar_points_in_box", lambda i: f"negative ({num_points[i]})")
+    _check(where, has_points & (num_points < 0), "num_lidar_points_in_box", lambda i: f"negative ({num_points[i]})")
     if kind is None:
         kind = decide_kind(has_score, has_gt, score, src)
     if kind == "pred":
-        _check(path_of, ~np.isfinite(score) | (score < 0) | (score > 1), "score",
+        _check(where, ~np.isfinite(score) | (score < 0) | (score > 1), "score",
                lambda i: f"prediction score {score[i]} is outside [0, 1]")
-    frames = {
-        "frame_id": np.array([f"{c}_{t}" for c, t in zip(cols.contexts, cols.timestamps, strict=True)]),
-        "timestamp_us": np.asarray(cols.timestamps, dtype=np.int64),
-        "context_name": np.array(cols.contexts),
-    }
     boxes: dict[str, object] = {
         "center": center, "size": size, "yaw": yaw,
         "label": (typ - 1).astype(np.int16),
@@ -419,17 +466,15 @@ def _to_dataset(cols: _Columns, paths: list[Path], kind: str | None, nlz: int, w
     }
     if kind == "pred":
         boxes["overlap_nlz"] = arr["overlap_nlz"].astype(bool)
-    notes = []
-    if cols.dropped_unknown:
-        notes.append(f"dropped {cols.dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
-    if nlz:
-        notes.append(f"ignored {nlz} no-label-zone object(s)")
+    notes = list(notes or [])
+    if dropped_unknown:
+        notes.insert(0, f"dropped {dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
     if warnings is not None:
         warnings.extend(notes)
     meta = Meta(
         kind=kind, dataset="waymo", box_frame="ego", class_names=WAYMO_CLASS_NAMES, source=src,
         allow_zero_size=bool((size == 0).any()),
-        extra={"source_format": "waymo_objects_bin", "dropped_unknown_type": cols.dropped_unknown, "ignored_no_label_zones": nlz},
+        extra={"source_format": source_format, "dropped_unknown_type": dropped_unknown, **(extra or {})},
     )
     return make_dataset(meta, frames=frames, boxes=boxes, box_frame=arr["frame"].astype(np.int64))
 
