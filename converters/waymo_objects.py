@@ -356,6 +356,7 @@ def read_objects(
         raise ValueError(f"kind must be 'gt', 'pred' or None, got {kind!r}")
     cols = _Columns()
     nlz = 0
+    file_base = [0]  # source_index of each file's first record
     for file_index, path in enumerate(paths):
         stats = ObjectsStats()
         try:
@@ -368,6 +369,7 @@ def read_objects(
             for record, obj in iter_objects(handle, str(path), chunk_bytes, progress, stats):
                 cols.add(file_index, record, obj)
         nlz += stats.no_label_zones
+        file_base.append(file_base[-1] + stats.records)
     names = ", ".join(p.name for p in paths)
     if not cols.contexts:  # no object at all (frames appear with their first object)
         raise InputError(str(paths[0]) if len(paths) == 1 else names, "no objects in the input (empty Objects file)", field="objects")
@@ -380,9 +382,11 @@ def read_objects(
     if nlz:
         notes.append(f"ignored {nlz} no-label-zone object(s)")
     frames = frame_columns(cols.contexts, cols.timestamps)
+    source_index = None if arr is None else np.asarray(file_base, dtype=np.int64)[arr["file"].astype(np.int64)] + arr["record"]
     return labels_to_dataset(
         arr, frames, kind, where, source=", ".join(map(str, paths)), source_format="waymo_objects_bin",
         dropped_unknown=cols.dropped_unknown, warnings=warnings, notes=notes, extra={"ignored_no_label_zones": nlz},
+        extra_boxes={"source_index": source_index} if source_index is not None else None,
     )
 
 
@@ -416,6 +420,7 @@ def labels_to_dataset(
     warnings: list[str] | None = None,
     notes: list[str] | None = None,
     extra: dict[str, object] | None = None,
+    extra_boxes: dict[str, np.ndarray] | None = None,
 ) -> Dataset:
     """Validate the gathered label rows (see ``_ROW_FIELDS``) and build the Dataset.
 
@@ -466,6 +471,7 @@ def labels_to_dataset(
     }
     if kind == "pred":
         boxes["overlap_nlz"] = arr["overlap_nlz"].astype(bool)
+    boxes.update(extra_boxes or {})
     notes = list(notes or [])
     if dropped_unknown:
         notes.insert(0, f"dropped {dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
@@ -496,7 +502,13 @@ def _frame_keys(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
 
 
 def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
-    """The ``Object`` messages of ``ds`` serialized, in frame order then box order."""
+    """The ``Object`` messages of ``ds`` serialized.
+
+    Order: by ``source_index`` when the boxes carry it (read from a .bin: the file's order),
+    else frame by frame. Each optional field is written only when it holds a value (difficulty
+    != 0, num_points >= 0, velocity not NaN, track_id not '', overlap_nlz true; score for
+    predictions only), as the official writers do.
+    """
     m = messages("Writing Waymo .bin files")
     meta = ds.meta
     if meta.dataset != "waymo" or tuple(meta.class_names) != WAYMO_CLASS_NAMES:
@@ -505,6 +517,11 @@ def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
         raise InputError(path, f"boxes are in the '{meta.box_frame}' frame; Waymo Objects need the vehicle (ego) frame", field="meta")
     ctx, ts = _frame_keys(ds, path)
     b = ds.boxes
+    if meta.kind == "pred":
+        bad = ~((b["score"] >= 0) & (b["score"] <= 1))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(path, f"prediction score {b['score'][row]} is outside [0, 1] (Waymo scores are probabilities)", field="score", row=row)
     center, size, yaw = b["center"].tolist(), b["size"].tolist(), b["yaw"].tolist()
     label = b["label"].tolist()
     pred = meta.kind == "pred"
@@ -517,35 +534,40 @@ def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     vel_given = np.isfinite(velocity)
     velocity = velocity.tolist()
     vel_given = vel_given.tolist()
-    offsets = ds.frame_offsets.tolist()
+    frame_of_box = ds.box_frame_index()
+    if "source_index" in b:  # read from a .bin: the file's own object order
+        order = np.argsort(b["source_index"], kind="stable").tolist()
+    else:  # frame by frame, boxes in their order
+        order = range(ds.num_boxes)
+    frame_of_box = frame_of_box.tolist()
     Object = m.Object
-    for f in range(ds.num_frames):
+    for i in order:
+        f = frame_of_box[i]
         c, t = ctx[f], ts[f]
-        for i in range(offsets[f], offsets[f + 1]):
-            o = Object()
-            lab = o.object
-            bx = lab.box
-            bx.center_x, bx.center_y, bx.center_z = center[i]
-            bx.length, bx.width, bx.height = size[i]
-            bx.heading = yaw[i]
-            if vel_given[i][0]:
-                lab.metadata.speed_x = velocity[i][0]
-            if vel_given[i][1]:
-                lab.metadata.speed_y = velocity[i][1]
-            lab.type = label[i] + 1
-            if track[i]:
-                lab.id = track[i]
-            if difficulty[i]:
-                lab.detection_difficulty_level = difficulty[i]
-            if num_points[i] >= 0:
-                lab.num_lidar_points_in_box = num_points[i]
-            if pred:
-                o.score = score[i]
-            if nlz is not None and nlz[i]:
-                o.overlap_with_nlz = True
-            o.context_name = c
-            o.frame_timestamp_micros = t
-            yield o.SerializeToString()
+        o = Object()
+        lab = o.object
+        bx = lab.box
+        bx.center_x, bx.center_y, bx.center_z = center[i]
+        bx.length, bx.width, bx.height = size[i]
+        bx.heading = yaw[i]
+        if vel_given[i][0]:
+            lab.metadata.speed_x = velocity[i][0]
+        if vel_given[i][1]:
+            lab.metadata.speed_y = velocity[i][1]
+        lab.type = label[i] + 1
+        if track[i]:
+            lab.id = track[i]
+        if difficulty[i]:
+            lab.detection_difficulty_level = difficulty[i]
+        if num_points[i] >= 0:
+            lab.num_lidar_points_in_box = num_points[i]
+        if pred:
+            o.score = score[i]
+        if nlz is not None and nlz[i]:
+            o.overlap_with_nlz = True
+        o.context_name = c
+        o.frame_timestamp_micros = t
+        yield o.SerializeToString()
 
 
 def _record_header(n: int) -> bytes:

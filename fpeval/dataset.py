@@ -87,6 +87,7 @@ BOX_COLUMNS: dict[str, Column] = {
     "overlap_nlz": Column("bool", (), False, "Waymo prediction overlaps a no-label zone", required=False),
     "in_bike_rack": Column("bool", (), False, "nuScenes: centre inside a bicycle rack of its sample", required=False),
     "num_points_given": Column("bool", (), True, "nuScenes predictions: whether num_pts was present in the results JSON", required=False),
+    "source_index": Column("int64", (), -1, "Waymo .bin: 0-based position of the object in the source file(s) given, in order; export writes boxes in this order, so .bin -> .npz -> .bin keeps the file's object order", required=False),
 }
 
 RACK_COLUMNS: dict[str, Column] = {

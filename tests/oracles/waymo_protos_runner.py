@@ -5,7 +5,8 @@ Runs in the waymo oracle venv (never imported by fpeval or its tests). Modes:
   descriptors OUT.json
       {message: {field: [number, type, label]}} of the official descriptors fpeval mirrors.
   write OUT_DIR SEED
-      Official writers on generated data: gt.bin and pred.bin (metrics_pb2.Objects), two
+      Official writers on generated data: gt.bin and pred.bin (metrics_pb2.Objects; and
+      *_known.bin without the TYPE_UNKNOWN objects), two
       .tfrecord segments of dataset_pb2.Frame (laser_labels plus camera images, range images,
       camera labels and no-label zones fpeval must skip), and expected.npz / expected_tf.npz
       holding every value written, in file order.
@@ -110,6 +111,9 @@ def write(out_dir: str, seed: str) -> None:
             o.context_name = str(contexts[i])
             o.frame_timestamp_micros = int(stamps[i])
         (out / f"{kind}.bin").write_bytes(objs.SerializeToString())
+        known = metrics_pb2.Objects()  # the same without TYPE_UNKNOWN (which fpeval drops)
+        known.objects.extend([o for o in objs.objects if o.object.type != 0])
+        (out / f"{kind}_known.bin").write_bytes(known.SerializeToString())
         for k, a in v.items():
             expected[f"{kind}_{k}"] = a
         expected[f"{kind}_context"] = contexts

@@ -1,0 +1,223 @@
+"""Waymo v2 dataset folder (Apache Parquet components) -> fpeval ground truth.
+
+Reads ``lidar_box/*.parquet`` (one file per segment) and, when present, the matching
+``vehicle_pose/*.parquet`` for ego poses, through pyarrow (extra ``fpeval[waymo]``), reading
+only the columns below. Column names are the v2 schema's (waymo-open-dataset
+``src/waymo_open_dataset/v2/perception/box.py : LiDARBoxComponent``, ``pose.py :
+VehiclePoseComponent``, ``base.py`` keys, ``column_types.py : Box3d`` with size x/y/z = length /
+width / height), checked against the 1.6.7 wheel.
+
+Frames: per segment file (sorted by name), the vehicle_pose rows in file order (so frames
+without boxes are kept), then any lidar_box frame missing from vehicle_pose is an error; with no
+vehicle_pose folder, frames in order of first appearance in lidar_box and identity poses.
+Boxes: lidar_box rows in file order; mapping as in :mod:`converters.waymo_objects`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from converters.waymo_objects import (
+    _ROW_FIELDS,
+    TYPE_UNKNOWN,
+    Progress,
+    frame_columns,
+    labels_to_dataset,
+)
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError, MissingExtraError
+
+KEY_SEGMENT = "key.segment_context_name"
+KEY_TIMESTAMP = "key.frame_timestamp_micros"
+KEY_OBJECT_ID = "key.laser_object_id"
+_B = "[LiDARBoxComponent]"
+# fpeval label field -> v2 column
+LIDAR_BOX_COLUMNS = {
+    "center_x": f"{_B}.box.center.x",
+    "center_y": f"{_B}.box.center.y",
+    "center_z": f"{_B}.box.center.z",
+    "length": f"{_B}.box.size.x",
+    "width": f"{_B}.box.size.y",
+    "height": f"{_B}.box.size.z",
+    "heading": f"{_B}.box.heading",
+    "type": f"{_B}.type",
+    "num_points": f"{_B}.num_lidar_points_in_box",
+    "speed_x": f"{_B}.speed.x",
+    "speed_y": f"{_B}.speed.y",
+    "difficulty": f"{_B}.difficulty_level.detection",
+}
+REQUIRED_BOX_COLUMNS = ("center_x", "center_y", "center_z", "length", "width", "height", "heading", "type")
+POSE_COLUMN = "[VehiclePoseComponent].world_from_vehicle.transform"
+# label field names as messages show them (the v1 proto's) -> v2 column
+_MESSAGE_FIELD = {
+    "box": f"{_B}.box", "type": LIDAR_BOX_COLUMNS["type"],
+    **{f"box.{k}": LIDAR_BOX_COLUMNS[k] for k in ("center_x", "center_y", "center_z", "length", "width", "height", "heading")},
+    "detection_difficulty_level": LIDAR_BOX_COLUMNS["difficulty"],
+    "num_lidar_points_in_box": LIDAR_BOX_COLUMNS["num_points"],
+}
+
+
+def _pyarrow():
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise MissingExtraError("pyarrow", "waymo", "Reading Waymo v2 parquet folders") from None
+    return pq
+
+
+def find_v2_root(path: str | os.PathLike[str]) -> Path | None:
+    """The v2 folder holding ``lidar_box/`` (``path`` itself or its parent), else None."""
+    p = Path(path)
+    if (p / "lidar_box").is_dir():
+        return p
+    if p.name == "lidar_box" and p.is_dir():
+        return p.parent
+    return None
+
+
+def _read_columns(pq, path: Path, wanted: list[str], required: Iterable[str]):
+    try:
+        schema = pq.read_schema(path)
+    except Exception as exc:  # pyarrow raises ArrowInvalid / OSError variants
+        raise InputError(str(path), f"not a readable parquet file ({type(exc).__name__}: {exc})") from None
+    names = set(schema.names)
+    for col in required:
+        if col not in names:
+            raise InputError(str(path), "missing column (not a Waymo v2 component file?)", field=col)
+    present = [c for c in wanted if c in names]
+    try:
+        return pq.read_table(path, columns=present)
+    except Exception as exc:
+        raise InputError(str(path), f"not a readable parquet file ({type(exc).__name__}: {exc})") from None
+
+
+def _column(table, name: str, dtype, fill, path: Path, required: bool) -> np.ndarray:
+    if name not in table.column_names:
+        return np.full(table.num_rows, fill, dtype=dtype)
+    col = table.column(name)
+    nulls = col.is_null().to_numpy(zero_copy_only=False)
+    if required and nulls.any():
+        raise InputError(str(path), "null value", field=name, row=int(np.flatnonzero(nulls)[0]))
+    values = col.fill_null(fill).to_numpy(zero_copy_only=False) if nulls.any() else col.to_numpy(zero_copy_only=False)
+    return np.asarray(values).astype(dtype)
+
+
+def read_v2(
+    root: str | os.PathLike[str], progress: Progress | None = None, warnings: list[str] | None = None,
+) -> Dataset:
+    """Read a v2 folder (holding ``lidar_box/``, optionally ``vehicle_pose/``) as ground truth.
+
+    ``progress(n)``: called with 1 per segment file. Raises InputError naming the parquet file,
+    the column and the row on bad input.
+    """
+    pq = _pyarrow()
+    base = find_v2_root(root)
+    if base is None:
+        raise InputError(str(root), "not a Waymo v2 folder: no lidar_box/ folder inside")
+    box_files = sorted((base / "lidar_box").glob("*.parquet"))
+    if not box_files:
+        raise InputError(str(base / "lidar_box"), "folder holds no .parquet files")
+    pose_dir = base / "vehicle_pose"
+    contexts: list[str] = []
+    stamps: list[int] = []
+    poses: list[np.ndarray] = []
+    chunks: list[dict[str, np.ndarray]] = []
+    files: list[Path] = []
+    dropped = 0
+    no_pose = 0
+    for file_index, path in enumerate(box_files):
+        files.append(path)
+        wanted = [KEY_SEGMENT, KEY_TIMESTAMP, KEY_OBJECT_ID, *LIDAR_BOX_COLUMNS.values()]
+        required = [KEY_SEGMENT, KEY_TIMESTAMP, *(LIDAR_BOX_COLUMNS[k] for k in REQUIRED_BOX_COLUMNS)]
+        table = _read_columns(pq, path, wanted, required)
+        n = table.num_rows
+        seg = _column(table, KEY_SEGMENT, object, "", path, True).astype(str)
+        ts = _column(table, KEY_TIMESTAMP, np.int64, 0, path, True)
+        frame_of: dict[tuple[str, int], int] = {}
+        pose_path = pose_dir / path.name
+        if pose_dir.is_dir():
+            if not pose_path.exists():
+                raise InputError(str(pose_path), "no such file (vehicle_pose/ lacks this segment of lidar_box/)")
+            ptable = _read_columns(pq, pose_path, [KEY_SEGMENT, KEY_TIMESTAMP, POSE_COLUMN], [KEY_SEGMENT, KEY_TIMESTAMP, POSE_COLUMN])
+            pseg = _column(ptable, KEY_SEGMENT, object, "", pose_path, True).astype(str)
+            pts = _column(ptable, KEY_TIMESTAMP, np.int64, 0, pose_path, True)
+            col = ptable.column(POSE_COLUMN)
+            nulls = col.is_null().to_numpy(zero_copy_only=False)
+            if nulls.any():
+                raise InputError(str(pose_path), "null pose", field=POSE_COLUMN, row=int(np.flatnonzero(nulls)[0]))
+            flat = np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
+            if flat.size != 16 * ptable.num_rows:
+                raise InputError(str(pose_path), f"expected 16 values per row, got {flat.size} for {ptable.num_rows} rows", field=POSE_COLUMN)
+            mats = flat.reshape(-1, 4, 4)
+            bad = ~np.isfinite(mats).reshape(-1, 16).all(axis=1)
+            if bad.any():
+                raise InputError(str(pose_path), "not finite", field=POSE_COLUMN, row=int(np.flatnonzero(bad)[0]))
+            for r, key in enumerate(zip(pseg.tolist(), pts.tolist(), strict=True)):
+                if key in frame_of:
+                    raise InputError(str(pose_path), f"duplicate frame {key[0]}_{key[1]}", field=KEY_TIMESTAMP, row=r)
+                frame_of[key] = len(contexts)
+                contexts.append(key[0])
+                stamps.append(key[1])
+                poses.append(mats[r])
+        frame = np.empty(n, dtype=np.int64)
+        for r, key in enumerate(zip(seg.tolist(), ts.tolist(), strict=True)):
+            f = frame_of.get(key)
+            if f is None:
+                if pose_dir.is_dir():
+                    raise InputError(str(path), f"frame {key[0]}_{key[1]} has no row in {pose_path}", field=KEY_TIMESTAMP, row=r)
+                f = frame_of[key] = len(contexts)
+                contexts.append(key[0])
+                stamps.append(key[1])
+                poses.append(np.eye(4))
+                no_pose += 1
+            frame[r] = f
+        typ = _column(table, LIDAR_BOX_COLUMNS["type"], np.int64, 0, path, True)
+        cols: dict[str, np.ndarray] = {name: np.zeros(n) for name in _ROW_FIELDS}
+        cols["frame"] = frame
+        for key in ("center_x", "center_y", "center_z", "length", "width", "height", "heading"):
+            cols[key] = _column(table, LIDAR_BOX_COLUMNS[key], np.float64, np.nan, path, True)
+        cols["type"] = typ
+        cols["speed_x"] = _column(table, LIDAR_BOX_COLUMNS["speed_x"], np.float64, np.nan, path, False)
+        cols["speed_y"] = _column(table, LIDAR_BOX_COLUMNS["speed_y"], np.float64, np.nan, path, False)
+        points_name = LIDAR_BOX_COLUMNS["num_points"]
+        if points_name in table.column_names:
+            has_points = ~table.column(points_name).is_null().to_numpy(zero_copy_only=False)
+        else:
+            has_points = np.zeros(n, dtype=bool)
+        cols["num_points"] = _column(table, points_name, np.int64, -1, path, False)
+        cols["has_num_points"] = has_points
+        cols["difficulty"] = _column(table, LIDAR_BOX_COLUMNS["difficulty"], np.int64, 0, path, False)
+        diff_name = LIDAR_BOX_COLUMNS["difficulty"]
+        cols["has_difficulty"] = (~table.column(diff_name).is_null().to_numpy(zero_copy_only=False)
+                                  if diff_name in table.column_names else np.zeros(n, dtype=bool))
+        cols["id"] = _column(table, KEY_OBJECT_ID, object, "", path, False).astype(str) if n else np.zeros(0, dtype="<U1")
+        cols["score"] = np.full(n, np.nan)
+        cols["has_score"] = np.zeros(n, dtype=bool)
+        cols["overlap_nlz"] = np.zeros(n, dtype=bool)
+        cols["has_box"] = np.ones(n, dtype=bool)
+        cols["file"] = np.full(n, file_index, dtype=np.int64)
+        cols["record"] = np.arange(n, dtype=np.int64)
+        cols["item"] = np.full(n, -1, dtype=np.int64)
+        keep = typ != TYPE_UNKNOWN
+        dropped += int((~keep).sum())
+        chunks.append({k: v[keep] for k, v in cols.items()})
+        if progress is not None:
+            progress(1)
+    if not contexts:
+        raise InputError(str(base), "no frames in the input (empty lidar_box / vehicle_pose components)")
+    arr = {k: np.concatenate([c[k] for c in chunks]) for k in _ROW_FIELDS}
+
+    def where(i: int, label_field: str) -> tuple[str, str, int]:
+        return str(files[int(arr["file"][i])]), _MESSAGE_FIELD.get(label_field, label_field), int(arr["record"][i])
+
+    frames = frame_columns(contexts, stamps)
+    frames["ego_pose"] = np.stack(poses) if poses else np.zeros((0, 4, 4))
+    notes = [f"{no_pose} frame(s) have no vehicle_pose/ component: identity ego_pose"] if no_pose else []
+    return labels_to_dataset(
+        arr, frames, "gt", where, source=str(base), source_format="waymo_v2_parquet",
+        dropped_unknown=dropped, warnings=warnings, notes=notes,
+    )

@@ -1,0 +1,67 @@
+"""``fpeval convert waymo`` and ``fpeval export waymo``."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+
+import typer
+
+from fpeval import dataset
+from fpeval.cli import convert_app, export_app
+from fpeval.cli.common import Output
+
+
+class Kind(str, Enum):
+    gt = "gt"
+    pred = "pred"
+
+
+@convert_app.command("waymo")
+def convert_waymo(
+    src: list[Path] = typer.Argument(..., help="Objects .bin file(s), v1 .tfrecord segment(s) or folders of them, or a v2 folder (holding lidar_box/)."),
+    out_path: Path = typer.Option(..., "--out", "-o", help="The fpeval .npz to write."),
+    kind: Kind | None = typer.Option(None, "--kind", help="Objects .bin only: ground truth or predictions (default: decided from the fields present)."),
+    no_verify_crc: bool = typer.Option(False, "--no-verify-crc", help=".tfrecord: skip the CRC32C checks."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr."),
+) -> None:
+    """Convert Waymo ground truth or predictions into an fpeval .npz.
+
+    Examples:
+      fpeval convert waymo preds.bin -o preds.npz
+      fpeval convert waymo validation/ -o gt.npz            (a folder of .tfrecord segments)
+      fpeval convert waymo waymo_v2/validation -o gt.npz    (v2: lidar_box/ + vehicle_pose/)
+    """
+    from converters.waymo_sources import classify, read_sources
+
+    out = Output(quiet=quiet)
+    sources = classify(src)
+    warnings: list[str] = []
+    with out.progress(f"reading {sources.type}", sources.total, unit=sources.unit) as advance:
+        ds = read_sources(sources, kind=kind.value if kind else None, progress=advance, warnings=warnings, verify_crc=not no_verify_crc)
+    dataset.save(ds, out_path)
+    for w in warnings:
+        out.info(f"note: {w}")
+    out.info(f"wrote {out_path}: {ds.meta.kind}, {ds.num_frames} frames, {ds.num_boxes} boxes (from {len(sources.paths)} {sources.type} source(s))")
+
+
+@export_app.command("waymo")
+def export_waymo(
+    npz: Path = typer.Argument(..., help="An fpeval .npz of Waymo predictions (or ground truth)."),
+    out_path: Path = typer.Option(..., "--out", "-o", help="The Objects .bin to write (sharded as NAME-00000-of-0000N.bin past --max-shard-bytes)."),
+    max_shard_bytes: float = typer.Option(1.5e9, help="Start a new shard before a file would exceed this size."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr."),
+) -> None:
+    """Write an fpeval .npz as a Waymo Objects .bin the official tools read.
+
+    Example: fpeval export waymo preds.npz -o preds.bin
+    """
+    from converters.waymo_objects import write_objects
+
+    out = Output(quiet=quiet)
+    ds = dataset.load(npz)
+    with out.progress("writing objects", ds.num_boxes, unit="boxes") as advance:
+        files = write_objects(ds, out_path, max_bytes=max_shard_bytes, progress=advance)
+    for f in files:
+        out.info(f"wrote {f} ({f.stat().st_size} bytes)")
+    out.info(f"{ds.num_boxes} objects in {ds.num_frames} frames, {len(files)} file(s)")
