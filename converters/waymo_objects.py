@@ -132,6 +132,7 @@ class ObjectsStats:
         self.unknown_fields = 0
         self.bytes = 0
         self.largest_read = 0
+        self.largest_batch = 0  # bytes handed to the runtime in one parse
 
 
 def iter_objects(
@@ -143,8 +144,8 @@ def iter_objects(
 ) -> Iterator[tuple[int, object]]:
     """Stream the ``Object`` records of an Objects file: yields ``(record index, Object)``.
 
-    Reads ``chunk_bytes`` at a time (more only to complete one record larger than that) and
-    parses each run of whole records with the protobuf runtime. ``progress(n)`` is called with
+    Keeps at most ``chunk_bytes`` of the file in memory (more only to complete one record
+    larger than that) and parses each run of whole records with the protobuf runtime. ``progress(n)`` is called with
     the number of bytes consumed. Raises :class:`InputError` (file, record) on truncation or a
     record the runtime cannot parse.
     """
@@ -155,7 +156,10 @@ def iter_objects(
     record = 0
     eof = False
     while not eof:
-        want = chunk_bytes
+        # Top the buffer up to chunk_bytes; more only to complete a record longer than that.
+        # (What is left in the buffer is always an incomplete record.)
+        need = _record_need(buf, 0) if buf else 0
+        want = max(chunk_bytes - len(buf), need - len(buf) if isinstance(need, int) else 16)
         chunk = handle.read(want)
         stats.largest_read = max(stats.largest_read, len(chunk))
         if not chunk:
@@ -175,12 +179,12 @@ def iter_objects(
                     raise ValueError(f"field 1 (objects) has wire type {wire}, expected 2")
                 else:
                     stats.unknown_fields += 1
-                yield from _parse_batch(m, buf, batch, record, path)
+                yield from _parse_batch(m, buf, batch, record, path, stats)
                 record += len(batch)
                 batch = []
         except ValueError as exc:
             raise InputError(path, f"not a Waymo Objects file: {exc} at byte {offset + consumed}", field="objects", row=record + len(batch)) from None
-        yield from _parse_batch(m, buf, batch, record, path)
+        yield from _parse_batch(m, buf, batch, record, path, stats)
         record += len(batch)
         if eof and consumed < len(buf):
             need = _record_need(buf, consumed)
@@ -195,13 +199,6 @@ def iter_objects(
         stats.bytes = offset
         if progress is not None and consumed:
             progress(consumed)
-        # A record longer than the buffer: read exactly what it still needs.
-        if buf and not eof:
-            need = _record_need(buf, 0)
-            if isinstance(need, int) and need > len(buf) + chunk_bytes:
-                rest = handle.read(need - len(buf) - chunk_bytes)
-                stats.largest_read = max(stats.largest_read, len(rest))
-                buf += rest
     stats.records = record
 
 
@@ -217,10 +214,11 @@ def _record_need(buf: bytearray, pos: int) -> int | str:
         return "?"
 
 
-def _parse_batch(m, buf: bytearray, batch: list[tuple[int, int]], first_record: int, path: str):
+def _parse_batch(m, buf: bytearray, batch: list[tuple[int, int]], first_record: int, path: str, stats: ObjectsStats):
     if not batch:
         return
     data = bytes(buf[batch[0][0]:batch[-1][1]])  # consecutive records form an Objects message
+    stats.largest_batch = max(stats.largest_batch, len(data))
     try:
         parsed = m.Objects.FromString(data)
     except m.DecodeError:
@@ -354,6 +352,7 @@ def read_objects(
         raise InputError(None, "no input files given")
     if kind not in (None, "gt", "pred"):
         raise ValueError(f"kind must be 'gt', 'pred' or None, got {kind!r}")
+    messages()  # fail early (MissingExtraError) without protobuf
     cols = _Columns()
     nlz = 0
     file_base = [0]  # source_index of each file's first record
