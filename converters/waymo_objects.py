@@ -167,6 +167,7 @@ def iter_objects(
         buf += chunk
         consumed = 0
         batch: list[tuple[int, int]] = []
+        outer_error = None
         try:
             for field, wire, start, stop in scan_fields(buf, 0):
                 consumed = stop
@@ -183,9 +184,11 @@ def iter_objects(
                 record += len(batch)
                 batch = []
         except ValueError as exc:
-            raise InputError(path, f"not a Waymo Objects file: {exc} at byte {offset + consumed}", field="objects", row=record + len(batch)) from None
-        yield from _parse_batch(m, buf, batch, record, path, stats)
+            outer_error = exc
+        yield from _parse_batch(m, buf, batch, record, path, stats)  # records before the bad tag first
         record += len(batch)
+        if outer_error is not None:
+            raise InputError(path, f"not a Waymo Objects file: {outer_error} at byte {offset + consumed}", field="objects", row=record)
         if eof and consumed < len(buf):
             need = _record_need(buf, consumed)
             have = len(buf) - consumed
@@ -244,7 +247,9 @@ _FLUSH_ROWS = 1 << 16  # rows kept as Python tuples before they are packed into 
 class _Columns:
     """Per-object values gathered while streaming: tuples, packed into arrays every 64 k rows."""
 
-    def __init__(self) -> None:
+    def __init__(self, paths: list[str], label_prefix: Callable[[int], str]) -> None:
+        self.paths = paths  # file of each file_index (for messages)
+        self.label_prefix = label_prefix  # item -> how the source names a label ("object", ...)
         self.frame_of: dict[tuple[str, int], int] = {}
         self.contexts: list[str] = []
         self.timestamps: list[int] = []
@@ -252,8 +257,10 @@ class _Columns:
         self.chunks: list[dict[str, np.ndarray]] = []
         self.dropped_unknown = 0
 
-    def frame(self, context_name: str, timestamp: int) -> int:
+    def frame(self, context_name: str, timestamp: int, file_index: int = 0, record: int = 0, field: str = "context_name") -> int:
         """Row of frame (context_name, timestamp), added on first appearance."""
+        if not isinstance(context_name, str):  # the runtime hands out bytes for invalid UTF-8
+            raise InputError(self.paths[file_index], "not valid UTF-8", field=field, row=record)
         key = (context_name, timestamp)
         frame = self.frame_of.get(key)
         if frame is None:
@@ -264,7 +271,7 @@ class _Columns:
 
     def add(self, file_index: int, record: int, obj) -> None:
         """One ``Object`` of an Objects file."""
-        frame = self.frame(obj.context_name, obj.frame_timestamp_micros)
+        frame = self.frame(obj.context_name, obj.frame_timestamp_micros, file_index, record)
         self.add_label(frame, obj.object, obj.score, obj.HasField("score"), obj.overlap_with_nlz, file_index, record, -1)
 
     def add_label(self, frame: int, lab, score: float, has_score: bool, overlap_nlz: bool, file_index: int, record: int, item: int) -> None:
@@ -275,9 +282,12 @@ class _Columns:
             return
         b = lab.box
         md = lab.metadata if lab.HasField("metadata") else None
+        ident = lab.id
+        if not isinstance(ident, str):
+            raise InputError(self.paths[file_index], "not valid UTF-8", field=f"{self.label_prefix(item)}.id", row=record)
         self.rows.append((
             frame, b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
-            typ, score, has_score, overlap_nlz, lab.id,
+            typ, score, has_score, overlap_nlz, ident,
             lab.detection_difficulty_level, lab.HasField("detection_difficulty_level"),
             lab.num_lidar_points_in_box, lab.HasField("num_lidar_points_in_box"),
             md.speed_x if md is not None and md.HasField("speed_x") else math.nan,
@@ -286,6 +296,11 @@ class _Columns:
         ))
         if len(self.rows) >= _FLUSH_ROWS:
             self.flush()
+
+    def add_arrays(self, chunk: dict[str, np.ndarray]) -> None:
+        """Rows already packed as arrays (the fast path), after any pending tuples."""
+        self.flush()
+        self.chunks.append(chunk)
 
     def flush(self) -> None:
         if self.rows:
@@ -300,6 +315,134 @@ class _Columns:
         out = {name: np.concatenate([c[name] for c in self.chunks]) for name in _ROW_FIELDS}
         self.chunks = []
         return out
+
+
+def _truncation_error(path: str, buf: bytes, consumed: int, offset: int, record: int) -> InputError:
+    need = _record_need(buf, consumed)
+    have = len(buf) - consumed
+    what = f"needs {need} bytes" if isinstance(need, int) else "has a cut header"
+    return InputError(
+        path, f"truncated: the record at byte {offset + consumed} {what} but the file ends {have} byte(s) later",
+        field="objects", row=record,
+    )
+
+
+def _read_fast(handle: IO[bytes], path: str, file_index: int, cols: _Columns, chunk_bytes: int,
+               progress: Progress | None, stats: ObjectsStats) -> None:
+    """Stream one Objects file through the numba decoder into ``cols`` (same contract as
+    :func:`iter_objects` + ``_Columns.add``)."""
+    from converters import waymo_objects_wire as wire
+
+    out = wire.Buffers(cap=1 << 15)
+    buf = b""
+    offset = 0
+    record = 0
+    eof = False
+    while not eof:
+        need = _record_need(buf, 0) if buf else 0
+        want = max(chunk_bytes - len(buf), need - len(buf) if isinstance(need, int) else 16)
+        chunk = handle.read(want)
+        stats.largest_read = max(stats.largest_read, len(chunk))
+        eof = not chunk
+        buf = buf + chunk if buf else chunk
+        stats.largest_batch = max(stats.largest_batch, len(buf))
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        pos = 0
+        while True:
+            rows, stop, status, nlz, unknown = out.decode(arr, pos)
+            stats.no_label_zones += nlz
+            stats.unknown_fields += unknown
+            if rows:
+                _add_decoded(cols, out, arr, rows, file_index, record, path)
+                record += rows
+            pos = stop
+            if status == wire.ERR_OUTER:
+                try:
+                    next(scan_fields(buf, pos), None)
+                    problem = "invalid field"
+                except ValueError as exc:
+                    problem = str(exc)
+                raise InputError(path, f"not a Waymo Objects file: {problem} at byte {offset + pos}", field="objects", row=record)
+            if status == wire.ERR_MALFORMED:  # let the runtime decide about this one record
+                start, end = pos, _field_end(buf, pos)
+                m = messages("Reading Waymo .bin files")
+                try:
+                    parsed = m.Objects.FromString(buf[start:end])
+                except m.DecodeError as exc:
+                    raise InputError(path, f"not a valid Object message ({exc})", field="objects", row=record) from None
+                for obj in parsed.objects:
+                    cols.add(file_index, record, obj)
+                record += 1
+                pos = end
+                continue
+            if rows < out.cap:
+                break
+        if eof and pos < len(buf):
+            raise _truncation_error(path, buf, pos, offset, record)
+        del arr
+        buf = buf[pos:]
+        offset += pos
+        stats.bytes = offset
+        if progress is not None and pos:
+            progress(pos)
+    stats.records = record
+
+
+def _field_end(buf: bytes, start: int) -> int:
+    _, p = _varint(buf, start)
+    length, p = _varint(buf, p)
+    return p + length
+
+
+def _add_decoded(cols: _Columns, out, arr: np.ndarray, rows: int, file_index: int, first_record: int, path: str) -> None:
+    from converters import waymo_objects_wire as wire
+
+    sl = slice(0, rows)
+    off, length, ts = out.str_off[sl], out.str_len[sl], out.timestamp[sl]
+    changed = wire.key_changes(arr, off, length, ts, rows, -1, -1, 0)
+    starts = np.flatnonzero(changed)
+    frames = np.empty(len(starts), dtype=np.int64)
+    for j, i in enumerate(starts.tolist()):
+        try:
+            ctx = arr[off[i, 1]:off[i, 1] + length[i, 1]].tobytes().decode("utf-8")
+        except UnicodeDecodeError:
+            raise InputError(path, "not valid UTF-8", field="context_name", row=first_record + i) from None
+        frames[j] = cols.frame(ctx, int(ts[i]))
+    frame = frames[np.cumsum(changed) - 1]
+    typ = out.type[sl]
+    keep = typ != TYPE_UNKNOWN
+    cols.dropped_unknown += int(rows - keep.sum())
+    if not keep.any():
+        return
+    width = int(length[keep, 0].max())
+    raw = wire.gather_strings(arr, off[keep, 0], length[keep, 0], width).view(f"S{max(width, 1)}")[:, 0]
+    try:
+        ids = np.char.decode(raw, "utf-8") if width else np.zeros(int(keep.sum()), dtype="<U1")
+    except UnicodeDecodeError:
+        bad = next(i for i, v in zip(np.flatnonzero(keep), raw, strict=True) if not _utf8(v))
+        raise InputError(path, "not valid UTF-8", field="object.id", row=first_record + int(bad)) from None
+    box = out.box[sl][keep]
+    chunk = {
+        "frame": frame[keep], "center_x": box[:, 0], "center_y": box[:, 1], "center_z": box[:, 2],
+        "length": box[:, 3], "width": box[:, 4], "height": box[:, 5], "heading": box[:, 6],
+        "type": typ[keep], "score": out.score[sl][keep].astype(np.float64), "has_score": out.has_score[sl][keep],
+        "overlap_nlz": out.overlap[sl][keep], "id": ids,
+        "difficulty": out.difficulty[sl][keep], "has_difficulty": out.has_difficulty[sl][keep],
+        "num_points": out.points[sl][keep], "has_num_points": out.has_points[sl][keep],
+        "speed_x": out.speed[sl][keep, 0], "speed_y": out.speed[sl][keep, 1], "has_box": out.has_box[sl][keep],
+        "file": np.full(int(keep.sum()), file_index, dtype=np.int64),
+        "record": first_record + np.flatnonzero(keep).astype(np.int64),
+        "item": np.full(int(keep.sum()), -1, dtype=np.int64),
+    }
+    cols.add_arrays(chunk)
+
+
+def _utf8(b: bytes) -> bool:
+    try:
+        b.decode("utf-8")
+        return True
+    except UnicodeDecodeError:
+        return False
 
 
 def decide_kind(has_score: np.ndarray, has_gt_fields: np.ndarray, score: np.ndarray, path: str) -> str:
@@ -337,8 +480,13 @@ def read_objects(
     progress: Progress | None = None,
     warnings: list[str] | None = None,
     chunk_bytes: int = CHUNK_BYTES,
+    engine: str = "fast",
 ) -> Dataset:
     """Read Waymo Objects ``.bin`` files (e.g. the shards of one submission) into one Dataset.
+
+    ``engine``: 'fast' (default) decodes the kept fields with the numba kernel of
+    :mod:`converters.waymo_objects_wire`, falling back to the protobuf runtime for any record it
+    cannot decode; 'protobuf' parses every record with the runtime. Both give the same Dataset.
 
     ``kind``: 'gt', 'pred', or None to decide from the fields (:func:`decide_kind`).
     ``progress(n)``: called with the bytes consumed. ``warnings``: messages (dropped UNKNOWN
@@ -352,8 +500,11 @@ def read_objects(
         raise InputError(None, "no input files given")
     if kind not in (None, "gt", "pred"):
         raise ValueError(f"kind must be 'gt', 'pred' or None, got {kind!r}")
-    messages()  # fail early (MissingExtraError) without protobuf
-    cols = _Columns()
+    if engine not in ("fast", "protobuf"):
+        raise ValueError(f"engine must be 'fast' or 'protobuf', got {engine!r}")
+    if engine == "protobuf":
+        messages()  # fail early (MissingExtraError) without protobuf
+    cols = _Columns([str(p) for p in paths], lambda item: "object")
     nlz = 0
     file_base = [0]  # source_index of each file's first record
     for file_index, path in enumerate(paths):
@@ -365,8 +516,11 @@ def read_objects(
         except IsADirectoryError:
             raise InputError(str(path), "is a folder, expected an Objects .bin file") from None
         with handle:
-            for record, obj in iter_objects(handle, str(path), chunk_bytes, progress, stats):
-                cols.add(file_index, record, obj)
+            if engine == "fast":
+                _read_fast(handle, str(path), file_index, cols, chunk_bytes, progress, stats)
+            else:
+                for record, obj in iter_objects(handle, str(path), chunk_bytes, progress, stats):
+                    cols.add(file_index, record, obj)
         nlz += stats.no_label_zones
         file_base.append(file_base[-1] + stats.records)
     names = ", ".join(p.name for p in paths)

@@ -9,8 +9,10 @@ generated ``*_pb2`` modules by ``tests/test_waymo_convert.py``):
 * ``src/waymo_open_dataset/dataset.proto``: ``Frame`` (REDUCED), ``Context`` (reduced),
   ``LaserCalibration`` (reduced), ``Transform``.
 
-Only what fpeval reads is declared. Anything else in a message (camera images, range images,
-keypoints, map features, ...) is an unknown field to the runtime. For ``Frame``,
+Only what fpeval reads is declared, and nothing more (so the runtime and the numba decoder of
+:mod:`converters.waymo_objects_wire` agree on what a valid record is). Anything else in a
+message (camera images, range images, keypoints, camera-synced boxes, ...) is an unknown field
+to the runtime: kept as bytes, never interpreted. For ``Frame``,
 :mod:`converters.waymo_tfrecord` goes further and never hands the image / laser fields to the
 parser at all.
 
@@ -50,10 +52,7 @@ LABEL_BOX_FIELDS: list[_Field] = [
 LABEL_METADATA_FIELDS: list[_Field] = [
     ("speed_x", 1, "double", "optional", None, None),
     ("speed_y", 2, "double", "optional", None, None),
-    ("accel_x", 3, "double", "optional", None, None),
-    ("accel_y", 4, "double", "optional", None, None),
-    ("speed_z", 5, "double", "optional", None, None),
-    ("accel_z", 6, "double", "optional", None, None),
+    # 3 accel_x, 4 accel_y, 5 speed_z, 6 accel_z: not declared
 ]
 LABEL_FIELDS: list[_Field] = [
     ("box", 1, "message", "optional", ".fpeval.waymo.Label.Box", None),
@@ -61,12 +60,10 @@ LABEL_FIELDS: list[_Field] = [
     ("type", 3, "int32", "optional", None, None),                        # enum Label.Type
     ("id", 4, "string", "optional", None, None),
     ("detection_difficulty_level", 5, "int32", "optional", None, None),  # enum DifficultyLevel
-    ("tracking_difficulty_level", 6, "int32", "optional", None, None),   # enum DifficultyLevel
+    # 6 tracking_difficulty_level: not declared
     ("num_lidar_points_in_box", 7, "int32", "optional", None, None),
-    # 8 laser_keypoints, 9 camera_keypoints, 10 association: not declared (unknown fields)
-    ("most_visible_camera_name", 11, "string", "optional", None, None),
-    ("camera_synced_box", 12, "message", "optional", ".fpeval.waymo.Label.Box", None),
-    ("num_top_lidar_points_in_box", 13, "int32", "optional", None, None),
+    # 8 laser_keypoints, 9 camera_keypoints, 10 association, 11 most_visible_camera_name,
+    # 12 camera_synced_box, 13 num_top_lidar_points_in_box: not declared
 ]
 # metrics.proto: message Object / message Objects
 OBJECT_FIELDS: list[_Field] = [
@@ -75,7 +72,7 @@ OBJECT_FIELDS: list[_Field] = [
     ("overlap_with_nlz", 3, "bool", "optional", None, None),
     ("context_name", 4, "string", "optional", None, None),
     ("frame_timestamp_micros", 5, "int64", "optional", None, None),
-    ("camera_name", 6, "int32", "optional", None, None),             # enum CameraName.Name
+    # 6 camera_name: not declared
 ]
 OBJECTS_FIELDS: list[_Field] = [
     ("objects", 1, "message", "repeated", ".fpeval.waymo.Object", None),

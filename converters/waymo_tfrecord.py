@@ -178,7 +178,7 @@ def read_tfrecords(
     files = expand_sources(paths)
     if not files:
         raise InputError(None, "no input files given")
-    cols = _Columns()
+    cols = _Columns([str(f) for f in files], lambda item: f"laser_labels[{item}]")
     poses: list[np.ndarray] = []
     lidar_to_ego: list[np.ndarray] = []
     seen: dict[tuple[str, int], tuple[int, int]] = {}
@@ -195,7 +195,7 @@ def read_tfrecords(
                 f0, r0 = seen[key]
                 raise InputError(name, f"frame {key[0]}_{key[1]} appears twice (first in {files[f0]} record {r0})", field="record", row=index)
             seen[key] = (file_index, index)
-            row = cols.frame(*key)
+            row = cols.frame(*key, file_index, index, "context.name")
             values = list(frame.pose.transform)
             if len(values) == 16:
                 pose = np.array(values, dtype=np.float64).reshape(4, 4)

@@ -159,7 +159,7 @@ def test_field_numbers_and_types_match_the_official_protos(tmp_path):
             # enums are declared int32 on purpose (same varint wire format)
             assert type_ == o_type or (type_ == "int32" and o_type == "enum"), (message, name, type_, o_type)
             checked += 1
-    assert checked == sum(len(f) for f in ours.values()) == 39
+    assert checked == sum(len(f) for f in ours.values()) == 30
 
 
 def _expected_objects(e, kind: str):
@@ -603,6 +603,8 @@ def test_export_rejects_non_waymo_or_bad_scores(tmp_path, capsys):
 
 
 def test_missing_extras_are_named(monkeypatch, tmp_path):
+    _, pred = small_sets()
+    path = wo.write_objects(pred, tmp_path / "p.bin")[0]
     real_import = builtins.__import__
 
     def no(names):
@@ -615,8 +617,84 @@ def test_missing_extras_are_named(monkeypatch, tmp_path):
     monkeypatch.setattr(builtins, "__import__", no(["google.protobuf", "google"]))
     with pytest.raises(MissingExtraError, match=r"Reading Waymo \.bin files needs the 'protobuf' package: pip install 'fpeval\[waymo\]'"):
         waymo_protos.messages()
-    with pytest.raises(MissingExtraError, match="protobuf"):
-        wo.read_objects([tmp_path / "x.bin"])
+    with pytest.raises(MissingExtraError, match=r"Reading Waymo \.bin files needs the 'protobuf'"):
+        wo.read_objects([path], engine="protobuf")
+    with pytest.raises(MissingExtraError, match=r"Writing Waymo \.bin files needs the 'protobuf'"):
+        wo.write_objects(pred, tmp_path / "q.bin")
+    with pytest.raises(MissingExtraError, match=r"\.tfrecord segments needs the 'protobuf'"):
+        wt.read_tfrecords([path])
+    assert_same_dataset(wo.read_objects([path]), pred)  # the numba decoder needs no protobuf
     monkeypatch.setattr(builtins, "__import__", no(["pyarrow"]))
     with pytest.raises(MissingExtraError, match=r"needs the 'pyarrow' package"):
         wp.read_v2(tmp_path)
+
+
+def _outcome(path: Path, engine: str):
+    try:
+        ds = wo.read_objects([path], engine=engine, kind="pred")
+    except InputError as exc:
+        return ("error", exc.field, exc.row)
+    return ds
+
+
+def _same_outcome(a, b) -> bool:
+    if isinstance(a, tuple) or isinstance(b, tuple):
+        return a == b
+    assert_same_dataset(a, b)
+    np.testing.assert_array_equal(a.boxes["source_index"], b.boxes["source_index"])
+    np.testing.assert_array_equal(a.boxes["overlap_nlz"], b.boxes["overlap_nlz"])
+    return True
+
+
+def test_fast_decoder_equals_protobuf_runtime_also_on_damaged_files(tmp_path):
+    """The numba decoder and the protobuf runtime (its twin) agree: same Dataset or same error
+    (field, record), on intact files and after random byte flips, cuts and insertions."""
+    gt, pred = small_sets(8)
+    objs = []
+    m = waymo_protos.messages()
+    for i, data in enumerate(wo.encode_objects(pred)):
+        o = m.Object.FromString(data)
+        if i % 5 == 0:
+            o.object.id = f"id-{i}"
+        if i % 7 == 0:
+            o.object.metadata.speed_x = -1.5 * i
+        if i % 11 == 0:
+            o.object.detection_difficulty_level = 2
+        objs.append(o)
+    base = write_bin(tmp_path / "base.bin", objs[:120]).read_bytes()
+    extra = b"\x12\x04abcd" + b"\x1a\x00"  # a no-label-zone entry and an unknown field
+    base = base[:500] + extra + base[500:] if base[500] == 0x0A else base
+    rng = np.random.default_rng(1)
+    results = {"error": 0, "ok": 0}
+    for trial in range(150):
+        data = bytearray(base)
+        what = trial % 3
+        if what == 0:
+            for _ in range(int(rng.integers(1, 4))):
+                data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+        elif what == 1:
+            data = data[: int(rng.integers(1, len(data)))]
+        else:
+            at = int(rng.integers(len(data)))
+            data[at:at] = rng.bytes(int(rng.integers(1, 6)))
+        path = tmp_path / f"t{trial}.bin"
+        path.write_bytes(bytes(data))
+        fast, slow = _outcome(path, "fast"), _outcome(path, "protobuf")
+        assert _same_outcome(fast, slow), (trial, fast, slow)
+        results["error" if isinstance(fast, tuple) else "ok"] += 1
+    assert results["error"] > 20 and results["ok"] > 20  # both kinds of outcome were exercised
+    intact = tmp_path / "intact.bin"
+    intact.write_bytes(base)
+    assert _same_outcome(_outcome(intact, "fast"), _outcome(intact, "protobuf"))
+
+
+def test_invalid_utf8_is_an_input_error_in_both_engines(tmp_path):
+    o = make_object(score=0.5)
+    o.object.id = "xyz"
+    data = bytearray(write_bin(tmp_path / "ok.bin", [make_object(score=0.5), o]).read_bytes())
+    data = bytes(data).replace(b"xyz", b"x\xffz")
+    (tmp_path / "bad.bin").write_bytes(data)
+    for engine in ("fast", "protobuf"):
+        with pytest.raises(InputError, match="not valid UTF-8") as info:
+            wo.read_objects([tmp_path / "bad.bin"], engine=engine)
+        assert (info.value.field, info.value.row) == ("object.id", 1)
