@@ -31,6 +31,7 @@ Mapping (``docs/waymo.md``):
 from __future__ import annotations
 
 import contextlib
+import io
 import math
 import os
 import tempfile
@@ -97,6 +98,8 @@ def scan_fields(buf: bytes | bytearray, pos: int, end: int | None = None) -> Ite
             field, wire = tag >> 3, tag & 7
             if field == 0:
                 raise ValueError("field number 0")
+            if tag > 0xFFFFFFFF:
+                raise ValueError(f"tag {tag} is wider than 32 bits")
             if wire == _WIRE_LEN:
                 length, p = _varint(buf, p)
                 p += length
@@ -151,16 +154,13 @@ def iter_objects(
     """
     m = messages()
     stats = stats or ObjectsStats()
+    size = _file_size(handle)
     buf = bytearray()
     offset = 0  # file offset of buf[0]
     record = 0
     eof = False
     while not eof:
-        # Top the buffer up to chunk_bytes; more only to complete a record longer than that.
-        # (What is left in the buffer is always an incomplete record.)
-        need = _record_need(buf, 0) if buf else 0
-        want = max(chunk_bytes - len(buf), need - len(buf) if isinstance(need, int) else 16)
-        chunk = handle.read(want)
+        chunk = handle.read(_next_read(buf, chunk_bytes, size, offset, path, record))
         stats.largest_read = max(stats.largest_read, len(chunk))
         if not chunk:
             eof = True
@@ -190,19 +190,36 @@ def iter_objects(
         if outer_error is not None:
             raise InputError(path, f"not a Waymo Objects file: {outer_error} at byte {offset + consumed}", field="objects", row=record)
         if eof and consumed < len(buf):
-            need = _record_need(buf, consumed)
-            have = len(buf) - consumed
-            what = f"needs {need} bytes" if isinstance(need, int) else "has a cut header"
-            raise InputError(
-                path, f"truncated: the record at byte {offset + consumed} {what} but the file ends {have} byte(s) later",
-                field="objects", row=record,
-            )
+            raise _truncation_error(path, _record_need(buf, consumed), offset + consumed, len(buf) - consumed, record)
         del buf[:consumed]
         offset += consumed
         stats.bytes = offset
         if progress is not None and consumed:
             progress(consumed)
     stats.records = record
+
+
+def _truncation_error(path: str, need: int | str, at: int, have: int, record: int) -> InputError:
+    what = f"needs {need} bytes" if isinstance(need, int) else "has a cut header"
+    return InputError(path, f"truncated: the record at byte {at} {what} but the file ends {have} byte(s) later", field="objects", row=record)
+
+
+def _file_size(handle: IO[bytes]) -> int | None:
+    try:
+        return os.fstat(handle.fileno()).st_size - handle.tell()
+    except (OSError, AttributeError, ValueError, io.UnsupportedOperation):
+        return None
+
+
+def _next_read(buf: bytes | bytearray, chunk_bytes: int, size: int | None, offset: int, path: str, record: int) -> int:
+    """How much to read next: top the buffer up to ``chunk_bytes`` (another chunk if it is full
+    with one long record). What is left in the buffer is always one incomplete record; if the
+    file is too short for it, that is a truncation, reported before reading on."""
+    if buf and size is not None:
+        need = _record_need(buf, 0)
+        if isinstance(need, int) and offset + need > size:
+            raise _truncation_error(path, need, offset, size - offset, record)
+    return chunk_bytes - len(buf) if len(buf) < chunk_bytes else chunk_bytes
 
 
 def _record_need(buf: bytearray, pos: int) -> int | str:
@@ -225,11 +242,14 @@ def _parse_batch(m, buf: bytearray, batch: list[tuple[int, int]], first_record: 
     try:
         parsed = m.Objects.FromString(data)
     except m.DecodeError:
-        for i, (start, stop) in enumerate(batch):  # find the bad record
+        # one record is bad: hand out the good ones before it (so errors come in file order)
+        for i, (start, stop) in enumerate(batch):
             try:
-                m.Objects.FromString(bytes(buf[start:stop]))
+                one = m.Objects.FromString(bytes(buf[start:stop]))
             except m.DecodeError as exc:
                 raise InputError(path, f"not a valid Object message ({exc})", field="objects", row=first_record + i) from None
+            for obj in one.objects:
+                yield first_record + i, obj
         raise
     for i, obj in enumerate(parsed.objects):
         yield first_record + i, obj
@@ -317,14 +337,6 @@ class _Columns:
         return out
 
 
-def _truncation_error(path: str, buf: bytes, consumed: int, offset: int, record: int) -> InputError:
-    need = _record_need(buf, consumed)
-    have = len(buf) - consumed
-    what = f"needs {need} bytes" if isinstance(need, int) else "has a cut header"
-    return InputError(
-        path, f"truncated: the record at byte {offset + consumed} {what} but the file ends {have} byte(s) later",
-        field="objects", row=record,
-    )
 
 
 def _read_fast(handle: IO[bytes], path: str, file_index: int, cols: _Columns, chunk_bytes: int,
@@ -334,14 +346,13 @@ def _read_fast(handle: IO[bytes], path: str, file_index: int, cols: _Columns, ch
     from converters import waymo_objects_wire as wire
 
     out = wire.Buffers(cap=1 << 15)
+    size = _file_size(handle)
     buf = b""
     offset = 0
     record = 0
     eof = False
     while not eof:
-        need = _record_need(buf, 0) if buf else 0
-        want = max(chunk_bytes - len(buf), need - len(buf) if isinstance(need, int) else 16)
-        chunk = handle.read(want)
+        chunk = handle.read(_next_read(buf, chunk_bytes, size, offset, path, record))
         stats.largest_read = max(stats.largest_read, len(chunk))
         eof = not chunk
         buf = buf + chunk if buf else chunk
@@ -378,7 +389,7 @@ def _read_fast(handle: IO[bytes], path: str, file_index: int, cols: _Columns, ch
             if rows < out.cap:
                 break
         if eof and pos < len(buf):
-            raise _truncation_error(path, buf, pos, offset, record)
+            raise _truncation_error(path, _record_need(buf, pos), offset + pos, len(buf) - pos, record)
         del arr
         buf = buf[pos:]
         offset += pos

@@ -27,6 +27,7 @@ _BOX_COLUMN = np.array([-1, 0, 1, 2, 4, 3, 5, 6], dtype=np.int64)
 # Label.Metadata: speed_x 1, speed_y 2
 
 OK, ERR_MALFORMED, ERR_OUTER = 0, 1, 2
+_MAX_TAG = np.uint64(0xFFFFFFFF)  # tags are uint32 varints (field numbers < 2**29)
 
 
 @njit(cache=True)
@@ -92,7 +93,7 @@ def _int32(v):
 def _parse_box(buf, pos, end, row, box, scratch):
     while pos < end:
         tag, pos = _varint(buf, pos, end)
-        if pos < 0:
+        if pos < 0 or tag > _MAX_TAG:
             return False
         field = np.int64(tag >> np.uint64(3))
         wire = np.int64(tag & np.uint64(7))
@@ -114,7 +115,7 @@ def _parse_box(buf, pos, end, row, box, scratch):
 def _parse_metadata(buf, pos, end, row, speed, scratch):
     while pos < end:
         tag, pos = _varint(buf, pos, end)
-        if pos < 0:
+        if pos < 0 or tag > _MAX_TAG:
             return False
         field = np.int64(tag >> np.uint64(3))
         wire = np.int64(tag & np.uint64(7))
@@ -136,7 +137,7 @@ def _parse_metadata(buf, pos, end, row, speed, scratch):
 def _parse_label(buf, pos, end, row, box, has_box, speed, type_, str_off, str_len, difficulty, has_difficulty, points, has_points, scratch):
     while pos < end:
         tag, pos = _varint(buf, pos, end)
-        if pos < 0:
+        if pos < 0 or tag > _MAX_TAG:
             return False
         field = np.int64(tag >> np.uint64(3))
         wire = np.int64(tag & np.uint64(7))
@@ -204,7 +205,7 @@ def decode_objects(buf, pos, cap, box, has_box, speed, type_, score, has_score, 
             return rows, start, OK, nlz, unknown  # header cut by the buffer end
         field = np.int64(tag >> np.uint64(3))
         wire = np.int64(tag & np.uint64(7))
-        if field == 0 or wire in (3, 4, 6, 7):
+        if field == 0 or tag > _MAX_TAG or wire in (3, 4, 6, 7):
             return rows, start, ERR_OUTER, nlz, unknown
         if wire == 2:
             length, q = _varint(buf, p, n)
@@ -253,7 +254,7 @@ def decode_objects(buf, pos, cap, box, has_box, speed, type_, score, has_score, 
         good = True
         while p < stop:
             t, p = _varint(buf, p, stop)
-            if p < 0:
+            if p < 0 or t > _MAX_TAG:
                 good = False
                 break
             f = np.int64(t >> np.uint64(3))

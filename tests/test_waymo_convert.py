@@ -400,6 +400,15 @@ def test_reader_streams_in_bounded_chunks(tmp_path):
     # records longer than a chunk are still read whole
     stats = wo.ObjectsStats()
     assert sum(1 for _ in wo.iter_objects(io.BytesIO(data), "big.bin", chunk_bytes=50, stats=stats)) == gt.num_boxes
+    # the numba path holds no more than a chunk either, and gives the same boxes
+    for chunk_bytes in (chunk, 50):
+        handle = RecordingReader(data)
+        stats = wo.ObjectsStats()
+        cols = wo._Columns(["big.bin"], lambda item: "object")
+        wo._read_fast(handle, "big.bin", 0, cols, chunk_bytes, None, stats)
+        assert max(handle.sizes) <= chunk_bytes and stats.largest_batch <= max(chunk_bytes, 200)
+        assert stats.records == gt.num_boxes
+        np.testing.assert_array_equal(cols.arrays()["length"], gt.size[:, 0])
 
 
 def test_kind_detection_and_override(tmp_path):
@@ -453,8 +462,10 @@ def test_bad_bin_inputs_give_one_line_errors_and_no_output(tmp_path, capsys):
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"\x07" + bytes(50))
     cases.append((junk, ("objects row 0", "not a Waymo Objects file")))
-    corrupt = tmp_path / "corrupt.bin"
-    corrupt.write_bytes(good[:200] + b"\x0a\x03\xff\xff\xff" + good[200:])  # a record of garbage
+    huge = tmp_path / "hugelen.bin"  # a record claiming 4 GB: reported at once, not read
+    first = 2 + good[1]
+    huge.write_bytes(good[:first] + b"\x0a\xff\xff\xff\xff\x0f" + good[first:])
+    cases.append((huge, ("objects row 1", "truncated", "needs 4294967301 bytes")))
     for path, needles in cases:
         out = tmp_path / f"{path.stem}.npz"
         code, _, err = run_cli(capsys, "convert", "waymo", path, "-o", out)
