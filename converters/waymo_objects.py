@@ -474,6 +474,17 @@ def decide_kind(has_score: np.ndarray, has_gt_fields: np.ndarray, score: np.ndar
     raise InputError(path, f"cannot tell ground truth from predictions: {why}; pass the kind explicitly (--kind gt|pred)", field="objects")
 
 
+def check_kind(kind: str, has_score: np.ndarray, has_gt_fields: np.ndarray, path: str) -> None:
+    """An explicit kind may settle an ambiguous file, but not contradict a clear one: objects
+    with ground-truth fields and no score are not predictions, objects with scores and no
+    ground-truth field are not ground truth (e.g. a GT file given as predictions)."""
+    any_score, any_gt = bool(has_score.any()), bool(has_gt_fields.any())
+    if kind == "pred" and any_gt and not any_score:
+        raise InputError(path, "holds ground truth (num_lidar_points_in_box / detection_difficulty_level, no scores), not predictions", field="objects")
+    if kind == "gt" and any_score and not any_gt:
+        raise InputError(path, "holds predictions (scores, no num_lidar_points_in_box / detection_difficulty_level), not ground truth", field="objects")
+
+
 Where = Callable[[int, str], tuple[str, str, int]]
 """``where(row, label_field) -> (file, field as the source names it, record)`` for messages."""
 
@@ -499,7 +510,8 @@ def read_objects(
     :mod:`converters.waymo_objects_wire`, falling back to the protobuf runtime for any record it
     cannot decode; 'protobuf' parses every record with the runtime. Both give the same Dataset.
 
-    ``kind``: 'gt', 'pred', or None to decide from the fields (:func:`decide_kind`).
+    ``kind``: 'gt', 'pred', or None to decide from the fields (:func:`decide_kind`); an explicit
+    kind that contradicts a clear file is an error (:func:`check_kind`).
     ``progress(n)``: called with the bytes consumed. ``warnings``: messages (dropped UNKNOWN
     objects, ignored no-label zones) are appended to it. Raises :class:`InputError` naming the
     file, field and record (0-based object index in the file) on bad input: truncation,
@@ -621,6 +633,8 @@ def labels_to_dataset(
     _check(where, has_points & (num_points < 0), "num_lidar_points_in_box", lambda i: f"negative ({num_points[i]})")
     if kind is None:
         kind = decide_kind(has_score, has_gt, score, src)
+    else:
+        check_kind(kind, has_score, has_gt, src)
     if kind == "pred":
         _check(where, ~np.isfinite(score) | (score < 0) | (score > 1), "score",
                lambda i: f"prediction score {score[i]} is outside [0, 1]")

@@ -33,6 +33,8 @@ _MAX_TAG = np.uint64(0xFFFFFFFF)  # tags are uint32 varints (field numbers < 2**
 @njit(cache=True)
 def _varint(buf, pos, end):
     """(value as uint64, next pos); next pos -1 if malformed or past ``end``."""
+    if pos < end and buf[pos] < 0x80:  # one-byte varints: most tags and lengths
+        return np.uint64(buf[pos]), pos + 1
     result = np.uint64(0)
     shift = 0
     while True:

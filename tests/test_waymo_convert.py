@@ -425,9 +425,13 @@ def test_kind_detection_and_override(tmp_path):
             wo.read_objects([path])
     forced = wo.read_objects([neither], kind="pred")
     assert forced.meta.kind == "pred" and forced.score.tolist() == [1.0]  # the proto default
-    as_gt = wo.read_objects([p], kind="gt")
-    assert as_gt.meta.kind == "gt" and np.isnan(as_gt.score).all()
     assert wo.read_objects([both], kind="gt").boxes["num_points"].tolist() == [3]
+    assert wo.read_objects([both], kind="pred").score.tolist() == [0.5]
+    # an explicit kind cannot contradict a clear file (e.g. GT given as predictions)
+    with pytest.raises(InputError, match="holds predictions"):
+        wo.read_objects([p], kind="gt")
+    with pytest.raises(InputError, match="holds ground truth"):
+        wo.read_objects([g], kind="pred")
 
 
 def _bad_bins(tmp_path: Path) -> list[tuple[Path, tuple[str, ...]]]:
@@ -641,7 +645,7 @@ def test_missing_extras_are_named(monkeypatch, tmp_path):
 
 
 def _outcome(path: Path, engine: str):
-    try:
+    try:  # kind given: the file mixes scores and difficulty labels on purpose
         ds = wo.read_objects([path], engine=engine, kind="pred")
     except InputError as exc:
         return ("error", exc.field, exc.row)
