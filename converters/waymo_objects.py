@@ -679,6 +679,76 @@ def _frame_keys(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
     return ctx, ts
 
 
+def _check_exportable(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
+    """Raise InputError unless ``ds`` can be written as Objects; return the frame keys."""
+    meta = ds.meta
+    if meta.dataset != "waymo" or tuple(meta.class_names) != WAYMO_CLASS_NAMES:
+        raise InputError(path, f"not a Waymo file (dataset '{meta.dataset}', class_names {list(meta.class_names)})", field="meta")
+    if meta.box_frame != "ego":
+        raise InputError(path, f"boxes are in the '{meta.box_frame}' frame; Waymo Objects need the vehicle (ego) frame", field="meta")
+    b = ds.boxes
+    if meta.kind == "pred":
+        bad = ~((b["score"] >= 0) & (b["score"] <= 1))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(path, f"prediction score {b['score'][row]} is outside [0, 1] (Waymo scores are probabilities)", field="score", row=row)
+    return _frame_keys(ds, path)
+
+
+def _export_order(ds: Dataset) -> np.ndarray:
+    if "source_index" in ds.boxes:  # read from a .bin: the file's own object order
+        return np.argsort(ds.boxes["source_index"], kind="stable")
+    return np.arange(ds.num_boxes)  # frame by frame, boxes in their order
+
+
+def _utf8_matrix(values: list[str] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, width) uint8 UTF-8 bytes (zero padded) and (n,) int64 byte lengths."""
+    encoded = [str(v).encode("utf-8") for v in values] if len(values) < 4096 else None
+    if encoded is None:
+        arr = np.char.encode(np.asarray(values, dtype=str), "utf-8")
+        lengths = np.char.str_len(arr).astype(np.int64)
+    else:
+        arr = np.array(encoded, dtype=bytes) if encoded else np.zeros(0, dtype="S1")
+        lengths = np.array([len(e) for e in encoded], dtype=np.int64)
+    width = max(arr.dtype.itemsize, 1)
+    if arr.dtype.itemsize == 0:
+        arr = arr.astype("S1")
+    return arr.view(np.uint8).reshape(len(arr), width) if len(arr) else np.zeros((0, 1), np.uint8), lengths
+
+
+def _fast_export(ds: Dataset, path: str):
+    """Inputs of the numba encoder: (order, sizes, encode(lo, hi) -> bytes)."""
+    from converters import waymo_objects_wire as wire
+
+    ctx, ts = _check_exportable(ds, path)
+    b = ds.boxes
+    n = ds.num_boxes
+    order = _export_order(ds).astype(np.int64)
+    frame = ds.box_frame_index()
+    box = np.ascontiguousarray(ds.boxes7(), dtype=np.float64)
+    vel = np.ascontiguousarray(b["velocity"], dtype=np.float64)
+    vel_given = np.isfinite(vel)
+    type_ = b["label"].astype(np.int64) + 1
+    id_bytes, id_len = _utf8_matrix(b["track_id"])
+    difficulty = b["difficulty"].astype(np.int64)
+    points = b["num_points"].astype(np.int64)
+    is_pred = ds.meta.kind == "pred"
+    score = b["score"].astype(np.float32) if is_pred else np.zeros(n, dtype=np.float32)
+    overlap = b["overlap_nlz"].astype(bool) if "overlap_nlz" in b else np.zeros(n, dtype=bool)
+    ctx_bytes, ctx_len = _utf8_matrix(ctx)
+    ts = np.asarray(ts, dtype=np.int64)
+    sizes = wire.record_sizes(order, frame, vel_given, type_, id_len, difficulty, points, is_pred, overlap, ctx_len, ts)
+
+    def encode(lo: int, hi: int) -> bytes:
+        out = np.empty(int(sizes[lo:hi].sum()), dtype=np.uint8)
+        written = wire.encode_records(order, lo, hi, out, frame, box, vel, vel_given, type_, id_bytes, id_len,
+                                      difficulty, points, is_pred, score, overlap, ctx_bytes, ctx_len, ts)
+        assert written == len(out)
+        return out.tobytes()
+
+    return order, sizes, encode
+
+
 def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     """The ``Object`` messages of ``ds`` serialized.
 
@@ -689,17 +759,8 @@ def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     """
     m = messages("Writing Waymo .bin files")
     meta = ds.meta
-    if meta.dataset != "waymo" or tuple(meta.class_names) != WAYMO_CLASS_NAMES:
-        raise InputError(path, f"not a Waymo file (dataset '{meta.dataset}', class_names {list(meta.class_names)})", field="meta")
-    if meta.box_frame != "ego":
-        raise InputError(path, f"boxes are in the '{meta.box_frame}' frame; Waymo Objects need the vehicle (ego) frame", field="meta")
-    ctx, ts = _frame_keys(ds, path)
+    ctx, ts = _check_exportable(ds, path)
     b = ds.boxes
-    if meta.kind == "pred":
-        bad = ~((b["score"] >= 0) & (b["score"] <= 1))
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(path, f"prediction score {b['score'][row]} is outside [0, 1] (Waymo scores are probabilities)", field="score", row=row)
     center, size, yaw = b["center"].tolist(), b["size"].tolist(), b["yaw"].tolist()
     label = b["label"].tolist()
     pred = meta.kind == "pred"
@@ -712,12 +773,8 @@ def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     vel_given = np.isfinite(velocity)
     velocity = velocity.tolist()
     vel_given = vel_given.tolist()
-    frame_of_box = ds.box_frame_index()
-    if "source_index" in b:  # read from a .bin: the file's own object order
-        order = np.argsort(b["source_index"], kind="stable").tolist()
-    else:  # frame by frame, boxes in their order
-        order = range(ds.num_boxes)
-    frame_of_box = frame_of_box.tolist()
+    order = _export_order(ds).tolist()
+    frame_of_box = ds.box_frame_index().tolist()
     Object = m.Object
     for i in order:
         f = frame_of_box[i]
@@ -769,14 +826,21 @@ def shard_names(path: Path, count: int) -> list[Path]:
 
 def write_objects(
     ds: Dataset, path: str | os.PathLike[str], max_bytes: float = MAX_SHARD_BYTES, progress: Progress | None = None,
+    engine: str = "fast",
 ) -> list[Path]:
     """Write ``ds`` as Waymo Objects file(s); returns the files written.
 
     A new shard starts before a record that would take the current one past ``max_bytes``
     (each shard is one ``Objects`` message the official tools can parse). All shards are written
     to temporary files first and renamed at the end, so a failure leaves no output.
-    ``progress(n)`` is called with the number of boxes written.
+    ``progress(n)`` is called with the number of boxes written. ``engine``: 'fast' (a numba
+    encoder of the same bytes) or 'protobuf' (:func:`encode_objects`, the runtime); the tests
+    check both write identical files.
     """
+    if engine not in ("fast", "protobuf"):
+        raise ValueError(f"engine must be 'fast' or 'protobuf', got {engine!r}")
+    if engine == "fast":
+        return _write_fast(ds, path, max_bytes, progress)
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     temps: list[tuple[str, IO[bytes]]] = []
@@ -814,6 +878,50 @@ def write_objects(
     except BaseException:
         for tmp, handle in temps:
             handle.close()
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+
+
+def _write_fast(ds: Dataset, path: str | os.PathLike[str], max_bytes: float, progress: Progress | None) -> list[Path]:
+    order, sizes, encode = _fast_export(ds, str(path))
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # shard boundaries: a new shard before a record that would take the current one past max_bytes
+    starts = [0]
+    ends = np.cumsum(sizes)
+    i = 0
+    n = len(sizes)
+    while i < n:
+        base = ends[i - 1] if i else 0
+        j = int(np.searchsorted(ends, base + max_bytes, side="right"))  # records fitting from i
+        j = max(j, i + 1)  # a record larger than max_bytes gets a shard of its own
+        if j < n:
+            starts.append(j)
+        i = j
+    bounds = list(zip(starts, [*starts[1:], n], strict=True))
+    temps: list[str] = []
+    try:
+        for lo, hi in bounds:
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            temps.append(tmp)
+            with os.fdopen(fd, "wb") as handle:
+                a = lo
+                while a < hi:  # about CHUNK_BYTES of records at a time
+                    base = ends[a - 1] if a else 0
+                    b = min(hi, max(a + 1, int(np.searchsorted(ends, base + CHUNK_BYTES, side="right"))))
+                    handle.write(encode(a, b))
+                    if progress is not None:
+                        progress(b - a)
+                    a = b
+                handle.flush()
+                os.fsync(handle.fileno())
+        names = shard_names(target, len(temps))
+        for tmp, name in zip(temps, names, strict=True):
+            os.replace(tmp, name)
+        return names
+    except BaseException:
+        for tmp in temps:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         raise

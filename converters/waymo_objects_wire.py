@@ -362,3 +362,149 @@ class Buffers:
             self.overlap, self.str_off, self.str_len, self.timestamp, self.difficulty, self.has_difficulty,
             self.points, self.has_points, self.rec_start,
         )
+
+
+# ---- encoding (the export fast path) ---------------------------------------------------------
+# Serialization order is field-number order, as the protobuf runtimes write it; each optional
+# field only when present (the rules of converters.waymo_objects.encode_objects).
+
+
+@njit(cache=True)
+def _varint_size(v):
+    n = 1
+    while v >= np.uint64(0x80):
+        v >>= np.uint64(7)
+        n += 1
+    return n
+
+
+@njit(cache=True)
+def _put_varint(out, pos, v):
+    while v >= np.uint64(0x80):
+        out[pos] = np.uint8((v & np.uint64(0x7F)) | np.uint64(0x80))
+        v >>= np.uint64(7)
+        pos += 1
+    out[pos] = np.uint8(v)
+    return pos + 1
+
+
+@njit(cache=True)
+def _put_f64(out, pos, x, scratch):
+    f8, b8 = scratch[1], scratch[0]
+    f8[0] = x
+    for k in range(8):
+        out[pos + k] = b8[k]
+    return pos + 8
+
+
+@njit(cache=True)
+def _label_size(i, vel_given, type_, id_len, difficulty, points):
+    n = 2 + 63  # box: tag, length 63, seven doubles
+    md = 9 * (np.int64(vel_given[i, 0]) + np.int64(vel_given[i, 1]))
+    if md:
+        n += 2 + md
+    n += 1 + _varint_size(np.uint64(type_[i]))
+    if id_len[i]:
+        n += 1 + _varint_size(np.uint64(id_len[i])) + id_len[i]
+    if difficulty[i] != 0:
+        n += 1 + _varint_size(np.uint64(difficulty[i]))
+    if points[i] >= 0:
+        n += 1 + _varint_size(np.uint64(points[i]))
+    return n
+
+
+@njit(cache=True)
+def _object_size(i, frame, vel_given, type_, id_len, difficulty, points, is_pred, overlap, ctx_len, ts):
+    lab = _label_size(i, vel_given, type_, id_len, difficulty, points)
+    n = 1 + _varint_size(np.uint64(lab)) + lab
+    if is_pred:
+        n += 5
+    if overlap[i]:
+        n += 2
+    f = frame[i]
+    n += 1 + _varint_size(np.uint64(ctx_len[f])) + ctx_len[f]
+    n += 1 + _varint_size(np.uint64(ts[f]))  # int64 -> two's complement uint64 (10 bytes if < 0)
+    return n
+
+
+@njit(cache=True)
+def record_sizes(order, frame, vel_given, type_, id_len, difficulty, points, is_pred, overlap, ctx_len, ts):
+    """(len(order),) int64: bytes of each outer record (tag + length + Object), in ``order``."""
+    out = np.empty(len(order), dtype=np.int64)
+    for j in range(len(order)):
+        i = order[j]
+        n = _object_size(i, frame, vel_given, type_, id_len, difficulty, points, is_pred, overlap, ctx_len, ts)
+        out[j] = 1 + _varint_size(np.uint64(n)) + n
+    return out
+
+
+@njit(cache=True)
+def encode_records(order, lo, hi, out, frame, box, vel, vel_given, type_, id_bytes, id_len, difficulty, points,
+                   is_pred, score, overlap, ctx_bytes, ctx_len, ts):
+    """Serialize records ``order[lo:hi]`` into ``out`` (uint8, large enough); return bytes written.
+
+    ``box``: (N, 7) [x, y, z, length, width, height, heading]; ``score``: (N,) float32.
+    """
+    b8 = np.zeros(8, dtype=np.uint8)
+    b4 = np.zeros(4, dtype=np.uint8)
+    scratch = (b8, b8.view(np.float64), b4, b4.view(np.float32))
+    pos = 0
+    for j in range(lo, hi):
+        i = order[j]
+        f = frame[i]
+        n = _object_size(i, frame, vel_given, type_, id_len, difficulty, points, is_pred, overlap, ctx_len, ts)
+        out[pos] = 0x0A  # Objects.objects = 1
+        pos = _put_varint(out, pos + 1, np.uint64(n))
+        lab = _label_size(i, vel_given, type_, id_len, difficulty, points)
+        out[pos] = 0x0A  # Object.object = 1
+        pos = _put_varint(out, pos + 1, np.uint64(lab))
+        out[pos] = 0x0A  # Label.box = 1
+        out[pos + 1] = 63
+        pos += 2
+        # Box fields by number: center_x 1, center_y 2, center_z 3, width 4, length 5, height 6, heading 7
+        for number, col in ((1, 0), (2, 1), (3, 2), (4, 4), (5, 3), (6, 5), (7, 6)):
+            out[pos] = np.uint8(number << 3 | 1)
+            pos = _put_f64(out, pos + 1, box[i, col], scratch)
+        md = 9 * (np.int64(vel_given[i, 0]) + np.int64(vel_given[i, 1]))
+        if md:
+            out[pos] = 0x12  # Label.metadata = 2
+            out[pos + 1] = np.uint8(md)
+            pos += 2
+            if vel_given[i, 0]:
+                out[pos] = 0x09  # speed_x = 1
+                pos = _put_f64(out, pos + 1, vel[i, 0], scratch)
+            if vel_given[i, 1]:
+                out[pos] = 0x11  # speed_y = 2
+                pos = _put_f64(out, pos + 1, vel[i, 1], scratch)
+        out[pos] = 0x18  # Label.type = 3
+        pos = _put_varint(out, pos + 1, np.uint64(type_[i]))
+        if id_len[i]:
+            out[pos] = 0x22  # Label.id = 4
+            pos = _put_varint(out, pos + 1, np.uint64(id_len[i]))
+            for k in range(id_len[i]):
+                out[pos + k] = id_bytes[i, k]
+            pos += id_len[i]
+        if difficulty[i] != 0:
+            out[pos] = 0x28  # detection_difficulty_level = 5
+            pos = _put_varint(out, pos + 1, np.uint64(difficulty[i]))
+        if points[i] >= 0:
+            out[pos] = 0x38  # num_lidar_points_in_box = 7
+            pos = _put_varint(out, pos + 1, np.uint64(points[i]))
+        if is_pred:
+            out[pos] = 0x15  # Object.score = 2 (fixed32)
+            scratch[3][0] = score[i]
+            for k in range(4):
+                out[pos + 1 + k] = scratch[2][k]
+            pos += 5
+        if overlap[i]:
+            out[pos] = 0x18  # overlap_with_nlz = 3
+            out[pos + 1] = 1
+            pos += 2
+        out[pos] = 0x22  # context_name = 4
+        pos = _put_varint(out, pos + 1, np.uint64(ctx_len[f]))
+        for k in range(ctx_len[f]):
+            out[pos + k] = ctx_bytes[f, k]
+        pos += ctx_len[f]
+        out[pos] = 0x28  # frame_timestamp_micros = 5
+        pos = _put_varint(out, pos + 1, np.uint64(ts[f]))
+    return pos

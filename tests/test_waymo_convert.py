@@ -635,10 +635,11 @@ def test_missing_extras_are_named(monkeypatch, tmp_path):
     with pytest.raises(MissingExtraError, match=r"Reading Waymo \.bin files needs the 'protobuf'"):
         wo.read_objects([path], engine="protobuf")
     with pytest.raises(MissingExtraError, match=r"Writing Waymo \.bin files needs the 'protobuf'"):
-        wo.write_objects(pred, tmp_path / "q.bin")
+        wo.write_objects(pred, tmp_path / "q.bin", engine="protobuf")
+    assert wo.write_objects(pred, tmp_path / "q.bin")[0].read_bytes() == path.read_bytes()  # numba encoder
     with pytest.raises(MissingExtraError, match=r"\.tfrecord segments needs the 'protobuf'"):
         wt.read_tfrecords([path])
-    assert_same_dataset(wo.read_objects([path]), pred)  # the numba decoder needs no protobuf
+    assert_same_dataset(wo.read_objects([path]), pred)  # neither does the numba decoder
     monkeypatch.setattr(builtins, "__import__", no(["pyarrow"]))
     with pytest.raises(MissingExtraError, match=r"needs the 'pyarrow' package"):
         wp.read_v2(tmp_path)
@@ -713,3 +714,33 @@ def test_invalid_utf8_is_an_input_error_in_both_engines(tmp_path):
         with pytest.raises(InputError, match="not valid UTF-8") as info:
             wo.read_objects([tmp_path / "bad.bin"], engine=engine)
         assert (info.value.field, info.value.row) == ("object.id", 1)
+
+
+def test_fast_writer_equals_protobuf_runtime_writer(tmp_path):
+    gt, pred = small_sets(12)
+    boxes = dict(pred.boxes)
+    n = pred.num_boxes
+    boxes["track_id"] = np.array([["", "a", "ünïcode-✓", "x" * 200][i % 4] for i in range(n)])
+    vel = np.full((n, 2), np.nan)
+    vel[::3, 0] = 1.25
+    vel[1::3] = [-2.0, 0.5]
+    boxes["velocity"] = vel
+    boxes["overlap_nlz"] = np.arange(n) % 4 == 1
+    boxes["num_points"] = np.where(np.arange(n) % 2, 300_000, -1).astype(np.int32)
+    boxes["difficulty"] = (np.arange(n) % 3).astype(np.int8)
+    frames = dict(pred.frames)
+    frames["timestamp_us"] = frames["timestamp_us"].copy()
+    frames["timestamp_us"][0] = -5  # negative int64: a 10-byte varint
+    frames["context_name"] = np.array([f"ctx-{i}-{'é' * (i % 3)}" for i in range(pred.num_frames)])
+    frames["frame_id"] = np.array([f"{c}_{t}" for c, t in zip(frames["context_name"], frames["timestamp_us"], strict=True)])
+    rich = dataset.make_dataset(pred.meta, frames, boxes, frame_offsets=pred.frame_offsets)
+    empty = dataset.make_dataset(pred.meta, {k: v[:0] for k, v in frames.items()})
+    for i, ds in enumerate((gt, pred, rich, empty)):
+        for max_bytes in (1.5e9, 3000):
+            fast = wo.write_objects(ds, tmp_path / f"f{i}" / "o.bin", max_bytes=max_bytes)
+            slow = wo.write_objects(ds, tmp_path / f"s{i}" / "o.bin", max_bytes=max_bytes, engine="protobuf")
+            assert [p.name for p in fast] == [p.name for p in slow]
+            for a, b in zip(fast, slow, strict=True):
+                assert a.read_bytes() == b.read_bytes(), (i, max_bytes, a)
+            if ds.num_boxes:
+                assert_same_dataset(wo.read_objects(fast, kind=ds.meta.kind), ds)
