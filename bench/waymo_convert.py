@@ -47,10 +47,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         spec = SceneSpec(frames=args.frames, gt_per_frame=60, pred_per_frame=args.preds, seed=1)
         pred = synthetic_predictions(synthetic_ground_truth(spec), spec)
+        path = write_objects(pred, Path(tmp) / "preds.bin")[0]  # also compiles / loads the numba cache
         t = time.perf_counter()
         path = write_objects(pred, Path(tmp) / "preds.bin")[0]
         t_write = time.perf_counter() - t
-        print(f"{pred.num_boxes} predictions, {path.stat().st_size / 1e6:.1f} MB; fpeval export (write_objects) {t_write:.2f} s")
+        t = time.perf_counter()
+        write_objects(pred, Path(tmp) / "preds_rt.bin", engine="protobuf")
+        t_write_rt = time.perf_counter() - t
+        print(f"{pred.num_boxes} predictions, {path.stat().st_size / 1e6:.1f} MB")
+        print(f"fpeval write_objects: numba encoder {t_write:.2f} s, protobuf runtime engine {t_write_rt:.2f} s")
         from converters.waymo_objects import read_objects
 
         read_objects([path])  # compile / load the numba cache
