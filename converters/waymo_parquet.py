@@ -21,13 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from converters.waymo_objects import (
-    _ROW_FIELDS,
-    TYPE_UNKNOWN,
-    Progress,
-    frame_columns,
-    labels_to_dataset,
-)
+from converters.waymo_labels import _ROW_FIELDS, Progress, frame_columns, labels_to_dataset
+from converters.waymo_protos import TYPE_UNKNOWN
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError, MissingExtraError
 

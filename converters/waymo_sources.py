@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from converters import waymo_objects, waymo_parquet, waymo_tfrecord
+from converters.waymo_labels import Progress
 from fpeval.dataset import Dataset, concatenate
 from fpeval.errors import InputError
 
@@ -77,7 +78,7 @@ def classify(paths: Iterable[str | os.PathLike[str]]) -> WaymoSources:
 def read_sources(
     sources: WaymoSources,
     kind: str | None = None,
-    progress: waymo_objects.Progress | None = None,
+    progress: Progress | None = None,
     warnings: list[str] | None = None,
     verify_crc: bool = True,
 ) -> Dataset:
@@ -95,7 +96,7 @@ def read_sources(
 def read_waymo(
     paths: Iterable[str | os.PathLike[str]],
     kind: str | None = None,
-    progress: waymo_objects.Progress | None = None,
+    progress: Progress | None = None,
     warnings: list[str] | None = None,
 ) -> Dataset:
     """Any Waymo source(s) -> Dataset (see the module docstring for how they are recognised)."""

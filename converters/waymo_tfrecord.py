@@ -26,13 +26,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from converters.waymo_objects import (
-    Progress,
-    _Columns,
-    frame_columns,
-    labels_to_dataset,
-    scan_fields,
-)
+from converters.waymo_labels import Progress, _Columns, frame_columns, labels_to_dataset
+from converters.waymo_objects import scan_fields
 from converters.waymo_protos import FRAME_FIELDS_READ, LASER_NAME_TOP, messages
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
