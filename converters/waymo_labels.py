@@ -99,7 +99,9 @@ class _Columns:
         self.flush()
         if not self.chunks:
             return None
-        out = {name: np.concatenate([c[name] for c in self.chunks]) for name in _ROW_FIELDS}
+        out = {}
+        for name in _ROW_FIELDS:  # field by field, freeing the parts as we go (peak memory)
+            out[name] = np.concatenate([c.pop(name) for c in self.chunks])
         self.chunks = []
         return out
 
@@ -187,16 +189,17 @@ def labels_to_dataset(
         arr = empty_rows()
     n = len(arr["frame"])
     src = source
-
-    center = np.stack([arr["center_x"], arr["center_y"], arr["center_z"]], axis=1).astype(np.float64)
-    size = np.stack([arr["length"], arr["width"], arr["height"]], axis=1).astype(np.float64)
-    yaw = arr["heading"].astype(np.float64)
-    typ = arr["type"].astype(np.int64)
-    score = arr["score"].astype(np.float64)
-    has_score = arr["has_score"].astype(bool)
-    difficulty = arr["difficulty"].astype(np.int64)
-    has_points = arr["has_num_points"].astype(bool)
-    num_points = np.where(has_points, arr["num_points"], -1).astype(np.int64)
+    # Columns are popped from ``arr`` once copied, so large inputs are not held twice;
+    # ``where`` only needs file / record / item.
+    center = np.stack([arr.pop("center_x"), arr.pop("center_y"), arr.pop("center_z")], axis=1).astype(np.float64, copy=False)
+    size = np.stack([arr.pop("length"), arr.pop("width"), arr.pop("height")], axis=1).astype(np.float64, copy=False)
+    yaw = arr.pop("heading").astype(np.float64, copy=False)
+    typ = arr["type"].astype(np.int64, copy=False)
+    score = arr["score"].astype(np.float64, copy=False)
+    has_score = arr["has_score"].astype(bool, copy=False)
+    difficulty = arr["difficulty"].astype(np.int64, copy=False)
+    has_points = arr["has_num_points"].astype(bool, copy=False)
+    num_points = np.where(has_points, arr["num_points"], -1).astype(np.int64, copy=False)
     has_gt = has_points | arr["has_difficulty"].astype(bool)
 
     _check(where, ~arr["has_box"].astype(bool), "box", lambda i: "missing (every object needs a box)")
@@ -225,7 +228,7 @@ def labels_to_dataset(
         "num_points": num_points.astype(np.int32),
         "difficulty": difficulty.astype(np.int8),
         "track_id": arr["id"].astype(str),
-        "velocity": np.stack([arr["speed_x"], arr["speed_y"]], axis=1).astype(np.float64),
+        "velocity": np.stack([arr.pop("speed_x"), arr.pop("speed_y")], axis=1).astype(np.float64, copy=False),
     }
     if kind == "pred":
         boxes["overlap_nlz"] = arr["overlap_nlz"].astype(bool)
@@ -240,7 +243,11 @@ def labels_to_dataset(
         allow_zero_size=bool((size == 0).any()),
         extra={"source_format": source_format, "dropped_unknown_type": dropped_unknown, **(extra or {})},
     )
-    return make_dataset(meta, frames=frames, boxes=boxes, box_frame=arr["frame"].astype(np.int64))
+    frame = arr.pop("frame").astype(np.int64, copy=False)
+    if n == 0 or bool((frame[1:] >= frame[:-1]).all()):  # already grouped by frame: no reorder copy
+        offsets = np.searchsorted(frame, np.arange(len(frames["frame_id"]) + 1), side="left").astype(np.int64)
+        return make_dataset(meta, frames=frames, boxes=boxes, frame_offsets=offsets)
+    return make_dataset(meta, frames=frames, boxes=boxes, box_frame=frame)
 
 
 # ---- writing -------------------------------------------------------------------------------
