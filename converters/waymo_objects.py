@@ -345,18 +345,18 @@ def _add_decoded(cols: _Columns, out, arr: np.ndarray, rows: int, file_index: in
         raise InputError(path, "not valid UTF-8", field="object.id", row=first_record + int(bad)) from None
     box = out.box[sl][keep]
     chunk = {
-        "frame": frame[keep], "center_x": box[:, 0], "center_y": box[:, 1], "center_z": box[:, 2],
+        "frame": frame[keep].astype(np.int32), "center_x": box[:, 0], "center_y": box[:, 1], "center_z": box[:, 2],
         "length": box[:, 3], "width": box[:, 4], "height": box[:, 5], "heading": box[:, 6],
-        "type": typ[keep], "score": out.score[sl][keep].astype(np.float64), "has_score": out.has_score[sl][keep],
+        "type": typ[keep].astype(np.int32), "score": out.score[sl][keep], "has_score": out.has_score[sl][keep],
         "overlap_nlz": out.overlap[sl][keep], "id": ids,
-        "difficulty": out.difficulty[sl][keep], "has_difficulty": out.has_difficulty[sl][keep],
-        "num_points": out.points[sl][keep], "has_num_points": out.has_points[sl][keep],
+        "difficulty": out.difficulty[sl][keep].astype(np.int32), "has_difficulty": out.has_difficulty[sl][keep],
+        "num_points": out.points[sl][keep].astype(np.int32), "has_num_points": out.has_points[sl][keep],
         "speed_x": out.speed[sl][keep, 0], "speed_y": out.speed[sl][keep, 1], "has_box": out.has_box[sl][keep],
-        "file": np.full(int(keep.sum()), file_index, dtype=np.int64),
+        "file": np.full(int(keep.sum()), file_index, dtype=np.int32),
         "record": first_record + np.flatnonzero(keep).astype(np.int64),
-        "item": np.full(int(keep.sum()), -1, dtype=np.int64),
+        "item": np.full(int(keep.sum()), -1, dtype=np.int32),
     }
-    cols.add_arrays(chunk)
+    cols.add_arrays(chunk)  # narrow dtypes: these rows are held until the whole file is read
 
 
 def _utf8(b: bytes) -> bool:
