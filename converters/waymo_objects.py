@@ -476,17 +476,17 @@ def _export_order(ds: Dataset) -> np.ndarray:
 
 def _utf8_matrix(values: list[str] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(n, width) uint8 UTF-8 bytes (zero padded) and (n,) int64 byte lengths."""
-    encoded = [str(v).encode("utf-8") for v in values] if len(values) < 4096 else None
-    if encoded is None:
-        arr = np.char.encode(np.asarray(values, dtype=str), "utf-8")
-        lengths = np.char.str_len(arr).astype(np.int64)
-    else:
-        arr = np.array(encoded, dtype=bytes) if encoded else np.zeros(0, dtype="S1")
-        lengths = np.array([len(e) for e in encoded], dtype=np.int64)
-    width = max(arr.dtype.itemsize, 1)
-    if arr.dtype.itemsize == 0:
-        arr = arr.astype("S1")
-    return arr.view(np.uint8).reshape(len(arr), width) if len(arr) else np.zeros((0, 1), np.uint8), lengths
+    values = np.asarray(values, dtype=str)
+    try:
+        raw = values.astype("S")  # C speed when everything is ASCII
+    except UnicodeEncodeError:
+        raw = np.char.encode(values, "utf-8")
+    width = raw.dtype.itemsize
+    if len(raw) == 0 or width == 0:
+        return np.zeros((len(raw), 1), dtype=np.uint8), np.zeros(len(raw), dtype=np.int64)
+    matrix = raw.view(np.uint8).reshape(len(raw), width)
+    # UTF-8 has no zero bytes inside a character, and numpy strings cannot end in NUL
+    return matrix, (matrix != 0).sum(axis=1).astype(np.int64)
 
 
 def _fast_export(ds: Dataset, path: str):
