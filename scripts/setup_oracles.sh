@@ -56,8 +56,9 @@ for o in "${which_ones[@]}"; do
       fi ;;
     torch)
       # torch==2.13.0 exactly: the CPU build lies on local disk; a bare 'torch' pulls CUDA.
+      # onnx + onnxruntime: the bench's third reference (dense part exported by torch_runner.py).
       if build torch 3.11; then
-        "$venv/bin/pip" install -q "torch==2.13.0" "numpy<3"
+        "$venv/bin/pip" install -q "torch==2.13.0" "numpy<3" "onnx" "onnxruntime"
         "$venv/bin/python" -c "import torch; assert not torch.cuda.is_available() or True"
         touch "$venv/.fpeval-ready"
       fi ;;
