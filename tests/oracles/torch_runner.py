@@ -16,6 +16,8 @@ Modes (config = the fpeval YAML schema as JSON, i.e. ``ModelConfig.to_dict()``):
       points -> canvas, x_conv4, x_conv5, neck, raw head maps, decode, NMS, final boxes.
   post CONFIG.json HEADS.npz OUT.npz
       decode + NMS only, from raw head maps ``task{t}_{branch}`` (C x H x W) given in HEADS.npz.
+  iou A.npy B.npy OUT.npy
+      BEV IoU of box pairs (pcdet boxes [x, y, z, dx, dy, dz, heading], float32), kernel algorithm.
   dump-state-dict CKPT OUT.npz
       the checkpoint's state dict (as torch.load reads it) as an .npz.
   export-onnx CONFIG.json CKPT OUT.onnx
@@ -869,6 +871,10 @@ def time_onnx_mode(cfg: Cfg, onnx_path: str, repeat: int, canvas_path: str | Non
     json.dump({"threads": opts.intra_op_num_threads, "best_seconds": {"dense": best}}, sys.stdout)
 
 
+def iou_mode(a_path: str, b_path: str, out_path: str) -> None:
+    np.save(out_path, iou_bev_pairs(np.load(a_path).astype(np.float32), np.load(b_path).astype(np.float32)))
+
+
 def dump_state_dict_mode(ckpt: str, out_path: str) -> None:
     obj = torch.load(ckpt, map_location="cpu", weights_only=False)
     sd = obj["state_dict"] if isinstance(obj, dict) and "state_dict" in obj else obj
@@ -877,7 +883,7 @@ def dump_state_dict_mode(ckpt: str, out_path: str) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["make-checkpoint", "keys", "forward", "post", "dump-state-dict", "export-onnx", "time-dense", "time-onnx"])
+    ap.add_argument("mode", choices=["make-checkpoint", "keys", "forward", "post", "dump-state-dict", "export-onnx", "time-dense", "time-onnx", "iou"])
     ap.add_argument("args", nargs="+")
     ap.add_argument("--form", choices=["train", "deploy"], default="train")
     ap.add_argument("--format", choices=["zip", "legacy"], default="zip")
@@ -894,6 +900,9 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(a.threads)
     if a.mode == "dump-state-dict":
         dump_state_dict_mode(a.args[0], a.args[1])
+        return
+    if a.mode == "iou":
+        iou_mode(a.args[0], a.args[1], a.args[2])
         return
     with open(a.args[0]) as f:
         cfg = Cfg(json.load(f))
