@@ -509,14 +509,15 @@ def torch_checkpoints(tmp_path_factory):
     cfg_json = d / "tiny.json"
     cfg_json.write_text(load_config("tiny").to_json())
     made = {}
-    for name, form, fmt, extra in (("train_zip", "train", "zip", []), ("deploy_legacy", "deploy", "legacy", []),
-                                   ("train_legacy_module", "train", "legacy", ["--module-prefix"]),
-                                   ("deploy_zip", "deploy", "zip", [])):
-        ck = d / f"{name}.pth"
-        dump = d / f"{name}_sd.npz"
-        run_oracle("torch", "torch_runner.py", "make-checkpoint", cfg_json, ck, "--form", form, "--format", fmt,
-                   "--seed", "21", "--dump-npz", dump, *extra)
+    variants = []
+    for name, form, fmt, extra in (("train_zip", "train", "zip", ""), ("deploy_legacy", "deploy", "legacy", ""),
+                                   ("train_legacy_module", "train", "legacy", ":module"),
+                                   ("deploy_zip", "deploy", "zip", "")):
+        ck, dump = d / f"{name}.pth", d / f"{name}_sd.npz"
         made[name] = (ck, dump)
+        variants += ["--also", f"{form}:{fmt}:{ck}{extra}:dump={dump}"]
+    first = d / "first.pth"
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", cfg_json, first, "--seed", "21", *variants)
     return made
 
 

@@ -8,8 +8,10 @@ Modes (config = the fpeval YAML schema as JSON, i.e. ``ModelConfig.to_dict()``):
 
   make-checkpoint CONFIG.json OUT.pth --form train|deploy --format zip|legacy --seed S
                   [--points CALIB.npy] [--module-prefix] [--dump-npz SD.npz]
+                  [--also FORM:FORMAT:PATH[:module][:dump=SD.npz]]...
       random weights with the spec's section 12.1 recipe (calibrated BN statistics), saved by
-      torch.save in Det3D layout {"meta", "state_dict", "optimizer"}.
+      torch.save in Det3D layout {"meta", "state_dict", "optimizer"}. Each --also writes the same
+      weights in another form / format (deploy = the official RepVGG fusion of these weights).
   keys CONFIG.json OUT.json --form train|deploy
       state-dict key -> [dtype, shape] of the module tree (checked against the spec's key list).
   forward CONFIG.json CKPT POINTS.npy OUT.npz
@@ -33,6 +35,7 @@ Common option: --threads N (torch.set_num_threads).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import sys
@@ -687,7 +690,7 @@ def synthetic_points(cfg: Cfg, n: int, seed: int) -> np.ndarray:
 
 @torch.no_grad()
 def make_checkpoint(cfg: Cfg, out: str, form: str, fmt: str, seed: int, points: str | None,
-                    module_prefix: bool, dump: str | None) -> None:
+                    module_prefix: bool, dump: str | None, also: list[str]) -> None:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = Model(cfg)
@@ -711,21 +714,39 @@ def make_checkpoint(cfg: Cfg, out: str, form: str, fmt: str, seed: int, points: 
     net = Net(cfg, sd, calibrate=True, rng=rng)
     canvas, _ = net.canvas(torch.from_numpy(calib))
     net.dense(canvas, rescale=True)
-    if form == "deploy":
-        for m in model.modules():
-            if isinstance(m, RepVGGBlock):
-                m.switch_to_deploy()
-    state = model.state_dict()
+    variants = [(form, fmt, out, module_prefix, dump)] + [_parse_variant(v) for v in also]
+    deployed = None
+    for v_form, v_fmt, v_out, v_prefix, v_dump in variants:
+        if v_form == "deploy" and deployed is None:
+            deployed = copy.deepcopy(model)
+            for m in deployed.modules():
+                if isinstance(m, RepVGGBlock):
+                    m.switch_to_deploy()
+        _save_det3d(deployed if v_form == "deploy" else model, v_out, v_fmt, v_prefix, v_dump)
+
+
+def _parse_variant(text: str) -> tuple:
+    """FORM:FORMAT:PATH[:module][:dump=SD.npz]"""
+    parts = text.split(":")
+    form, fmt, path = parts[:3]
+    prefix = "module" in parts[3:]
+    dump = next((p[5:] for p in parts[3:] if p.startswith("dump=")), None)
+    assert form in ("train", "deploy") and fmt in ("zip", "legacy"), text
+    return form, fmt, path, prefix, dump
+
+
+def _save_det3d(model: nn.Module, out: str, fmt: str, module_prefix: bool, dump: str | None) -> None:
     prefix = "module." if module_prefix else ""
-    state = OrderedDict((prefix + k, v.clone()) for k, v in state.items())
-    params = [p for p in model.parameters()][:6]
+    state = OrderedDict((prefix + k, v.clone()) for k, v in model.state_dict().items())
+    # a real Adam state (exp_avg, exp_avg_sq, 0-d step tensors) on copies of a few parameters
+    params = [p.detach().clone().requires_grad_(True) for p in list(model.parameters())[:6]]
     opt = torch.optim.Adam(params, lr=1e-3, betas=(0.9, 0.99))
     for p in params:
         p.grad = torch.ones_like(p)
     with torch.enable_grad():
         opt.step()
     osd = opt.state_dict()
-    for g in osd["param_groups"]:
+    for g in osd["param_groups"]:  # the one-cycle schedule writes numpy.float64 hyper-parameters
         g["lr"] = np.float64(0.0012345)
         g["betas"] = (np.float64(0.95), np.float64(0.99))
     ckpt = {"meta": {"epoch": 20, "iter": 123456}, "state_dict": state, "optimizer": osd}
@@ -891,6 +912,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--points", default=None)
     ap.add_argument("--module-prefix", action="store_true")
     ap.add_argument("--dump-npz", default=None)
+    ap.add_argument("--also", action="append", default=[],
+                    help="more variants of the same weights: FORM:FORMAT:PATH[:module][:dump=SD.npz]")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--canvas", default=None)
@@ -907,7 +930,7 @@ def main(argv: list[str] | None = None) -> None:
     with open(a.args[0]) as f:
         cfg = Cfg(json.load(f))
     if a.mode == "make-checkpoint":
-        make_checkpoint(cfg, a.args[1], a.form, a.format, a.seed, a.points, a.module_prefix, a.dump_npz)
+        make_checkpoint(cfg, a.args[1], a.form, a.format, a.seed, a.points, a.module_prefix, a.dump_npz, a.also)
     elif a.mode == "keys":
         keys_mode(cfg, a.args[1], a.form)
     elif a.mode == "forward":
