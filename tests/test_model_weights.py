@@ -618,3 +618,125 @@ def test_errors_are_fpeval_errors():
 
 
 
+
+
+# --------------------------------------------------------------------------------------------
+# the oracle forward checked against the spec, piece by piece, in plain NumPy
+# --------------------------------------------------------------------------------------------
+
+
+def _edge_points(cfg, n: int = 6000, seed: int = 3) -> np.ndarray:
+    g = np.random.default_rng(seed)
+    x0, y0, z0, x1, y1, z1 = cfg.input.pc_range
+    P = cfg.input.pillar_size
+    pts = np.zeros((n, cfg.input.num_point_features), np.float32)
+    pts[:, 0] = g.uniform(x0 - 2 * P, x1 + P, n)
+    pts[:, 1] = g.uniform(y0 - 2 * P, y1 + P, n)
+    pts[:, 2] = g.uniform(z0 - 2, z1 + 2, n)  # z outside the range is still encoded
+    pts[:, 3] = g.uniform(0, 255, n)
+    pts[:, 4:] = g.uniform(0, 0.5, (n, cfg.input.num_point_features - 4))
+    pts[:80, 1] = g.uniform(y0 + 1, y1 - 1, 80)
+    pts[:40, 0] = np.float32(x0) - np.float32(0.5 * P)  # -1 < cx < 0: kept in cell 0
+    pts[40:80, 0] = np.float32(x1)  # cx == W: dropped
+    pts[80:2000:7] = pts[81:2001:7]  # many points per pillar
+    return pts
+
+
+@pytest.mark.oracle
+def test_oracle_forward_follows_the_spec(torch_checkpoints, tmp_path):
+    cfg = load_config("tiny")
+    cfg_json = tmp_path / "tiny.json"
+    cfg_json.write_text(cfg.to_json())
+    pts = _edge_points(cfg)
+    np.save(tmp_path / "pts.npy", pts)
+    ck, dump = torch_checkpoints["train_zip"]
+    run_oracle("torch", "torch_runner.py", "forward", cfg_json, ck, tmp_path / "pts.npy", tmp_path / "out.npz")
+    out = np.load(tmp_path / "out.npz")
+    sd = dict(np.load(dump))
+    f32 = np.float32
+    x0, y0, z0, x1, y1, z1 = (f32(v) for v in cfg.input.pc_range)
+    P = f32(cfg.input.pillar_size)
+    H, W = cfg.input.grid_shape
+    # pillarisation (section 1): truncation toward zero, x/y only, row-major ids, point order kept
+    rel = pts[:, :3] - np.array([x0, y0, z0], f32)
+    cx, cy = rel[:, 0] / P, rel[:, 1] / P
+    ix, iy = np.trunc(cx).astype(np.int64), np.trunc(cy).astype(np.int64)
+    valid = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    assert valid[:40].all() and not valid[40:80].any()
+    rows = np.nonzero(valid)[0]
+    flat = iy[rows] * W + ix[rows]
+    assert np.array_equal(out["point_index"], rows)
+    assert np.array_equal(out["pillar_flat"], np.unique(flat))
+    assert np.array_equal(out["pillar_flat"][out["pillar_index"]], flat)
+    cxm = (ix[rows].astype(f32) + f32(0.5)) * P
+    cym = (iy[rows].astype(f32) + f32(0.5)) * P
+    feats = np.concatenate([pts[rows], np.stack([rel[rows, 0] - cxm, rel[rows, 1] - cym,
+                                                 rel[rows, 2] - f32(cfg.input.pillar_center_z)], 1)], 1)
+    assert np.array_equal(out["point_features"], feats)
+    # MAPE (section 2) in float64: attention sum + zero-clamped max, halved; canvas (section 3)
+    p = "backbone.pillar_pooling1"
+    f = bn_direct((feats.astype(np.float64) @ sd[f"{p}.shared_mlps.0.weight"].T.astype(np.float64)).T, sd,
+                  f"{p}.shared_mlps.1", 1e-3).T
+    f = np.where(f > 0, f, 0.01 * f)
+    s = f @ sd[f"{p}.score_fn.0.weight"].T.astype(np.float64) + sd[f"{p}.score_fn.0.bias"]
+    s = np.where(s > 0, s, 0.01 * s)
+    pid = out["pillar_index"]
+    M = len(out["pillar_flat"])
+    smax = np.full((M, s.shape[1]), -np.inf)
+    np.maximum.at(smax, pid, s)
+    e = np.exp(s - smax[pid])
+    den = np.zeros_like(smax)
+    np.add.at(den, pid, e)
+    att = np.zeros_like(smax)
+    np.add.at(att, pid, e / den[pid] * f)
+    mx = np.zeros_like(smax)
+    np.maximum.at(mx, pid, f)
+    pillar = (att + mx) / 2
+    canvas = out["canvas"].reshape(cfg.mape.channels, -1)
+    np.testing.assert_allclose(canvas[:, out["pillar_flat"]].T, pillar, rtol=0, atol=1e-5 * np.abs(pillar).max())
+    empty = np.setdiff1d(np.arange(H * W), out["pillar_flat"])
+    assert not canvas[:, empty].any()
+    assert (mx == 0).any()  # the clamp is exercised
+    # decode + mask (sections 8-9) on the oracle's own head maps
+    hh, hw = cfg.head_shape
+    rows_, cols_ = np.divmod(np.arange(hh * hw), hw)
+    offset = 0
+    for t, task in enumerate(cfg.head.tasks):
+        raw = {name: out[f"task{t}_{name}"].reshape(ch, -1).T for name, ch in cfg.head.task_branches(t)}
+        hm = 1 / (1 + np.exp(-raw["hm"].astype(np.float64)))
+        score, label = hm.max(1), hm.argmax(1)
+        x = (cols_ + raw["reg"][:, 0]) * 8 * 0.075 + cfg.test.decode_origin[0]
+        y = (rows_ + raw["reg"][:, 1]) * 8 * 0.075 + cfg.test.decode_origin[1]
+        z = raw["height"][:, 0]
+        dim = np.exp(np.clip(raw["dim"], -5, 5))
+        rot = np.arctan2(raw["rot"][:, 0], raw["rot"][:, 1])
+        boxes = np.column_stack([x, y, z, dim, raw["vel"], rot])
+        pcr = np.array(cfg.test.post_center_range)
+        mask = (score > 0.1) & (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
+        cells = out[f"task{t}_cells"]
+        assert np.array_equal(cells, np.nonzero(mask)[0]) and len(cells) > cfg.task_post(t).post_max_size[0]
+        np.testing.assert_allclose(out[f"task{t}_pre_boxes"], boxes[cells], rtol=0, atol=2e-5)
+        iou = np.clip((raw["iou"][cells, 0] + 1) * 0.5, 0, 1)
+        np.testing.assert_allclose(out[f"task{t}_pre_scores"], np.sqrt(score[cells]) * np.sqrt(iou), rtol=2e-6)
+        assert np.array_equal(out[f"task{t}_pre_labels"], label[cells] + offset)
+        # greedy NMS: order, strict threshold, post size, kept boxes mutually below the threshold
+        keep = out[f"task{t}_keep"]
+        order = np.argsort(-out[f"task{t}_pre_scores"], kind="stable")
+        assert np.all(np.diff(out[f"task{t}_pre_scores"][keep]) <= 0)
+        assert len(keep) == min(len(keep), cfg.task_post(t).post_max_size[0]) and set(keep) <= set(order[:200])
+        kb = out[f"task{t}_pre_boxes"][keep]
+        polys = [_bev_poly(b) for b in kb]
+        for i in range(len(polys)):
+            for j in range(i + 1, len(polys)):
+                inter = polys[i].intersection(polys[j]).area
+                assert inter / (polys[i].area + polys[j].area - inter) <= 0.2 + 2e-3
+        offset += len(task.class_names)
+    assert out["boxes"].shape == (sum(len(out[f"task{t}_keep"]) for t in range(2)), 9)
+
+
+def _bev_poly(box9: np.ndarray):
+    """det3d box [x, y, z, w, l, h, vx, vy, rot] -> BEV polygon via the official pcdet conversion
+    (dx = l, dy = w, heading = -rot - pi/2)."""
+    dx, dy, h = float(box9[4]), float(box9[3]), float(-box9[-1] - np.pi / 2)
+    r = shapely.geometry.box(-dx / 2, -dy / 2, dx / 2, dy / 2)
+    return shapely.affinity.translate(shapely.affinity.rotate(r, h, use_radians=True), float(box9[0]), float(box9[1]))
