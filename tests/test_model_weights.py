@@ -577,9 +577,10 @@ def test_oracle_module_tree_has_the_official_keys(tmp_path):
     cfg_json = tmp_path / "nusc.json"
     cfg_json.write_text(load_config("nuscenes_fastpillars_6631").to_json())
     spec = _spec_sections()
+    run_oracle("torch", "torch_runner.py", "keys", cfg_json, tmp_path / "train.json", "--form", "train",
+               "--deploy-out", tmp_path / "deploy.json")
     for form in ("train", "deploy"):
         out = tmp_path / f"{form}.json"
-        run_oracle("torch", "torch_runner.py", "keys", cfg_json, out, "--form", form)
         got = {k: tuple(shape) for k, _dtype, shape in json.loads(out.read_text())}
         assert list(got) == list(spec[form]) and got == spec[form]
 
@@ -740,3 +741,23 @@ def _bev_poly(box9: np.ndarray):
     dx, dy, h = float(box9[4]), float(box9[3]), float(-box9[-1] - np.pi / 2)
     r = shapely.geometry.box(-dx / 2, -dy / 2, dx / 2, dy / 2)
     return shapely.affinity.translate(shapely.affinity.rotate(r, h, use_radians=True), float(box9[0]), float(box9[1]))
+
+
+@pytest.mark.oracle
+@pytest.mark.slow
+def test_full_nuscenes_checkpoints(tmp_path):
+    """The released architecture at full size: torch-saved train (zip) and deploy (legacy) forms of
+    the same random weights read, checked against the config and fused to the same weights."""
+    cfg = load_config("nuscenes_fastpillars_6631")
+    cfg_json = tmp_path / "nusc.json"
+    cfg_json.write_text(cfg.to_json())
+    train, deploy = tmp_path / "train.pth", tmp_path / "deploy.pth"
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", cfg_json, train, "--seed", "2", "--threads", "2",
+               "--also", f"deploy:legacy:{deploy}")
+    sd = read_state_dict(train)
+    assert len(sd) == 1074 and sum(k.endswith("num_batches_tracked") for k in sd) == 163
+    assert len(read_state_dict(deploy)) == 549
+    a, b = load_model_weights(train, cfg), load_model_weights(deploy, cfg)
+    assert {k: v.shape for k, v in a.items()} == fused_key_shapes(cfg)
+    for k in a:
+        assert float(np.abs(a[k] - b[k]).max()) <= 1e-6 * max(float(np.abs(b[k]).max()), 1e-30), k

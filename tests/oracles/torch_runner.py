@@ -12,7 +12,7 @@ Modes (config = the fpeval YAML schema as JSON, i.e. ``ModelConfig.to_dict()``):
       random weights with the spec's section 12.1 recipe (calibrated BN statistics), saved by
       torch.save in Det3D layout {"meta", "state_dict", "optimizer"}. Each --also writes the same
       weights in another form / format (deploy = the official RepVGG fusion of these weights).
-  keys CONFIG.json OUT.json --form train|deploy
+  keys CONFIG.json OUT.json --form train|deploy [--deploy-out DEPLOY.json]
       state-dict key -> [dtype, shape] of the module tree (checked against the spec's key list).
   forward CONFIG.json CKPT POINTS.npy OUT.npz
       points -> canvas, x_conv4, x_conv5, neck, raw head maps, decode, NMS, final boxes.
@@ -798,15 +798,21 @@ def post_mode(cfg: Cfg, heads_path: str, out_path: str) -> None:
     np.savez(out_path, **out)
 
 
-def keys_mode(cfg: Cfg, out_path: str, form: str) -> None:
+def keys_mode(cfg: Cfg, out_path: str, form: str, deploy_out: str | None) -> None:
     model = Model(cfg)
-    if form == "deploy":
+
+    def write(path: str) -> None:
+        doc = [[k, str(v.dtype).replace("torch.", ""), list(v.shape)] for k, v in model.state_dict().items()]
+        with open(path, "w") as f:
+            json.dump(doc, f)
+
+    if form == "train":
+        write(out_path)
+    if form == "deploy" or deploy_out:
         for m in model.modules():
             if isinstance(m, RepVGGBlock):
                 m.switch_to_deploy()
-    doc = [[k, str(v.dtype).replace("torch.", ""), list(v.shape)] for k, v in model.state_dict().items()]
-    with open(out_path, "w") as f:
-        json.dump(doc, f)
+        write(out_path if form == "deploy" else deploy_out)
 
 
 class DenseModule(nn.Module):
@@ -914,6 +920,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--dump-npz", default=None)
     ap.add_argument("--also", action="append", default=[],
                     help="more variants of the same weights: FORM:FORMAT:PATH[:module][:dump=SD.npz]")
+    ap.add_argument("--deploy-out", default=None, help="keys: also write the deploy-form keys here")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--canvas", default=None)
@@ -932,7 +939,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.mode == "make-checkpoint":
         make_checkpoint(cfg, a.args[1], a.form, a.format, a.seed, a.points, a.module_prefix, a.dump_npz, a.also)
     elif a.mode == "keys":
-        keys_mode(cfg, a.args[1], a.form)
+        keys_mode(cfg, a.args[1], a.form, a.deploy_out)
     elif a.mode == "forward":
         forward_mode(cfg, a.args[1], a.args[2], a.args[3])
     elif a.mode == "post":
