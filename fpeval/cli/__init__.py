@@ -6,8 +6,6 @@ Each command parses its arguments, calls library functions and prints. Library e
 
 from __future__ import annotations
 
-import sys
-
 import typer
 
 from fpeval.errors import FpevalError
