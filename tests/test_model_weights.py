@@ -535,6 +535,14 @@ def test_torch_checkpoints_read_exactly(torch_checkpoints):
         with open(ck, "rb") as f:
             head = f.read(4)
         assert (head == b"PK\x03\x04") == name.endswith("zip")
+    # and what torch.load itself reads from a legacy file with a 'module.' prefix
+    ck = torch_checkpoints["train_legacy_module"][0]
+    loaded = ck.with_suffix(".torchload.npz")
+    run_oracle("torch", "torch_runner.py", "dump-state-dict", ck, loaded)
+    sd = read_state_dict(ck)
+    with np.load(loaded) as ref:
+        assert all(k.startswith("module.") for k in ref.files)
+        assert all(np.array_equal(sd[k[7:]], ref[k]) and sd[k[7:]].dtype == ref[k].dtype for k in ref.files)
 
 
 @pytest.mark.oracle
