@@ -1,0 +1,5 @@
+"""``python -m fpeval``: the same as the ``fpeval`` command."""
+
+from fpeval.cli import main
+
+main()
