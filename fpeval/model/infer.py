@@ -1,0 +1,296 @@
+"""Frames -> predictions: run the NumPy FastPillars over point files or a converted split.
+
+The model detects in the lidar frame (det3d boxes ``[x, y, z, w, l, h, vx, vy, rot]``). Boxes go
+to the fpeval convention (:func:`fpeval.model.decode.det3d_to_fpeval`) and then to the ground
+truth's ``box_frame`` as the official nuScenes writer does (``_lidar_nusc_box_to_global``):
+rotate + translate by ``lidar_to_ego``, then by ``ego_pose``; the velocity is rotated with the
+box, the orientation is the composed rotation (kept as the ``rotation`` quaternion, yaw from it).
+Labels map to the ground truth's ``class_names`` by name. nuScenes predictions get the official
+writer's attributes (``configs/nuscenes_attributes.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.errors import InputError
+from fpeval.model.config import CONFIG_DIR, ModelConfig
+from fpeval.model.decode import Detections, det3d_to_fpeval, postprocess
+from fpeval.model.inputs import PointCloud, multi_sweep_cloud, read_point_file, single_frame_cloud
+from fpeval.model.network import FastPillarsNet
+
+NUSCENES_NSWEEPS = 10
+RAW_TAPS = ("canvas", "x_conv4", "x_conv5", "neck")
+
+
+@dataclass
+class FrameResult:
+    """One frame: final detections (det3d, lidar frame), raw tensors if asked, stage times."""
+
+    detections: Detections
+    raw: dict[str, np.ndarray] = field(default_factory=dict)
+    times: dict[str, float] = field(default_factory=dict)
+    num_points: int = 0
+    dropped_points: int = 0
+
+
+@dataclass
+class RunStats:
+    """Totals of a run: frames, boxes, non-finite points dropped (and in how many frames)."""
+
+    frames: int = 0
+    boxes: int = 0
+    dropped_points: int = 0
+    frames_with_dropped: int = 0
+    seconds: float = 0.0
+    times: dict[str, float] = field(default_factory=dict)
+
+
+def run_frame(net: FastPillarsNet, cloud: PointCloud, dump_raw: bool = False) -> FrameResult:
+    """Forward + post-processing of one cloud. An empty cloud gives zero boxes."""
+    cfg = net.cfg
+    taps: list[str] = []
+    if dump_raw:
+        stage_taps = [f"x_{s.name}" for s in cfg.backbone.stages[-2:]]
+        taps = ["canvas", *stage_taps, "neck"] + [n for n in net.tap_names() if n.startswith("task")]
+    fwd = net.forward(cloud.points, taps)
+    t0 = time.perf_counter()
+    det, _ = postprocess(fwd.heads, cfg)
+    times = dict(fwd.times, post=time.perf_counter() - t0)
+    raw = dict(fwd.taps)
+    if dump_raw:
+        # the contract names the last two stages x_conv4 / x_conv5 whatever the config calls them
+        names = [s.name for s in cfg.backbone.stages[-2:]]
+        for official, name in zip(("x_conv4", "x_conv5"), names, strict=True):
+            raw[official] = raw.pop(f"x_{name}")
+        raw["boxes"] = det.boxes
+        raw["scores"] = det.scores
+        raw["labels"] = det.labels
+    return FrameResult(det, raw, times, len(cloud.points), cloud.dropped)
+
+
+# ---- frames and boxes -----------------------------------------------------------------------
+def select_frames(n_frames: int, limit: int | None = None, shard: tuple[int, int] | None = None) -> np.ndarray:
+    """Frame rows to run: the first ``limit`` (if given), then the contiguous block ``K`` of ``N``.
+
+    ``shard = (K, N)`` with 1 <= K <= N: rows ``[floor((K-1) F / N), floor(K F / N))`` of the F
+    frames left after the limit, so shards 1..N in order are the whole run in order.
+    """
+    rows = np.arange(n_frames if limit is None else min(limit, n_frames))
+    if shard is not None:
+        k, n = shard
+        f = len(rows)
+        rows = rows[(k - 1) * f // n: k * f // n]
+    return rows
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'K/N' -> (K, N), 1 <= K <= N."""
+    try:
+        k_text, n_text = text.split("/")
+        k, n = int(k_text), int(n_text)
+    except ValueError:
+        raise InputError(None, f"--shard must look like K/N (e.g. 2/4), got '{text}'", field="--shard") from None
+    if not 1 <= k <= n:
+        raise InputError(None, f"--shard K/N needs 1 <= K <= N, got '{text}'", field="--shard")
+    return k, n
+
+
+def _rotation_to_quaternion(m: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotation matrices -> (K, 4) unit quaternions [w, x, y, z] (w >= 0)."""
+    k = len(m)
+    q = np.empty((k, 4))
+    tr = np.trace(m, axis1=1, axis2=2)
+    for i in range(k):
+        r = m[i]
+        if tr[i] > 0:
+            s = 2.0 * np.sqrt(tr[i] + 1.0)
+            q[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+            q[i] = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+        elif r[1, 1] > r[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+            q[i] = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
+        else:
+            s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+            q[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0] *= -1
+    return q
+
+
+def boxes_to_frame(det3d: np.ndarray, lidar_to_frame: np.ndarray) -> dict[str, np.ndarray]:
+    """det3d boxes (K, 7|9) in the lidar frame -> fpeval box columns in the target frame.
+
+    lidar_to_frame: (4, 4) float64. Returns ``center`` (K, 3), ``size`` (K, 3) [l, w, h],
+    ``yaw`` (K,), ``velocity`` (K, 2) (NaN without a vel branch), ``rotation`` (K, 4) [w, x, y, z]
+    of the composed orientation; yaw = atan2(R[1, 0], R[0, 0]) of it (the devkit's quaternion_yaw).
+    """
+    center, size, yaw_lidar, vel = det3d_to_fpeval(det3d)
+    t = np.asarray(lidar_to_frame, dtype=np.float64)
+    rot, trans = t[:3, :3], t[:3, 3]
+    c, s = np.cos(yaw_lidar), np.sin(yaw_lidar)
+    rz = np.zeros((len(yaw_lidar), 3, 3))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+    orient = rot[None] @ rz
+    vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], axis=1)
+    return {
+        "center": center @ rot.T + trans,
+        "size": size,
+        "yaw": np.arctan2(orient[:, 1, 0], orient[:, 0, 0]),
+        "velocity": (vel3 @ rot.T)[:, :2],
+        "rotation": _rotation_to_quaternion(orient) if len(orient) else np.zeros((0, 4)),
+    }
+
+
+def lidar_to_box_frame(ds: Dataset, row: int) -> np.ndarray:
+    """(4, 4) transform from frame ``row``'s lidar frame to ``ds.meta.box_frame``."""
+    frame = ds.meta.box_frame
+    if frame == "lidar":
+        return np.eye(4)
+    lidar_to_ego = ds.frames["lidar_to_ego"][row]
+    if frame == "ego":
+        return lidar_to_ego
+    return ds.frames["ego_pose"][row] @ lidar_to_ego
+
+
+def label_map(model_classes: Sequence[str], target_classes: Sequence[str], source: str) -> np.ndarray:
+    """(n_model,) int16: model label -> index into the target's class_names, by name."""
+    out = []
+    for name in model_classes:
+        if name not in target_classes:
+            raise InputError(source, f"model class '{name}' is not among its class_names ({', '.join(target_classes)})", field="meta.class_names")
+        out.append(target_classes.index(name))
+    return np.asarray(out, dtype=np.int16)
+
+
+def nuscenes_attributes(class_names: Sequence[str], labels: np.ndarray, velocity: np.ndarray,
+                        attribute_names: Sequence[str]) -> np.ndarray:
+    """(K,) int16 attribute index per box by the official writer's rule (-1 where not defined)."""
+    rule = json.loads((CONFIG_DIR / "nuscenes_attributes.json").read_text())
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
+    out = np.full(len(labels), -1, dtype=np.int16)
+    for i, (lab, v) in enumerate(zip(labels.tolist(), speed.tolist(), strict=True)):
+        name = class_names[lab]
+        attr = (rule["moving"] if v > rule["speed_threshold"] else rule["still"]).get(name) or rule["default"].get(name)
+        if attr in attribute_names:
+            out[i] = attribute_names.index(attr)
+    return out
+
+
+# ---- runs -----------------------------------------------------------------------------------
+ProgressFn = Callable[[int], None]
+
+
+def _box_table(results: list[FrameResult], transforms: list[np.ndarray], lab_map: np.ndarray,
+               meta: Meta) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("center", "size", "yaw", "velocity", "rotation", "label", "score")}
+    counts = []
+    for res, tf in zip(results, transforms, strict=True):
+        b = boxes_to_frame(res.detections.boxes, tf)
+        for k in ("center", "size", "yaw", "velocity", "rotation"):
+            cols[k].append(b[k])
+        cols["label"].append(lab_map[res.detections.labels])
+        cols["score"].append(res.detections.scores.astype(np.float64))
+        counts.append(len(res.detections))
+    boxes = {k: np.concatenate(v) if v else None for k, v in cols.items()}
+    if not results:
+        boxes = {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "yaw": np.zeros(0), "label": np.zeros(0, np.int16),
+                 "score": np.zeros(0), "velocity": np.zeros((0, 2)), "rotation": np.zeros((0, 4))}
+    if meta.dataset == "nuscenes" and meta.attribute_names:
+        boxes["attribute"] = nuscenes_attributes(meta.class_names, boxes["label"], boxes["velocity"], meta.attribute_names)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return boxes, offsets
+
+
+def infer_clouds(net: FastPillarsNet, clouds: Sequence[Callable[[], PointCloud]], on_frame: ProgressFn | None = None,
+                 dump_raw: bool = False) -> tuple[list[FrameResult], RunStats]:
+    """Run every cloud (given as loaders, so only one is in memory at a time)."""
+    stats = RunStats()
+    results = []
+    t_start = time.perf_counter()
+    for i, load in enumerate(clouds):
+        cloud = load()
+        res = run_frame(net, cloud, dump_raw=dump_raw and i == 0)
+        if i > 0:
+            res.raw = {}
+        results.append(res)
+        stats.frames += 1
+        stats.boxes += len(res.detections)
+        stats.dropped_points += cloud.dropped
+        stats.frames_with_dropped += int(cloud.dropped > 0)
+        for k, v in res.times.items():
+            stats.times[k] = stats.times.get(k, 0.0) + v
+        if on_frame is not None:
+            on_frame(1)
+    stats.seconds = time.perf_counter() - t_start
+    return results, stats
+
+
+def infer_point_files(net: FastPillarsNet, files: Sequence[Path], on_frame: ProgressFn | None = None,
+                      dump_raw: bool = False, source: str = "fpeval infer") -> tuple[Dataset, list[FrameResult], RunStats]:
+    """One frame per file; boxes stay in the lidar frame; frame_id = file name stem (made unique)."""
+    cfg = net.cfg
+    n = cfg.input.num_point_features
+    loaders = [lambda p=p: single_frame_cloud(p, n) for p in files]
+    results, stats = infer_clouds(net, loaders, on_frame, dump_raw)
+    meta = Meta(kind="pred", dataset="custom", box_frame="lidar", class_names=tuple(cfg.class_names),
+                source=source, extra={"model": cfg.name})
+    ids, seen = [], set()
+    for p in files:
+        fid = p.stem if p.stem not in seen else str(p)
+        seen.add(fid)
+        ids.append(fid)
+    boxes, offsets = _box_table(results, [np.eye(4)] * len(results), np.arange(len(cfg.class_names), dtype=np.int16), meta)
+    ds = make_dataset(meta, frames={"frame_id": np.array(ids), "lidar_path": np.array([str(p) for p in files])},
+                      boxes=boxes, frame_offsets=offsets)
+    return ds, results, stats
+
+
+def dataset_cloud(gt: Dataset, row: int, dataroot: Path, cfg: ModelConfig, nsweeps: int) -> PointCloud:
+    """The model input of frame ``row`` of a converted split (official loader semantics)."""
+    key = dataroot / str(gt.frames["lidar_path"][row])
+    fid = str(gt.frame_id[row])
+    if not str(gt.frames["lidar_path"][row]):
+        raise InputError(None, f"frame '{fid}' has no lidar_path", field="lidar_path", row=row)
+    n = cfg.input.num_point_features
+    if "time_lag" in cfg.input.point_features and n == 5 and key.suffix.lower() == ".bin":
+        lo, hi = int(gt.sweep_offsets[row]), int(gt.sweep_offsets[row + 1])
+        sweeps = [(dataroot / str(gt.sweeps["sweep_path"][j]), gt.sweeps["sweep_to_lidar"][j], float(gt.sweeps["sweep_time_lag"][j]))
+                  for j in range(lo, hi)]
+        return multi_sweep_cloud(key, sweeps, nsweeps)
+    pts = read_point_file(key)
+    if pts.shape[1] != n:
+        raise InputError(str(key), f"points have {pts.shape[1]} columns, the model takes {n}")
+    from fpeval.model.inputs import drop_non_finite
+
+    return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
+
+
+def infer_dataset(net: FastPillarsNet, gt: Dataset, dataroot: Path, rows: np.ndarray, nsweeps: int = NUSCENES_NSWEEPS,
+                  on_frame: ProgressFn | None = None, dump_raw: bool = False, source: str = "fpeval infer",
+                  gt_path: str = "<ground truth>") -> tuple[Dataset, list[FrameResult], RunStats]:
+    """Run frames ``rows`` of a converted split; predictions in the split's box frame and classes."""
+    cfg = net.cfg
+    lab_map = label_map(cfg.class_names, gt.meta.class_names, gt_path)
+    loaders = [lambda r=int(r): dataset_cloud(gt, r, dataroot, cfg, nsweeps) for r in rows]
+    results, stats = infer_clouds(net, loaders, on_frame, dump_raw)
+    extra: dict[str, object] = {"model": cfg.name}
+    if gt.meta.dataset == "nuscenes":
+        extra["results_meta"] = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+    for k in ("version", "split"):
+        if k in gt.meta.extra:
+            extra[k] = gt.meta.extra[k]
+    meta = Meta(kind="pred", dataset=gt.meta.dataset, box_frame=gt.meta.box_frame, class_names=gt.meta.class_names,
+                attribute_names=gt.meta.attribute_names, source=source, extra=extra)
+    boxes, offsets = _box_table(results, [lidar_to_box_frame(gt, int(r)) for r in rows], lab_map, meta)
+    frames = {k: v[rows] for k, v in gt.frames.items()}
+    return make_dataset(meta, frames=frames, boxes=boxes, frame_offsets=offsets), results, stats

@@ -1,0 +1,154 @@
+"""Model input: point files and the official multi-sweep nuScenes cloud.
+
+* nuScenes ``.bin``: float32, 5 values per point (x, y, z, intensity 0-255, ring index); the
+  official ``read_file`` keeps the first 4.
+* ``.npy``: an (N, C) array, taken as is (cast to float32).
+* multi-sweep (``det3d/datasets/pipelines/loading.py``): the key frame with time lag 0, then each
+  previous sweep with points of |x| < 1 m **and** |y| < 1 m removed (in the sweep's own frame,
+  before the move: ``remove_close``), moved into the key frame's lidar frame with
+  ``sweep_to_lidar`` (a float64 product written back into float32) and its time lag appended.
+  When a frame has fewer sweeps than the model takes, det3d's info builder pads the list: with
+  the key frame itself (lag 0, close points removed) when there is none, then with copies of the
+  last sweep; this is reproduced. The official loader draws the sweeps in a random order; only
+  fp32 summation order inside MAPE depends on it, so sweeps are taken newest first.
+
+Non-finite points (NaN / inf in any column) are dropped and counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fpeval.errors import InputError
+
+NUSCENES_BIN_COLUMNS = 5
+POINT_SUFFIXES = (".bin", ".npy")
+
+
+@dataclass
+class PointCloud:
+    """One model input: ``points`` (N, C) float32 and ``dropped`` (count of non-finite rows removed)."""
+
+    points: np.ndarray
+    dropped: int = 0
+
+
+def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
+    """Raw points of one file, float32.
+
+    ``.bin``: nuScenes layout, (N, 5) float32 -> first ``columns`` columns (x, y, z, intensity).
+    ``.npy``: (N, C) array, returned whole.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".bin":
+            raw = np.fromfile(p, dtype=np.float32)
+            if raw.size % NUSCENES_BIN_COLUMNS:
+                raise InputError(str(p), f"{raw.size * 4} bytes is not a whole number of {NUSCENES_BIN_COLUMNS}-float32 points (nuScenes .bin layout)")
+            return raw.reshape(-1, NUSCENES_BIN_COLUMNS)[:, :columns].copy()
+        if suffix == ".npy":
+            arr = np.load(p, allow_pickle=False)
+        else:
+            raise InputError(str(p), f"unsupported point file type '{suffix}' (use .bin or .npy)")
+    except FileNotFoundError:
+        raise InputError(str(p), "no such point file") from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(str(p), f"cannot read points ({type(exc).__name__}: {exc})") from None
+    if arr.ndim != 2 or arr.dtype.kind not in "fiu":
+        raise InputError(str(p), f"expected an (N, C) numeric array, got shape {arr.shape} dtype {arr.dtype}")
+    return arr.astype(np.float32)
+
+
+def drop_non_finite(points: np.ndarray) -> PointCloud:
+    """Remove rows with NaN / inf in any column."""
+    ok = np.isfinite(points).all(axis=1)
+    if ok.all():
+        return PointCloud(points, 0)
+    return PointCloud(np.ascontiguousarray(points[ok]), int((~ok).sum()))
+
+
+def single_frame_cloud(path: str | Path, num_features: int) -> PointCloud:
+    """A point file as model input of ``num_features`` columns.
+
+    A nuScenes ``.bin`` gives x, y, z, intensity; a time-lag column of zeros is appended when
+    the model takes 5 columns (a single key frame has lag 0). A ``.npy`` must have exactly
+    ``num_features`` columns (or one fewer: a zero time lag is then appended).
+    """
+    p = Path(path)
+    pts = read_point_file(p)
+    if pts.shape[1] == num_features - 1:
+        pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
+    if pts.shape[1] != num_features:
+        raise InputError(str(p), f"points have {pts.shape[1]} columns, the model takes {num_features}")
+    return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
+
+
+def remove_close(points: np.ndarray, radius: float = 1.0) -> np.ndarray:
+    """det3d ``remove_close``: drop points with |x| < radius and |y| < radius."""
+    close = (np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius)
+    return points[~close]
+
+
+def transform_points(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """xyz <- (matrix @ [xyz; 1])[:3] in float64, written back into a float32 copy."""
+    out = points.copy()
+    xyz1 = np.vstack([points[:, :3].T.astype(np.float64), np.ones(len(points))])
+    out[:, :3] = (np.asarray(matrix, dtype=np.float64) @ xyz1)[:3].T
+    return out
+
+
+def multi_sweep_cloud(key_path: str | Path, sweeps: list[tuple[str | Path, np.ndarray, float]],
+                      nsweeps: int) -> PointCloud:
+    """The official nuScenes model input: key frame + ``nsweeps - 1`` sweeps, time lag appended.
+
+    sweeps: ``(path, sweep_to_lidar (4, 4), time_lag)`` newest first. Returns (N, 5) float32.
+    """
+    key = read_point_file(key_path)
+    parts = [key]
+    lags = [np.zeros(len(key))]
+    entries: list[tuple[np.ndarray, np.ndarray | None, float]] = []
+    cache: dict[str, np.ndarray] = {}
+
+    def read(path: str | Path) -> np.ndarray:
+        k = str(path)
+        if k not in cache:
+            cache[k] = read_point_file(path)
+        return cache[k]
+
+    for path, matrix, lag in sweeps[: nsweeps - 1]:
+        entries.append((read(path), matrix, float(lag)))
+    if nsweeps > 1 and len(entries) < nsweeps - 1:
+        # det3d's info builder: the key frame itself (no transform, lag 0), then repeats of the last
+        if not entries:
+            entries.append((key, None, 0.0))
+        while len(entries) < nsweeps - 1:
+            entries.append(entries[-1])
+    for pts, matrix, lag in entries:
+        pts = remove_close(pts)
+        if matrix is not None:
+            pts = transform_points(pts, matrix)
+        parts.append(pts)
+        lags.append(np.full(len(pts), lag))
+    points = np.concatenate(parts, axis=0)
+    times = np.concatenate(lags).astype(np.float32)
+    return drop_non_finite(np.ascontiguousarray(np.hstack([points, times[:, None]]), dtype=np.float32))
+
+
+def list_point_files(paths: list[Path]) -> list[Path]:
+    """Expand folders into their .bin / .npy files (sorted by name); keep files as given."""
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in POINT_SUFFIXES and q.is_file())
+            if not found:
+                raise InputError(str(p), "folder holds no .bin or .npy point files")
+            out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise InputError(str(p), "no such point file or folder")
+    return out

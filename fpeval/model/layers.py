@@ -1,0 +1,226 @@
+"""Float32 convolutions through BLAS with bounded scratch memory.
+
+Layout: every activation is channels-last with a one-cell zero border, ``(H + 2, W + 2, C)``
+float32, so a 3x3 conv with padding 1 reads its input directly and writes its output into the
+interior of the next padded buffer (the border is never written and stays zero).
+
+A 3x3 conv runs over row tiles: a numba kernel copies the 9 shifted input windows of a few output
+rows into a small im2col buffer ``(rows * W_out, 9 * C_in)`` that stays in cache, one sgemm
+multiplies it by the ``(9 * C_in, C_out)`` weight matrix, and a second kernel adds the bias,
+applies the activation and stores the tile. Scratch memory is a few MB whatever the image size
+(a full-image im2col of a 720 x 720 x 64 layer would be 1.2 GB). Convolutions with very few output
+channels (the head's final convs) instead multiply the whole padded input by a ``(C_in, 9 *
+C_out)`` matrix and sum the 9 shifted output planes, which avoids an im2col copy per branch.
+
+Activations: ``"lrelu"`` (slope 0.01, PyTorch's default), ``"relu"``, or ``None``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+# Output pixels per tile: the im2col tile is TILE_PIXELS x 9 C_in floats (about 2.3 MB at
+# C_in = 64). Measured on a 2-core AVX2 host; larger tiles fall out of L2 and get slower.
+TILE_PIXELS = 1024
+
+_ACT_CODES = {None: 0, "lrelu": 1, "relu": 2}
+
+
+@dataclass(frozen=True)
+class ConvWeights:
+    """A 3x3 conv prepared for the tiled GEMM.
+
+    ``matrix``: (9 * C_in, C_out) float32, rows ordered (dy, dx, c_in); ``bias``: (C_out,) float32.
+    """
+
+    matrix: np.ndarray
+    bias: np.ndarray
+
+    @property
+    def in_channels(self) -> int:
+        return self.matrix.shape[0] // 9
+
+    @property
+    def out_channels(self) -> int:
+        return self.matrix.shape[1]
+
+
+def prepare_conv3x3(weight: np.ndarray, bias: np.ndarray | None) -> ConvWeights:
+    """weight: (C_out, C_in, 3, 3) torch layout; bias: (C_out,) or None (zeros)."""
+    co, ci, kh, kw = weight.shape
+    if (kh, kw) != (3, 3):
+        raise ValueError(f"expected a 3x3 kernel, got {weight.shape}")
+    matrix = np.ascontiguousarray(np.asarray(weight, dtype=np.float32).transpose(2, 3, 1, 0).reshape(9 * ci, co))
+    b = np.zeros(co, dtype=np.float32) if bias is None else np.ascontiguousarray(bias, dtype=np.float32)
+    return ConvWeights(matrix, b)
+
+
+def padded_zeros(height: int, width: int, channels: int) -> np.ndarray:
+    """A zero (H + 2, W + 2, C) float32 activation buffer."""
+    return np.zeros((height + 2, width + 2, channels), dtype=np.float32)
+
+
+def conv_out_size(n: int, stride: int) -> int:
+    """Output size of a 3x3 conv with padding 1: n for stride 1, floor((n - 1) / 2) + 1 for stride 2."""
+    return (n - 1) // stride + 1
+
+
+@njit(cache=True)
+def _im2col_rows(x: np.ndarray, row0: int, rows: int, stride: int, out_width: int, col: np.ndarray) -> None:
+    """col[(r * W_out + c), (dy * 3 + dx) * C + k] = x[stride * (row0 + r) + dy, stride * c + dx, k]."""
+    ci = x.shape[2]
+    for r in range(rows):
+        y = stride * (row0 + r)
+        for c in range(out_width):
+            p = r * out_width + c
+            xc = stride * c
+            for dy in range(3):
+                for dx in range(3):
+                    base = (dy * 3 + dx) * ci
+                    for k in range(ci):
+                        col[p, base + k] = x[y + dy, xc + dx, k]
+
+
+@njit(cache=True)
+def _store_rows(tile: np.ndarray, bias: np.ndarray, act: int, out: np.ndarray, row0: int, rows: int,
+                out_width: int, channel0: int) -> None:
+    """out[1 + row0 + r, 1 + c, channel0 + k] = act(tile[r * W_out + c, k] + bias[k])."""
+    co = tile.shape[1]
+    slope = np.float32(0.01)
+    for r in range(rows):
+        for c in range(out_width):
+            p = r * out_width + c
+            for k in range(co):
+                v = tile[p, k] + bias[k]
+                if act == 1:
+                    if v < 0:
+                        v = v * slope
+                elif act == 2:
+                    if v < 0:
+                        v = np.float32(0.0)
+                out[1 + row0 + r, 1 + c, channel0 + k] = v
+
+
+def conv3x3(x: np.ndarray, conv: ConvWeights, stride: int = 1, act: str | None = "lrelu",
+            out: np.ndarray | None = None, channel0: int = 0) -> np.ndarray:
+    """3x3 conv, padding 1, stride 1 or 2, plus bias and activation.
+
+    x: (H + 2, W + 2, C_in) float32 with a zero border. Returns ``out``: (H_out + 2, W_out + 2,
+    C_total) float32 (allocated with C_total = C_out if None); the result goes to channels
+    ``channel0 : channel0 + C_out`` of its interior, so a channel concat costs nothing.
+    """
+    height, width = x.shape[0] - 2, x.shape[1] - 2
+    if x.shape[2] != conv.in_channels:
+        raise ValueError(f"conv expects {conv.in_channels} input channels, got {x.shape[2]}")
+    ho, wo = conv_out_size(height, stride), conv_out_size(width, stride)
+    if out is None:
+        out = padded_zeros(ho, wo, conv.out_channels)
+    rows = max(1, min(ho, TILE_PIXELS // wo))
+    col = np.empty((rows * wo, conv.matrix.shape[0]), dtype=np.float32)
+    tile = np.empty((rows * wo, conv.out_channels), dtype=np.float32)
+    code = _ACT_CODES[act]
+    for row0 in range(0, ho, rows):
+        n = min(rows, ho - row0)
+        m = n * wo
+        _im2col_rows(x, row0, n, stride, wo, col)
+        np.matmul(col[:m], conv.matrix, out=tile[:m])
+        _store_rows(tile, conv.bias, code, out, row0, n, wo, channel0)
+    return out
+
+
+@njit(cache=True)
+def _sum_shifted(z: np.ndarray, bias: np.ndarray, height: int, width: int, padded_width: int, co: int) -> np.ndarray:
+    """out[i, j, o] = bias[o] + sum_{dy, dx} z[(i + dy) * W_p + j + dx, (dy * 3 + dx) * co + o]."""
+    out = np.empty((height, width, co), dtype=np.float32)
+    for i in range(height):
+        for j in range(width):
+            for o in range(co):
+                acc = np.float32(0.0)
+                for dy in range(3):
+                    for dx in range(3):
+                        acc += z[(i + dy) * padded_width + j + dx, (dy * 3 + dx) * co + o]
+                out[i, j, o] = acc + bias[o]
+    return out
+
+
+def prepare_conv3x3_narrow(weight: np.ndarray, bias: np.ndarray | None) -> ConvWeights:
+    """weight: (C_out, C_in, 3, 3) -> matrix (C_in, 9 * C_out), columns ordered (dy, dx, c_out)."""
+    co, ci = weight.shape[:2]
+    matrix = np.ascontiguousarray(np.asarray(weight, dtype=np.float32).transpose(1, 2, 3, 0).reshape(ci, 9 * co))
+    b = np.zeros(co, dtype=np.float32) if bias is None else np.ascontiguousarray(bias, dtype=np.float32)
+    return ConvWeights(matrix, b)
+
+
+def conv3x3_narrow(x: np.ndarray, conv: ConvWeights) -> np.ndarray:
+    """3x3 conv, stride 1, padding 1, no activation, for few output channels.
+
+    x: (H + 2, W + 2, C_in) float32 with a zero border (may be a channel slice of a wider buffer).
+    conv from :func:`prepare_conv3x3_narrow`. Returns (H, W, C_out) float32 (no border).
+    """
+    hp, wp, ci = x.shape
+    co = conv.matrix.shape[1] // 9
+    z = np.matmul(x.reshape(hp * wp, ci), conv.matrix)
+    # Extra zero rows so the last shifted window stays in bounds.
+    return _sum_shifted(z, conv.bias, hp - 2, wp - 2, wp, co)
+
+
+@dataclass(frozen=True)
+class DeconvWeights:
+    """A 2x2 stride-2 transposed conv: ``matrix`` (C_in, 4 * C_out) columns ordered (a, b, c_out)."""
+
+    matrix: np.ndarray
+    bias: np.ndarray
+
+    @property
+    def out_channels(self) -> int:
+        return self.bias.shape[0]
+
+
+def prepare_deconv2x2(weight: np.ndarray, bias: np.ndarray | None) -> DeconvWeights:
+    """weight: (C_in, C_out, 2, 2) torch ConvTranspose2d layout; bias: (C_out,) or None."""
+    ci, co, kh, kw = weight.shape
+    if (kh, kw) != (2, 2):
+        raise ValueError(f"expected a 2x2 kernel, got {weight.shape}")
+    matrix = np.ascontiguousarray(np.asarray(weight, dtype=np.float32).transpose(0, 2, 3, 1).reshape(ci, 4 * co))
+    b = np.zeros(co, dtype=np.float32) if bias is None else np.ascontiguousarray(bias, dtype=np.float32)
+    return DeconvWeights(matrix, b)
+
+
+@njit(cache=True)
+def _store_deconv(y: np.ndarray, bias: np.ndarray, act: int, out: np.ndarray, height: int, width: int, channel0: int) -> None:
+    """out[1 + 2i + a, 1 + 2j + b, channel0 + o] = act(y[i * W + j, (2a + b) * C_out + o] + bias[o])."""
+    co = bias.shape[0]
+    slope = np.float32(0.01)
+    for i in range(height):
+        for j in range(width):
+            p = i * width + j
+            for a in range(2):
+                for b in range(2):
+                    base = (a * 2 + b) * co
+                    for o in range(co):
+                        v = y[p, base + o] + bias[o]
+                        if act == 1:
+                            if v < 0:
+                                v = v * slope
+                        elif act == 2:
+                            if v < 0:
+                                v = np.float32(0.0)
+                        out[1 + 2 * i + a, 1 + 2 * j + b, channel0 + o] = v
+
+
+def deconv2x2(x: np.ndarray, deconv: DeconvWeights, act: str | None = "lrelu", out: np.ndarray | None = None,
+              channel0: int = 0) -> np.ndarray:
+    """ConvTranspose2d(k=2, s=2) + bias + activation: no overlap, ``out[2i+a, 2j+b] = x[i, j] @ W[:, :, a, b]``.
+
+    x: (H + 2, W + 2, C_in) float32 padded. Returns ``out`` (2H + 2, 2W + 2, C_total) float32.
+    """
+    height, width, ci = x.shape[0] - 2, x.shape[1] - 2, x.shape[2]
+    if out is None:
+        out = padded_zeros(2 * height, 2 * width, deconv.out_channels)
+    interior = np.ascontiguousarray(x[1:-1, 1:-1]).reshape(height * width, ci)
+    y = interior @ deconv.matrix
+    _store_deconv(y, deconv.bias, _ACT_CODES[act], out, height, width, channel0)
+    return out
