@@ -12,11 +12,24 @@ applies the activation and stores the tile. Scratch memory is a few MB whatever 
 channels (the head's final convs) instead multiply the whole padded input by a ``(C_in, 9 *
 C_out)`` matrix and sum the 9 shifted output planes, which avoids an im2col copy per branch.
 
+Threads: the row tiles are shared out to one worker thread per core, each running the numba
+kernels (which release the GIL) and a *single-threaded* sgemm on its own scratch buffers, while
+OpenBLAS's own threading is switched off for the duration. Small multi-threaded GEMMs pay a
+barrier per call and collapse when the cores are shared with other processes; independent
+single-threaded tiles do not, and the im2col copies run in parallel too.
+
 Activations: ``"lrelu"`` (slope 0.01, PyTorch's default), ``"relu"``, or ``None``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
+import re
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +37,9 @@ from numba import njit
 
 # Output pixels per tile: the im2col tile is TILE_PIXELS x 9 C_in floats (about 2.3 MB at
 # C_in = 64). Measured on a 2-core AVX2 host; larger tiles fall out of L2 and get slower.
-TILE_PIXELS = 1024
+TILE_PIXELS = 2048
+# Worker threads for the tiled convs (FPEVAL_CONV_THREADS overrides; 1 = serial, BLAS threads as set).
+CONV_THREADS = int(os.environ.get("FPEVAL_CONV_THREADS", "0")) or min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 _ACT_CODES = {None: 0, "lrelu": 1, "relu": 2}
 
@@ -68,7 +83,55 @@ def conv_out_size(n: int, stride: int) -> int:
     return (n - 1) // stride + 1
 
 
-@njit(cache=True)
+class _OpenBlasThreads:
+    """Get / set the thread count of the OpenBLAS that NumPy loaded (Linux; a no-op elsewhere)."""
+
+    def __init__(self) -> None:
+        self._get = self._set = None
+        try:
+            maps = open("/proc/self/maps").read()  # noqa: SIM115
+        except OSError:
+            return
+        for path in sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", maps))):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for suffix in ("64_", ""):
+                for prefix in ("scipy_openblas", "openblas"):
+                    get, set_ = getattr(lib, f"{prefix}_get_num_threads{suffix}", None), getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                    if get is not None and set_ is not None:
+                        self._get, self._set = get, set_
+                        return
+
+    @contextlib.contextmanager
+    def limit(self, n: int) -> Iterator[None]:
+        if self._get is None:
+            yield
+            return
+        before = int(self._get())
+        self._set(n)
+        try:
+            yield
+        finally:
+            self._set(before)
+
+
+_BLAS: _OpenBlasThreads | None = None
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool() -> tuple[ThreadPoolExecutor, _OpenBlasThreads]:
+    global _BLAS, _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _BLAS = _OpenBlasThreads()
+            _POOL = ThreadPoolExecutor(max_workers=CONV_THREADS, thread_name_prefix="fpeval-conv")
+        return _POOL, _BLAS  # type: ignore[return-value]
+
+
+@njit(cache=True, nogil=True)
 def _im2col_rows(x: np.ndarray, row0: int, rows: int, stride: int, out_width: int, col: np.ndarray) -> None:
     """col[(r * W_out + c), (dy * 3 + dx) * C + k] = x[stride * (row0 + r) + dy, stride * c + dx, k]."""
     ci = x.shape[2]
@@ -84,7 +147,7 @@ def _im2col_rows(x: np.ndarray, row0: int, rows: int, stride: int, out_width: in
                         col[p, base + k] = x[y + dy, xc + dx, k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _store_rows(tile: np.ndarray, bias: np.ndarray, act: int, out: np.ndarray, row0: int, rows: int,
                 out_width: int, channel0: int) -> None:
     """out[1 + row0 + r, 1 + c, channel0 + k] = act(tile[r * W_out + c, k] + bias[k])."""
@@ -119,19 +182,31 @@ def conv3x3(x: np.ndarray, conv: ConvWeights, stride: int = 1, act: str | None =
     if out is None:
         out = padded_zeros(ho, wo, conv.out_channels)
     rows = max(1, min(ho, TILE_PIXELS // wo))
-    col = np.empty((rows * wo, conv.matrix.shape[0]), dtype=np.float32)
-    tile = np.empty((rows * wo, conv.out_channels), dtype=np.float32)
     code = _ACT_CODES[act]
-    for row0 in range(0, ho, rows):
-        n = min(rows, ho - row0)
-        m = n * wo
-        _im2col_rows(x, row0, n, stride, wo, col)
-        np.matmul(col[:m], conv.matrix, out=tile[:m])
-        _store_rows(tile, conv.bias, code, out, row0, n, wo, channel0)
+    starts = list(range(0, ho, rows))
+    workers = min(CONV_THREADS, len(starts))
+
+    def work(first: int) -> None:
+        col = np.empty((rows * wo, conv.matrix.shape[0]), dtype=np.float32)
+        tile = np.empty((rows * wo, conv.out_channels), dtype=np.float32)
+        for row0 in starts[first::workers]:
+            n = min(rows, ho - row0)
+            m = n * wo
+            _im2col_rows(x, row0, n, stride, wo, col)
+            np.matmul(col[:m], conv.matrix, out=tile[:m])
+            _store_rows(tile, conv.bias, code, out, row0, n, wo, channel0)
+
+    if workers <= 1:
+        work(0)
+        return out
+    pool, blas = _pool()
+    with blas.limit(1):
+        for f in [pool.submit(work, i) for i in range(workers)]:
+            f.result()
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sum_shifted(z: np.ndarray, bias: np.ndarray, height: int, width: int, padded_width: int, co: int) -> np.ndarray:
     """out[i, j, o] = bias[o] + sum_{dy, dx} z[(i + dy) * W_p + j + dx, (dy * 3 + dx) * co + o]."""
     out = np.empty((height, width, co), dtype=np.float32)

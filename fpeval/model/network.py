@@ -138,13 +138,19 @@ class FastPillarsNet:
             spare, y = y, out
         return y
 
-    def backbone(self, canvas: np.ndarray) -> list[np.ndarray]:
-        """Stage outputs, padded channels-last."""
-        outs = []
+    def backbone(self, canvas: np.ndarray, keep: Iterable[str] = ()) -> dict[str, np.ndarray]:
+        """Stage outputs ``x_<stage>`` (padded channels-last): the last two, plus those in ``keep``.
+
+        Earlier stage outputs are released as soon as the next stage has read them.
+        """
+        names = [f"x_{name}" for name, _, _ in self.stages]
+        wanted = set(keep) | set(names[-2:])
+        outs = {}
         x = canvas
-        for _, stride, convs in self.stages:
+        for name, (_, stride, convs) in zip(names, self.stages, strict=True):
             x = self._chain(x, convs, stride)
-            outs.append(x)
+            if name in wanted:
+                outs[name] = x
         return outs
 
     def neck(self, x4: np.ndarray, x5: np.ndarray) -> np.ndarray:
@@ -180,14 +186,15 @@ class FastPillarsNet:
         if "canvas" in want:
             got["canvas"] = _chw(canvas)
         t0 = time.perf_counter()
-        stages = self.backbone(canvas)
+        stages = self.backbone(canvas, want)
         del canvas
         times["backbone"] = time.perf_counter() - t0
-        for (name, _, _), x in zip(self.stages, stages, strict=True):
-            if f"x_{name}" in want:
-                got[f"x_{name}"] = _chw(x)
+        for name, x in stages.items():
+            if name in want:
+                got[name] = _chw(x)
         t0 = time.perf_counter()
-        x4, x5 = stages[-2], stages[-1]
+        last_two = [f"x_{name}" for name, _, _ in self.stages[-2:]]
+        x4, x5 = stages[last_two[0]], stages[last_two[1]]
         del stages
         neck = self.neck(x4, x5)
         del x4, x5
