@@ -83,7 +83,9 @@ def step_overlap(workdir: Path) -> DemoSection:
     )
 
 
-STEPS: list[DemoStep] = [step_format, step_overlap]
+from fpeval.demo_model import step_model  # noqa: E402  (the NumPy FastPillars on the tiny config)
+
+STEPS: list[DemoStep] = [step_format, step_overlap, step_model]
 
 
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:

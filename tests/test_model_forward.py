@@ -506,3 +506,15 @@ def test_select_frames_and_shards():
     np.testing.assert_array_equal(np.concatenate(rows), np.arange(10))
     np.testing.assert_array_equal(select_frames(10, 4, (2, 2)), [2, 3])
     assert parse_shard("2/5") == (2, 5)
+
+
+def test_demo_step_runs_the_tiny_model(tmp_path):
+    from fpeval.demo import STEPS
+    from fpeval.demo_model import step_model
+
+    assert step_model in STEPS
+    section = step_model(tmp_path)
+    preds = fds.load(section.files["pred"])
+    assert preds.meta.kind == "pred" and preds.num_boxes == section.metrics["boxes"] > 0
+    assert [r[0] for r in section.rows] == list(TINY.class_names)
+    assert any("Random weights detect nothing useful" in n for n in section.notes)

@@ -32,12 +32,13 @@ RAW_TAPS = ("canvas", "x_conv4", "x_conv5", "neck")
 
 @dataclass
 class FrameResult:
-    """One frame: final detections (det3d, lidar frame), raw tensors if asked, stage times."""
+    """One frame: final detections (det3d, lidar frame), raw tensors if asked, stage times,
+    points inside the pillar grid, non-finite points dropped."""
 
     detections: Detections
     raw: dict[str, np.ndarray] = field(default_factory=dict)
     times: dict[str, float] = field(default_factory=dict)
-    num_points: int = 0
+    points_used: int = 0
     dropped_points: int = 0
 
 
@@ -73,7 +74,7 @@ def run_frame(net: FastPillarsNet, cloud: PointCloud, dump_raw: bool = False) ->
         raw["boxes"] = det.boxes
         raw["scores"] = det.scores
         raw["labels"] = det.labels
-    return FrameResult(det, raw, times, len(cloud.points), cloud.dropped)
+    return FrameResult(det, raw, times, fwd.num_points_used, cloud.dropped)
 
 
 # ---- frames and boxes -----------------------------------------------------------------------
