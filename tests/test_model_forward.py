@@ -209,8 +209,10 @@ def test_empty_and_out_of_range_clouds_give_zero_boxes():
         from fpeval.model.inputs import PointCloud
 
         fr = run_frame(net, PointCloud(pts))
-        # an all-zero canvas still gives head outputs; the result is deterministic per weights
-        assert fr.detections.boxes.shape[1] == 9
+        assert len(fr.detections) == 0 and fr.detections.boxes.shape == (0, 9)
+    # whereas the heads alone, on the all-zero canvas, would produce bias-driven "boxes"
+    det, _ = postprocess(res.heads, TINY)
+    assert len(det) > 0
 
 
 # ---- decode and NMS ---------------------------------------------------------------------------

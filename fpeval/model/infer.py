@@ -55,7 +55,7 @@ class RunStats:
 
 
 def run_frame(net: FastPillarsNet, cloud: PointCloud, dump_raw: bool = False) -> FrameResult:
-    """Forward + post-processing of one cloud. An empty cloud gives zero boxes."""
+    """Forward + post-processing of one cloud. A cloud with no point in the grid gives zero boxes."""
     cfg = net.cfg
     taps: list[str] = []
     if dump_raw:
@@ -63,7 +63,12 @@ def run_frame(net: FastPillarsNet, cloud: PointCloud, dump_raw: bool = False) ->
         taps = ["canvas", *stage_taps, "neck"] + [n for n in net.tap_names() if n.startswith("task")]
     fwd = net.forward(cloud.points, taps)
     t0 = time.perf_counter()
-    det, _ = postprocess(fwd.heads, cfg)
+    if fwd.num_pillars == 0:
+        # No point in the grid: the canvas is all zeros and the heads see only their biases, so
+        # any box would be an artefact of the weights, not a detection. Report none.
+        det = Detections.empty(cfg.head.box_dim)
+    else:
+        det, _ = postprocess(fwd.heads, cfg)
     times = dict(fwd.times, post=time.perf_counter() - t0)
     raw = dict(fwd.taps)
     if dump_raw:
