@@ -245,8 +245,7 @@ def infer_point_files(net: FastPillarsNet, files: Sequence[Path], on_frame: Prog
                       dump_raw: bool = False, source: str = "fpeval infer") -> tuple[Dataset, list[FrameResult], RunStats]:
     """One frame per file; boxes stay in the lidar frame; frame_id = file name stem (made unique)."""
     cfg = net.cfg
-    n = cfg.input.num_point_features
-    loaders = [lambda p=p: single_frame_cloud(p, n) for p in files]
+    loaders = [lambda p=p: single_frame_cloud(p, cfg.input.point_features) for p in files]
     results, stats = infer_clouds(net, loaders, on_frame, dump_raw)
     meta = Meta(kind="pred", dataset="custom", box_frame="lidar", class_names=tuple(cfg.class_names),
                 source=source, extra={"model": cfg.name})

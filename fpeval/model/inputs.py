@@ -71,16 +71,17 @@ def drop_non_finite(points: np.ndarray) -> PointCloud:
     return PointCloud(np.ascontiguousarray(points[ok]), int((~ok).sum()))
 
 
-def single_frame_cloud(path: str | Path, num_features: int) -> PointCloud:
-    """A point file as model input of ``num_features`` columns.
+def single_frame_cloud(path: str | Path, point_features: tuple[str, ...] | list[str]) -> PointCloud:
+    """A point file as model input with the columns ``point_features``.
 
-    A nuScenes ``.bin`` gives x, y, z, intensity; a time-lag column of zeros is appended when
-    the model takes 5 columns (a single key frame has lag 0). A ``.npy`` must have exactly
-    ``num_features`` columns (or one fewer: a zero time lag is then appended).
+    A nuScenes ``.bin`` gives x, y, z, intensity. When the model's last column is ``time_lag``
+    and the file has one column fewer, a zero time lag is appended (a single key frame has lag
+    0). Otherwise the file must have exactly the model's columns.
     """
     p = Path(path)
     pts = read_point_file(p)
-    if pts.shape[1] == num_features - 1:
+    num_features = len(point_features)
+    if pts.shape[1] == num_features - 1 and point_features[-1] == "time_lag":
         pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
     if pts.shape[1] != num_features:
         raise InputError(str(p), f"points have {pts.shape[1]} columns, the model takes {num_features}")
