@@ -35,9 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-# Output pixels per tile: the im2col tile is TILE_PIXELS x 9 C_in floats (about 2.3 MB at
-# C_in = 64). Measured on a 2-core AVX2 host; larger tiles fall out of L2 and get slower.
-TILE_PIXELS = 2048
+# Output pixels per tile: the im2col tile is TILE_PIXELS x 9 C_in floats (about 2.4 MB at
+# C_in = 64, 9.4 MB at 256). Swept 512-8192 on a 2-core AVX2 host (noisy, shared): 512-1024 best.
+TILE_PIXELS = 1024
 # Worker threads for the tiled convs (FPEVAL_CONV_THREADS overrides; 1 = serial, BLAS threads as set).
 CONV_THREADS = int(os.environ.get("FPEVAL_CONV_THREADS", "0")) or min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
