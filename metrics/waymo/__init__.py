@@ -1,0 +1,372 @@
+"""The Waymo Open Dataset 3D detection metrics (AP / APH at LEVEL_1 / LEVEL_2), without TensorFlow.
+
+Reproduces ``waymo_open_dataset.metrics.ops.py_metrics_ops.detection_metrics`` of package 1.6.7
+with the community config (metrics/configs/waymo_detection.json); docs/waymo_metrics.md says
+what is computed and where fpeval's choices lie.
+
+* :func:`evaluate` scores two fpeval datasets (``kind='pred'`` against ``kind='gt'``): GT
+  preprocessing (0-point GT dropped, difficulty rule, SIGN dropped), frames joined by frame id.
+* :func:`evaluate_arrays` is the op's own interface: already-preprocessed arrays with int64
+  frame ids, as the op takes them (used by the parity tests).
+
+Both return a :class:`WaymoResult` (plain data: lists, dicts, numpy arrays).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+from metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
+from metrics.waymo.config import WaymoConfig, load_config
+from metrics.waymo.measurements import (
+    FN1,
+    FN2,
+    FP,
+    TP,
+    candidate_pairs,
+    frame_measurements,
+    heading_accuracy,
+    ordered_sum_ha,
+    quantized_weight,
+)
+
+__all__ = ["BreakdownEntry", "WaymoResult", "evaluate", "evaluate_arrays", "resolve_difficulty"]
+
+DIFFICULTY_RULES = ("official", "centerpoint")
+BREAKDOWNS = ("none", "range")
+FRAME_CHUNK = 4096  # frames per kernel call: bounds the per-frame buffers
+
+
+@dataclass
+class BreakdownEntry:
+    """One breakdown entry of the op (one shard at one difficulty level).
+
+    ``name`` is the op's name (``OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1``, ``RANGE_TYPE_VEHICLE_[0, 30)_LEVEL_2``);
+    arrays are (K,) per score cutoff: precision / recall / precision_ha float32, tp / fp / fn int64.
+    """
+
+    name: str
+    generator: str
+    class_name: str
+    shard: str
+    level: int
+    ap: float
+    aph: float
+    precision: np.ndarray
+    recall: np.ndarray
+    precision_ha: np.ndarray
+    tp: np.ndarray
+    fp: np.ndarray
+    fn: np.ndarray
+
+
+@dataclass
+class WaymoResult:
+    entries: list[BreakdownEntry]
+    score_cutoffs: np.ndarray
+    counts: dict[str, object] = field(default_factory=dict)
+    options: dict[str, object] = field(default_factory=dict)
+
+    def entry(self, name: str) -> BreakdownEntry:
+        for e in self.entries:
+            if e.name == name:
+                return e
+        raise KeyError(name)
+
+    def table(self, generator: str = "OBJECT_TYPE", shard: str = "") -> dict[str, dict[str, dict[str, float]]]:
+        """{class: {"LEVEL_k": {"AP", "APH"}}} plus "ALL_NS" (the mean of the classes)."""
+        out: dict[str, dict[str, dict[str, float]]] = {}
+        for e in self.entries:
+            if e.generator == generator and e.shard == shard:
+                out.setdefault(e.class_name, {})[f"LEVEL_{e.level}"] = {"AP": e.ap, "APH": e.aph}
+        if out:
+            all_ns: dict[str, dict[str, float]] = {}
+            classes = list(out)
+            for level in out[classes[0]]:
+                all_ns[level] = {
+                    key: float(np.mean([out[c][level][key] for c in classes])) for key in ("AP", "APH")
+                }
+            out["ALL_NS"] = all_ns
+        return out
+
+    def to_json(self) -> dict[str, object]:
+        """The ``fpeval score --json`` document."""
+        breakdowns: dict[str, object] = {}
+        for e in self.entries:
+            if e.generator != "OBJECT_TYPE":
+                key = f"{e.generator}_{e.shard}"
+                if key not in breakdowns:
+                    breakdowns[key] = self.table(e.generator, e.shard)
+        return {"protocol": "waymo", "metrics": self.table(), "breakdowns": breakdowns, "counts": self.counts}
+
+    def pr_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays for ``--pr-out``: one row per breakdown entry, one column per cutoff."""
+        return {
+            "names": np.array([e.name for e in self.entries]),
+            "score_cutoffs": self.score_cutoffs,
+            "ap": np.array([e.ap for e in self.entries], dtype=np.float64),
+            "aph": np.array([e.aph for e in self.entries], dtype=np.float64),
+            "precision": np.stack([e.precision for e in self.entries]),
+            "recall": np.stack([e.recall for e in self.entries]),
+            "precision_ha": np.stack([e.precision_ha for e in self.entries]),
+            "tp": np.stack([e.tp for e in self.entries]),
+            "fp": np.stack([e.fp for e in self.entries]),
+            "fn": np.stack([e.fn for e in self.entries]),
+        }
+
+
+# ---- the op's interface ----------------------------------------------------------------------
+def evaluate_arrays(
+    gt_bbox: np.ndarray,
+    gt_type: np.ndarray,
+    gt_frame_id: np.ndarray,
+    gt_difficulty: np.ndarray,
+    pred_bbox: np.ndarray,
+    pred_type: np.ndarray,
+    pred_frame_id: np.ndarray,
+    pred_score: np.ndarray,
+    pred_overlap_nlz: np.ndarray | None = None,
+    breakdown: str = "none",
+    legacy_ap: bool = False,
+    config: WaymoConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> WaymoResult:
+    """Score op-style arrays: bbox (N, 7) [x, y, z, l, w, h, heading] (used as float32),
+    type (N,) Waymo Label.Type, frame_id (N,) int64, GT difficulty (M,) resolved (1 / 2; 0 counts
+    as LEVEL_1 as in the op), score (N,) (used as float32), overlap_nlz (N,) bool.
+
+    Objects of types outside the reported classes (UNKNOWN, SIGN) are ignored, as they are under
+    OBJECT_TYPE (SIGN forms its own shard there, which does not touch the others). Frames are the
+    union of both sides' ids, merged in ascending id order as the op does.
+    """
+    cfg = config or load_config()
+    if breakdown not in BREAKDOWNS:
+        raise ValueError(f"breakdown must be one of {BREAKDOWNS}")
+    cutoffs = cfg.score_cutoffs()
+    n_cut = len(cutoffs)
+    reported = cfg.reported_type_ids()
+    type_to_class = np.full(256, -1, dtype=np.int64)
+    type_to_class[reported] = np.arange(len(reported))
+
+    def side(bbox, types, frame_id):
+        bbox = np.asarray(bbox, dtype=np.float32).reshape(-1, 7).astype(np.float64)
+        types = np.asarray(types, dtype=np.int64).reshape(-1)
+        cls = np.where((types >= 0) & (types < 256), type_to_class[np.clip(types, 0, 255)], -1)
+        return bbox, types, cls, np.asarray(frame_id, dtype=np.int64).reshape(-1)
+
+    g_box, g_type, g_cls, g_fid = side(gt_bbox, gt_type, gt_frame_id)
+    p_box, p_type, p_cls, p_fid = side(pred_bbox, pred_type, pred_frame_id)
+    g_level = np.asarray(gt_difficulty, dtype=np.int64).reshape(-1)
+    score32 = np.asarray(pred_score, dtype=np.float32).reshape(-1)
+    nlz = np.zeros(len(p_box), dtype=bool) if pred_overlap_nlz is None else np.asarray(pred_overlap_nlz, dtype=bool).reshape(-1)
+
+    g_keep, p_keep = g_cls >= 0, p_cls >= 0
+    frames = np.union1d(g_fid, p_fid)  # ascending: the op's std::set<int64> order
+
+    def by_frame(keep, fid):
+        idx = np.flatnonzero(keep)
+        order = idx[np.argsort(fid[idx], kind="stable")]
+        pos = np.searchsorted(frames, fid[order])
+        offs = np.concatenate([[0], np.cumsum(np.bincount(pos, minlength=len(frames)))]).astype(np.int64)
+        return order, offs
+
+    g_order, g_off = by_frame(g_keep, g_fid)
+    p_order, p_off = by_frame(p_keep, p_fid)
+    g_box, g_cls, g_level, g_type = g_box[g_order], g_cls[g_order], g_level[g_order], g_type[g_order]
+    p_box, p_cls, p_type, score32, nlz = p_box[p_order], p_cls[p_order], p_type[p_order], score32[p_order], nlz[p_order]
+    # Number of cutoffs each prediction passes (score >= cutoff, float32); NaN passes none.
+    kmax = np.searchsorted(cutoffs, score32, side="right").astype(np.int64)
+    kmax[np.isnan(score32)] = 0
+
+    e_p, e_g, e_w, e_ha, e_off = _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg)
+
+    generators = [("OBJECT_TYPE", g_cls, p_cls, len(reported), [""])]
+    if breakdown == "range":
+        g_sh = np.where(g_cls >= 0, 3 * g_cls + _range_bin(g_box, cfg), -1)
+        p_sh = np.where(p_cls >= 0, 3 * p_cls + _range_bin(p_box, cfg), -1)
+        generators.append(("RANGE", g_sh, p_sh, 3 * len(reported), list(cfg.range_shard_names)))
+
+    entries: list[BreakdownEntry] = []
+    n_frames = len(frames)
+    for gen_i, (gen, g_shard, p_shard, n_shards, shard_names) in enumerate(generators):
+        counts = np.zeros((n_shards, n_cut, 4), dtype=np.int64)
+        sum_ha = np.zeros((n_shards, n_cut), dtype=np.float32)
+        for f0 in range(0, max(n_frames, 1), FRAME_CHUNK):
+            f1 = min(n_frames, f0 + FRAME_CHUNK)
+            c, s = frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard.astype(np.int64), kmax, nlz,
+                                      g_off, g_shard.astype(np.int64), g_level, e_off, e_p, e_g, e_w, e_ha)
+            counts += c.sum(axis=0)
+            ordered_sum_ha(sum_ha, s)
+            if progress is not None and gen_i == len(generators) - 1:
+                progress(f1 - f0)
+        for sh in range(n_shards):
+            ci, shard = (sh, "") if gen == "OBJECT_TYPE" else (sh // 3, shard_names[sh % 3])
+            cname = cfg.reported_types[ci]
+            for level in cfg.levels:
+                tp = counts[sh, :, TP]
+                fp = counts[sh, :, FP]
+                fn = counts[sh, :, FN1 if level == 1 else FN2]
+                precision, recall, precision_ha = precision_recall(tp, fp, fn, sum_ha[sh])
+                integrate = legacy_average_precision if legacy_ap else average_precision
+                args = (cfg.desired_recall_delta, cfg.recall_delta_tolerance)
+                name = (f"OBJECT_TYPE_TYPE_{cname}_LEVEL_{level}" if gen == "OBJECT_TYPE"
+                        else f"RANGE_TYPE_{cname}_{shard}_LEVEL_{level}")
+                entries.append(BreakdownEntry(
+                    name=name, generator=gen, class_name=cname, shard=shard, level=level,
+                    ap=integrate(precision, recall, *args), aph=integrate(precision_ha, recall, *args),
+                    precision=precision, recall=recall, precision_ha=precision_ha,
+                    tp=tp.copy(), fp=fp.copy(), fn=fn.copy(),
+                ))
+    counts_doc = {
+        "frames": int(n_frames),
+        "gt_boxes": int(len(g_box)),
+        "predictions": int(len(p_box)),
+        "pairs_can_match": int(len(e_p)),
+    }
+    return WaymoResult(entries=entries, score_cutoffs=cutoffs, counts=counts_doc,
+                       options={"breakdown": breakdown, "legacy_ap": legacy_ap})
+
+
+def _range_bin(box: np.ndarray, cfg: WaymoConfig) -> np.ndarray:
+    r = np.sqrt(box[:, 0] * box[:, 0] + box[:, 1] * box[:, 1] + box[:, 2] * box[:, 2])
+    near, mid = cfg.range_edges
+    return np.where(r < near, 0, np.where(r < mid, 1, 2)).astype(np.int64)
+
+
+def _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfig):
+    """Pairs that can match: IoU (float32, as the op caches it) >= threshold of the prediction type.
+
+    Returns pred index, gt index, quantised weight (int64), heading accuracy (float32), and the
+    CSR offsets of the pairs over frames.
+    """
+    from metrics.iou import iou_3d_aligned
+
+    cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off)
+    if len(cand_p):
+        iou32 = np.asarray(iou_3d_aligned(p_box[cand_p], g_box[cand_g]), dtype=np.float64).astype(np.float32)
+    else:
+        iou32 = np.zeros(0, dtype=np.float32)
+    can = iou32 >= cfg.thresholds32()[p_type[cand_p]]
+    e_p, e_g, iou32 = cand_p[can], cand_g[can], iou32[can]
+    e_w = quantized_weight(iou32, cfg.iou_quantization)
+    e_ha = heading_accuracy(p_box[e_p, 6], g_box[e_g, 6])
+    n_frames = len(p_off) - 1
+    frame_of_pred = np.repeat(np.arange(n_frames), np.diff(p_off))
+    e_off = np.concatenate([[0], np.cumsum(np.bincount(frame_of_pred[e_p], minlength=n_frames))]).astype(np.int64)
+    return e_p, e_g, e_w, e_ha, e_off
+
+
+# ---- fpeval datasets -------------------------------------------------------------------------
+WAYMO_TYPES = {"UNKNOWN": 0, "VEHICLE": 1, "PEDESTRIAN": 2, "SIGN": 3, "CYCLIST": 4}
+
+
+def _types(ds: Dataset, path: str | None) -> np.ndarray:
+    names = ds.meta.class_names
+    unknown = [n for n in names if n.upper() not in WAYMO_TYPES]
+    if unknown:
+        raise InputError(path, f"class '{unknown[0]}' is not a Waymo type (expected {', '.join(list(WAYMO_TYPES)[1:])})", field="meta.class_names")
+    lut = np.array([WAYMO_TYPES[n.upper()] for n in names], dtype=np.int64)
+    return lut[ds.label.astype(np.int64)]
+
+
+def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "official", level2_max_points: int = 5) -> np.ndarray:
+    """GT level (1 or 2) per box. ``official``: the label if non-zero, else LEVEL_2 if
+    num_points <= 5 else LEVEL_1 (OpenPCDet and compute_detection_metrics_main). ``centerpoint``:
+    the points rule for every box (det3d writes GT without the label)."""
+    by_points = np.where(np.asarray(num_points) <= level2_max_points, 2, 1)
+    if rule == "official":
+        raw = np.asarray(raw).astype(np.int64)
+        return np.where(raw != 0, raw, by_points).astype(np.int64)
+    if rule == "centerpoint":
+        return by_points.astype(np.int64)
+    raise ValueError(f"difficulty rule must be one of {DIFFICULTY_RULES}")
+
+
+def evaluate(
+    gt: Dataset,
+    pred: Dataset,
+    breakdown: str = "none",
+    difficulty_rule: str = "official",
+    legacy_ap: bool = False,
+    config: WaymoConfig | None = None,
+    gt_path: str | None = None,
+    pred_path: str | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> WaymoResult:
+    """Score ``pred`` against ``gt`` (fpeval datasets). Raises InputError for bad input."""
+    cfg = config or load_config()
+    if gt.meta.kind != "gt":
+        raise InputError(gt_path, f"expected ground truth (kind 'gt'), got kind '{gt.meta.kind}'", field="meta.kind")
+    if pred.meta.kind != "pred":
+        raise InputError(pred_path, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}': a ground-truth file given as predictions?", field="meta.kind")
+    g_type = _types(gt, gt_path)
+    p_type = _types(pred, pred_path)
+
+    # Ground truth: the community rule.
+    pts = gt.boxes["num_points"].astype(np.int64)
+    unknown_pts = pts < 0
+    if unknown_pts.any():
+        row = int(np.flatnonzero(unknown_pts)[0])
+        raise InputError(gt_path, "num_points is unknown (-1): the Waymo metric needs num_lidar_points_in_box to drop 0-point GT and resolve LEVEL_2", field="num_points", row=row)
+    raw = gt.boxes["difficulty"].astype(np.int64)
+    bad = (raw < 0) | (raw > 2)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(gt_path, f"difficulty {raw[row]} is not 0 (unlabelled), 1 or 2", field="difficulty", row=row)
+    level = resolve_difficulty(raw, pts, difficulty_rule, cfg.level2_max_points)
+    reported = np.isin(g_type, cfg.reported_type_ids())
+    g_keep = reported & (pts > cfg.drop_num_points_at_most)
+
+    score = pred.score
+    bad = ~np.isfinite(score) | (score < 0) | (score > 1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(pred_path, f"score {score[row]} is outside [0, 1]", field="score", row=row)
+    p_keep = np.isin(p_type, cfg.reported_type_ids())
+
+    # Frames: GT frames in file order, then frames only predictions have; ids are positions.
+    g_ids = gt.frame_id
+    index = {fid: i for i, fid in enumerate(g_ids.tolist())}
+    extra = [fid for fid in pred.frame_id.tolist() if fid not in index]
+    for fid in extra:
+        index[fid] = len(index)
+    pred_frame_pos = np.array([index[f] for f in pred.frame_id.tolist()], dtype=np.int64)
+    g_frame = gt.box_frame_index()
+    p_frame = pred_frame_pos[pred.box_frame_index()] if pred.num_boxes else np.zeros(0, dtype=np.int64)
+    nlz = pred.boxes.get("overlap_nlz")
+
+    # Frames with no box at all still count (FN-only or empty): give the op-style arrays every frame
+    # through the union of ids, which evaluate_arrays takes from the boxes; empty frames add nothing.
+    result = evaluate_arrays(
+        gt.boxes7()[g_keep], g_type[g_keep], g_frame[g_keep], level[g_keep],
+        pred.boxes7()[p_keep], p_type[p_keep], p_frame[p_keep], score[p_keep],
+        None if nlz is None else nlz[p_keep],
+        breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress,
+    )
+    per_class: dict[str, dict[str, int]] = {}
+    for name in cfg.reported_types:
+        t = cfg.type_id(name)
+        g = g_keep & (g_type == t)
+        per_class[name] = {
+            "gt_level_1": int((g & (level <= 1)).sum()),
+            "gt_level_2": int(g.sum()),
+            "predictions": int((p_keep & (p_type == t)).sum()),
+        }
+    result.counts = {
+        "frames": int(len(index)),
+        "frames_ground_truth": int(gt.num_frames),
+        "frames_only_in_predictions": int(len(extra)),
+        "gt_boxes": int(g_keep.sum()),
+        "gt_dropped_zero_points": int((reported & (pts <= cfg.drop_num_points_at_most)).sum()),
+        "gt_not_evaluated_type": int((~reported).sum()),
+        "predictions": int(p_keep.sum()),
+        "predictions_not_evaluated_type": int((~p_keep).sum()),
+        "per_class": per_class,
+    }
+    result.options = {"breakdown": breakdown, "difficulty_rule": difficulty_rule, "legacy_ap": legacy_ap}
+    return result

@@ -1,0 +1,419 @@
+"""Per-frame TP / FP / FN / sum of heading accuracy at every score cutoff (numba kernels).
+
+What the op does per (frame, breakdown shard, cutoff): Hungarian matching of the predictions above
+the cutoff against the shard's GT on ``round(IoU * 1e6)`` weights (0 where IoU is below the
+prediction type's threshold), then counting. Doing that literally is what makes the op slow, so:
+
+* only pairs that can match (``CAN``: same class, IoU >= threshold) are ever computed
+  (:func:`candidate_pairs` prunes by bounding circles and z, the IoU kernel decides);
+* the ``CAN`` graph of a (frame, shard) splits into connected components; a component is solved
+  on its own, and only at the cutoffs where its prediction subset changes;
+* one prediction or one GT in a component: the best pair wins outright;
+* the component result equals the op's whenever the maximum-weight matching is unique
+  (any exact solver then finds it). When it is not (ties: duplicate boxes, equal quantised IoUs),
+  the tied cutoffs of that (frame, shard) are re-solved exactly as the op does: the ported
+  ``hungarian.cc`` on the full prediction-subset x GT matrix, so its tie choice is reproduced.
+
+Heading accuracy and the float32 sum of it follow ``ComputeHeadingAccuracy`` and
+``ComputeDetectionMeasurementFromMatchingResult`` bit for bit: per frame, TPs in input order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from metrics.matching import hungarian, matching_is_unique, max_weight_matching
+
+# Counts stored per (frame, shard, cutoff): TP, FP, FN at LEVEL_1, FN at LEVEL_2.
+TP, FP, FN1, FN2 = 0, 1, 2, 3
+
+
+# ---- pair preparation -----------------------------------------------------------------------
+@njit(cache=True)
+def _circle_radius(box: np.ndarray) -> float:
+    return 0.5 * np.sqrt(box[3] * box[3] + box[4] * box[4])
+
+
+@njit(cache=True)
+def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, start) -> int:
+    n = start
+    for i in range(p0, p1):
+        ri = _circle_radius(p_box[i])
+        for j in range(g0, g1):
+            if p_cls[i] != g_cls[j]:
+                continue
+            dz = abs(p_box[i, 2] - g_box[j, 2])
+            if dz > 0.5 * (p_box[i, 5] + g_box[j, 5]) * (1.0 + 1e-9) + 1e-9:
+                continue
+            dx = p_box[i, 0] - g_box[j, 0]
+            dy = p_box[i, 1] - g_box[j, 1]
+            reach = (ri + _circle_radius(g_box[j])) * (1.0 + 1e-9) + 1e-9
+            if dx * dx + dy * dy > reach * reach:
+                continue
+            if out_p.shape[0] > 0:
+                out_p[n] = i
+                out_g[n] = j
+            n += 1
+    return n
+
+
+@njit(cache=True, parallel=True)
+def candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off) -> tuple[np.ndarray, np.ndarray]:
+    """Same-frame, same-class pairs whose footprints' bounding circles and z ranges touch.
+
+    p_box: (P, 7) float64, p_cls: (P,) int64, p_off: (F+1,) CSR over frames; same for g_*.
+    Returns (pred index, gt index) int64 arrays, grouped by frame. Every pair with IoU > 0 is in.
+    """
+    n_frames = p_off.shape[0] - 1
+    counts = np.zeros(n_frames, dtype=np.int64)
+    empty = np.zeros(0, dtype=np.int64)
+    for f in prange(n_frames):
+        counts[f] = _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1],
+                                      g_off[f], g_off[f + 1], empty, empty, 0)
+    offs = np.zeros(n_frames + 1, dtype=np.int64)
+    for f in range(n_frames):
+        offs[f + 1] = offs[f] + counts[f]
+    out_p = np.empty(offs[-1], dtype=np.int64)
+    out_g = np.empty(offs[-1], dtype=np.int64)
+    for f in prange(n_frames):
+        _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1], g_off[f],
+                          g_off[f + 1], out_p, out_g, offs[f])
+    return out_p, out_g
+
+
+@njit(cache=True)
+def _normalize_angle(rad: float) -> float:
+    # WrapToRange(-pi, pi, rad) in double, as metrics_utils.cc (PositiveModulo).
+    lo = -np.pi
+    y = np.pi - lo
+    x = rad - lo
+    x_div_y = x * (1.0 / y)
+    modulo = x - np.trunc(x_div_y) * y
+    shifted = y + modulo
+    if modulo >= 0:
+        r = modulo
+    elif shifted >= y:
+        r = 0.0
+    else:
+        r = shifted
+    return r + lo
+
+
+@njit(cache=True)
+def heading_accuracy(pred_heading: np.ndarray, gt_heading: np.ndarray) -> np.ndarray:
+    """``ComputeHeadingAccuracy`` per pair: (N,) float32 from (N,) float64 headings.
+
+    Headings are float32 values (as the op receives them); angles are normalised in double and
+    stored as float, the difference is float, the final ratio is double rounded to float.
+    """
+    n = pred_heading.shape[0]
+    out = np.empty(n, dtype=np.float32)
+    for i in range(n):
+        pd = np.float32(_normalize_angle(pred_heading[i]))
+        gt = np.float32(_normalize_angle(gt_heading[i]))
+        diff = np.float32(abs(pd - gt))
+        if np.float64(diff) > np.pi:
+            diff = np.float32(2.0 * np.pi - np.float64(diff))
+        v = 1.0 - np.float64(diff) / np.pi
+        out[i] = np.float32(min(1.0, max(0.0, v)))
+    return out
+
+
+@njit(cache=True)
+def quantized_weight(iou32: np.ndarray, scale: int) -> np.ndarray:
+    """``QuantizedIoU``: std::round(float IoU * kMaxIoU) with the product in float: (N,) int64."""
+    out = np.empty(iou32.shape[0], dtype=np.int64)
+    s = np.float32(scale)
+    for i in range(iou32.shape[0]):
+        prod = np.float32(iou32[i] * s)
+        out[i] = np.int64(np.floor(np.float64(prod) + 0.5))
+    return out
+
+
+# ---- per (frame, shard) measurements ---------------------------------------------------------
+@njit(cache=True)
+def _find(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True)
+def _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k, ha_row_of, ha_mat):
+    """The op at one cutoff: Hungarian on the whole subset x GT matrix. Returns (tp, tp_nlz, tp_l1)."""
+    rows = np.empty(n_p, dtype=np.int64)
+    row_of = np.full(n_p, -1, dtype=np.int64)
+    n_rows = 0
+    for p in range(n_p):
+        if kmax[p] > k:
+            row_of[p] = n_rows
+            rows[n_rows] = p
+            n_rows += 1
+    for r in range(ha_mat.shape[0]):
+        ha_mat[r, k] = 0.0
+    if n_rows == 0 or n_g == 0:
+        return 0, 0, 0
+    w = np.zeros((n_rows, n_g), dtype=np.int64)
+    hw = np.zeros((n_rows, n_g), dtype=np.float32)
+    for e in range(e_p.shape[0]):
+        r = row_of[e_p[e]]
+        if r >= 0:
+            w[r, e_g[e]] = e_w[e]
+            hw[r, e_g[e]] = e_ha[e]
+    match = max_weight_matching(w)
+    tp = 0
+    tp_nlz = 0
+    tp_l1 = 0
+    for r in range(n_rows):
+        g = match[r]
+        if g >= 0:
+            p = rows[r]
+            tp += 1
+            if nlz[p]:
+                tp_nlz += 1
+            if g_level[g] <= 1:
+                tp_l1 += 1
+            ha_mat[ha_row_of[p], k] = hw[r, g]
+    return tp, tp_nlz, tp_l1
+
+
+@njit(cache=True)
+def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_out, sha_out):
+    """One (frame, shard). kmax: (P,) number of cutoffs each prediction passes; nlz: (P,) bool;
+    g_level: (G,) 1 or 2; edges e_*: local pred / gt index, weight, heading accuracy.
+    Adds TP/FP/FN1/FN2 into counts_out (K, 4) and writes sum_ha into sha_out (K,)."""
+    n_p = kmax.shape[0]
+    n_g = g_level.shape[0]
+    n_e = e_p.shape[0]
+    tp = np.zeros(n_cut, dtype=np.int64)
+    tp_nlz = np.zeros(n_cut, dtype=np.int64)
+    tp_l1 = np.zeros(n_cut, dtype=np.int64)
+    # Rows of the heading-accuracy table: predictions with an edge, in input order.
+    ha_row_of = np.full(n_p, -1, dtype=np.int64)
+    n_rows = 0
+    has_edge = np.zeros(n_p, dtype=np.bool_)
+    for e in range(n_e):
+        has_edge[e_p[e]] = True
+    for p in range(n_p):
+        if has_edge[p]:
+            ha_row_of[p] = n_rows
+            n_rows += 1
+    ha_mat = np.zeros((n_rows, n_cut), dtype=np.float32)
+    tied = np.zeros(n_cut, dtype=np.bool_)
+
+    if n_e > 0:
+        # Connected components of the CAN graph (preds 0..n_p-1, GT n_p..n_p+n_g-1).
+        parent = np.arange(n_p + n_g)
+        for e in range(n_e):
+            a = _find(parent, e_p[e])
+            b = _find(parent, n_p + e_g[e])
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+        root = np.empty(n_p + n_g, dtype=np.int64)
+        for v in range(n_p + n_g):
+            root[v] = _find(parent, v)
+        # Edges grouped by component root (stable: input order kept inside a component).
+        e_root = np.empty(n_e, dtype=np.int64)
+        for e in range(n_e):
+            e_root[e] = root[e_p[e]]
+        order = np.argsort(e_root, kind="mergesort")
+        s = 0
+        while s < n_e:
+            t = s
+            rt = e_root[order[s]]
+            while t < n_e and e_root[order[t]] == rt:
+                t += 1
+            _solve_component(order[s:t], kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
+                             tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied)
+            s = t
+        for k in range(n_cut):
+            if tied[k]:
+                a, b, c = _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k,
+                                      ha_row_of, ha_mat)
+                tp[k] = a
+                tp_nlz[k] = b
+                tp_l1[k] = c
+
+    # Subset sizes per cutoff (non-NLZ predictions only can be FPs).
+    passing = np.zeros(n_cut + 1, dtype=np.int64)
+    for p in range(n_p):
+        if not nlz[p]:
+            passing[kmax[p]] += 1
+    n_g1 = 0
+    for g in range(n_g):
+        if g_level[g] <= 1:
+            n_g1 += 1
+    above = 0
+    for k in range(n_cut - 1, -1, -1):
+        above += passing[k + 1]
+        counts_out[k, TP] += tp[k]
+        counts_out[k, FP] += above - (tp[k] - tp_nlz[k])
+        counts_out[k, FN1] += n_g1 - tp_l1[k]
+        counts_out[k, FN2] += n_g - tp[k]
+        acc = np.float32(0.0)
+        for r in range(n_rows):
+            acc += ha_mat[r, k]
+        sha_out[k] = acc
+
+
+@njit(cache=True)
+def _solve_component(edges, kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
+                     tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied):
+    """Solve one CAN component at each distinct prediction subset; write its matches."""
+    n_ce = edges.shape[0]
+    # Local ids of the component's predictions and GT, ascending (= input order).
+    cp = np.empty(n_ce, dtype=np.int64)
+    cg = np.empty(n_ce, dtype=np.int64)
+    for a in range(n_ce):
+        cp[a] = e_p[edges[a]]
+        cg[a] = e_g[edges[a]]
+    preds = np.unique(cp)
+    gts = np.unique(cg)
+    n_cp = preds.shape[0]
+    n_cg = gts.shape[0]
+    w_full = np.zeros((n_cp, n_cg), dtype=np.int64)
+    ha_full = np.zeros((n_cp, n_cg), dtype=np.float32)
+    for a in range(n_ce):
+        i = np.searchsorted(preds, cp[a])
+        j = np.searchsorted(gts, cg[a])
+        w_full[i, j] = e_w[edges[a]]
+        ha_full[i, j] = e_ha[edges[a]]
+    levels = np.unique(kmax[preds])  # ascending distinct cutoff counts
+    lo = 0
+    for li in range(levels.shape[0]):
+        hi = levels[li]
+        if hi <= lo:
+            continue
+        # Cutoffs lo..hi-1 share the subset {p : kmax[p] >= hi}.
+        rows = np.empty(n_cp, dtype=np.int64)
+        n_rows = 0
+        for i in range(n_cp):
+            if kmax[preds[i]] >= hi:
+                rows[n_rows] = i
+                n_rows += 1
+        rows = rows[:n_rows]
+        w = np.empty((n_rows, n_cg), dtype=np.int64)
+        for a in range(n_rows):
+            w[a, :] = w_full[rows[a], :]
+        unique = True
+        match = np.full(n_rows, -1, dtype=np.int64)
+        if n_rows == 1:
+            best = -1
+            for j in range(n_cg):
+                if w[0, j] > 0 and (best < 0 or w[0, j] > w[0, best]):
+                    best = j
+            for j in range(n_cg):
+                if j != best and w[0, j] == w[0, best]:
+                    unique = False
+            match[0] = best
+        elif n_cg == 1:
+            best = -1
+            for a in range(n_rows):
+                if w[a, 0] > 0 and (best < 0 or w[a, 0] > w[best, 0]):
+                    best = a
+            for a in range(n_rows):
+                if a != best and w[a, 0] == w[best, 0]:
+                    unique = False
+            if best >= 0:
+                match[best] = 0
+        else:
+            match = max_weight_matching(w)
+            unique = matching_is_unique(w, match)
+        if not unique:
+            for k in range(lo, hi):
+                tied[k] = True
+        else:
+            for a in range(n_rows):
+                j = match[a]
+                if j < 0:
+                    continue
+                p = preds[rows[a]]
+                g = gts[j]
+                r = ha_row_of[p]
+                for k in range(lo, hi):
+                    tp[k] += 1
+                    if nlz[p]:
+                        tp_nlz[k] += 1
+                    if g_level[g] <= 1:
+                        tp_l1[k] += 1
+                    ha_mat[r, k] = ha_full[rows[a], j]
+        lo = hi
+
+
+@njit(cache=True, parallel=True)
+def frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
+                       g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha):
+    """Measurements of frames f0..f1-1 for one breakdown generator.
+
+    p_off / g_off / e_off: CSR over frames of predictions, GT and CAN pairs (pairs hold global
+    pred / gt indices). p_shard / g_shard: (N,) shard id, -1 = not evaluated. Returns counts
+    (f1-f0, n_shards, n_cut, 4) int64 and sum_ha (f1-f0, n_shards, n_cut) float32.
+    """
+    n_f = f1 - f0
+    counts = np.zeros((n_f, n_shards, n_cut, 4), dtype=np.int64)
+    sha = np.zeros((n_f, n_shards, n_cut), dtype=np.float32)
+    for fi in prange(n_f):
+        f = f0 + fi
+        pa, pb = p_off[f], p_off[f + 1]
+        ga, gb = g_off[f], g_off[f + 1]
+        ea, eb = e_off[f], e_off[f + 1]
+        # Local index of each box inside its shard, in input order.
+        p_local = np.empty(pb - pa, dtype=np.int64)
+        g_local = np.empty(gb - ga, dtype=np.int64)
+        n_p_sh = np.zeros(n_shards, dtype=np.int64)
+        n_g_sh = np.zeros(n_shards, dtype=np.int64)
+        n_e_sh = np.zeros(n_shards, dtype=np.int64)
+        for i in range(pa, pb):
+            s = p_shard[i]
+            if s >= 0:
+                p_local[i - pa] = n_p_sh[s]
+                n_p_sh[s] += 1
+        for j in range(ga, gb):
+            s = g_shard[j]
+            if s >= 0:
+                g_local[j - ga] = n_g_sh[s]
+                n_g_sh[s] += 1
+        for e in range(ea, eb):
+            s = p_shard[e_p[e]]
+            if s >= 0 and g_shard[e_g[e]] == s:
+                n_e_sh[s] += 1
+        for s in range(n_shards):
+            if n_p_sh[s] == 0 and n_g_sh[s] == 0:
+                continue
+            kmax = np.empty(n_p_sh[s], dtype=np.int64)
+            nlz = np.empty(n_p_sh[s], dtype=np.bool_)
+            for i in range(pa, pb):
+                if p_shard[i] == s:
+                    kmax[p_local[i - pa]] = p_kmax[i]
+                    nlz[p_local[i - pa]] = p_nlz[i]
+            lev = np.empty(n_g_sh[s], dtype=np.int64)
+            for j in range(ga, gb):
+                if g_shard[j] == s:
+                    lev[g_local[j - ga]] = g_level[j]
+            m = n_e_sh[s]
+            le_p = np.empty(m, dtype=np.int64)
+            le_g = np.empty(m, dtype=np.int64)
+            le_w = np.empty(m, dtype=np.int64)
+            le_ha = np.empty(m, dtype=np.float32)
+            c = 0
+            for e in range(ea, eb):
+                if p_shard[e_p[e]] == s and g_shard[e_g[e]] == s:
+                    le_p[c] = p_local[e_p[e] - pa]
+                    le_g[c] = g_local[e_g[e] - ga]
+                    le_w[c] = e_w[e]
+                    le_ha[c] = e_ha[e]
+                    c += 1
+            _shard_measurements(kmax, nlz, lev, le_p, le_g, le_w, le_ha, n_cut,
+                                counts[fi, s], sha[fi, s])
+    return counts, sha
+
+
+@njit(cache=True)
+def ordered_sum_ha(total: np.ndarray, sha: np.ndarray) -> None:
+    """total (S, K) float32 += sha (F, S, K) frame by frame, in frame order (as the op merges)."""
+    for f in range(sha.shape[0]):
+        for s in range(sha.shape[1]):
+            for k in range(sha.shape[2]):
+                total[s, k] = np.float32(total[s, k] + sha[f, s, k])
