@@ -37,6 +37,7 @@ app.add_typer(export_app, name="export")
 from fpeval.cli import demo as _demo  # noqa: E402,F401
 from fpeval.cli import inspect as _inspect  # noqa: E402,F401
 from fpeval.cli import score as _score  # noqa: E402,F401
+from fpeval.cli import waymo_score as _waymo_score  # noqa: E402,F401
 
 
 def main() -> None:

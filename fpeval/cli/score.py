@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from fpeval import dataset
@@ -63,7 +64,14 @@ def sniff_protocol(path: Path) -> str | None:
     """'waymo' / 'nuscenes' / 'custom' from a file's content or type; None if unknown."""
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        return dataset.load(path).meta.dataset if path.exists() else None
+        if not path.exists():
+            return None
+        # Only the meta document is read here: the scorer loads (and validates) the whole file.
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                return dataset.Meta.from_json(str(npz["meta"]), str(path)).dataset
+        except Exception:
+            return dataset.load(path).meta.dataset  # raises the precise FormatError
     if suffix == ".bin":
         return "waymo"
     if suffix == ".json":
