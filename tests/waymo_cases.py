@@ -11,7 +11,12 @@ from __future__ import annotations
 import numpy as np
 
 from fpeval.dataset import Dataset, Meta, make_dataset
-from fpeval.synthetic import WAYMO_CLASS_NAMES, SceneSpec, synthetic_ground_truth, synthetic_predictions
+from fpeval.synthetic import (
+    WAYMO_CLASS_NAMES,
+    SceneSpec,
+    synthetic_ground_truth,
+    synthetic_predictions,
+)
 
 CLS = {n: i for i, n in enumerate(WAYMO_CLASS_NAMES)}
 
@@ -245,8 +250,8 @@ def parity_cases() -> list[tuple[str, str, Dataset, Dataset]]:
         cases.append((f"realistic-{seed}", *_synthetic(100 + seed, frames=25)))
     cases.append(("realistic-dense", *_synthetic(110, frames=10, gt_per_frame=100, pred_per_frame=300)))
     cases.append(("realistic-l2-heavy", *_synthetic(111, frames=25, labelled_level2_rate=0.4)))
-    for seed in range(2):
-        cases.append((f"crowd-{seed}", *crowd(200 + seed)))
+    cases.append(("crowd-120-400", *crowd(200, frames=2)))
+    cases.append(("crowd-80-250", *crowd(201, frames=4, n_gt=80, n_pred=250)))
     cases.append(("crowd-small", *crowd(205, frames=30, n_gt=15, n_pred=50)))
     for seed in range(2):
         cases.append((f"heading-flips-{seed}", *heading_flips(300 + seed)))

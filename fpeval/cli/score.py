@@ -6,7 +6,6 @@ Protocol modules (``fpeval.cli.waymo``, ``fpeval.cli.nuscenes``) register a scor
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum

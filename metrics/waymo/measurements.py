@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from metrics.matching import hungarian, matching_is_unique, max_weight_matching
+from metrics.matching import matching_is_unique, max_weight_matching
 
 # Counts stored per (frame, shard, cutoff): TP, FP, FN at LEVEL_1, FN at LEVEL_2.
 TP, FP, FN1, FN2 = 0, 1, 2, 3
