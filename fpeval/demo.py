@@ -83,7 +83,9 @@ def step_overlap(workdir: Path) -> DemoSection:
     )
 
 
-STEPS: list[DemoStep] = [step_format, step_overlap]
+from fpeval.demo_waymo import step_waymo  # noqa: E402  (after DemoSection: it imports it)
+
+STEPS: list[DemoStep] = [step_format, step_waymo, step_overlap]
 
 
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:

@@ -421,3 +421,16 @@ def test_cli_bad_input_one_line_exit_1(files, problem):
     expected = {"gt-as-pred": "kind", "score>1": "score row 2", "nan-box": "center row 1",
                 "negative-size": "size row 1", "unknown-class": "TRUCK", "missing-points": "num_points row 0"}[problem]
     assert expected in lines[0]
+
+
+def test_demo_step_scores_the_synthetic_predictions(tmp_path):
+    from fpeval.demo import STEPS, step_format
+    from fpeval.demo_waymo import step_waymo
+
+    assert STEPS.index(step_waymo) == STEPS.index(step_format) + 1
+    step_format(tmp_path)
+    section = step_waymo(tmp_path)
+    assert [r[0] for r in section.rows] == ["VEHICLE", "PEDESTRIAN", "CYCLIST", "ALL_NS"]
+    direct = evaluate(dataset.load(tmp_path / "synthetic_gt.npz"), dataset.load(tmp_path / "synthetic_pred.npz"))
+    assert section.rows[0][1] == f"{100 * direct.entry('OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1').ap:.2f}"
+    assert 10 < float(section.rows[0][1]) < 95

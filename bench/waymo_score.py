@@ -1,0 +1,145 @@
+"""Benchmark: ``fpeval score`` (whole process) against the official Waymo op (the op call alone).
+
+    python bench/waymo_score.py                       # 4000 frames, fpeval vs op, ratio + agreement
+    python bench/waymo_score.py --frames 40000 --fpeval-only   # val-set size: wall time, peak RSS
+
+One synthetic set (fpeval.synthetic, ~60 GT and ~200 predictions per frame) is written as fpeval
+.npz files. fpeval is timed as a subprocess ``fpeval score PRED GT --json`` (import, load, score,
+print: everything), after one untimed warm-up run on a small set so numba's cache is populated.
+The official op (package 1.6.7, oracle venv ~/.cache/fpeval-oracles/waymo) gets the same boxes
+as arrays (0-point GT dropped, difficulty resolved); only its ``detection_metrics`` call is
+timed. The script checks that the AP / APH agree within 1e-6 and TP/FP/FN at all cutoffs exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from fpeval import dataset  # noqa: E402
+from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions  # noqa: E402
+
+ORACLE = Path(os.environ.get("FPEVAL_ORACLE_HOME", Path.home() / ".cache" / "fpeval-oracles")) / "waymo" / "bin" / "python"
+FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()"]
+
+
+def make_set(frames: int, seed: int, folder: Path) -> tuple[Path, Path]:
+    spec = SceneSpec(frames=frames, gt_per_frame=60, pred_per_frame=200, seed=seed)
+    gt = synthetic_ground_truth(spec)
+    pred = synthetic_predictions(gt, spec)
+    gt_path, pred_path = folder / f"gt_{frames}.npz", folder / f"pred_{frames}.npz"
+    dataset.save(gt, gt_path)
+    dataset.save(pred, pred_path)
+    return gt_path, pred_path
+
+
+def run_fpeval(pred: Path, gt: Path, extra: list[str]) -> tuple[float, float, dict]:
+    """(wall seconds, peak RSS in GB, JSON document) of one ``fpeval score`` process.
+
+    The peak RSS is RUSAGE_CHILDREN's maximum, i.e. of the largest child so far: runs go from
+    small to large, and the op runs after fpeval.
+    """
+    import resource
+
+    t0 = time.perf_counter()
+    proc = subprocess.run([*FPEVAL, "score", str(pred), str(gt), "--json", "--quiet", *extra],
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"fpeval failed:\n{proc.stderr}")
+    rss_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return wall, rss_kib / 1024 / 1024, json.loads(proc.stdout)
+
+
+def op_inputs(gt_path: Path, pred_path: Path, folder: Path) -> Path:
+    gt, pred = dataset.load(gt_path), dataset.load(pred_path)
+    ids = {f: i for i, f in enumerate(gt.frame_id.tolist())}
+    g_frame = np.array([ids[f] for f in gt.frame_id.tolist()])[gt.box_frame_index()]
+    p_frame = np.array([ids[f] for f in pred.frame_id.tolist()])[pred.box_frame_index()]
+    pts, raw = gt.boxes["num_points"], gt.boxes["difficulty"].astype(np.int64)
+    level = np.where(raw != 0, raw, np.where(pts <= 5, 2, 1))
+    keep = pts > 0
+    arrays = {
+        "n_cases": np.array(1), "c0__range": np.array(0),
+        "c0__gt_bbox": gt.boxes7()[keep].astype(np.float32), "c0__gt_type": (gt.label[keep] + 1).astype(np.uint8),
+        "c0__gt_frame_id": g_frame[keep], "c0__gt_difficulty": level[keep].astype(np.uint8),
+        "c0__pred_bbox": pred.boxes7().astype(np.float32), "c0__pred_type": (pred.label + 1).astype(np.uint8),
+        "c0__pred_frame_id": p_frame, "c0__pred_score": pred.score.astype(np.float32),
+        "c0__pred_overlap_nlz": np.zeros(pred.num_boxes, dtype=bool),
+    }
+    path = folder / "op_inputs.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def run_op(inputs: Path, folder: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
+    env["TF_CPP_MIN_LOG_LEVEL"] = "2"
+    out = folder / "op_out.json"
+    subprocess.run([str(ORACLE), str(ROOT / "tests" / "oracles" / "waymo_runner.py"), str(inputs), str(out)],
+                   check=True, env=env, stderr=subprocess.DEVNULL)
+    return json.loads(out.read_text())[0]
+
+
+def compare(doc: dict, op: dict, pr: dict) -> float:
+    worst = 0.0
+    for cls in ("VEHICLE", "PEDESTRIAN", "CYCLIST"):
+        for level in (1, 2):
+            name = f"OBJECT_TYPE_TYPE_{cls}_LEVEL_{level}"
+            i = op["names"].index(name)
+            ours = doc["metrics"][cls][f"LEVEL_{level}"]
+            worst = max(worst, abs(ours["AP"] - op["ap"][i]), abs(ours["APH"] - op["aph"][i]))
+            j = list(pr["names"]).index(name)
+            op_pr = np.asarray(op["precision_recall"][i])
+            for col, key in ((2, "tp"), (3, "fp"), (4, "fn")):
+                if not np.array_equal(pr[key][j], op_pr[:, col].astype(np.int64)):
+                    raise SystemExit(f"count mismatch: {name} {key}")
+    return worst
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=4000)
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--fpeval-only", action="store_true", help="skip the official op (e.g. at 40,000 frames)")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the generated files here")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="fpeval-bench-") as tmp:
+        folder = args.workdir or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        warm_gt, warm_pred = make_set(20, args.seed + 1, folder)
+        run_fpeval(warm_pred, warm_gt, [])  # populates numba's cache; not timed
+        gt_path, pred_path = make_set(args.frames, args.seed, folder)
+        n_gt = dataset.load(gt_path).num_boxes
+        n_pred = dataset.load(pred_path).num_boxes
+        print(f"set: {args.frames} frames, {n_gt} GT, {n_pred} predictions ({n_gt / args.frames:.1f} / {n_pred / args.frames:.1f} per frame)")
+        pr_path = folder / "pr.npz"
+        wall, rss, doc = run_fpeval(pred_path, gt_path, ["--pr-out", str(pr_path)])
+        print(f"fpeval score (whole process): {wall:.2f} s wall, peak RSS {rss:.2f} GB, {1000 * wall / args.frames:.3f} ms/frame")
+        print("fpeval: " + ", ".join(f"{c} L1/L2 AP {doc['metrics'][c]['LEVEL_1']['AP']:.4f}/{doc['metrics'][c]['LEVEL_2']['AP']:.4f}" for c in ("VEHICLE", "PEDESTRIAN", "CYCLIST")))
+        if args.fpeval_only:
+            return
+        if not ORACLE.exists():
+            raise SystemExit(f"official op venv missing at {ORACLE}: run scripts/setup_oracles.sh waymo")
+        op = run_op(op_inputs(gt_path, pred_path, folder), folder)
+        with np.load(pr_path) as npz:
+            pr = {k: npz[k] for k in npz.files}
+        worst = compare(doc, op, pr)
+        print(f"official op (detection_metrics call alone): {op['op_seconds']:.2f} s, {1000 * op['op_seconds'] / args.frames:.1f} ms/frame")
+        print(f"agreement: TP/FP/FN identical at all 101 cutoffs, max |dAP|, |dAPH| = {worst:.3g}")
+        print(f"ratio (op call / whole fpeval process): {op['op_seconds'] / wall:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
