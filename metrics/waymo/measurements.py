@@ -37,18 +37,59 @@ def _circle_radius(box: np.ndarray) -> float:
 
 @njit(cache=True)
 def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, start) -> int:
+    """Candidates of one frame: GT sorted by (class, x); each prediction scans the x window
+    its circle plus the largest GT circle of its class can reach. Writes from ``start`` if
+    ``out_p`` is non-empty; returns the end position."""
+    n_g = g1 - g0
     n = start
+    if n_g == 0 or p1 == p0:
+        return n
+    key = np.empty(n_g, dtype=np.float64)
+    for j in range(n_g):
+        key[j] = g_box[g0 + j, 0]
+    order = np.argsort(key, kind="mergesort")
+    n_cls = 0
+    for j in range(n_g):
+        if g_cls[g0 + j] + 1 > n_cls:
+            n_cls = g_cls[g0 + j] + 1
+    # GT of each class, sorted by x: sorted_g[cls_start[c]:cls_start[c+1]].
+    cls_start = np.zeros(n_cls + 1, dtype=np.int64)
+    for j in range(n_g):
+        cls_start[g_cls[g0 + j] + 1] += 1
+    for c in range(n_cls):
+        cls_start[c + 1] += cls_start[c]
+    fill = cls_start[:-1].copy()
+    sorted_g = np.empty(n_g, dtype=np.int64)
+    sorted_x = np.empty(n_g, dtype=np.float64)
+    radius = np.empty(n_g, dtype=np.float64)
+    r_max = np.zeros(max(n_cls, 1), dtype=np.float64)
+    for t in range(n_g):
+        j = g0 + order[t]
+        c = g_cls[j]
+        sorted_g[fill[c]] = j
+        sorted_x[fill[c]] = g_box[j, 0]
+        radius[fill[c]] = _circle_radius(g_box[j])
+        if radius[fill[c]] > r_max[c]:
+            r_max[c] = radius[fill[c]]
+        fill[c] += 1
     for i in range(p0, p1):
+        c = p_cls[i]
+        if c >= n_cls or cls_start[c + 1] == cls_start[c]:
+            continue
         ri = _circle_radius(p_box[i])
-        for j in range(g0, g1):
-            if p_cls[i] != g_cls[j]:
-                continue
+        lo_x = p_box[i, 0] - (ri + r_max[c]) * (1.0 + 1e-9) - 1e-9
+        a = cls_start[c] + np.searchsorted(sorted_x[cls_start[c]:cls_start[c + 1]], lo_x)
+        hi_x = p_box[i, 0] + (ri + r_max[c]) * (1.0 + 1e-9) + 1e-9
+        for t in range(a, cls_start[c + 1]):
+            if sorted_x[t] > hi_x:
+                break
+            j = sorted_g[t]
             dz = abs(p_box[i, 2] - g_box[j, 2])
             if dz > 0.5 * (p_box[i, 5] + g_box[j, 5]) * (1.0 + 1e-9) + 1e-9:
                 continue
             dx = p_box[i, 0] - g_box[j, 0]
             dy = p_box[i, 1] - g_box[j, 1]
-            reach = (ri + _circle_radius(g_box[j])) * (1.0 + 1e-9) + 1e-9
+            reach = (ri + radius[t]) * (1.0 + 1e-9) + 1e-9
             if dx * dx + dy * dy > reach * reach:
                 continue
             if out_p.shape[0] > 0:
@@ -225,8 +266,22 @@ def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_o
             rt = e_root[order[s]]
             while t < n_e and e_root[order[t]] == rt:
                 t += 1
-            _solve_component(order[s:t], kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
-                             tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied)
+            if t - s == 1:
+                # One prediction, one GT: matched at every cutoff the prediction passes.
+                e = order[s]
+                p = e_p[e]
+                g = e_g[e]
+                r = ha_row_of[p]
+                for k in range(kmax[p]):
+                    tp[k] += 1
+                    if nlz[p]:
+                        tp_nlz[k] += 1
+                    if g_level[g] <= 1:
+                        tp_l1[k] += 1
+                    ha_mat[r, k] = e_ha[e]
+            else:
+                _solve_component(order[s:t], kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
+                                 tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied)
             s = t
         for k in range(n_cut):
             if tied[k]:
