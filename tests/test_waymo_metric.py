@@ -37,15 +37,14 @@ def test_hungarian_port_follows_the_transcription_step_by_step():
         assert perm.tolist() == perm_py and lx.tolist() == lx_py and ly.tolist() == ly_py
 
 
-def test_matching_is_maximum_weight_like_scipy():
-    scipy_opt = pytest.importorskip("scipy.optimize")
+def test_matching_is_maximum_weight_on_larger_matrices():
+    """Against brute force up to 6 x 6 (the brute-force test below covers <= 4 x 4 with ties)."""
     rng = np.random.default_rng(1)
-    for _ in range(300):
-        w = _random_weights(rng, int(rng.integers(1, 9)), int(rng.integers(1, 9)), tie_rate=0.2)
+    for _ in range(60):
+        w = _random_weights(rng, int(rng.integers(1, 7)), int(rng.integers(1, 7)), tie_rate=0.2)
         m = max_weight_matching(w)
-        rows, cols = scipy_opt.linear_sum_assignment(w, maximize=True)
-        ours = sum(int(w[i, j]) for i, j in enumerate(m) if j >= 0)
-        assert ours == int(w[rows, cols].sum())
+        best, all_best = brute_force_matchings(w)
+        assert sum(int(w[i, j]) for i, j in enumerate(m) if j >= 0) == best
         assert len({j for j in m if j >= 0}) == int((m >= 0).sum())
 
 

@@ -54,14 +54,21 @@ def metrics_table(title: str, table: dict) -> Table:
 
 @register_scorer("waymo")
 def score_waymo(opts: ScoreOptions) -> None:
-    from metrics.waymo import evaluate
+    from concurrent.futures import ThreadPoolExecutor
+
+    from metrics.waymo import evaluate, warm_up
 
     if opts.workers > 0:
         import numba
 
         numba.set_num_threads(min(opts.workers, numba.config.NUMBA_NUM_THREADS))
-    gt = load_side(opts.gt, "gt")
-    pred = load_side(opts.preds, "pred")
+    # Decompression releases the GIL: read both files while numba loads its kernels.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        gt_future = pool.submit(load_side, opts.gt, "gt")
+        pred_future = pool.submit(load_side, opts.preds, "pred")
+        warm_up()
+        gt = gt_future.result()
+        pred = pred_future.result()
     n_frames = len(set(gt.frame_id.tolist()) | set(pred.frame_id.tolist()))
     with opts.out.progress("scoring", n_frames) as advance:
         result = evaluate(

@@ -35,7 +35,7 @@ from metrics.waymo.measurements import (
     quantized_weight,
 )
 
-__all__ = ["BreakdownEntry", "WaymoResult", "evaluate", "evaluate_arrays", "resolve_difficulty"]
+__all__ = ["BreakdownEntry", "WaymoResult", "evaluate", "evaluate_arrays", "resolve_difficulty", "warm_up"]
 
 DIFFICULTY_RULES = ("official", "centerpoint")
 BREAKDOWNS = ("none", "range")
@@ -168,17 +168,22 @@ def evaluate_arrays(
     g_keep, p_keep = g_cls >= 0, p_cls >= 0
     frames = np.union1d(g_fid, p_fid)  # ascending: the op's std::set<int64> order
 
-    def by_frame(keep, fid):
-        idx = np.flatnonzero(keep)
-        order = idx[np.argsort(fid[idx], kind="stable")]
-        pos = np.searchsorted(frames, fid[order])
+    def by_frame(keep, fid, *cols):
+        """Columns reordered by frame (stable: input order kept within a frame), CSR offsets."""
+        if keep.all() and (len(fid) < 2 or bool((fid[1:] >= fid[:-1]).all())):
+            order, cols = fid, cols  # already grouped by frame: no copies
+            sorted_fid = fid
+        else:
+            idx = np.flatnonzero(keep)
+            order = idx[np.argsort(fid[idx], kind="stable")]
+            sorted_fid = fid[order]
+            cols = tuple(c[order] for c in cols)
+        pos = np.searchsorted(frames, sorted_fid)
         offs = np.concatenate([[0], np.cumsum(np.bincount(pos, minlength=len(frames)))]).astype(np.int64)
-        return order, offs
+        return (offs, *cols)
 
-    g_order, g_off = by_frame(g_keep, g_fid)
-    p_order, p_off = by_frame(p_keep, p_fid)
-    g_box, g_cls, g_level, g_type = g_box[g_order], g_cls[g_order], g_level[g_order], g_type[g_order]
-    p_box, p_cls, p_type, score32, nlz = p_box[p_order], p_cls[p_order], p_type[p_order], score32[p_order], nlz[p_order]
+    g_off, g_box, g_cls, g_level, g_type = by_frame(g_keep, g_fid, g_box, g_cls, g_level, g_type)
+    p_off, p_box, p_cls, p_type, score32, nlz = by_frame(p_keep, p_fid, p_box, p_cls, p_type, score32, nlz)
     # Number of cutoffs each prediction passes (score >= cutoff, float32); NaN passes none.
     kmax = np.searchsorted(cutoffs, score32, side="right").astype(np.int64)
     kmax[np.isnan(score32)] = 0
@@ -230,6 +235,17 @@ def evaluate_arrays(
     }
     return WaymoResult(entries=entries, score_cutoffs=cutoffs, counts=counts_doc,
                        options={"breakdown": breakdown, "legacy_ap": legacy_ap})
+
+
+def warm_up() -> None:
+    """Load every numba kernel of the metric from the cache (or compile it) on a tiny input.
+
+    The CLI calls this while the input files are read in other threads, so that numba's start-up
+    overlaps with decompression."""
+    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
+    two = np.repeat(box, 2, axis=0)
+    evaluate_arrays(two, [1, 1], [0, 0], [1, 2], np.repeat(box, 3, axis=0), [1, 1, 2], [0, 0, 1],
+                    [0.9, 0.5, 0.3], breakdown="range")
 
 
 def _range_bin(box: np.ndarray, cfg: WaymoConfig) -> np.ndarray:
