@@ -433,3 +433,31 @@ def test_demo_step_scores_the_synthetic_predictions(tmp_path):
     direct = evaluate(dataset.load(tmp_path / "synthetic_gt.npz"), dataset.load(tmp_path / "synthetic_pred.npz"))
     assert section.rows[0][1] == f"{100 * direct.entry('OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1').ap:.2f}"
     assert 10 < float(section.rows[0][1]) < 95
+
+
+@pytest.mark.slow
+def test_cli_scores_objects_bin_like_npz(tmp_path):
+    pytest.importorskip("google.protobuf")
+    from converters.waymo_objects import write_objects
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+
+    spec = SceneSpec(frames=6, gt_per_frame=30, pred_per_frame=60, seed=21)
+    gt = synthetic_ground_truth(spec)
+    pred = synthetic_predictions(gt, spec)
+    dataset.save(gt, tmp_path / "gt.npz")
+    dataset.save(pred, tmp_path / "pred.npz")
+    write_objects(gt, tmp_path / "gt.bin")
+    write_objects(pred, tmp_path / "pred.bin")
+    ref = json.loads(_cli(tmp_path / "pred.npz", tmp_path / "gt.npz", "--json").stdout)["metrics"]
+    for p_name, g_name in (("pred.bin", "gt.bin"), ("pred.bin", "gt.npz"), ("pred.npz", "gt.bin")):
+        proc = _cli(tmp_path / p_name, tmp_path / g_name, "--json")
+        assert proc.returncode == 0, proc.stderr
+        got = json.loads(proc.stdout)["metrics"]
+        for cls in ref:
+            for level in ref[cls]:
+                for key in ("AP", "APH"):
+                    # Frame order may differ (float32 sums of heading accuracy): 1e-6.
+                    assert got[cls][level][key] == pytest.approx(ref[cls][level][key], abs=1e-6)
+    assert 0.05 < ref["VEHICLE"]["LEVEL_1"]["AP"] < 0.99
+    proc = _cli(tmp_path / "gt.bin", tmp_path / "gt.bin")
+    assert proc.returncode == 1 and proc.stderr.startswith("fpeval: error: ") and len(proc.stderr.strip().splitlines()) == 1

@@ -24,7 +24,8 @@ def load_side(path: Path, expected_kind: str) -> dataset.Dataset:
             from converters.waymo_objects import read_objects
         except ImportError as exc:
             raise MissingExtraError("protobuf", "waymo", f"reading {path.name} ({exc})") from None
-        ds = read_objects([path])
+        # The side's role settles an ambiguous file; a clear file of the other kind is an error.
+        ds = read_objects([path], kind=expected_kind)
         dataset.validate(ds, str(path))
     else:
         ds = dataset.load(path)
