@@ -57,7 +57,7 @@ def metrics_table(title: str, table: dict) -> Table:
 def score_waymo(opts: ScoreOptions) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from metrics.waymo import evaluate, warm_up
+    from metrics.waymo import evaluate_inputs, prepare, warm_up
 
     if opts.workers > 0:
         import numba
@@ -70,12 +70,10 @@ def score_waymo(opts: ScoreOptions) -> None:
         warm_up()
         gt = gt_future.result()
         pred = pred_future.result()
-    n_frames = len(set(gt.frame_id.tolist()) | set(pred.frame_id.tolist()))
-    with opts.out.progress("scoring", n_frames) as advance:
-        result = evaluate(
-            gt, pred, breakdown=opts.breakdown.value, difficulty_rule=opts.difficulty_rule.value,
-            legacy_ap=opts.legacy_ap, gt_path=str(opts.gt), pred_path=str(opts.preds), progress=advance,
-        )
+    inputs = prepare(gt, pred, difficulty_rule=opts.difficulty_rule.value, gt_path=str(opts.gt), pred_path=str(opts.preds))
+    del gt, pred  # the prepared arrays are all scoring needs: keep peak memory down
+    with opts.out.progress("scoring", inputs.n_frames) as advance:
+        result = evaluate_inputs(inputs, breakdown=opts.breakdown.value, legacy_ap=opts.legacy_ap, progress=advance)
     doc = result.to_json()
     if opts.pr_out is not None:
         with atomic_output(opts.pr_out) as handle:

@@ -35,11 +35,14 @@ from metrics.waymo.measurements import (
     quantized_weight,
 )
 
-__all__ = ["BreakdownEntry", "WaymoResult", "evaluate", "evaluate_arrays", "resolve_difficulty", "warm_up"]
+__all__ = [
+    "BreakdownEntry", "ScoringInputs", "WaymoResult", "evaluate", "evaluate_arrays", "evaluate_inputs",
+    "prepare", "prepare_arrays", "resolve_difficulty", "warm_up",
+]
 
 DIFFICULTY_RULES = ("official", "centerpoint")
 BREAKDOWNS = ("none", "range")
-FRAME_CHUNK = 4096  # frames per kernel call: bounds the per-frame buffers
+FRAME_CHUNK = 2048  # frames per kernel call: bounds the per-frame buffers and float64 copies
 
 
 @dataclass
@@ -121,6 +124,89 @@ class WaymoResult:
 
 
 # ---- the op's interface ----------------------------------------------------------------------
+@dataclass
+class ScoringInputs:
+    """Op-style arrays of the evaluated classes, grouped by frame (stable: input order is kept
+    inside a frame). Frame f's GT are rows ``g_off[f]:g_off[f+1]``, its predictions
+    ``p_off[f]:p_off[f+1]``; frames are in the op's merge order (ascending frame id).
+
+    Boxes are float32 (N, 7) [x, y, z, l, w, h, heading], the precision the op receives.
+    """
+
+    g_box: np.ndarray
+    g_type: np.ndarray
+    g_level: np.ndarray
+    g_off: np.ndarray
+    p_box: np.ndarray
+    p_type: np.ndarray
+    p_score: np.ndarray
+    p_nlz: np.ndarray
+    p_off: np.ndarray
+    counts: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.g_off) - 1
+
+
+def prepare_arrays(
+    gt_bbox: np.ndarray,
+    gt_type: np.ndarray,
+    gt_frame_id: np.ndarray,
+    gt_difficulty: np.ndarray,
+    pred_bbox: np.ndarray,
+    pred_type: np.ndarray,
+    pred_frame_id: np.ndarray,
+    pred_score: np.ndarray,
+    pred_overlap_nlz: np.ndarray | None = None,
+    config: WaymoConfig | None = None,
+) -> ScoringInputs:
+    """Group op-style arrays by frame and keep the evaluated classes (see :func:`evaluate_arrays`)."""
+    cfg = config or load_config()
+    reported = cfg.reported_type_ids()
+
+    def side(bbox, types, frame_id):
+        bbox = np.asarray(bbox, dtype=np.float32).reshape(-1, 7)
+        types = np.asarray(types).reshape(-1).astype(np.int64, copy=False)
+        return bbox, types, np.isin(types, reported), np.asarray(frame_id).reshape(-1).astype(np.int64, copy=False)
+
+    g_box, g_type, g_keep, g_fid = side(gt_bbox, gt_type, gt_frame_id)
+    p_box, p_type, p_keep, p_fid = side(pred_bbox, pred_type, pred_frame_id)
+    g_level = np.asarray(gt_difficulty).reshape(-1).astype(np.int8)
+    score = np.asarray(pred_score, dtype=np.float32).reshape(-1)
+    nlz = np.zeros(len(p_box), dtype=bool) if pred_overlap_nlz is None else np.asarray(pred_overlap_nlz, dtype=bool).reshape(-1)
+
+    def sorted_ids(fid):
+        return len(fid) < 2 or bool((fid[1:] >= fid[:-1]).all())
+
+    if sorted_ids(g_fid) and sorted_ids(p_fid):
+        def uniq(f):
+            return f[np.concatenate([[True], f[1:] != f[:-1]])] if len(f) else f
+        frames = np.union1d(uniq(g_fid), uniq(p_fid))
+    else:
+        frames = np.union1d(g_fid, p_fid)  # ascending: the op's std::set<int64> order
+
+    def by_frame(keep, fid, *cols):
+        if keep.all() and sorted_ids(fid):
+            sorted_fid = fid  # already grouped by frame: no copies
+        else:
+            idx = np.flatnonzero(keep)
+            order = idx[np.argsort(fid[idx], kind="stable")]
+            sorted_fid = fid[order]
+            cols = tuple(c[order] for c in cols)
+        if len(frames) and frames[0] == 0 and frames[-1] == len(frames) - 1:
+            pos = sorted_fid  # ids are already frame positions
+        else:
+            pos = np.searchsorted(frames, sorted_fid)
+        offs = np.concatenate([[0], np.cumsum(np.bincount(pos, minlength=len(frames)))]).astype(np.int64)
+        return (offs, *cols)
+
+    g_off, g_box, g_type, g_level = by_frame(g_keep, g_fid, g_box, g_type, g_level)
+    p_off, p_box, p_type, score, nlz = by_frame(p_keep, p_fid, p_box, p_type, score, nlz)
+    return ScoringInputs(g_box=g_box, g_type=g_type.astype(np.int8), g_level=g_level, g_off=g_off,
+                         p_box=p_box, p_type=p_type.astype(np.int8), p_score=score, p_nlz=nlz, p_off=p_off)
+
+
 def evaluate_arrays(
     gt_bbox: np.ndarray,
     gt_type: np.ndarray,
@@ -144,6 +230,19 @@ def evaluate_arrays(
     OBJECT_TYPE (SIGN forms its own shard there, which does not touch the others). Frames are the
     union of both sides' ids, merged in ascending id order as the op does.
     """
+    inputs = prepare_arrays(gt_bbox, gt_type, gt_frame_id, gt_difficulty, pred_bbox, pred_type,
+                            pred_frame_id, pred_score, pred_overlap_nlz, config)
+    return evaluate_inputs(inputs, breakdown=breakdown, legacy_ap=legacy_ap, config=config, progress=progress)
+
+
+def evaluate_inputs(
+    inputs: ScoringInputs,
+    breakdown: str = "none",
+    legacy_ap: bool = False,
+    config: WaymoConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> WaymoResult:
+    """Score prepared inputs, FRAME_CHUNK frames at a time (memory stays bounded)."""
     cfg = config or load_config()
     if breakdown not in BREAKDOWNS:
         raise ValueError(f"breakdown must be one of {BREAKDOWNS}")
@@ -152,73 +251,57 @@ def evaluate_arrays(
     reported = cfg.reported_type_ids()
     type_to_class = np.full(256, -1, dtype=np.int64)
     type_to_class[reported] = np.arange(len(reported))
-
-    def side(bbox, types, frame_id):
-        bbox = np.asarray(bbox, dtype=np.float32).reshape(-1, 7).astype(np.float64)
-        types = np.asarray(types, dtype=np.int64).reshape(-1)
-        cls = np.where((types >= 0) & (types < 256), type_to_class[np.clip(types, 0, 255)], -1)
-        return bbox, types, cls, np.asarray(frame_id, dtype=np.int64).reshape(-1)
-
-    g_box, g_type, g_cls, g_fid = side(gt_bbox, gt_type, gt_frame_id)
-    p_box, p_type, p_cls, p_fid = side(pred_bbox, pred_type, pred_frame_id)
-    g_level = np.asarray(gt_difficulty, dtype=np.int64).reshape(-1)
-    score32 = np.asarray(pred_score, dtype=np.float32).reshape(-1)
-    nlz = np.zeros(len(p_box), dtype=bool) if pred_overlap_nlz is None else np.asarray(pred_overlap_nlz, dtype=bool).reshape(-1)
-
-    g_keep, p_keep = g_cls >= 0, p_cls >= 0
-    frames = np.union1d(g_fid, p_fid)  # ascending: the op's std::set<int64> order
-
-    def by_frame(keep, fid, *cols):
-        """Columns reordered by frame (stable: input order kept within a frame), CSR offsets."""
-        if keep.all() and (len(fid) < 2 or bool((fid[1:] >= fid[:-1]).all())):
-            order, cols = fid, cols  # already grouped by frame: no copies
-            sorted_fid = fid
-        else:
-            idx = np.flatnonzero(keep)
-            order = idx[np.argsort(fid[idx], kind="stable")]
-            sorted_fid = fid[order]
-            cols = tuple(c[order] for c in cols)
-        pos = np.searchsorted(frames, sorted_fid)
-        offs = np.concatenate([[0], np.cumsum(np.bincount(pos, minlength=len(frames)))]).astype(np.int64)
-        return (offs, *cols)
-
-    g_off, g_box, g_cls, g_level, g_type = by_frame(g_keep, g_fid, g_box, g_cls, g_level, g_type)
-    p_off, p_box, p_cls, p_type, score32, nlz = by_frame(p_keep, p_fid, p_box, p_cls, p_type, score32, nlz)
-    # Number of cutoffs each prediction passes (score >= cutoff, float32); NaN passes none.
-    kmax = np.searchsorted(cutoffs, score32, side="right").astype(np.int64)
-    kmax[np.isnan(score32)] = 0
-
-    e_p, e_g, e_w, e_ha, e_off = _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg)
-
-    generators = [("OBJECT_TYPE", g_cls, p_cls, len(reported), [""])]
+    gens = [("OBJECT_TYPE", len(reported), [""])]
     if breakdown == "range":
-        g_sh = np.where(g_cls >= 0, 3 * g_cls + _range_bin(g_box, cfg), -1)
-        p_sh = np.where(p_cls >= 0, 3 * p_cls + _range_bin(p_box, cfg), -1)
-        generators.append(("RANGE", g_sh, p_sh, 3 * len(reported), list(cfg.range_shard_names)))
+        gens.append(("RANGE", 3 * len(reported), list(cfg.range_shard_names)))
+    counts = [np.zeros((n_sh, n_cut, 4), dtype=np.int64) for _, n_sh, _ in gens]
+    sum_ha = [np.zeros((n_sh, n_cut), dtype=np.float32) for _, n_sh, _ in gens]
+    n_frames = inputs.n_frames
+    n_pairs = 0
+    for f0 in range(0, n_frames, FRAME_CHUNK):
+        f1 = min(n_frames, f0 + FRAME_CHUNK)
+        ga, gb = inputs.g_off[f0], inputs.g_off[f1]
+        pa, pb = inputs.p_off[f0], inputs.p_off[f1]
+        g_off = inputs.g_off[f0:f1 + 1] - ga
+        p_off = inputs.p_off[f0:f1 + 1] - pa
+        g_box = inputs.g_box[ga:gb].astype(np.float64)
+        p_box = inputs.p_box[pa:pb].astype(np.float64)
+        g_type = inputs.g_type[ga:gb].astype(np.int64)
+        p_type = inputs.p_type[pa:pb].astype(np.int64)
+        g_cls, p_cls = type_to_class[g_type], type_to_class[p_type]
+        g_level = inputs.g_level[ga:gb].astype(np.int64)
+        score32 = inputs.p_score[pa:pb]
+        # Number of cutoffs each prediction passes (score >= cutoff, float32); NaN passes none.
+        kmax = np.searchsorted(cutoffs, score32, side="right").astype(np.int64)
+        kmax[np.isnan(score32)] = 0
+        nlz = inputs.p_nlz[pa:pb]
+        e_p, e_g, e_w, e_ha, e_off = _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg)
+        n_pairs += len(e_p)
+        for gi, (gen, n_sh, _names) in enumerate(gens):
+            if gen == "OBJECT_TYPE":
+                g_shard, p_shard = g_cls, p_cls
+            else:
+                g_shard = 3 * g_cls + _range_bin(g_box, cfg)
+                p_shard = 3 * p_cls + _range_bin(p_box, cfg)
+            c, s = frame_measurements(0, f1 - f0, n_sh, n_cut, p_off, p_shard, kmax, nlz,
+                                      g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha)
+            counts[gi] += c.sum(axis=0, dtype=np.int64)
+            ordered_sum_ha(sum_ha[gi], s)
+        if progress is not None:
+            progress(f1 - f0)
 
     entries: list[BreakdownEntry] = []
-    n_frames = len(frames)
-    for gen_i, (gen, g_shard, p_shard, n_shards, shard_names) in enumerate(generators):
-        counts = np.zeros((n_shards, n_cut, 4), dtype=np.int64)
-        sum_ha = np.zeros((n_shards, n_cut), dtype=np.float32)
-        for f0 in range(0, max(n_frames, 1), FRAME_CHUNK):
-            f1 = min(n_frames, f0 + FRAME_CHUNK)
-            c, s = frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard.astype(np.int64), kmax, nlz,
-                                      g_off, g_shard.astype(np.int64), g_level, e_off, e_p, e_g, e_w, e_ha)
-            counts += c.sum(axis=0)
-            ordered_sum_ha(sum_ha, s)
-            if progress is not None and gen_i == len(generators) - 1:
-                progress(f1 - f0)
-        for sh in range(n_shards):
+    integrate = legacy_average_precision if legacy_ap else average_precision
+    args = (cfg.desired_recall_delta, cfg.recall_delta_tolerance)
+    for gi, (gen, n_sh, shard_names) in enumerate(gens):
+        for sh in range(n_sh):
             ci, shard = (sh, "") if gen == "OBJECT_TYPE" else (sh // 3, shard_names[sh % 3])
             cname = cfg.reported_types[ci]
             for level in cfg.levels:
-                tp = counts[sh, :, TP]
-                fp = counts[sh, :, FP]
-                fn = counts[sh, :, FN1 if level == 1 else FN2]
-                precision, recall, precision_ha = precision_recall(tp, fp, fn, sum_ha[sh])
-                integrate = legacy_average_precision if legacy_ap else average_precision
-                args = (cfg.desired_recall_delta, cfg.recall_delta_tolerance)
+                tp = counts[gi][sh, :, TP]
+                fp = counts[gi][sh, :, FP]
+                fn = counts[gi][sh, :, FN1 if level == 1 else FN2]
+                precision, recall, precision_ha = precision_recall(tp, fp, fn, sum_ha[gi][sh])
                 name = (f"OBJECT_TYPE_TYPE_{cname}_LEVEL_{level}" if gen == "OBJECT_TYPE"
                         else f"RANGE_TYPE_{cname}_{shard}_LEVEL_{level}")
                 entries.append(BreakdownEntry(
@@ -227,11 +310,15 @@ def evaluate_arrays(
                     precision=precision, recall=recall, precision_ha=precision_ha,
                     tp=tp.copy(), fp=fp.copy(), fn=fn.copy(),
                 ))
+    extra = dict(inputs.counts)
     counts_doc = {
         "frames": int(n_frames),
-        "gt_boxes": int(len(g_box)),
-        "predictions": int(len(p_box)),
-        "pairs_can_match": int(len(e_p)),
+        **{k: extra.pop(k) for k in ("frames_ground_truth", "frames_only_in_predictions") if k in extra},
+        "gt_boxes": int(len(inputs.g_box)),
+        **{k: extra.pop(k) for k in ("gt_dropped_zero_points", "gt_not_evaluated_type") if k in extra},
+        "predictions": int(len(inputs.p_box)),
+        **extra,
+        "pairs_can_match": int(n_pairs),
     }
     return WaymoResult(entries=entries, score_cutoffs=cutoffs, counts=counts_doc,
                        options={"breakdown": breakdown, "legacy_ap": legacy_ap})
@@ -303,18 +390,29 @@ def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "off
     raise ValueError(f"difficulty rule must be one of {DIFFICULTY_RULES}")
 
 
-def evaluate(
+def _boxes32(ds: Dataset, keep: np.ndarray) -> np.ndarray:
+    """(n, 7) float32 [x, y, z, l, w, h, yaw] of the kept rows, without a float64 (N, 7) copy."""
+    out = np.empty((int(keep.sum()), 7), dtype=np.float32)
+    out[:, 0:3] = ds.center[keep]
+    out[:, 3:6] = ds.size[keep]
+    out[:, 6] = ds.yaw[keep]
+    return out
+
+
+def prepare(
     gt: Dataset,
     pred: Dataset,
-    breakdown: str = "none",
     difficulty_rule: str = "official",
-    legacy_ap: bool = False,
     config: WaymoConfig | None = None,
     gt_path: str | None = None,
     pred_path: str | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> WaymoResult:
-    """Score ``pred`` against ``gt`` (fpeval datasets). Raises InputError for bad input."""
+) -> ScoringInputs:
+    """Check two fpeval datasets and turn them into :class:`ScoringInputs` (InputError if bad).
+
+    GT: the community rule (0-point GT dropped, difficulty by ``difficulty_rule``), SIGN dropped.
+    Frames are joined by frame id: GT frames in file order, then frames only predictions have.
+    The result no longer refers to the datasets, so a caller may free them before scoring.
+    """
     cfg = config or load_config()
     if gt.meta.kind != "gt":
         raise InputError(gt_path, f"expected ground truth (kind 'gt'), got kind '{gt.meta.kind}'", field="meta.kind")
@@ -323,7 +421,6 @@ def evaluate(
     g_type = _types(gt, gt_path)
     p_type = _types(pred, pred_path)
 
-    # Ground truth: the community rule.
     pts = gt.boxes["num_points"].astype(np.int64)
     unknown_pts = pts < 0
     if unknown_pts.any():
@@ -346,8 +443,7 @@ def evaluate(
     p_keep = np.isin(p_type, cfg.reported_type_ids())
 
     # Frames: GT frames in file order, then frames only predictions have; ids are positions.
-    g_ids = gt.frame_id
-    index = {fid: i for i, fid in enumerate(g_ids.tolist())}
+    index = {fid: i for i, fid in enumerate(gt.frame_id.tolist())}
     extra = [fid for fid in pred.frame_id.tolist() if fid not in index]
     for fid in extra:
         index[fid] = len(index)
@@ -356,14 +452,14 @@ def evaluate(
     p_frame = pred_frame_pos[pred.box_frame_index()] if pred.num_boxes else np.zeros(0, dtype=np.int64)
     nlz = pred.boxes.get("overlap_nlz")
 
-    # Frames with no box at all still count (FN-only or empty): give the op-style arrays every frame
-    # through the union of ids, which evaluate_arrays takes from the boxes; empty frames add nothing.
-    result = evaluate_arrays(
-        gt.boxes7()[g_keep], g_type[g_keep], g_frame[g_keep], level[g_keep],
-        pred.boxes7()[p_keep], p_type[p_keep], p_frame[p_keep], score[p_keep],
-        None if nlz is None else nlz[p_keep],
-        breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress,
+    inputs = prepare_arrays(
+        _boxes32(gt, g_keep), g_type[g_keep], g_frame[g_keep], level[g_keep],
+        _boxes32(pred, p_keep), p_type[p_keep], p_frame[p_keep], score[p_keep],
+        None if nlz is None else nlz[p_keep], config=cfg,
     )
+    # Frames without any evaluated box add nothing; the op-style arrays only know frames with
+    # boxes, so pad the offsets to every frame of the union (harmless, and counts stay honest).
+    inputs = _pad_frames(inputs, g_frame[g_keep], p_frame[p_keep], len(index))
     per_class: dict[str, dict[str, int]] = {}
     for name in cfg.reported_types:
         t = cfg.type_id(name)
@@ -373,16 +469,41 @@ def evaluate(
             "gt_level_2": int(g.sum()),
             "predictions": int((p_keep & (p_type == t)).sum()),
         }
-    result.counts = {
-        "frames": int(len(index)),
+    inputs.counts = {
         "frames_ground_truth": int(gt.num_frames),
         "frames_only_in_predictions": int(len(extra)),
-        "gt_boxes": int(g_keep.sum()),
         "gt_dropped_zero_points": int((reported & (pts <= cfg.drop_num_points_at_most)).sum()),
         "gt_not_evaluated_type": int((~reported).sum()),
-        "predictions": int(p_keep.sum()),
         "predictions_not_evaluated_type": int((~p_keep).sum()),
         "per_class": per_class,
     }
+    return inputs
+
+
+def _pad_frames(inputs: ScoringInputs, g_frame: np.ndarray, p_frame: np.ndarray, n_frames: int) -> ScoringInputs:
+    """Offsets over all ``n_frames`` frame positions (prepare_arrays knows only frames with boxes)."""
+    def offs(frame):
+        return np.concatenate([[0], np.cumsum(np.bincount(frame, minlength=n_frames))]).astype(np.int64)
+
+    inputs.g_off = offs(g_frame)
+    inputs.p_off = offs(p_frame)
+    return inputs
+
+
+def evaluate(
+    gt: Dataset,
+    pred: Dataset,
+    breakdown: str = "none",
+    difficulty_rule: str = "official",
+    legacy_ap: bool = False,
+    config: WaymoConfig | None = None,
+    gt_path: str | None = None,
+    pred_path: str | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> WaymoResult:
+    """Score ``pred`` against ``gt`` (fpeval datasets). Raises InputError for bad input."""
+    cfg = config or load_config()
+    inputs = prepare(gt, pred, difficulty_rule=difficulty_rule, config=cfg, gt_path=gt_path, pred_path=pred_path)
+    result = evaluate_inputs(inputs, breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress)
     result.options = {"breakdown": breakdown, "difficulty_rule": difficulty_rule, "legacy_ap": legacy_ap}
     return result
