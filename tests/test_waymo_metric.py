@@ -461,3 +461,23 @@ def test_cli_scores_objects_bin_like_npz(tmp_path):
     assert 0.05 < ref["VEHICLE"]["LEVEL_1"]["AP"] < 0.99
     proc = _cli(tmp_path / "gt.bin", tmp_path / "gt.bin")
     assert proc.returncode == 1 and proc.stderr.startswith("fpeval: error: ") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_candidate_pairs_hold_every_overlapping_pair():
+    """Pruning must never drop a same-class pair with IoU > 0 (checked against the dense matrix)."""
+    from metrics.iou import iou_3d_matrix
+    from metrics.waymo.measurements import candidate_pairs
+
+    for gt, pred in (crowd(8, frames=3, n_gt=30, n_pred=90), duplicates(9)):
+        g7, p7 = gt.boxes7(), pred.boxes7()
+        cp, cg = candidate_pairs(p7, pred.label.astype(np.int64), pred.frame_offsets,
+                                 g7, gt.label.astype(np.int64), gt.frame_offsets)
+        got = set(zip(cp.tolist(), cg.tolist(), strict=True))
+        want = set()
+        for f in range(gt.num_frames):
+            ps, gs = pred.frame_boxes(f), gt.frame_boxes(f)
+            iou = iou_3d_matrix(p7[ps], g7[gs])
+            same = pred.label[ps][:, None] == gt.label[gs][None, :]
+            for i, j in zip(*np.nonzero((iou > 0) & same), strict=True):
+                want.add((ps.start + int(i), gs.start + int(j)))
+        assert want and want <= got
