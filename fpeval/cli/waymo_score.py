@@ -71,7 +71,8 @@ def score_waymo(opts: ScoreOptions) -> None:
         gt = gt_future.result()
         pred = pred_future.result()
     inputs = prepare(gt, pred, difficulty_rule=opts.difficulty_rule.value, gt_path=str(opts.gt), pred_path=str(opts.preds))
-    del gt, pred  # the prepared arrays are all scoring needs: keep peak memory down
+    # The prepared arrays are all scoring needs: free the datasets (the futures hold them too).
+    del gt, pred, gt_future, pred_future
     with opts.out.progress("scoring", inputs.n_frames) as advance:
         result = evaluate_inputs(inputs, breakdown=opts.breakdown.value, legacy_ap=opts.legacy_ap, progress=advance)
     doc = result.to_json()

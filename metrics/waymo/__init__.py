@@ -167,8 +167,11 @@ def prepare_arrays(
 
     def side(bbox, types, frame_id):
         bbox = np.asarray(bbox, dtype=np.float32).reshape(-1, 7)
-        types = np.asarray(types).reshape(-1).astype(np.int64, copy=False)
-        return bbox, types, np.isin(types, reported), np.asarray(frame_id).reshape(-1).astype(np.int64, copy=False)
+        types = np.asarray(types).reshape(-1)
+        frame_id = np.asarray(frame_id).reshape(-1)
+        if frame_id.dtype.kind not in "iu":
+            frame_id = frame_id.astype(np.int64)
+        return bbox, types, np.isin(types, reported), frame_id
 
     g_box, g_type, g_keep, g_fid = side(gt_bbox, gt_type, gt_frame_id)
     p_box, p_type, p_keep, p_fid = side(pred_bbox, pred_type, pred_frame_id)
@@ -373,8 +376,8 @@ def _types(ds: Dataset, path: str | None) -> np.ndarray:
     unknown = [n for n in names if n.upper() not in WAYMO_TYPES]
     if unknown:
         raise InputError(path, f"class '{unknown[0]}' is not a Waymo type (expected {', '.join(list(WAYMO_TYPES)[1:])})", field="meta.class_names")
-    lut = np.array([WAYMO_TYPES[n.upper()] for n in names], dtype=np.int64)
-    return lut[ds.label.astype(np.int64)]
+    lut = np.array([WAYMO_TYPES[n.upper()] for n in names], dtype=np.int8)
+    return lut[ds.label]
 
 
 def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "official", level2_max_points: int = 5) -> np.ndarray:
@@ -392,10 +395,12 @@ def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "off
 
 def _boxes32(ds: Dataset, keep: np.ndarray) -> np.ndarray:
     """(n, 7) float32 [x, y, z, l, w, h, yaw] of the kept rows, without a float64 (N, 7) copy."""
-    out = np.empty((int(keep.sum()), 7), dtype=np.float32)
-    out[:, 0:3] = ds.center[keep]
-    out[:, 3:6] = ds.size[keep]
-    out[:, 6] = ds.yaw[keep]
+    every = bool(keep.all())
+    out = np.empty((ds.num_boxes if every else int(keep.sum()), 7), dtype=np.float32)
+    for c, (name, col) in enumerate([("center", 0), ("center", 1), ("center", 2), ("size", 0), ("size", 1), ("size", 2)]):
+        values = ds.boxes[name][:, col]
+        out[:, c] = values if every else values[keep]  # one column at a time: small temporaries
+    out[:, 6] = ds.yaw if every else ds.yaw[keep]
     return out
 
 
@@ -447,9 +452,9 @@ def prepare(
     extra = [fid for fid in pred.frame_id.tolist() if fid not in index]
     for fid in extra:
         index[fid] = len(index)
-    pred_frame_pos = np.array([index[f] for f in pred.frame_id.tolist()], dtype=np.int64)
-    g_frame = gt.box_frame_index()
-    p_frame = pred_frame_pos[pred.box_frame_index()] if pred.num_boxes else np.zeros(0, dtype=np.int64)
+    pred_frame_pos = np.array([index[f] for f in pred.frame_id.tolist()], dtype=np.int32)
+    g_frame = np.repeat(np.arange(gt.num_frames, dtype=np.int32), np.diff(gt.frame_offsets))
+    p_frame = np.repeat(pred_frame_pos, np.diff(pred.frame_offsets))
     nlz = pred.boxes.get("overlap_nlz")
 
     inputs = prepare_arrays(

@@ -36,10 +36,10 @@ def _circle_radius(box: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, start) -> int:
+def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, start, limit) -> int:
     """Candidates of one frame: GT sorted by (class, x); each prediction scans the x window
-    its circle plus the largest GT circle of its class can reach. Writes from ``start`` if
-    ``out_p`` is non-empty; returns the end position."""
+    its circle plus the largest GT circle of its class can reach. Writes pairs from ``start``
+    while below ``limit``; returns ``start`` + the number of candidates (written or not)."""
     n_g = g1 - g0
     n = start
     if n_g == 0 or p1 == p0:
@@ -92,7 +92,7 @@ def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, 
             reach = (ri + radius[t]) * (1.0 + 1e-9) + 1e-9
             if dx * dx + dy * dy > reach * reach:
                 continue
-            if out_p.shape[0] > 0:
+            if n < limit:
                 out_p[n] = i
                 out_g[n] = j
             n += 1
@@ -105,21 +105,31 @@ def candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off) -> tuple[np.ndarra
 
     p_box: (P, 7) float64, p_cls: (P,) int64, p_off: (F+1,) CSR over frames; same for g_*.
     Returns (pred index, gt index) int64 arrays, grouped by frame. Every pair with IoU > 0 is in.
+    One pass: each frame writes into a slot of 8 pairs per prediction; the rare frame with more
+    candidates is searched again into its exact place.
     """
     n_frames = p_off.shape[0] - 1
+    slot = np.zeros(n_frames + 1, dtype=np.int64)
+    for f in range(n_frames):
+        slot[f + 1] = slot[f] + 8 * (p_off[f + 1] - p_off[f])
+    buf_p = np.empty(slot[-1], dtype=np.int64)
+    buf_g = np.empty(slot[-1], dtype=np.int64)
     counts = np.zeros(n_frames, dtype=np.int64)
-    empty = np.zeros(0, dtype=np.int64)
     for f in prange(n_frames):
-        counts[f] = _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1],
-                                      g_off[f], g_off[f + 1], empty, empty, 0)
+        counts[f] = _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1], g_off[f],
+                                      g_off[f + 1], buf_p, buf_g, slot[f], slot[f + 1]) - slot[f]
     offs = np.zeros(n_frames + 1, dtype=np.int64)
     for f in range(n_frames):
         offs[f + 1] = offs[f] + counts[f]
     out_p = np.empty(offs[-1], dtype=np.int64)
     out_g = np.empty(offs[-1], dtype=np.int64)
     for f in prange(n_frames):
-        _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1], g_off[f],
-                          g_off[f + 1], out_p, out_g, offs[f])
+        if counts[f] <= slot[f + 1] - slot[f]:
+            out_p[offs[f]:offs[f + 1]] = buf_p[slot[f]:slot[f] + counts[f]]
+            out_g[offs[f]:offs[f + 1]] = buf_g[slot[f]:slot[f] + counts[f]]
+        else:
+            _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1], g_off[f],
+                              g_off[f + 1], out_p, out_g, offs[f], offs[f + 1])
     return out_p, out_g
 
 
