@@ -35,13 +35,19 @@ FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.ar
 
 
 def make_set(frames: int, seed: int, folder: Path) -> tuple[Path, Path]:
+    """Write the set in a child process: a big parent would inflate the children's peak RSS
+    (the kernel records the parent's memory in a forked child's maximum RSS until it execs)."""
+    subprocess.run([sys.executable, __file__, "--make-set", str(frames), str(seed), str(folder)], check=True)
+    return folder / f"gt_{frames}.npz", folder / f"pred_{frames}.npz"
+
+
+def _write_set(frames: int, seed: int, folder: Path) -> None:
     spec = SceneSpec(frames=frames, gt_per_frame=60, pred_per_frame=200, seed=seed)
     gt = synthetic_ground_truth(spec)
     pred = synthetic_predictions(gt, spec)
     gt_path, pred_path = folder / f"gt_{frames}.npz", folder / f"pred_{frames}.npz"
     dataset.save(gt, gt_path)
     dataset.save(pred, pred_path)
-    return gt_path, pred_path
 
 
 def run_fpeval(pred: Path, gt: Path, extra: list[str]) -> tuple[float, float, dict]:
@@ -109,6 +115,9 @@ def compare(doc: dict, op: dict, pr: dict) -> float:
 
 
 def main() -> None:
+    if len(sys.argv) == 5 and sys.argv[1] == "--make-set":
+        _write_set(int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]))
+        return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=4000)
     ap.add_argument("--seed", type=int, default=11)
@@ -121,8 +130,10 @@ def main() -> None:
         warm_gt, warm_pred = make_set(20, args.seed + 1, folder)
         run_fpeval(warm_pred, warm_gt, [])  # populates numba's cache; not timed
         gt_path, pred_path = make_set(args.frames, args.seed, folder)
-        n_gt = dataset.load(gt_path).num_boxes
-        n_pred = dataset.load(pred_path).num_boxes
+        with np.load(gt_path) as z:
+            n_gt = int(z["frame_offsets"][-1])
+        with np.load(pred_path) as z:
+            n_pred = int(z["frame_offsets"][-1])
         print(f"set: {args.frames} frames, {n_gt} GT, {n_pred} predictions ({n_gt / args.frames:.1f} / {n_pred / args.frames:.1f} per frame)")
         pr_path = folder / "pr.npz"
         wall, rss, doc = run_fpeval(pred_path, gt_path, ["--pr-out", str(pr_path)])

@@ -57,7 +57,7 @@ def metrics_table(title: str, table: dict) -> Table:
 def score_waymo(opts: ScoreOptions) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from metrics.waymo import evaluate_inputs, prepare, warm_up
+    from metrics.waymo import evaluate_inputs, prepare, slim, warm_up
 
     if opts.workers > 0:
         import numba
@@ -68,11 +68,12 @@ def score_waymo(opts: ScoreOptions) -> None:
         gt_future = pool.submit(load_side, opts.gt, "gt")
         pred_future = pool.submit(load_side, opts.preds, "pred")
         warm_up()
-        gt = gt_future.result()
-        pred = pred_future.result()
+        gt = slim(gt_future.result())
+        pred = slim(pred_future.result())
+        del gt_future, pred_future  # they hold the full datasets
     inputs = prepare(gt, pred, difficulty_rule=opts.difficulty_rule.value, gt_path=str(opts.gt), pred_path=str(opts.preds))
-    # The prepared arrays are all scoring needs: free the datasets (the futures hold them too).
-    del gt, pred, gt_future, pred_future
+    # The prepared arrays are all scoring needs: free the datasets.
+    del gt, pred
     with opts.out.progress("scoring", inputs.n_frames) as advance:
         result = evaluate_inputs(inputs, breakdown=opts.breakdown.value, legacy_ap=opts.legacy_ap, progress=advance)
     doc = result.to_json()

@@ -15,7 +15,7 @@ Both return a :class:`WaymoResult` (plain data: lists, dicts, numpy arrays).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from metrics.waymo.measurements import (
 
 __all__ = [
     "BreakdownEntry", "ScoringInputs", "WaymoResult", "evaluate", "evaluate_arrays", "evaluate_inputs",
-    "prepare", "prepare_arrays", "resolve_difficulty", "warm_up",
+    "prepare", "prepare_arrays", "resolve_difficulty", "slim", "warm_up",
 ]
 
 DIFFICULTY_RULES = ("official", "centerpoint")
@@ -391,6 +391,16 @@ def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "off
     if rule == "centerpoint":
         return by_points.astype(np.int64)
     raise ValueError(f"difficulty rule must be one of {DIFFICULTY_RULES}")
+
+
+# Box columns :func:`prepare` reads; a caller may drop the others first (see slim()).
+SCORING_COLUMNS = ("center", "size", "yaw", "label", "score", "num_points", "difficulty", "overlap_nlz")
+
+
+def slim(ds: Dataset) -> Dataset:
+    """The same dataset with only the box columns scoring reads (the rest can be freed)."""
+    return replace(ds, boxes={k: v for k, v in ds.boxes.items() if k in SCORING_COLUMNS},
+                   frames={"frame_id": ds.frames["frame_id"]})
 
 
 def _boxes32(ds: Dataset, keep: np.ndarray) -> np.ndarray:
