@@ -58,14 +58,16 @@ def run_fpeval(pred: Path, gt: Path, extra: list[str]) -> tuple[float, float, di
     """
     import resource
 
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run([*FPEVAL, "score", str(pred), str(gt), "--json", "--quiet", *extra],
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"fpeval failed:\n{proc.stderr}")
-    rss_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return wall, rss_kib / 1024 / 1024, json.loads(proc.stdout)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    run_fpeval.cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, after.ru_maxrss / 1024 / 1024, json.loads(proc.stdout)
 
 
 def op_inputs(gt_path: Path, pred_path: Path, folder: Path) -> Path:
@@ -137,7 +139,8 @@ def main() -> None:
         print(f"set: {args.frames} frames, {n_gt} GT, {n_pred} predictions ({n_gt / args.frames:.1f} / {n_pred / args.frames:.1f} per frame)")
         pr_path = folder / "pr.npz"
         wall, rss, doc = run_fpeval(pred_path, gt_path, ["--pr-out", str(pr_path)])
-        print(f"fpeval score (whole process): {wall:.2f} s wall, peak RSS {rss:.2f} GB, {1000 * wall / args.frames:.3f} ms/frame")
+        print(f"fpeval score (whole process): {wall:.2f} s wall, {run_fpeval.cpu:.2f} s CPU, peak RSS {rss:.2f} GB, {1000 * wall / args.frames:.3f} ms/frame")
+        print(f"load average at the end: {os.getloadavg()[0]:.1f} (2 cores; other jobs slow both tools)")
         print("fpeval: " + ", ".join(f"{c} L1/L2 AP {doc['metrics'][c]['LEVEL_1']['AP']:.4f}/{doc['metrics'][c]['LEVEL_2']['AP']:.4f}" for c in ("VEHICLE", "PEDESTRIAN", "CYCLIST")))
         if args.fpeval_only:
             return
@@ -147,9 +150,9 @@ def main() -> None:
         with np.load(pr_path) as npz:
             pr = {k: npz[k] for k in npz.files}
         worst = compare(doc, op, pr)
-        print(f"official op (detection_metrics call alone): {op['op_seconds']:.2f} s, {1000 * op['op_seconds'] / args.frames:.1f} ms/frame")
+        print(f"official op (detection_metrics call alone): {op['op_seconds']:.2f} s wall, {op['op_cpu_seconds']:.2f} s CPU, {1000 * op['op_seconds'] / args.frames:.1f} ms/frame")
         print(f"agreement: TP/FP/FN identical at all 101 cutoffs, max |dAP|, |dAPH| = {worst:.3g}")
-        print(f"ratio (op call / whole fpeval process): {op['op_seconds'] / wall:.1f}x")
+        print(f"ratio (op call / whole fpeval process): {op['op_seconds'] / wall:.1f}x wall, {op['op_cpu_seconds'] / run_fpeval.cpu:.1f}x CPU")
 
 
 if __name__ == "__main__":

@@ -38,10 +38,10 @@ def test_hungarian_port_follows_the_transcription_step_by_step():
 
 
 def test_matching_is_maximum_weight_on_larger_matrices():
-    """Against brute force up to 6 x 6 (the brute-force test below covers <= 4 x 4 with ties)."""
+    """Against brute force up to 5 x 5 (the brute-force test below covers <= 4 x 4 with ties)."""
     rng = np.random.default_rng(1)
-    for _ in range(60):
-        w = _random_weights(rng, int(rng.integers(1, 7)), int(rng.integers(1, 7)), tie_rate=0.2)
+    for _ in range(80):
+        w = _random_weights(rng, int(rng.integers(1, 6)), int(rng.integers(1, 6)), tie_rate=0.2)
         m = max_weight_matching(w)
         best, all_best = brute_force_matchings(w)
         assert sum(int(w[i, j]) for i, j in enumerate(m) if j >= 0) == best

@@ -7,7 +7,7 @@ float32, gt_type uint8, gt_frame_id int64, gt_difficulty uint8 (already resolved
 pred_type, pred_frame_id, pred_score float32, pred_overlap_nlz bool, and ``c{i}__range`` (0/1):
 whether to add the RANGE breakdown. OUT.json: a list with, per case, the breakdown names, AP,
 APH, precision_recall [B, K, 5] and precision_recall_ha_weighted [B, K, 2], plus the op's
-wall time in seconds.
+wall and CPU time (all threads) in seconds.
 """
 
 import json
@@ -47,6 +47,7 @@ def run_case(arrays, prefix):
 
     config = build_config(bool(get("range")))
     t0 = time.perf_counter()
+    c0 = time.process_time()
     out = py_metrics_ops.detection_metrics(
         prediction_bbox=tf.convert_to_tensor(get("pred_bbox").astype(np.float32).reshape(-1, 7)),
         prediction_type=tf.convert_to_tensor(get("pred_type").astype(np.uint8)),
@@ -60,6 +61,7 @@ def run_case(arrays, prefix):
         config=config.SerializeToString(),
     )
     seconds = time.perf_counter() - t0
+    cpu_seconds = time.process_time() - c0  # all threads of the op
     ap, aph, _apl, pr, pr_ha, _pr_l, _bd = [np.asarray(t) for t in out]
     return {
         "names": config_util_py.get_breakdown_names_from_config(config),
@@ -68,6 +70,7 @@ def run_case(arrays, prefix):
         "precision_recall": pr.astype(float).tolist(),
         "precision_recall_ha": pr_ha.astype(float).tolist(),
         "op_seconds": seconds,
+        "op_cpu_seconds": cpu_seconds,
     }
 
 
