@@ -35,8 +35,7 @@ FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.ar
 
 
 def make_set(frames: int, seed: int, folder: Path) -> tuple[Path, Path]:
-    """Write the set in a child process: a big parent would inflate the children's peak RSS
-    (the kernel records the parent's memory in a forked child's maximum RSS until it execs)."""
+    """Write the set in a child process, so that this script stays small while fpeval runs."""
     subprocess.run([sys.executable, __file__, "--make-set", str(frames), str(seed), str(folder)], check=True)
     return folder / f"gt_{frames}.npz", folder / f"pred_{frames}.npz"
 
@@ -53,21 +52,21 @@ def _write_set(frames: int, seed: int, folder: Path) -> None:
 def run_fpeval(pred: Path, gt: Path, extra: list[str]) -> tuple[float, float, dict]:
     """(wall seconds, peak RSS in GB, JSON document) of one ``fpeval score`` process.
 
-    The peak RSS is RUSAGE_CHILDREN's maximum, i.e. of the largest child so far: runs go from
-    small to large, and the op runs after fpeval.
+    CPU time and peak RSS come from wait4() on that child alone; ``run_fpeval.cpu`` keeps the CPU.
     """
-    import resource
-
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    proc = subprocess.run([*FPEVAL, "score", str(pred), str(gt), "--json", "--quiet", *extra],
-                          capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"fpeval failed:\n{proc.stderr}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    run_fpeval.cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, after.ru_maxrss / 1024 / 1024, json.loads(proc.stdout)
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([*FPEVAL, "score", str(pred), str(gt), "--json", "--quiet", *extra],
+                                stdout=out, stderr=err, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        if proc.returncode != 0:
+            raise SystemExit(f"fpeval failed:\n{err.read()}")
+        run_fpeval.cpu = usage.ru_utime + usage.ru_stime
+        return wall, usage.ru_maxrss / 1024 / 1024, json.loads(out.read())
 
 
 def op_inputs(gt_path: Path, pred_path: Path, folder: Path) -> Path:

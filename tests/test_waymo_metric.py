@@ -68,50 +68,57 @@ def test_equal_iou_goes_to_the_first_prediction():
     assert match_py(np.array([[800_000], [800_000]])) == [0, -1]
 
 
-def test_components_give_the_op_answer_on_ties():
-    """The component shortcut against the op's loop taken literally, on tie-heavy frames."""
+def _reference_frames(gt, pred, cname, cfg):
+    """Op-level inputs of one class, frame by frame, for the literal reference loop."""
     from metrics.waymo import _can_pairs
 
+    t = cfg.type_id(cname)
+    ci = list(cfg.reported_types).index(cname)
+    frames = []
+    for f in range(gt.num_frames):
+        gs, ps = gt.frame_boxes(f), pred.frame_boxes(f)
+        gsel = (gt.label[gs] + 1 == t) & (gt.boxes["num_points"][gs] > 0)
+        psel = pred.label[ps] + 1 == t
+        g7 = gt.boxes7()[gs][gsel].astype(np.float32).astype(np.float64)
+        p7 = pred.boxes7()[ps][psel].astype(np.float32).astype(np.float64)
+        lev = resolve_difficulty(gt.boxes["difficulty"][gs][gsel], gt.boxes["num_points"][gs][gsel])
+        e_p, e_g, e_w, e_ha, _ = _can_pairs(p7, np.full(len(p7), ci), np.full(len(p7), t), np.array([0, len(p7)]),
+                                            g7, np.full(len(g7), ci), np.array([0, len(g7)]), cfg)
+        kmax = np.searchsorted(cfg.score_cutoffs(), pred.score[ps][psel].astype(np.float32), side="right")
+        frames.append({"kmax": kmax, "nlz": np.zeros(len(p7), bool), "level": lev,
+                       "e_p": e_p, "e_g": e_g, "e_w": e_w, "e_ha": e_ha})
+    return frames
+
+
+def _assert_like_reference(res, frames, cname, use_numba_km):
+    counts, sha = reference_counts(frames, 101, use_numba_km=use_numba_km)
+    assert counts[:, 0].sum() > 0
+    for level in (1, 2):
+        e = res.entry(f"OBJECT_TYPE_TYPE_{cname}_LEVEL_{level}")
+        fn = counts[:, 2 if level == 1 else 3]
+        np.testing.assert_array_equal(e.tp, counts[:, 0])
+        np.testing.assert_array_equal(e.fp, counts[:, 1])
+        np.testing.assert_array_equal(e.fn, fn)
+        np.testing.assert_array_equal(e.precision_ha, precision_recall(counts[:, 0], counts[:, 1], fn, sha)[2])
+
+
+def test_components_give_the_op_answer_on_ties():
+    """The component shortcut against the op's loop taken literally, on tie-heavy frames."""
     cfg = load_config()
-    for maker in (lambda: crowd(3, frames=3, n_gt=25, n_pred=80), lambda: duplicates(4, exact_gt=True)):
-        gt, pred = maker()
+    for gt, pred in (crowd(3, frames=3, n_gt=25, n_pred=80), duplicates(4, exact_gt=True)):
         res = evaluate(gt, pred)
-        # Rebuild the op-level inputs for VEHICLE / PEDESTRIAN frames and run the literal loop.
-        for ci, cname in enumerate(("VEHICLE", "PEDESTRIAN")):
-            t = cfg.type_id(cname)
-            frames = []
-            for f in range(gt.num_frames):
-                gs, ps = gt.frame_boxes(f), pred.frame_boxes(f)
-                gsel = (gt.label[gs] + 1 == t) & (gt.boxes["num_points"][gs] > 0)
-                psel = pred.label[ps] + 1 == t
-                g7, p7 = gt.boxes7()[gs][gsel], pred.boxes7()[ps][psel]
-                g7 = g7.astype(np.float32).astype(np.float64)
-                p7 = p7.astype(np.float32).astype(np.float64)
-                lev = resolve_difficulty(gt.boxes["difficulty"][gs][gsel], gt.boxes["num_points"][gs][gsel])
-                cls_g = np.full(len(g7), ci, dtype=np.int64)
-                cls_p = np.full(len(p7), ci, dtype=np.int64)
-                e_p, e_g, e_w, e_ha, _ = _can_pairs(p7, cls_p, np.full(len(p7), t), np.array([0, len(p7)]),
-                                                    g7, cls_g, np.array([0, len(g7)]), cfg)
-                score32 = pred.score[ps][psel].astype(np.float32)
-                kmax = np.searchsorted(cfg.score_cutoffs(), score32, side="right")
-                frames.append({"kmax": kmax, "nlz": np.zeros(len(p7), bool), "level": lev,
-                               "e_p": e_p, "e_g": e_g, "e_w": e_w, "e_ha": e_ha})
-            counts, sha = reference_counts(frames, 101, use_numba_km=True)
-            for level in (1, 2):
-                e = res.entry(f"OBJECT_TYPE_TYPE_{cname}_LEVEL_{level}")
-                np.testing.assert_array_equal(e.tp, counts[:, 0])
-                np.testing.assert_array_equal(e.fp, counts[:, 1])
-                np.testing.assert_array_equal(e.fn, counts[:, 2 if level == 1 else 3])
-                p, r, pha = precision_recall(counts[:, 0], counts[:, 1], counts[:, 2 if level == 1 else 3], sha)
-                np.testing.assert_array_equal(e.precision_ha, pha)
+        for cname in ("VEHICLE", "PEDESTRIAN"):
+            if (pred.label == ("VEHICLE", "PEDESTRIAN").index(cname)).any():
+                _assert_like_reference(res, _reference_frames(gt, pred, cname, cfg), cname, use_numba_km=True)
 
 
 def test_reference_loop_with_python_km_on_a_small_tie_case():
+    """Same, with the plain-Python hungarian.cc twin as the solver (exact duplicates: ties)."""
+    cfg = load_config()
     gt, pred = duplicates(5, exact_gt=True)
     gt = gt.select_boxes(gt.box_frame_index() < 2)
     pred = pred.select_boxes(pred.box_frame_index() < 2)
-    res = evaluate(gt, pred)
-    assert res.entry("OBJECT_TYPE_TYPE_VEHICLE_LEVEL_2").tp[0] > 0
+    _assert_like_reference(evaluate(gt, pred), _reference_frames(gt, pred, "VEHICLE", cfg), "VEHICLE", use_numba_km=False)
 
 
 # ---- small kernels ---------------------------------------------------------------------------
