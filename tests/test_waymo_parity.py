@@ -60,7 +60,7 @@ def _op_arrays(rule, gt, pred):
         "pred_type": (pred.label + 1).astype(np.uint8),
         "pred_frame_id": p_frame,
         "pred_score": pred.score.astype(np.float32),
-        "pred_overlap_nlz": np.zeros(pred.num_boxes, dtype=bool),
+        "pred_overlap_nlz": pred.boxes.get("overlap_nlz", np.zeros(pred.num_boxes, dtype=bool)),
         "range": np.array(1),
     }
 

@@ -243,6 +243,13 @@ def lw_swapped(seed: int) -> tuple[Dataset, Dataset]:
     return gt, _with_boxes(pred, size=size, yaw=yaw)
 
 
+def no_label_zones(seed: int) -> tuple[Dataset, Dataset]:
+    """A fifth of the predictions flagged overlap_nlz: unmatched, they are not FPs."""
+    gt, pred = _synthetic(seed, frames=20, gt_per_frame=40, pred_per_frame=80)
+    rng = np.random.default_rng(seed)
+    return gt, _with_boxes(pred, overlap_nlz=rng.random(pred.num_boxes) < 0.2)
+
+
 def parity_cases() -> list[tuple[str, str, Dataset, Dataset]]:
     """(name, difficulty rule, gt, pred): at least 30 generated cases for the oracle."""
     cases: list[tuple[str, Dataset, Dataset]] = []
@@ -274,6 +281,7 @@ def parity_cases() -> list[tuple[str, str, Dataset, Dataset]]:
     cases.append(("lw-swapped", *lw_swapped(1300)))
     cases.append(("crowd-exact-duplicates", *duplicates(1400, exact_gt=True)))
     cases.append(("realistic-sparse", *_synthetic(1500, frames=40, gt_per_frame=10, pred_per_frame=20)))
+    cases.append(("no-label-zones", *no_label_zones(1600)))
     out = []
     for i, (name, gt, pred) in enumerate(cases):
         out.append((name, "official" if i % 3 else "centerpoint", gt, pred))
