@@ -50,7 +50,7 @@ def _write_set(frames: int, seed: int, folder: Path) -> None:
 
 
 def run_fpeval(pred: Path, gt: Path, extra: list[str]) -> tuple[float, float, dict]:
-    """(wall seconds, peak RSS in GB, JSON document) of one ``fpeval score`` process.
+    """(wall seconds, peak RSS in GiB, JSON document) of one ``fpeval score`` process.
 
     CPU time and peak RSS come from wait4() on that child alone; ``run_fpeval.cpu`` keeps the CPU.
     """
@@ -138,7 +138,7 @@ def main() -> None:
         print(f"set: {args.frames} frames, {n_gt} GT, {n_pred} predictions ({n_gt / args.frames:.1f} / {n_pred / args.frames:.1f} per frame)")
         pr_path = folder / "pr.npz"
         wall, rss, doc = run_fpeval(pred_path, gt_path, ["--pr-out", str(pr_path)])
-        print(f"fpeval score (whole process): {wall:.2f} s wall, {run_fpeval.cpu:.2f} s CPU, peak RSS {rss:.2f} GB, {1000 * wall / args.frames:.3f} ms/frame")
+        print(f"fpeval score (whole process): {wall:.2f} s wall, {run_fpeval.cpu:.2f} s CPU, peak RSS {rss:.2f} GiB, {1000 * wall / args.frames:.3f} ms/frame")
         print(f"load average at the end: {os.getloadavg()[0]:.1f} (2 cores; other jobs slow both tools)")
         print("fpeval: " + ", ".join(f"{c} L1/L2 AP {doc['metrics'][c]['LEVEL_1']['AP']:.4f}/{doc['metrics'][c]['LEVEL_2']['AP']:.4f}" for c in ("VEHICLE", "PEDESTRIAN", "CYCLIST")))
         if args.fpeval_only:
