@@ -3,59 +3,53 @@
 An Objects file is one serialized ``Objects`` message, i.e. the concatenation of its
 ``repeated Object objects = 1`` records (tag byte, length varint, ``Object`` bytes). Files of
 the validation set exceed 2 GB, and the protobuf runtime refuses messages of that size, so the
-reader walks the outer fields itself (:func:`iter_objects`), reading the file ``chunk_bytes`` at
-a time, and hands each run of whole records (itself a valid ``Objects`` message) to the runtime:
-memory stays bounded by the chunk size plus the output columns.
+readers walk the outer records themselves, holding at most ``chunk_bytes`` of the file at a
+time: memory stays bounded by the chunk size plus the output columns.
 
-Mapping (``docs/waymo.md``):
+Two engines, giving the same Dataset (tested, also on damaged files):
 
-* frame: ``(context_name, frame_timestamp_micros)``; ``frame_id = f"{context_name}_{ts}"``,
-  frame columns ``context_name`` and ``timestamp_us``; frames in order of first appearance,
-  boxes in file order within a frame. ``ego_pose`` is unknown (identity) in Objects files.
-* box (vehicle frame, ``box_frame="ego"``): ``center`` = (center_x, center_y, center_z),
-  ``size`` = (length, width, height), ``yaw`` = heading; proto doubles, so exact.
-* ``label = type - 1`` with ``class_names = ("VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")``.
-  TYPE_UNKNOWN (0) objects are DROPPED (the metric ignores them under OBJECT_TYPE) and counted
-  in ``meta.extra["dropped_unknown_type"]`` and the ``warnings`` list; types > 4 are an error.
-* ``score`` (predictions; NaN for ground truth), ``overlap_nlz`` (predictions),
-  ``track_id`` = ``object.id``, ``difficulty`` = raw ``detection_difficulty_level`` (0 =
-  unlabelled), ``num_points`` = ``num_lidar_points_in_box`` (-1 when absent), ``velocity`` =
-  ``metadata.speed_x / speed_y`` (NaN when absent).
-* Other fields (tracking difficulty, camera-synced box, keypoints, accelerations, no-label-zone
-  objects) are not kept; no-label-zone objects are counted in the warnings.
+* ``fast`` (default): the numba decoder of :mod:`converters.waymo_objects_wire` decodes the kept
+  fields; a record it cannot decode is parsed by the protobuf runtime, which has the last word.
+* ``protobuf``: :func:`iter_objects` hands each run of whole records (itself a valid
+  ``Objects`` message) to the runtime messages of :mod:`converters.waymo_protos`.
 
-:func:`write_objects` writes these fields back (each only when it holds a value), so
-``.bin -> .npz -> .bin`` reproduces the same objects in the same order.
+The writer likewise has a numba encoder and the runtime encoder (:func:`encode_objects`),
+writing identical bytes. Mapping, kind detection and validation: :mod:`converters.waymo_labels`
+and docs/waymo.md. :func:`write_objects` writes the kept fields back (each only when it holds a
+value) in the source order (``source_index``), so ``.bin -> .npz -> .bin`` reproduces the same
+objects in the same order (minus TYPE_UNKNOWN objects, which are dropped on reading).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
-import math
 import os
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
+from converters.waymo_labels import (
+    WAYMO_CLASS_NAMES,
+    Progress,
+    _Columns,
+    frame_columns,
+    labels_to_dataset,
+)
 from converters.waymo_protos import (
     OBJECTS_FIELD_NO_LABEL_ZONES,
     OBJECTS_FIELD_OBJECTS,
-    TYPE_CYCLIST,
     TYPE_UNKNOWN,
     messages,
 )
-from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 
-WAYMO_CLASS_NAMES = ("VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
 CHUNK_BYTES = 8 << 20  # how much of a .bin is read (and parsed) at a time
 MAX_SHARD_BYTES = 1.5e9  # official tools parse one Objects message per file: stay below 2 GB
-
-Progress = Callable[[int], None]
 
 _WIRE_VARINT, _WIRE_I64, _WIRE_LEN, _WIRE_I32 = 0, 1, 2, 5
 
@@ -256,89 +250,6 @@ def _parse_batch(m, buf: bytearray, batch: list[tuple[int, int]], first_record: 
 
 
 # ---- reading into a Dataset ----------------------------------------------------------------
-_ROW_FIELDS = (
-    "frame", "center_x", "center_y", "center_z", "length", "width", "height", "heading",
-    "type", "score", "has_score", "overlap_nlz", "id", "difficulty", "has_difficulty",
-    "num_points", "has_num_points", "speed_x", "speed_y", "has_box", "file", "record", "item",
-)
-_FLUSH_ROWS = 1 << 16  # rows kept as Python tuples before they are packed into arrays
-
-
-class _Columns:
-    """Per-object values gathered while streaming: tuples, packed into arrays every 64 k rows."""
-
-    def __init__(self, paths: list[str], label_prefix: Callable[[int], str]) -> None:
-        self.paths = paths  # file of each file_index (for messages)
-        self.label_prefix = label_prefix  # item -> how the source names a label ("object", ...)
-        self.frame_of: dict[tuple[str, int], int] = {}
-        self.contexts: list[str] = []
-        self.timestamps: list[int] = []
-        self.rows: list[tuple] = []
-        self.chunks: list[dict[str, np.ndarray]] = []
-        self.dropped_unknown = 0
-
-    def frame(self, context_name: str, timestamp: int, file_index: int = 0, record: int = 0, field: str = "context_name") -> int:
-        """Row of frame (context_name, timestamp), added on first appearance."""
-        if not isinstance(context_name, str):  # the runtime hands out bytes for invalid UTF-8
-            raise InputError(self.paths[file_index], "not valid UTF-8", field=field, row=record)
-        key = (context_name, timestamp)
-        frame = self.frame_of.get(key)
-        if frame is None:
-            frame = self.frame_of[key] = len(self.contexts)
-            self.contexts.append(context_name)
-            self.timestamps.append(timestamp)
-        return frame
-
-    def add(self, file_index: int, record: int, obj) -> None:
-        """One ``Object`` of an Objects file."""
-        frame = self.frame(obj.context_name, obj.frame_timestamp_micros, file_index, record)
-        self.add_label(frame, obj.object, obj.score, obj.HasField("score"), obj.overlap_with_nlz, file_index, record, -1)
-
-    def add_label(self, frame: int, lab, score: float, has_score: bool, overlap_nlz: bool, file_index: int, record: int, item: int) -> None:
-        """One ``Label`` (of an Object, or of a Frame's laser_labels: ``item`` = its index)."""
-        typ = lab.type
-        if typ == TYPE_UNKNOWN:
-            self.dropped_unknown += 1
-            return
-        b = lab.box
-        md = lab.metadata if lab.HasField("metadata") else None
-        ident = lab.id
-        if not isinstance(ident, str):
-            raise InputError(self.paths[file_index], "not valid UTF-8", field=f"{self.label_prefix(item)}.id", row=record)
-        self.rows.append((
-            frame, b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
-            typ, score, has_score, overlap_nlz, ident,
-            lab.detection_difficulty_level, lab.HasField("detection_difficulty_level"),
-            lab.num_lidar_points_in_box, lab.HasField("num_lidar_points_in_box"),
-            md.speed_x if md is not None and md.HasField("speed_x") else math.nan,
-            md.speed_y if md is not None and md.HasField("speed_y") else math.nan,
-            lab.HasField("box"), file_index, record, item,
-        ))
-        if len(self.rows) >= _FLUSH_ROWS:
-            self.flush()
-
-    def add_arrays(self, chunk: dict[str, np.ndarray]) -> None:
-        """Rows already packed as arrays (the fast path), after any pending tuples."""
-        self.flush()
-        self.chunks.append(chunk)
-
-    def flush(self) -> None:
-        if self.rows:
-            cols = zip(*self.rows, strict=True)
-            self.chunks.append({name: np.asarray(v) for name, v in zip(_ROW_FIELDS, cols, strict=True)})
-            self.rows = []
-
-    def arrays(self) -> dict[str, np.ndarray] | None:
-        self.flush()
-        if not self.chunks:
-            return None
-        out = {name: np.concatenate([c[name] for c in self.chunks]) for name in _ROW_FIELDS}
-        self.chunks = []
-        return out
-
-
-
-
 def _read_fast(handle: IO[bytes], path: str, file_index: int, cols: _Columns, chunk_bytes: int,
                progress: Progress | None, stats: ObjectsStats) -> None:
     """Stream one Objects file through the numba decoder into ``cols`` (same contract as
@@ -434,18 +345,18 @@ def _add_decoded(cols: _Columns, out, arr: np.ndarray, rows: int, file_index: in
         raise InputError(path, "not valid UTF-8", field="object.id", row=first_record + int(bad)) from None
     box = out.box[sl][keep]
     chunk = {
-        "frame": frame[keep], "center_x": box[:, 0], "center_y": box[:, 1], "center_z": box[:, 2],
+        "frame": frame[keep].astype(np.int32), "center_x": box[:, 0], "center_y": box[:, 1], "center_z": box[:, 2],
         "length": box[:, 3], "width": box[:, 4], "height": box[:, 5], "heading": box[:, 6],
-        "type": typ[keep], "score": out.score[sl][keep].astype(np.float64), "has_score": out.has_score[sl][keep],
+        "type": typ[keep].astype(np.int32), "score": out.score[sl][keep], "has_score": out.has_score[sl][keep],
         "overlap_nlz": out.overlap[sl][keep], "id": ids,
-        "difficulty": out.difficulty[sl][keep], "has_difficulty": out.has_difficulty[sl][keep],
-        "num_points": out.points[sl][keep], "has_num_points": out.has_points[sl][keep],
+        "difficulty": out.difficulty[sl][keep].astype(np.int32), "has_difficulty": out.has_difficulty[sl][keep],
+        "num_points": out.points[sl][keep].astype(np.int32), "has_num_points": out.has_points[sl][keep],
         "speed_x": out.speed[sl][keep, 0], "speed_y": out.speed[sl][keep, 1], "has_box": out.has_box[sl][keep],
-        "file": np.full(int(keep.sum()), file_index, dtype=np.int64),
+        "file": np.full(int(keep.sum()), file_index, dtype=np.int32),
         "record": first_record + np.flatnonzero(keep).astype(np.int64),
-        "item": np.full(int(keep.sum()), -1, dtype=np.int64),
+        "item": np.full(int(keep.sum()), -1, dtype=np.int32),
     }
-    cols.add_arrays(chunk)
+    cols.add_arrays(chunk)  # narrow dtypes: these rows are held until the whole file is read
 
 
 def _utf8(b: bytes) -> bool:
@@ -454,46 +365,6 @@ def _utf8(b: bytes) -> bool:
         return True
     except UnicodeDecodeError:
         return False
-
-
-def decide_kind(has_score: np.ndarray, has_gt_fields: np.ndarray, score: np.ndarray, path: str) -> str:
-    """'gt' or 'pred' from which fields the objects carry.
-
-    Predictions carry ``score`` and no ``num_lidar_points_in_box`` / ``detection_difficulty_level``;
-    ground truth the other way round (its score defaults to 1.0). If both kinds of field occur,
-    the file is ground truth only if every score present is exactly 1.0; otherwise (or if
-    neither occurs) the kind is ambiguous and must be given explicitly.
-    """
-    any_score, any_gt = bool(has_score.any()), bool(has_gt_fields.any())
-    if any_gt and (not any_score or bool((score[has_score] == 1.0).all())):
-        return "gt"
-    if any_score and not any_gt:
-        return "pred"
-    why = ("objects carry both scores and ground-truth fields (num_lidar_points_in_box / detection_difficulty_level)"
-           if any_score else "objects carry neither scores nor ground-truth fields")
-    raise InputError(path, f"cannot tell ground truth from predictions: {why}; pass the kind explicitly (--kind gt|pred)", field="objects")
-
-
-def check_kind(kind: str, has_score: np.ndarray, has_gt_fields: np.ndarray, path: str) -> None:
-    """An explicit kind may settle an ambiguous file, but not contradict a clear one: objects
-    with ground-truth fields and no score are not predictions, objects with scores and no
-    ground-truth field are not ground truth (e.g. a GT file given as predictions)."""
-    any_score, any_gt = bool(has_score.any()), bool(has_gt_fields.any())
-    if kind == "pred" and any_gt and not any_score:
-        raise InputError(path, "holds ground truth (num_lidar_points_in_box / detection_difficulty_level, no scores), not predictions", field="objects")
-    if kind == "gt" and any_score and not any_gt:
-        raise InputError(path, "holds predictions (scores, no num_lidar_points_in_box / detection_difficulty_level), not ground truth", field="objects")
-
-
-Where = Callable[[int, str], tuple[str, str, int]]
-"""``where(row, label_field) -> (file, field as the source names it, record)`` for messages."""
-
-
-def _check(where: Where, bad: np.ndarray, field: str, problem: Callable[[int], str]) -> None:
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        path, name, record = where(i, field)
-        raise InputError(path, problem(i), field=name, row=record)
 
 
 def read_objects(
@@ -566,104 +437,6 @@ def read_objects(
     )
 
 
-def frame_columns(contexts: list[str], timestamps: list[int]) -> dict[str, np.ndarray]:
-    """Frame table columns from (context_name, timestamp) per frame."""
-    return {
-        "frame_id": np.array([f"{c}_{t}" for c, t in zip(contexts, timestamps, strict=True)]),
-        "timestamp_us": np.asarray(timestamps, dtype=np.int64),
-        "context_name": np.array(contexts),
-    }
-
-
-def empty_rows() -> dict[str, np.ndarray]:
-    """The row columns of :class:`_Columns` with no rows."""
-    arr = {name: np.zeros(0) for name in _ROW_FIELDS}
-    arr.update({name: np.zeros(0, dtype=bool) for name in ("has_score", "overlap_nlz", "has_difficulty", "has_num_points", "has_box")})
-    arr["id"] = np.zeros(0, dtype="<U1")
-    for name in ("frame", "type", "difficulty", "num_points", "file", "record", "item"):
-        arr[name] = np.zeros(0, dtype=np.int64)
-    return arr
-
-
-def labels_to_dataset(
-    arr: dict[str, np.ndarray] | None,
-    frames: dict[str, np.ndarray],
-    kind: str | None,
-    where: Where,
-    source: str,
-    source_format: str,
-    dropped_unknown: int = 0,
-    warnings: list[str] | None = None,
-    notes: list[str] | None = None,
-    extra: dict[str, object] | None = None,
-    extra_boxes: dict[str, np.ndarray] | None = None,
-) -> Dataset:
-    """Validate the gathered label rows (see ``_ROW_FIELDS``) and build the Dataset.
-
-    Raises :class:`InputError` at the first bad value, located by ``where``. ``kind`` None:
-    decided by :func:`decide_kind`.
-    """
-    if arr is None:
-        arr = empty_rows()
-    n = len(arr["frame"])
-    src = source
-
-    center = np.stack([arr["center_x"], arr["center_y"], arr["center_z"]], axis=1).astype(np.float64)
-    size = np.stack([arr["length"], arr["width"], arr["height"]], axis=1).astype(np.float64)
-    yaw = arr["heading"].astype(np.float64)
-    typ = arr["type"].astype(np.int64)
-    score = arr["score"].astype(np.float64)
-    has_score = arr["has_score"].astype(bool)
-    difficulty = arr["difficulty"].astype(np.int64)
-    has_points = arr["has_num_points"].astype(bool)
-    num_points = np.where(has_points, arr["num_points"], -1).astype(np.int64)
-    has_gt = has_points | arr["has_difficulty"].astype(bool)
-
-    _check(where, ~arr["has_box"].astype(bool), "box", lambda i: "missing (every object needs a box)")
-    _check(where, (typ < TYPE_UNKNOWN) | (typ > TYPE_CYCLIST), "type",
-           lambda i: f"unknown class id {typ[i]} (Label.Type is 0..4: UNKNOWN, VEHICLE, PEDESTRIAN, SIGN, CYCLIST)")
-    for k, name in enumerate(("center_x", "center_y", "center_z")):
-        _check(where, ~np.isfinite(center[:, k]), f"box.{name}", lambda i, k=k: f"not finite ({center[i, k]})")
-    for k, name in enumerate(("length", "width", "height")):
-        _check(where, ~np.isfinite(size[:, k]) | (size[:, k] < 0), f"box.{name}",
-               lambda i, k=k: f"must be finite and >= 0, got {size[i, k]}")
-    _check(where, ~np.isfinite(yaw), "box.heading", lambda i: f"not finite ({yaw[i]})")
-    _check(where, (difficulty < 0) | (difficulty > 2), "detection_difficulty_level",
-           lambda i: f"{difficulty[i]} is not 0 (UNKNOWN), 1 (LEVEL_1) or 2 (LEVEL_2)")
-    _check(where, has_points & (num_points < 0), "num_lidar_points_in_box", lambda i: f"negative ({num_points[i]})")
-    if kind is None:
-        kind = decide_kind(has_score, has_gt, score, src)
-    else:
-        check_kind(kind, has_score, has_gt, src)
-    if kind == "pred":
-        _check(where, ~np.isfinite(score) | (score < 0) | (score > 1), "score",
-               lambda i: f"prediction score {score[i]} is outside [0, 1]")
-    boxes: dict[str, object] = {
-        "center": center, "size": size, "yaw": yaw,
-        "label": (typ - 1).astype(np.int16),
-        "score": score if kind == "pred" else np.full(n, np.nan),
-        "num_points": num_points.astype(np.int32),
-        "difficulty": difficulty.astype(np.int8),
-        "track_id": arr["id"].astype(str),
-        "velocity": np.stack([arr["speed_x"], arr["speed_y"]], axis=1).astype(np.float64),
-    }
-    if kind == "pred":
-        boxes["overlap_nlz"] = arr["overlap_nlz"].astype(bool)
-    boxes.update(extra_boxes or {})
-    notes = list(notes or [])
-    if dropped_unknown:
-        notes.insert(0, f"dropped {dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
-    if warnings is not None:
-        warnings.extend(notes)
-    meta = Meta(
-        kind=kind, dataset="waymo", box_frame="ego", class_names=WAYMO_CLASS_NAMES, source=src,
-        allow_zero_size=bool((size == 0).any()),
-        extra={"source_format": source_format, "dropped_unknown_type": dropped_unknown, **(extra or {})},
-    )
-    return make_dataset(meta, frames=frames, boxes=boxes, box_frame=arr["frame"].astype(np.int64))
-
-
-# ---- writing -------------------------------------------------------------------------------
 def _frame_keys(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
     """(context_name, timestamp) per frame, from the frame columns or the frame_id."""
     ts = ds.frames["timestamp_us"].astype(np.int64).tolist()
@@ -679,6 +452,76 @@ def _frame_keys(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
     return ctx, ts
 
 
+def _check_exportable(ds: Dataset, path: str) -> tuple[list[str], list[int]]:
+    """Raise InputError unless ``ds`` can be written as Objects; return the frame keys."""
+    meta = ds.meta
+    if meta.dataset != "waymo" or tuple(meta.class_names) != WAYMO_CLASS_NAMES:
+        raise InputError(path, f"not a Waymo file (dataset '{meta.dataset}', class_names {list(meta.class_names)})", field="meta")
+    if meta.box_frame != "ego":
+        raise InputError(path, f"boxes are in the '{meta.box_frame}' frame; Waymo Objects need the vehicle (ego) frame", field="meta")
+    b = ds.boxes
+    if meta.kind == "pred":
+        bad = ~((b["score"] >= 0) & (b["score"] <= 1))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise InputError(path, f"prediction score {b['score'][row]} is outside [0, 1] (Waymo scores are probabilities)", field="score", row=row)
+    return _frame_keys(ds, path)
+
+
+def _export_order(ds: Dataset) -> np.ndarray:
+    if "source_index" in ds.boxes:  # read from a .bin: the file's own object order
+        return np.argsort(ds.boxes["source_index"], kind="stable")
+    return np.arange(ds.num_boxes)  # frame by frame, boxes in their order
+
+
+def _utf8_matrix(values: list[str] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, width) uint8 UTF-8 bytes (zero padded) and (n,) int64 byte lengths."""
+    values = np.asarray(values, dtype=str)
+    try:
+        raw = values.astype("S")  # C speed when everything is ASCII
+    except UnicodeEncodeError:
+        raw = np.char.encode(values, "utf-8")
+    width = raw.dtype.itemsize
+    if len(raw) == 0 or width == 0:
+        return np.zeros((len(raw), 1), dtype=np.uint8), np.zeros(len(raw), dtype=np.int64)
+    matrix = raw.view(np.uint8).reshape(len(raw), width)
+    # UTF-8 has no zero bytes inside a character, and numpy strings cannot end in NUL
+    return matrix, (matrix != 0).sum(axis=1).astype(np.int64)
+
+
+def _fast_export(ds: Dataset, path: str):
+    """Inputs of the numba encoder: (order, sizes, encode(lo, hi) -> bytes)."""
+    from converters import waymo_objects_wire as wire
+
+    ctx, ts = _check_exportable(ds, path)
+    b = ds.boxes
+    n = ds.num_boxes
+    order = _export_order(ds).astype(np.int64)
+    frame = ds.box_frame_index()
+    box = np.ascontiguousarray(ds.boxes7(), dtype=np.float64)
+    vel = np.ascontiguousarray(b["velocity"], dtype=np.float64)
+    vel_given = np.isfinite(vel)
+    type_ = b["label"].astype(np.int64) + 1
+    id_bytes, id_len = _utf8_matrix(b["track_id"])
+    difficulty = b["difficulty"].astype(np.int64)
+    points = b["num_points"].astype(np.int64)
+    is_pred = ds.meta.kind == "pred"
+    score = b["score"].astype(np.float32) if is_pred else np.zeros(n, dtype=np.float32)
+    overlap = b["overlap_nlz"].astype(bool) if "overlap_nlz" in b else np.zeros(n, dtype=bool)
+    ctx_bytes, ctx_len = _utf8_matrix(ctx)
+    ts = np.asarray(ts, dtype=np.int64)
+    sizes = wire.record_sizes(order, frame, vel_given, type_, id_len, difficulty, points, is_pred, overlap, ctx_len, ts)
+
+    def encode(lo: int, hi: int) -> bytes:
+        out = np.empty(int(sizes[lo:hi].sum()), dtype=np.uint8)
+        written = wire.encode_records(order, lo, hi, out, frame, box, vel, vel_given, type_, id_bytes, id_len,
+                                      difficulty, points, is_pred, score, overlap, ctx_bytes, ctx_len, ts)
+        assert written == len(out)
+        return out.tobytes()
+
+    return order, sizes, encode
+
+
 def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     """The ``Object`` messages of ``ds`` serialized.
 
@@ -689,17 +532,8 @@ def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     """
     m = messages("Writing Waymo .bin files")
     meta = ds.meta
-    if meta.dataset != "waymo" or tuple(meta.class_names) != WAYMO_CLASS_NAMES:
-        raise InputError(path, f"not a Waymo file (dataset '{meta.dataset}', class_names {list(meta.class_names)})", field="meta")
-    if meta.box_frame != "ego":
-        raise InputError(path, f"boxes are in the '{meta.box_frame}' frame; Waymo Objects need the vehicle (ego) frame", field="meta")
-    ctx, ts = _frame_keys(ds, path)
+    ctx, ts = _check_exportable(ds, path)
     b = ds.boxes
-    if meta.kind == "pred":
-        bad = ~((b["score"] >= 0) & (b["score"] <= 1))
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise InputError(path, f"prediction score {b['score'][row]} is outside [0, 1] (Waymo scores are probabilities)", field="score", row=row)
     center, size, yaw = b["center"].tolist(), b["size"].tolist(), b["yaw"].tolist()
     label = b["label"].tolist()
     pred = meta.kind == "pred"
@@ -712,12 +546,8 @@ def encode_objects(ds: Dataset, path: str = "") -> Iterator[bytes]:
     vel_given = np.isfinite(velocity)
     velocity = velocity.tolist()
     vel_given = vel_given.tolist()
-    frame_of_box = ds.box_frame_index()
-    if "source_index" in b:  # read from a .bin: the file's own object order
-        order = np.argsort(b["source_index"], kind="stable").tolist()
-    else:  # frame by frame, boxes in their order
-        order = range(ds.num_boxes)
-    frame_of_box = frame_of_box.tolist()
+    order = _export_order(ds).tolist()
+    frame_of_box = ds.box_frame_index().tolist()
     Object = m.Object
     for i in order:
         f = frame_of_box[i]
@@ -769,14 +599,21 @@ def shard_names(path: Path, count: int) -> list[Path]:
 
 def write_objects(
     ds: Dataset, path: str | os.PathLike[str], max_bytes: float = MAX_SHARD_BYTES, progress: Progress | None = None,
+    engine: str = "fast",
 ) -> list[Path]:
     """Write ``ds`` as Waymo Objects file(s); returns the files written.
 
     A new shard starts before a record that would take the current one past ``max_bytes``
     (each shard is one ``Objects`` message the official tools can parse). All shards are written
     to temporary files first and renamed at the end, so a failure leaves no output.
-    ``progress(n)`` is called with the number of boxes written.
+    ``progress(n)`` is called with the number of boxes written. ``engine``: 'fast' (a numba
+    encoder of the same bytes) or 'protobuf' (:func:`encode_objects`, the runtime); the tests
+    check both write identical files.
     """
+    if engine not in ("fast", "protobuf"):
+        raise ValueError(f"engine must be 'fast' or 'protobuf', got {engine!r}")
+    if engine == "fast":
+        return _write_fast(ds, path, max_bytes, progress)
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     temps: list[tuple[str, IO[bytes]]] = []
@@ -814,6 +651,50 @@ def write_objects(
     except BaseException:
         for tmp, handle in temps:
             handle.close()
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+
+
+def _write_fast(ds: Dataset, path: str | os.PathLike[str], max_bytes: float, progress: Progress | None) -> list[Path]:
+    order, sizes, encode = _fast_export(ds, str(path))
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # shard boundaries: a new shard before a record that would take the current one past max_bytes
+    starts = [0]
+    ends = np.cumsum(sizes)
+    i = 0
+    n = len(sizes)
+    while i < n:
+        base = ends[i - 1] if i else 0
+        j = int(np.searchsorted(ends, base + max_bytes, side="right"))  # records fitting from i
+        j = max(j, i + 1)  # a record larger than max_bytes gets a shard of its own
+        if j < n:
+            starts.append(j)
+        i = j
+    bounds = list(zip(starts, [*starts[1:], n], strict=True))
+    temps: list[str] = []
+    try:
+        for lo, hi in bounds:
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            temps.append(tmp)
+            with os.fdopen(fd, "wb") as handle:
+                a = lo
+                while a < hi:  # about CHUNK_BYTES of records at a time
+                    base = ends[a - 1] if a else 0
+                    b = min(hi, max(a + 1, int(np.searchsorted(ends, base + CHUNK_BYTES, side="right"))))
+                    handle.write(encode(a, b))
+                    if progress is not None:
+                        progress(b - a)
+                    a = b
+                handle.flush()
+                os.fsync(handle.fileno())
+        names = shard_names(target, len(temps))
+        for tmp, name in zip(temps, names, strict=True):
+            os.replace(tmp, name)
+        return names
+    except BaseException:
+        for tmp in temps:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         raise
