@@ -11,8 +11,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from fpeval import dataset
 from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 
@@ -54,38 +52,10 @@ def step_format(workdir: Path) -> DemoSection:
     )
 
 
-def step_overlap(workdir: Path) -> DemoSection:
-    """Per class: share of GT boxes that some same-class prediction overlaps at 3D IoU 0.5 / 0.7."""
-    from metrics.iou import iou_3d_matrix
-
-    gt = dataset.load(workdir / "synthetic_gt.npz")
-    pred = dataset.load(workdir / "synthetic_pred.npz")
-    g7, p7 = gt.boxes7(), pred.boxes7()
-    best = np.zeros(gt.num_boxes)
-    for f in range(gt.num_frames):
-        gs, ps = gt.frame_boxes(f), pred.frame_boxes(f)
-        if gs.stop == gs.start or ps.stop == ps.start:
-            continue
-        iou = iou_3d_matrix(g7[gs], p7[ps])
-        iou[gt.label[gs][:, None] != pred.label[ps][None, :]] = 0.0
-        best[gs] = iou.max(axis=1)
-    rows = []
-    for c, name in enumerate(gt.meta.class_names):
-        sel = gt.label == c
-        if not sel.any():
-            continue
-        rows.append([name, int(sel.sum()), f"{(best[sel] >= 0.5).mean():.3f}", f"{(best[sel] >= 0.7).mean():.3f}", f"{best[sel].mean():.3f}"])
-    return DemoSection(
-        name="overlap",
-        title="Rotated 3D IoU of the noisy copy against its ground truth",
-        columns=["class", "GT", "covered @0.5", "covered @0.7", "mean best IoU"],
-        rows=rows,
-    )
-
-
 from fpeval.demo_model import step_model  # noqa: E402  (the NumPy FastPillars on the tiny config)
+from fpeval.demo_waymo import step_waymo  # noqa: E402  (after DemoSection: it imports it)
 
-STEPS: list[DemoStep] = [step_format, step_overlap, step_model]
+STEPS: list[DemoStep] = [step_format, step_waymo, step_model]
 
 
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:
