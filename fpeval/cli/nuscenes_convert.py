@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from fpeval import dataset
-from fpeval.cli import convert_app
+from fpeval.cli import convert_app, export_app
 from fpeval.cli.common import Output
 
 
@@ -49,3 +49,55 @@ def convert_nuscenes(
     for key, value in summary.items():
         table.add_row(key, str(value))
     out.table(table)
+
+
+@convert_app.command("nuscenes-results")
+def convert_nuscenes_results(
+    results: Path = typer.Argument(..., help="A nuScenes detection results JSON ({'meta': ..., 'results': ...})."),
+    gt: Path = typer.Option(..., "--gt", help="The split's ground truth from 'fpeval convert nuscenes'."),
+    output: Path = typer.Option(..., "--output", "-o", help="Predictions .npz to write."),
+    allow_missing_samples: bool = typer.Option(False, "--allow-missing-samples", help="Accept a results file covering only part of the split."),
+    json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No table on stderr."),
+) -> None:
+    """Validate a results JSON like the devkit does and convert it into fpeval predictions (order kept).
+
+    Example: fpeval convert nuscenes-results results_val.json --gt val_gt.npz -o val_pred.npz
+    """
+    from converters import nuscenes_results
+
+    out = Output(json_out, quiet)
+    gt_ds = dataset.load(gt)
+    preds = nuscenes_results.read_results(results, gt_ds, allow_missing_samples=allow_missing_samples)
+    dataset.save(preds, output)
+    summary = {"output": str(output), "samples": preds.num_frames, "boxes": preds.num_boxes,
+               "missing_samples": preds.meta.extra.get("missing_samples", 0),
+               "num_pts_given": int(preds.boxes["num_points_given"].sum())}
+    if json_out:
+        out.json(summary)
+        return
+    table = Table(title=f"{results} -> {output}", show_header=False)
+    for key, value in summary.items():
+        table.add_row(key, str(value))
+    out.table(table)
+
+
+@export_app.command("nuscenes")
+def export_nuscenes(
+    preds: Path = typer.Argument(..., help="nuScenes predictions .npz (global frame)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Results JSON to write (official submission format)."),
+    gt: Path | None = typer.Option(None, "--gt", help="Ground truth of the split: samples without predictions are written as []."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No message on stderr."),
+) -> None:
+    """Write predictions as an official nuScenes results JSON (sample order and values kept).
+
+    Example: fpeval export nuscenes val_pred.npz --gt val_gt.npz -o results_val.json
+    """
+    from converters import nuscenes_results
+
+    out = Output(False, quiet)
+    ds = dataset.load(preds)
+    gt_ds = dataset.load(gt) if gt is not None else None
+    doc = nuscenes_results.results_document(ds, gt_ds, name=str(preds))
+    nuscenes_results.write_results(doc, output)
+    out.info(f"wrote {output}: {len(doc['results'])} samples, {ds.num_boxes} boxes")
