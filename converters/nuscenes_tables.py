@@ -119,9 +119,13 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
             data = fh.read(block_bytes)
             if on_bytes is not None and data:
                 on_bytes(len(data))
-            buf = pending + data
             if not data:
+                tail = pending.strip()
+                if (first and tail == b"[]") or (not first and tail == b"]"):
+                    return
+                rest = pending
                 break
+            buf = pending + data
             cut = buf.rfind(b"}")
             if cut < 0:
                 pending = buf
@@ -130,24 +134,35 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
             piece = piece.lstrip()
             if first:
                 if not piece.startswith(b"["):
-                    break  # not a list: the fallback reports it
+                    rest = None  # not a list: the whole-file parse reports it
+                    break
                 piece = piece[1:]
-                first = False
             piece = piece.lstrip().lstrip(b",")
             try:
                 records = json.loads(b"[" + piece + b"]")
             except (json.JSONDecodeError, UnicodeDecodeError):
+                rest = piece + pending + fh.read()
                 break
-            if records and not all(type(r) is dict for r in records):
+            if not all(type(r) is dict for r in records):
+                rest = None
                 break
+            first = False
             yield records
-        else:  # pragma: no cover - the loop only ends by break
+        if first:
+            rest = None
+    # Slow path, from the first record not yet yielded: a '}' inside a string cut a block, or
+    # the file is not what a table should be (then the whole-file parse gives the exact error).
+    if rest is not None:
+        try:
+            records = json.loads(b"[" + rest.lstrip().lstrip(b","))
+            if isinstance(records, list) and all(type(r) is dict for r in records):
+                yield from (records[i: i + 100_000] for i in range(0, len(records), 100_000))
+                return
+        except (json.JSONDecodeError, UnicodeDecodeError):
             pass
-        tail = buf.strip() if not data else None
-        if tail is not None and ((first and tail == b"[]") or (not first and tail == b"]")):
-            return
-    # Slow path: parse everything (exact error messages, odd formatting, '}' inside strings).
     records = _load_table(path)
+    if not first:
+        raise InputError(str(path), "unexpected table layout (could not be read in blocks)")
     yield from (records[i: i + 100_000] for i in range(0, len(records), 100_000))
 
 
