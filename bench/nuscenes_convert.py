@@ -37,8 +37,9 @@ import json, resource, subprocess, sys, time
 t = time.perf_counter()
 p = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 dt = time.perf_counter() - t
-rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
-print(json.dumps({"seconds": dt, "peak_rss": rss, "rc": p.returncode, "stderr": p.stderr[-2000:]}))
+ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"seconds": dt, "cpu": ru.ru_utime + ru.ru_stime, "peak_rss": ru.ru_maxrss * 1024,
+                  "rc": p.returncode, "stderr": p.stderr[-2000:]}))
 """
 
 DEVKIT_LOAD = r"""
@@ -99,17 +100,19 @@ def main() -> None:
             res = measure([fpeval, "convert", "nuscenes", str(root), "--version", spec.version, "--split", split,
                            "-o", str(out), "--quiet"])
             rows.append((f"fpeval convert nuscenes --split {split}", res))
-    print(f"{'run':<42} {'seconds':>9} {'peak RSS':>10}")
+    print(f"{'run':<42} {'wall s':>8} {'CPU s':>8} {'peak RSS':>10}")
     for name, res in rows:
-        print(f"{name:<42} {res['seconds']:9.2f} {res['peak_rss'] / 2**30:8.2f} GB")
+        print(f"{name:<42} {res['seconds']:8.2f} {res['cpu']:8.2f} {res['peak_rss'] / 2**30:7.2f} GB")
     dev_rows = [r for n, r in rows if n.startswith("devkit")]
     dev_t = min(r["seconds"] for r in dev_rows)
+    dev_c = min(r["cpu"] for r in dev_rows)
     dev_m = max(r["peak_rss"] for r in dev_rows)
     for split in splits:
         res = [r for n, r in rows if n.endswith(f"--split {split}")]
         t = min(r["seconds"] for r in res)
+        c = min(r["cpu"] for r in res)
         m = max(r["peak_rss"] for r in res)
-        print(f"ratio devkit / fpeval ({split}): time {dev_t / t:.2f}x, peak RSS {dev_m / m:.2f}x")
+        print(f"ratio devkit / fpeval ({split}): wall {dev_t / t:.2f}x, CPU {dev_c / c:.2f}x, peak RSS {dev_m / m:.2f}x")
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Callable, Iterator
 from operator import itemgetter
 from pathlib import Path
@@ -99,19 +100,100 @@ def _load_table(path: Path) -> list[dict]:
     return doc
 
 
+class FieldFilter:
+    """Select the records whose string fields lie in given sets, mostly without parsing the rest.
+
+    ``conditions`` maps a field name to the set of accepted values (all must hold); ``known``
+    maps a field name to the set of values that may appear at all (others are an error, which
+    ``keep`` raises naming the record). :meth:`fast` works on the raw text of a block of
+    records: it finds every ``"field": "value"`` with a regular expression, checks that each
+    record (``{...}``, no nested objects in nuScenes tables) has exactly one, and JSON-parses
+    only the selected records. It returns ``None`` whenever anything is unusual (braces in
+    strings, escapes, a missing field, an unknown value, most records selected), and then the
+    caller parses the block in full and applies :meth:`keep` to each record.
+    """
+
+    def __init__(self, path: Path, conditions: dict[str, set[str]], known: dict[str, tuple[set[str], str]] | None = None,
+                 what: str = "record") -> None:
+        self.path = path
+        self.what = what
+        self.conditions = [(name, re.compile(rb'"' + name.encode() + rb'"\s*:\s*"([^"\\]*)"'),
+                            {v.encode() for v in values}, values) for name, values in conditions.items()]
+        self.known = [(name, re.compile(rb'"' + name.encode() + rb'"\s*:\s*"([^"\\]*)"'), {v.encode() for v in values},
+                       values, label) for name, (values, label) in (known or {}).items()]
+        self.records_seen = 0
+
+    def keep(self, rec: dict) -> bool:
+        for name, _, _, values, label in self.known:
+            value = rec.get(name)
+            if value not in values:
+                raise InputError(str(self.path), f"{self.what} {rec.get('token', '?')} has unknown {name} '{value}' (no such {label})",
+                                 field=name)
+        for name, _, _, values in self.conditions:
+            if name not in rec:
+                raise InputError(str(self.path), f"{self.what} (token {rec.get('token', '?')}) has no field '{name}'", field=name)
+            if rec[name] not in values:
+                return False
+        return True
+
+    def fast(self, piece: bytes) -> list[dict] | None:
+        n = piece.count(b"}")
+        if not self.conditions or piece.count(b"{") != n:
+            return None
+        values: dict[str, list[bytes]] = {}
+        for name, rx, *_ in (*self.conditions, *self.known):
+            if name not in values:
+                found = rx.findall(piece)
+                if len(found) != n:
+                    return None
+                values[name] = found
+        for name, _, accepted, _, _ in self.known:
+            if not accepted.issuperset(values[name]):
+                return None  # the full parse names the record
+        name0, _, accepted0, _ = self.conditions[0]
+        vals0 = values[name0]
+        selected = [i for i, v in enumerate(vals0) if v in accepted0]
+        for name, _, accepted, _ in self.conditions[1:]:
+            found = values[name]
+            selected = [i for i in selected if found[i] in accepted]
+        if 2 * len(selected) > n:
+            return None  # parsing everything is cheaper
+        # Record i is the text between the i-th and (i+1)-th '}' (no nested objects).
+        parts = piece.split(b"}")
+        try:
+            records = json.loads(b"[" + b"},".join([parts[i].lstrip(b", \t\r\n") for i in selected]) + (b"}]" if selected else b"]"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return None
+        if len(records) != len(selected):
+            return None
+        for rec, i in zip(records, selected, strict=True):
+            if type(rec) is not dict or rec.get(name0) != vals0[i].decode():
+                return None
+        self.records_seen += n
+        return records
+
+
 def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
-                       on_bytes: ProgressFn | None = None) -> Iterator[list[dict]]:
+                       on_bytes: ProgressFn | None = None, select: FieldFilter | None = None) -> Iterator[list[dict]]:
     """Yield the records of a table (a JSON list of flat objects) in blocks, in file order.
 
     The file is read ``block_bytes`` at a time and cut after the last ``}`` of each block:
     nuScenes records hold no nested objects, so each cut ends a record unless a string value
-    contains ``}``; then (and for any other surprise) the whole file is parsed at once, which
-    also gives the exact JSON error.
+    contains ``}``; then (and for any other surprise) the rest is parsed at once, and a file
+    that is not valid JSON is parsed whole for the exact error. With ``select``, only the records
+    it keeps are yielded (see :class:`FieldFilter`).
     """
     try:
         fh = open(path, "rb")
     except FileNotFoundError:
         raise InputError(str(path), "missing table file") from None
+
+    def keep_all(records: list[dict]) -> list[dict]:
+        if select is None:
+            return records
+        select.records_seen += len(records)
+        return [r for r in records if select.keep(r)]
+
     with fh:
         pending = b""
         first = True
@@ -138,14 +220,17 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
                     break
                 piece = piece[1:]
             piece = piece.lstrip().lstrip(b",")
-            try:
-                records = json.loads(b"[" + piece + b"]")
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                rest = piece + pending + fh.read()
-                break
-            if not all(type(r) is dict for r in records):
-                rest = None
-                break
+            records = select.fast(piece) if select is not None else None
+            if records is None:
+                try:
+                    records = json.loads(b"[" + piece + b"]")
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    rest = piece + pending + fh.read()
+                    break
+                if not all(type(r) is dict for r in records):
+                    rest = None
+                    break
+                records = keep_all(records)
             first = False
             yield records
         if first:
@@ -156,14 +241,14 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
         try:
             records = json.loads(b"[" + rest.lstrip().lstrip(b","))
             if isinstance(records, list) and all(type(r) is dict for r in records):
-                yield from (records[i: i + 100_000] for i in range(0, len(records), 100_000))
+                yield keep_all(records)
                 return
         except (json.JSONDecodeError, UnicodeDecodeError):
             pass
     records = _load_table(path)
     if not first:
         raise InputError(str(path), "unexpected table layout (could not be read in blocks)")
-    yield from (records[i: i + 100_000] for i in range(0, len(records), 100_000))
+    yield keep_all(records)
 
 
 def _fields(path: Path, records: list[dict], names: tuple[str, ...], base_row: int) -> list[tuple]:
@@ -390,19 +475,13 @@ def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: 
     ann_fields = ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size", "rotation",
                   "prev", "next", "num_lidar_pts", "num_radar_pts")
     cols: list[list] = [[] for _ in ann_fields]
-    total_anns = 0
-    row0 = 0
-    for block in iter_record_blocks(ann_path, block_bytes, advance):
-        rows = _fields(ann_path, block, ann_fields, row0)
-        row0 += len(block)
-        total_anns += len(block)
-        for r in rows:
-            if r[1] not in frame_of and r[1] not in sample_ts:
-                raise InputError(str(ann_path), f"annotation {r[0]} has unknown sample_token '{r[1]}'", field="sample_token")
-        kept = [r for r in rows if r[1] in frame_of]
-        if kept:
-            for c, values in zip(cols, zip(*kept, strict=True), strict=True):
+    ann_filter = FieldFilter(ann_path, {"sample_token": set(frame_of)}, known={"sample_token": (set(sample_ts), "sample")},
+                             what="annotation")
+    for block in iter_record_blocks(ann_path, block_bytes, advance, select=ann_filter):
+        if block:
+            for c, values in zip(cols, zip(*_fields(ann_path, block, ann_fields, 0), strict=True), strict=True):
                 c.extend(values)
+    total_anns = ann_filter.records_seen
     if split == "test" and total_anns == 0:
         raise InputError(str(ann_path), "split 'test' has no annotations (the devkit refuses to evaluate it)")
     (a_tok, a_sample, a_inst, a_attr, a_trans, a_size, a_rot, a_prev, a_next, a_lidar, a_radar) = cols
@@ -413,29 +492,27 @@ def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: 
     num_lidar = _ints(ann_path, a_lidar, "num_lidar_pts", a_tok)
     num_radar = _ints(ann_path, a_radar, "num_radar_pts", a_tok)
     ann_frame = np.fromiter((frame_of[s] for s in a_sample), dtype=np.int64, count=n_ann)
-    label = np.empty(n_ann, dtype=np.int64)
-    for i, itok in enumerate(a_inst):
-        lab = inst_label.get(itok)
-        if lab is None:
-            raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown instance_token '{itok}'", field="instance_token")
-        label[i] = lab
+    label = np.array([inst_label.get(t, -9) if type(t) is str else -9 for t in a_inst], dtype=np.int64)
+    if (label == -9).any():
+        i = int(np.flatnonzero(label == -9)[0])
+        raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown instance_token '{a_inst[i]}'", field="instance_token")
     is_box = label >= 0
     attribute_col = np.full(n_ann, -1, dtype=np.int64)
-    for i in np.flatnonzero(is_box).tolist():
+    n_attr = np.array([len(t) if type(t) is list else -1 for t in a_attr], dtype=np.int64)
+    for i in np.flatnonzero(is_box & (n_attr != 0)).tolist():
         toks = a_attr[i]
-        if not isinstance(toks, list):
+        if n_attr[i] < 0:
             raise InputError(str(ann_path), f"annotation {a_tok[i]}: attribute_tokens must be a list", field="attribute_tokens")
-        if len(toks) == 1:
-            a = attr_of_token.get(toks[0])
-            if a is None:
-                raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown attribute token '{toks[0]}'", field="attribute_tokens")
-            if a == -99:
-                raise InputError(str(attribute.path), f"attribute '{attribute.get(toks[0], 'token', a_tok[i])['name']}' of annotation {a_tok[i]} is not a detection attribute",
-                                 field="name")
-            attribute_col[i] = a
-        elif len(toks) > 1:
+        if n_attr[i] > 1:
             raise InputError(str(ann_path), f"annotation {a_tok[i]} has {len(toks)} attributes; GT annotations must not have more than one (devkit load_gt)",
                              field="attribute_tokens")
+        a = attr_of_token.get(toks[0])
+        if a is None:
+            raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown attribute token '{toks[0]}'", field="attribute_tokens")
+        if a == -99:
+            raise InputError(str(attribute.path), f"attribute '{attribute.get(toks[0], 'token', a_tok[i])['name']}' of annotation {a_tok[i]} is not a detection attribute",
+                             field="name")
+        attribute_col[i] = a
 
     # Velocity exactly as NuScenes.box_velocity: centred difference over prev / next.
     velocity = _box_velocity(ann_path, is_box, a_tok, a_prev, a_next, a_sample, translation, sample_ts, block_bytes)
@@ -472,52 +549,56 @@ def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: 
     sd: dict[str, tuple] = {}
     key_frame: dict[str, str] = {}
     calib_tokens = set(calib.index)
-    row0 = 0
-    for block in iter_record_blocks(sd_path, block_bytes, advance):
-        rows = _fields(sd_path, block, sd_fields, row0)
-        row0 += len(block)
-        for r in rows:
-            if r[3] in lidar_calib:
+    sd_filter = FieldFilter(sd_path, {"sample_token": set(frame_of), "calibrated_sensor_token": set(lidar_calib)},
+                            known={"calibrated_sensor_token": (calib_tokens, "calibrated_sensor"),
+                                   "sample_token": (set(sample_ts), "sample")}, what="sample_data")
+    for block in iter_record_blocks(sd_path, block_bytes, advance, select=sd_filter):
+        for r in _fields(sd_path, block, sd_fields, 0):
+            sd[r[0]] = r
+            if r[5]:
+                key_frame[r[1]] = r[0]  # last key frame wins, as in the devkit's reverse index
+
+    def fetch_sample_data(tokens: set[str]) -> None:
+        """Chains that leave the split's samples (rare): read those records in another pass."""
+        flt = FieldFilter(sd_path, {"token": tokens}, what="sample_data")
+        for block in iter_record_blocks(sd_path, block_bytes, select=flt):
+            for r in _fields(sd_path, block, sd_fields, 0):
+                if r[3] not in lidar_calib:
+                    raise InputError(str(sd_path), f"sample_data {r[0]} is the prev of a {lidar_channel} sample_data but is not {lidar_channel}",
+                                     field="prev")
                 sd[r[0]] = r
-                if r[5] and r[1] in frame_of:
-                    key_frame[r[1]] = r[0]  # last key frame wins, as in the devkit's reverse index
-            elif r[3] not in calib_tokens:
-                raise InputError(str(sd_path), f"sample_data {r[0]} has unknown calibrated_sensor_token '{r[3]}'",
-                                 field="calibrated_sensor_token")
+
     max_sweeps = int(det["max_sweeps"])
     key_tokens: list[str] = []
-    sweep_tokens: list[list[str]] = []
     for tok in frame_tokens:
         k = key_frame.get(tok)
         if k is None:
             raise InputError(str(sd_path), f"sample {tok} has no {lidar_channel} key frame", field="sample_token")
         key_tokens.append(k)
-        chain: list[str] = []
-        cur = sd[k]
-        while len(chain) < max_sweeps and cur[7] != "":
-            prev = sd.get(cur[7])
-            if prev is None:
-                raise InputError(str(sd_path), f"sample_data {cur[0]} has prev '{cur[7]}' that is not a {lidar_channel} sample_data",
-                                 field="prev")
-            chain.append(prev[0])
-            cur = prev
-        sweep_tokens.append(chain)
+    # Follow prev up to max_sweeps steps, one step for all frames at a time.
+    chains = [[k] for k in key_tokens]
+    for _ in range(max_sweeps):
+        missing_prev = {sd[c[-1]][7] for c in chains if sd[c[-1]][7] != "" and sd[c[-1]][7] not in sd}
+        if missing_prev:
+            fetch_sample_data(missing_prev)
+            unknown = missing_prev - sd.keys()
+            if unknown:
+                tok = min(unknown)
+                who = next(c[-1] for c in chains if sd[c[-1]][7] == tok)
+                raise InputError(str(sd_path), f"sample_data {who} has unknown prev '{tok}'", field="prev")
+        for c in chains:
+            if len(c) == _ + 1 and sd[c[-1]][7] != "":
+                c.append(sd[c[-1]][7])
+    sweep_tokens = [c[1:] for c in chains]
 
     # ego_pose: only the poses referenced.
     needed = {sd[t][2] for t in key_tokens}
     needed.update(sd[t][2] for chain in sweep_tokens for t in chain)
     pose_path = table_dir / "ego_pose.json"
     poses: dict[str, tuple] = {}
-    row0 = 0
-    for block in iter_record_blocks(pose_path, block_bytes, advance):
-        for rec in block:
-            tok = rec.get("token")
-            if tok in needed:
-                try:
-                    poses[tok] = (rec["translation"], rec["rotation"])
-                except KeyError as exc:
-                    raise InputError(str(pose_path), f"record (token {tok}) has no field '{exc.args[0]}'") from None
-        row0 += len(block)
+    for block in iter_record_blocks(pose_path, block_bytes, advance, select=FieldFilter(pose_path, {"token": needed}, what="ego_pose")):
+        for tok, trans, rot in _fields(pose_path, block, ("token", "translation", "rotation"), 0):
+            poses[tok] = (trans, rot)
     missing = needed - poses.keys()
     if missing:
         tok = min(missing)
@@ -589,44 +670,43 @@ def _box_velocity(path: Path, is_box: np.ndarray, tokens: list[str], prev: list[
     """
     n = len(tokens)
     row_of = {t: i for i, t in enumerate(tokens)}
-    outside: dict[str, tuple] = {}
-    need = {t for i in np.flatnonzero(is_box).tolist() for t in (prev[i], nxt[i]) if t != "" and t not in row_of}
+    boxes = np.flatnonzero(is_box).tolist()
+    need = {t for i in boxes for t in (prev[i], nxt[i]) if t != "" and t not in row_of}
+    extra_pos: list = []
+    extra_ts: list[int] = []
     if need:
-        for block in iter_record_blocks(path, block_bytes):
-            for rec in block:
-                if rec.get("token") in need:
-                    outside[rec["token"]] = (rec.get("translation"), rec.get("sample_token"))
-        missing = need - outside.keys()
+        flt = FieldFilter(path, {"token": need}, what="annotation")
+        for block in iter_record_blocks(path, block_bytes, select=flt):
+            for tok, trans, stok in _fields(path, block, ("token", "translation", "sample_token"), 0):
+                if stok not in sample_ts:
+                    raise InputError(str(path), f"annotation {tok} has unknown sample_token '{stok}'", field="sample_token")
+                row_of[tok] = n + len(extra_pos)
+                extra_pos.append(trans)
+                extra_ts.append(sample_ts[stok])
+        missing = need - row_of.keys()
         if missing:
             tok = min(missing)
-            who = next(tokens[i] for i in range(n) if prev[i] == tok or nxt[i] == tok)
+            who = next(tokens[i] for i in boxes if tok in (prev[i], nxt[i]))
             raise InputError(str(path), f"annotation {who} refers to unknown annotation '{tok}' (prev / next)", field="prev")
+    pos = translation
+    if extra_pos:
+        pos = np.concatenate([translation, _numbers(path, extra_pos, 3, "translation", sorted(need))])
+    # devkit: 1e-6 * timestamp per sample, as Python float * int (exact int -> float conversion)
+    ts = 1e-6 * np.array([sample_ts[s] for s in sample_of] + extra_ts, dtype=np.int64).astype(np.float64)
+    has_prev = np.array([prev[i] != "" for i in boxes], dtype=bool)
+    has_next = np.array([nxt[i] != "" for i in boxes], dtype=bool)
+    first = np.array([row_of[prev[i]] if prev[i] != "" else i for i in boxes], dtype=np.int64)
+    last = np.array([row_of[nxt[i]] if nxt[i] != "" else i for i in boxes], dtype=np.int64)
     vel = np.full((n, 2), np.nan)
-
-    def pos_time(tok: str, i_self: int) -> tuple[np.ndarray, float]:
-        if tok == "":
-            return translation[i_self], 1e-6 * sample_ts[sample_of[i_self]]
-        j = row_of.get(tok)
-        if j is not None:
-            return translation[j], 1e-6 * sample_ts[sample_of[j]]
-        t, s = outside[tok]
-        if s not in sample_ts:
-            raise InputError(str(path), f"annotation {tok} has unknown sample_token '{s}'", field="sample_token")
-        return np.array(t, dtype=np.float64), 1e-6 * sample_ts[s]
-
-    for i in np.flatnonzero(is_box).tolist():
-        has_prev, has_next = prev[i] != "", nxt[i] != ""
-        if not has_prev and not has_next:
-            continue
-        p_first, t_first = pos_time(prev[i], i)
-        p_last, t_last = pos_time(nxt[i], i)
-        time_diff = t_last - t_first
-        max_time_diff = 3.0 if (has_prev and has_next) else 1.5
-        if time_diff > max_time_diff:
-            continue
-        diff = p_last - p_first
-        with np.errstate(divide="ignore", invalid="ignore"):
-            vel[i] = (diff / time_diff)[:2]
+    if not boxes:
+        return vel
+    time_diff = ts[last] - ts[first]
+    max_time_diff = np.where(has_prev & has_next, 1.5 * 2, 1.5)
+    ok = (has_prev | has_next) & ~(time_diff > max_time_diff)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = (pos[last] - pos[first]) / time_diff[:, None]
+    rows = np.asarray(boxes, dtype=np.int64)
+    vel[rows[ok]] = v[ok, :2]
     return vel
 
 

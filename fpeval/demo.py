@@ -96,3 +96,7 @@ def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callab
         if on_step is not None:
             on_step(section)
     return sections
+
+from fpeval.nuscenes_demo import step_nuscenes_convert  # noqa: E402  (nuScenes conversion step)
+
+STEPS.append(step_nuscenes_convert)

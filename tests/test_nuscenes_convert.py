@@ -210,6 +210,37 @@ def test_record_blocks_match_json_load(tmp_path):
         list(iter_record_blocks(tmp_path / "obj.json", 8))
 
 
+def test_field_filter_selects_exactly_what_a_full_parse_selects(tmp_path):
+    from converters.nuscenes_tables import FieldFilter
+
+    rng = np.random.default_rng(1)
+    samples = [f"s{i:03d}" for i in range(40)]
+    records = []
+    for i in range(3000):
+        rec = {"token": f"{i:032x}", "sample_token": str(rng.choice(samples)), "translation": [float(i), 0.5, -1.0],
+               "note": "plain"}
+        if i in (1500, 2999):
+            rec["note"] = "has } and { inside"  # breaks the text-level record split: full parse of that block
+        if i == 700:
+            rec["note"] = 'escaped \\"sample_token\\": \\"s000\\"'
+        records.append(rec)
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps(records, indent=0))
+    for wanted_n in (3, 30):  # few selected (text path) and most selected (full parse)
+        wanted = set(samples[:wanted_n])
+        expected = [r for r in records if r["sample_token"] in wanted]
+        for block in (2000, 20000, 1 << 20):
+            flt = FieldFilter(path, {"sample_token": wanted}, known={"sample_token": (set(samples), "sample")})
+            got = [r for b in iter_record_blocks(path, block, select=flt) for r in b]
+            assert got == expected
+            assert flt.records_seen == len(records)
+    records[2000]["sample_token"] = "nope"
+    path.write_text(json.dumps(records))
+    flt = FieldFilter(path, {"sample_token": {"s001"}}, known={"sample_token": (set(samples), "sample")}, what="annotation")
+    with pytest.raises(InputError, match=f"annotation {2000:032x} has unknown sample_token 'nope'"):
+        list(iter_record_blocks(path, 5000, select=flt))
+
+
 def test_quaternion_yaw_matches_closed_form():
     rng = np.random.default_rng(0)
     q = rng.normal(size=(500, 4))
@@ -409,3 +440,14 @@ def test_generator_is_deterministic(tmp_path):
     pts = np.fromfile(tmp_path / "a" / gt.frames["lidar_path"][0], dtype=np.float32).reshape(-1, 5)
     assert pts.shape == (10, 5)
     assert math.isfinite(float(pts.sum()))
+
+
+def test_demo_step_round_trips(tmp_path):
+    from fpeval.demo import STEPS
+    from fpeval.nuscenes_demo import step_nuscenes_convert
+
+    assert step_nuscenes_convert in STEPS
+    section = step_nuscenes_convert(tmp_path)
+    assert section.metrics["lossless_export"] is True
+    gt = dataset.load(section.files["nuscenes_gt"])
+    assert gt.num_boxes == section.metrics["gt_boxes"] > 0
