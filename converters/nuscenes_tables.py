@@ -40,6 +40,19 @@ BLOCK_BYTES = 1 << 24
 ProgressFn = Callable[[int], None]
 
 
+def _json_loads() -> Callable[[bytes], object]:
+    """orjson.loads when installed (``pip install 'fpeval[fast]'``; nuScenes tables are strict
+    JSON, which is all orjson reads), else the stdlib; ``FPEVAL_JSON=stdlib`` forces the stdlib."""
+    if os.environ.get("FPEVAL_JSON", "") != "stdlib":
+        try:
+            import orjson
+
+            return orjson.loads
+        except ImportError:
+            pass
+    return json.loads
+
+
 # ---- protocol data ------------------------------------------------------------------------
 def detection_data() -> dict:
     """converters/nuscenes_detection.json: class / attribute names, category mapping, limits."""
@@ -81,7 +94,7 @@ def split_scene_names(dataroot: str | Path, version: str, split: str) -> tuple[l
 def _load_json(path: Path) -> object:
     try:
         with open(path, "rb") as fh:
-            return json.loads(fh.read())
+            return _json_loads()(fh.read())
     except FileNotFoundError:
         raise InputError(str(path), "missing table file") from None
     except json.JSONDecodeError as exc:
@@ -122,6 +135,30 @@ class FieldFilter:
         self.known = [(name, re.compile(rb'"' + name.encode() + rb'"\s*:\s*"([^"\\]*)"'), {v.encode() for v in values},
                        values, label) for name, (values, label) in (known or {}).items()]
         self.records_seen = 0
+        self.loads = _json_loads()
+        self._separator: dict[str, bytes] = {}
+
+    def _values(self, name: str, rx: re.Pattern, piece: bytes, n: int, keep_parts: bool = False) -> list[bytes] | None:
+        """The ``n`` values of string field ``name`` in ``piece``, in record order, or None.
+
+        Splits at the literal ``"name": "`` as this file writes it (learnt once per file); the
+        parts are kept for cutting out the selected records. Any backslash (escapes) or a count
+        that is not one per record gives None: the caller then parses the block in full.
+        """
+        if b"\\" in piece:
+            return None
+        sep = self._separator.get(name)
+        if sep is None:
+            m = rx.search(piece)
+            if m is None:
+                return None
+            sep = self._separator[name] = piece[m.start(): m.start(1)]
+        parts = piece.split(sep)
+        if len(parts) != n + 1:
+            return None
+        if keep_parts:
+            self._parts = parts
+        return [p[: p.find(b'"')] for p in parts[1:]]
 
     def keep(self, rec: dict) -> bool:
         for name, _, _, values, label in self.known:
@@ -137,20 +174,22 @@ class FieldFilter:
         return True
 
     def fast(self, piece: bytes) -> list[dict] | None:
+        """The selected records of ``piece`` (complete records, maybe with ``[`` / ``,`` around)."""
         n = piece.count(b"}")
-        if not self.conditions or piece.count(b"{") != n:
+        if not self.conditions:
             return None
         values: dict[str, list[bytes]] = {}
+        name0 = self.conditions[0][0]
         for name, rx, *_ in (*self.conditions, *self.known):
             if name not in values:
-                found = rx.findall(piece)
-                if len(found) != n:
+                found = self._values(name, rx, piece, n, keep_parts=name == name0)
+                if found is None:
                     return None
                 values[name] = found
         for name, _, accepted, _, _ in self.known:
             if not accepted.issuperset(values[name]):
                 return None  # the full parse names the record
-        name0, _, accepted0, _ = self.conditions[0]
+        _, _, accepted0, _ = self.conditions[0]
         vals0 = values[name0]
         selected = [i for i, v in enumerate(vals0) if v in accepted0]
         for name, _, accepted, _ in self.conditions[1:]:
@@ -158,10 +197,14 @@ class FieldFilter:
             selected = [i for i in selected if found[i] in accepted]
         if 2 * len(selected) > n:
             return None  # parsing everything is cheaper
-        # Record i is the text between the i-th and (i+1)-th '}' (no nested objects).
-        parts = piece.split(b"}")
+        # Record i spans from the last '{' before its i-th '"name0": "' to the first '}' after it.
+        parts, sep = self._parts, self._separator[name0]
+        chunks = []
+        for i in selected:
+            before, after = parts[i], parts[i + 1]
+            chunks.append(before[before.rfind(b"{"):] + sep + after[: after.find(b"}") + 1])
         try:
-            records = json.loads(b"[" + b"},".join([parts[i].lstrip(b", \t\r\n") for i in selected]) + (b"}]" if selected else b"]"))
+            records = self.loads(b"[" + b",".join(chunks) + b"]")
         except (json.JSONDecodeError, UnicodeDecodeError):
             return None
         if len(records) != len(selected):
@@ -188,6 +231,8 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
     except FileNotFoundError:
         raise InputError(str(path), "missing table file") from None
 
+    loads = _json_loads()
+
     def keep_all(records: list[dict]) -> list[dict]:
         if select is None:
             return records
@@ -213,17 +258,17 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
                 pending = buf
                 continue
             piece, pending = buf[: cut + 1], buf[cut + 1:]
-            piece = piece.lstrip()
             if first:
+                piece = piece.lstrip()
                 if not piece.startswith(b"["):
                     rest = None  # not a list: the whole-file parse reports it
                     break
                 piece = piece[1:]
-            piece = piece.lstrip().lstrip(b",")
             records = select.fast(piece) if select is not None else None
             if records is None:
+                piece = piece.lstrip().lstrip(b",")
                 try:
-                    records = json.loads(b"[" + piece + b"]")
+                    records = loads(b"[" + piece + b"]")
                 except (json.JSONDecodeError, UnicodeDecodeError):
                     rest = piece + pending + fh.read()
                     break
@@ -239,7 +284,7 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
     # the file is not what a table should be (then the whole-file parse gives the exact error).
     if rest is not None:
         try:
-            records = json.loads(b"[" + rest.lstrip().lstrip(b","))
+            records = loads(b"[" + rest.lstrip().lstrip(b","))
             if isinstance(records, list) and all(type(r) is dict for r in records):
                 yield keep_all(records)
                 return
@@ -397,10 +442,12 @@ def _ints(path: Path, values: list, field: str, tokens: list[str]) -> np.ndarray
 
 
 def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: str = "val",
-                   progress: ProgressFn | None = None, block_bytes: int = BLOCK_BYTES) -> Dataset:
+                   progress: ProgressFn | None = None, block_bytes: int = BLOCK_BYTES, parallel: bool = True) -> Dataset:
     """Read the nuScenes tables of ``dataroot``/``version`` and return the GT of ``split``.
 
-    ``progress(n)`` is called with the number of bytes read from the large tables.
+    ``progress(n)`` is called with the number of bytes read from ``sample_annotation.json``.
+    With ``parallel`` (and more than one CPU), ``sample_data`` / ``ego_pose`` are read by a
+    forked worker process while this process reads the annotations.
     Raises :class:`~fpeval.errors.InputError` for a missing table, bad JSON, unknown tokens,
     a split / version mismatch and an annotation with more than one attribute.
     """
@@ -470,6 +517,17 @@ def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: 
             frame_ts.append(ts)
     n_frames = len(frame_tokens)
 
+    # LIDAR_TOP sample_data: key frames and the sweep chains.
+    lidar_channel = det["lidar_channel"]
+    lidar_sensor = {rec["token"] for rec in sensor.records if sensor.value(rec, "channel") == lidar_channel}
+    lidar_calib = {}
+    for row, rec in enumerate(calib.records):
+        if calib.value(rec, "sensor_token", row) in lidar_sensor:
+            lidar_calib[rec["token"]] = row
+    lidar_args = (table_dir / "sample_data.json", table_dir / "ego_pose.json", block_bytes, frame_tokens, set(sample_ts),
+                  lidar_calib, set(calib.index), int(det["max_sweeps"]), lidar_channel)
+    worker = _start_worker(_read_lidar, lidar_args) if parallel else None
+
     # sample_annotation: keep the split's records, in table order.
     ann_path = table_dir / "sample_annotation.json"
     ann_fields = ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size", "rotation",
@@ -527,83 +585,20 @@ def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: 
     in_rack = np.zeros(n_ann, dtype=bool)
     if len(rack_rows):
         cyc = np.flatnonzero(is_box & np.isin(label, cycle_labels))
+        cyc = cyc[np.argsort(ann_frame[cyc], kind="stable")]
         rack_start = offsets_from_counts(np.bincount(rack_frame, minlength=n_frames))
-        for f in np.unique(ann_frame[cyc]).tolist():
+        cyc_start = offsets_from_counts(np.bincount(ann_frame[cyc], minlength=n_frames))
+        for f in np.flatnonzero((np.diff(rack_start) > 0) & (np.diff(cyc_start) > 0)).tolist():
             rs = rack_rows[rack_start[f]: rack_start[f + 1]]
-            if not len(rs):
-                continue
-            bikes = cyc[ann_frame[cyc] == f]
+            bikes = cyc[cyc_start[f]: cyc_start[f + 1]]
             inside = centres_in_boxes(translation[bikes], translation[rs], size_wlh[rs], rotation[rs])
             in_rack[bikes] = inside.any(axis=1)
 
-    # LIDAR_TOP sample_data: key frames and the sweep chains.
-    lidar_channel = det["lidar_channel"]
-    lidar_sensor = {rec["token"] for rec in sensor.records if sensor.value(rec, "channel") == lidar_channel}
-    lidar_calib = {}
-    for row, rec in enumerate(calib.records):
-        if calib.value(rec, "sensor_token", row) in lidar_sensor:
-            lidar_calib[rec["token"]] = row
-    sd_path = table_dir / "sample_data.json"
-    sd_fields = ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "is_key_frame",
-                 "filename", "prev")
-    sd: dict[str, tuple] = {}
-    key_frame: dict[str, str] = {}
-    calib_tokens = set(calib.index)
-    sd_filter = FieldFilter(sd_path, {"sample_token": set(frame_of), "calibrated_sensor_token": set(lidar_calib)},
-                            known={"calibrated_sensor_token": (calib_tokens, "calibrated_sensor"),
-                                   "sample_token": (set(sample_ts), "sample")}, what="sample_data")
-    for block in iter_record_blocks(sd_path, block_bytes, advance, select=sd_filter):
-        for r in _fields(sd_path, block, sd_fields, 0):
-            sd[r[0]] = r
-            if r[5]:
-                key_frame[r[1]] = r[0]  # last key frame wins, as in the devkit's reverse index
-
-    def fetch_sample_data(tokens: set[str]) -> None:
-        """Chains that leave the split's samples (rare): read those records in another pass."""
-        flt = FieldFilter(sd_path, {"token": tokens}, what="sample_data")
-        for block in iter_record_blocks(sd_path, block_bytes, select=flt):
-            for r in _fields(sd_path, block, sd_fields, 0):
-                if r[3] not in lidar_calib:
-                    raise InputError(str(sd_path), f"sample_data {r[0]} is the prev of a {lidar_channel} sample_data but is not {lidar_channel}",
-                                     field="prev")
-                sd[r[0]] = r
-
-    max_sweeps = int(det["max_sweeps"])
-    key_tokens: list[str] = []
-    for tok in frame_tokens:
-        k = key_frame.get(tok)
-        if k is None:
-            raise InputError(str(sd_path), f"sample {tok} has no {lidar_channel} key frame", field="sample_token")
-        key_tokens.append(k)
-    # Follow prev up to max_sweeps steps, one step for all frames at a time.
-    chains = [[k] for k in key_tokens]
-    for _ in range(max_sweeps):
-        missing_prev = {sd[c[-1]][7] for c in chains if sd[c[-1]][7] != "" and sd[c[-1]][7] not in sd}
-        if missing_prev:
-            fetch_sample_data(missing_prev)
-            unknown = missing_prev - sd.keys()
-            if unknown:
-                tok = min(unknown)
-                who = next(c[-1] for c in chains if sd[c[-1]][7] == tok)
-                raise InputError(str(sd_path), f"sample_data {who} has unknown prev '{tok}'", field="prev")
-        for c in chains:
-            if len(c) == _ + 1 and sd[c[-1]][7] != "":
-                c.append(sd[c[-1]][7])
-    sweep_tokens = [c[1:] for c in chains]
-
-    # ego_pose: only the poses referenced.
-    needed = {sd[t][2] for t in key_tokens}
-    needed.update(sd[t][2] for chain in sweep_tokens for t in chain)
     pose_path = table_dir / "ego_pose.json"
-    poses: dict[str, tuple] = {}
-    for block in iter_record_blocks(pose_path, block_bytes, advance, select=FieldFilter(pose_path, {"token": needed}, what="ego_pose")):
-        for tok, trans, rot in _fields(pose_path, block, ("token", "translation", "rotation"), 0):
-            poses[tok] = (trans, rot)
-    missing = needed - poses.keys()
-    if missing:
-        tok = min(missing)
-        who = next(t for t, r in sd.items() if r[2] == tok)
-        raise InputError(str(sd_path), f"sample_data {who} has unknown ego_pose_token '{tok}'", field="ego_pose_token")
+    lidar_job = worker.result() if worker is not None else _read_lidar(*lidar_args)
+    if lidar_job[0] == "error":
+        raise InputError(*lidar_job[1:])
+    _, sd, key_tokens, sweep_tokens, poses = lidar_job
 
     def pose_arrays(sd_tokens: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         ptoks = [sd[t][2] for t in sd_tokens]
@@ -656,6 +651,103 @@ def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: 
                "rack_rotation": rotation[rack_rows]},
         rack_offsets=offsets_from_counts(np.bincount(rack_frame, minlength=n_frames)[:n_frames]),
     )
+
+
+def _read_lidar(sd_path: Path, pose_path: Path, block_bytes: int, frame_tokens: list[str], all_samples: set[str],
+                lidar_calib: dict[str, int], calib_tokens: set[str], max_sweeps: int, lidar_channel: str) -> tuple:
+    """LIDAR_TOP key frames, sweep chains and their ego poses (sample_data.json + ego_pose.json).
+
+    Runs in a worker process beside the annotation pass when possible, so it returns errors as
+    data: ``("error", path, problem, field, row)`` or ``("ok", sample_data, key_tokens,
+    sweep_tokens, poses)`` with ``sample_data`` = token -> the fields of ``sd_fields``.
+    """
+    try:
+        return ("ok", *_read_lidar_tables(sd_path, pose_path, block_bytes, frame_tokens, all_samples, lidar_calib,
+                                          calib_tokens, max_sweeps, lidar_channel))
+    except InputError as exc:
+        return ("error", exc.path, exc.problem, exc.field, exc.row)
+
+
+def _read_lidar_tables(sd_path: Path, pose_path: Path, block_bytes: int, frame_tokens: list[str], all_samples: set[str],
+                       lidar_calib: dict[str, int], calib_tokens: set[str], max_sweeps: int, lidar_channel: str) -> tuple:
+    sd_fields = ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "is_key_frame",
+                 "filename", "prev")
+    sd: dict[str, tuple] = {}
+    key_frame: dict[str, str] = {}
+    sd_filter = FieldFilter(sd_path, {"sample_token": set(frame_tokens), "calibrated_sensor_token": set(lidar_calib)},
+                            known={"calibrated_sensor_token": (calib_tokens, "calibrated_sensor"),
+                                   "sample_token": (all_samples, "sample")}, what="sample_data")
+    for block in iter_record_blocks(sd_path, block_bytes, select=sd_filter):
+        for r in _fields(sd_path, block, sd_fields, 0):
+            sd[r[0]] = r
+            if r[5]:
+                key_frame[r[1]] = r[0]  # last key frame wins, as in the devkit's reverse index
+
+    def fetch_sample_data(tokens: set[str]) -> None:
+        """Chains that leave the split's samples (rare): read those records in another pass."""
+        flt = FieldFilter(sd_path, {"token": tokens}, what="sample_data")
+        for block in iter_record_blocks(sd_path, block_bytes, select=flt):
+            for r in _fields(sd_path, block, sd_fields, 0):
+                if r[3] not in lidar_calib:
+                    raise InputError(str(sd_path), f"sample_data {r[0]} is the prev of a {lidar_channel} sample_data but is not {lidar_channel}",
+                                     field="prev")
+                sd[r[0]] = r
+
+    key_tokens: list[str] = []
+    for tok in frame_tokens:
+        k = key_frame.get(tok)
+        if k is None:
+            raise InputError(str(sd_path), f"sample {tok} has no {lidar_channel} key frame", field="sample_token")
+        key_tokens.append(k)
+    # Follow prev up to max_sweeps steps, one step for all frames at a time.
+    chains = [[k] for k in key_tokens]
+    for _ in range(max_sweeps):
+        missing_prev = {sd[c[-1]][7] for c in chains if sd[c[-1]][7] != "" and sd[c[-1]][7] not in sd}
+        if missing_prev:
+            fetch_sample_data(missing_prev)
+            unknown = missing_prev - sd.keys()
+            if unknown:
+                tok = min(unknown)
+                who = next(c[-1] for c in chains if sd[c[-1]][7] == tok)
+                raise InputError(str(sd_path), f"sample_data {who} has unknown prev '{tok}'", field="prev")
+        for c in chains:
+            if len(c) == _ + 1 and sd[c[-1]][7] != "":
+                c.append(sd[c[-1]][7])
+    sweep_tokens = [c[1:] for c in chains]
+
+    # ego_pose: only the poses referenced.
+    needed = {sd[t][2] for t in key_tokens}
+    needed.update(sd[t][2] for chain in sweep_tokens for t in chain)
+    poses: dict[str, tuple] = {}
+    for block in iter_record_blocks(pose_path, block_bytes, select=FieldFilter(pose_path, {"token": needed}, what="ego_pose")):
+        for tok, trans, rot in _fields(pose_path, block, ("token", "translation", "rotation"), 0):
+            poses[tok] = (trans, rot)
+    missing = needed - poses.keys()
+    if missing:
+        tok = min(missing)
+        who = next(t for t, r in sd.items() if r[2] == tok)
+        raise InputError(str(sd_path), f"sample_data {who} has unknown ego_pose_token '{tok}'", field="ego_pose_token")
+
+    used = {t for c in sweep_tokens for t in c}
+    used.update(key_tokens)
+    return {t: sd[t] for t in used}, key_tokens, sweep_tokens, poses
+
+
+def _start_worker(fn: Callable, args: tuple):
+    """Run ``fn(*args)`` in a forked process; None where fork is unavailable or one CPU only."""
+    if (os.cpu_count() or 1) < 2:
+        return None
+    try:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("fork")
+    except (ImportError, ValueError):
+        return None
+    pool = ProcessPoolExecutor(1, mp_context=ctx)
+    future = pool.submit(fn, *args)
+    pool.shutdown(wait=False)
+    return future
 
 
 def _box_velocity(path: Path, is_box: np.ndarray, tokens: list[str], prev: list[str], nxt: list[str],
@@ -715,7 +807,6 @@ def default_output_name(split: str) -> str:
 
 
 def table_bytes(dataroot: str | Path, version: str) -> int:
-    """Bytes of the three large tables (the unit of the progress callback)."""
-    d = Path(dataroot) / version
-    return sum(os.path.getsize(d / f"{t}.json") for t in ("sample_annotation", "sample_data", "ego_pose")
-               if (d / f"{t}.json").exists())
+    """Bytes of sample_annotation.json (the unit of the progress callback)."""
+    path = Path(dataroot) / version / "sample_annotation.json"
+    return path.stat().st_size if path.exists() else 0

@@ -166,6 +166,19 @@ def test_cli_convert_writes_a_valid_file(roots, tmp_path):
     assert np.isnan(gt.score).all() and gt.meta.box_frame == "global"
 
 
+@pytest.mark.parametrize("json_impl", ["default", "stdlib"])
+def test_serial_and_parallel_reads_agree(roots, monkeypatch, json_impl):
+    spec, split = CASES["trainval-train-shuffled"]
+    if json_impl == "stdlib":
+        monkeypatch.setenv("FPEVAL_JSON", "stdlib")
+    a = convert_tables(roots["trainval-train-shuffled"], spec.version, split, parallel=True)
+    b = convert_tables(roots["trainval-train-shuffled"], spec.version, split, parallel=False, block_bytes=4096)
+    for table in ("frames", "boxes", "sweeps", "racks"):
+        for k, v in getattr(a, table).items():
+            np.testing.assert_array_equal(v, getattr(b, table)[k], err_msg=k)
+    assert a.num_boxes > 100 and a.sweep_offsets[-1] > 0
+
+
 def test_sample_annotation_order_is_table_order(roots):
     spec, split = CASES["trainval-train-shuffled"]
     root = roots["trainval-train-shuffled"]
@@ -258,7 +271,7 @@ def _copy_root(src: Path, dst: Path) -> Path:
     return dst
 
 
-@pytest.mark.parametrize("damage", ["missing_table", "bad_json", "unknown_instance", "no_field"])
+@pytest.mark.parametrize("damage", ["missing_table", "bad_json", "unknown_instance", "no_field", "unknown_ego_pose"])
 def test_bad_tables_give_one_line_errors(damage, roots, tmp_path):
     spec, split = CASES["trainval-val"]
     root = _copy_root(roots["trainval-val"], tmp_path / "root")
@@ -269,6 +282,12 @@ def test_bad_tables_give_one_line_errors(damage, roots, tmp_path):
     elif damage == "bad_json":
         (tables / "sample.json").write_text((tables / "sample.json").read_text()[:-20])
         frags = ("sample.json", "not valid JSON")
+    elif damage == "unknown_ego_pose":  # found by the worker process reading sample_data / ego_pose
+        sds = json.loads((tables / "sample_data.json").read_text())
+        key = next(d for d in sds if d["is_key_frame"])
+        key["ego_pose_token"] = "e" * 32
+        (tables / "sample_data.json").write_text(json.dumps(sds))
+        frags = ("sample_data.json", key["token"], "e" * 32)
     else:
         anns = json.loads((tables / "sample_annotation.json").read_text())
         target = next(a for a in anns if a["sample_token"] in {s["token"] for s in json.loads((tables / "sample.json").read_text())[:5]})
