@@ -8,7 +8,8 @@ names x 40 samples, ~1.2 M sample_annotation records, LIDAR_TOP key frames + 8..
 the 11 other sensors' key frames (each with its own ego pose). Then runs, each in a fresh
 subprocess, with wall time and peak RSS measured by a wrapper process:
 
-* fpeval: ``fpeval convert nuscenes DATAROOT --split SPLIT -o gt.npz`` (this venv);
+* fpeval: ``fpeval convert nuscenes DATAROOT --split SPLIT -o gt.npz`` (this venv), with the
+  stdlib JSON parser (``FPEVAL_JSON=stdlib``) and, if installed, orjson (``fpeval[fast]``);
 * devkit: ``NuScenes(version, dataroot)`` only (the oracle venv), i.e. the table load and
   reverse index that every devkit evaluation starts with, before ``load_gt`` even runs.
 
@@ -50,8 +51,9 @@ print(len(nusc.sample_annotation))
 """
 
 
-def measure(cmd: list[str]) -> dict:
-    out = subprocess.run([sys.executable, "-c", MEASURE, *cmd], capture_output=True, text=True, check=True)
+def measure(cmd: list[str], env: dict[str, str] | None = None) -> dict:
+    out = subprocess.run([sys.executable, "-c", MEASURE, *cmd], capture_output=True, text=True, check=True,
+                         env={**os.environ, **(env or {})})
     res = json.loads(out.stdout)
     if res["rc"] != 0:
         raise SystemExit(f"command failed ({res['rc']}): {' '.join(cmd)}\n{res['stderr']}")
@@ -89,6 +91,12 @@ def main() -> None:
           f"{counts['sample_data']} sample_data, {counts['ego_pose']} ego poses, {table_mb:.0f} MB of tables")
 
     fpeval = str(Path(sys.executable).with_name("fpeval"))
+    try:
+        import orjson  # noqa: F401
+
+        json_impls = ["stdlib", "orjson"]
+    except ImportError:
+        json_impls = ["stdlib"]
     rows = []
     if not ORACLE.exists():
         raise SystemExit(f"devkit oracle venv missing ({ORACLE}): run scripts/setup_oracles.sh nuscenes")
@@ -97,10 +105,11 @@ def main() -> None:
         rows.append(("devkit NuScenes(...) load", dev))
         for split in splits:
             out = root.parent / f"bench_{split}_gt.npz"
-            res = measure([fpeval, "convert", "nuscenes", str(root), "--version", spec.version, "--split", split,
-                           "-o", str(out), "--quiet"])
-            rows.append((f"fpeval convert nuscenes --split {split}", res))
-    print(f"{'run':<42} {'wall s':>8} {'CPU s':>8} {'peak RSS':>10}")
+            for impl in json_impls:
+                res = measure([fpeval, "convert", "nuscenes", str(root), "--version", spec.version, "--split", split,
+                               "-o", str(out), "--quiet"], env={"FPEVAL_JSON": impl})
+                rows.append((f"fpeval convert --split {split} ({impl})", res))
+    print(f"{'run':<42} {'wall s':>8} {'CPU s':>8} {'peak RSS':>10}   (CPU: all processes; RSS: largest process)")
     for name, res in rows:
         print(f"{name:<42} {res['seconds']:8.2f} {res['cpu']:8.2f} {res['peak_rss'] / 2**30:7.2f} GB")
     dev_rows = [r for n, r in rows if n.startswith("devkit")]
@@ -108,11 +117,12 @@ def main() -> None:
     dev_c = min(r["cpu"] for r in dev_rows)
     dev_m = max(r["peak_rss"] for r in dev_rows)
     for split in splits:
-        res = [r for n, r in rows if n.endswith(f"--split {split}")]
-        t = min(r["seconds"] for r in res)
-        c = min(r["cpu"] for r in res)
-        m = max(r["peak_rss"] for r in res)
-        print(f"ratio devkit / fpeval ({split}): wall {dev_t / t:.2f}x, CPU {dev_c / c:.2f}x, peak RSS {dev_m / m:.2f}x")
+        for impl in json_impls:
+            res = [r for n, r in rows if n.endswith(f"--split {split} ({impl})")]
+            t = min(r["seconds"] for r in res)
+            c = min(r["cpu"] for r in res)
+            m = max(r["peak_rss"] for r in res)
+            print(f"ratio devkit / fpeval ({split}, {impl}): wall {dev_t / t:.2f}x, CPU {dev_c / c:.2f}x, peak RSS {dev_m / m:.2f}x")
 
 
 if __name__ == "__main__":

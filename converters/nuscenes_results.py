@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable
 from operator import itemgetter
 from pathlib import Path
@@ -92,6 +93,139 @@ def _vectors(path: Path, values: list, width: int, field: str, nan_ok: bool, whe
     return arr
 
 
+_STRING = re.compile(rb'"([^"\\]*)"')
+_LIST_END = re.compile(rb"\}\s*\]")
+_EMPTY_LIST = re.compile(rb"\[\s*\]")
+_WS = frozenset(b" \t\r\n")
+BATCH_BOXES = 200_000
+
+
+def _skip_ws(raw: bytes, i: int) -> int:
+    while i < len(raw) and raw[i] in _WS:
+        i += 1
+    return i
+
+
+def _skip_value(raw: bytes, i: int) -> int | None:
+    """End (exclusive) of the JSON value starting at ``i`` (a small one, e.g. ``meta``), or None."""
+    n = len(raw)
+    if i >= n:
+        return None
+    if raw[i] in b"[{":
+        depth, in_str, j = 0, False, i
+        while j < n:
+            c = raw[j]
+            if in_str:
+                if c == 0x5C:  # backslash: skip the escaped character
+                    j += 1
+                elif c == 0x22:
+                    in_str = False
+            elif c == 0x22:
+                in_str = True
+            elif c in b"[{":
+                depth += 1
+            elif c in b"]}":
+                depth -= 1
+                if depth == 0:
+                    return j + 1
+            j += 1
+        return None
+    if raw[i] == 0x22:
+        j = i + 1
+        while j < n:
+            if raw[j] == 0x5C:
+                j += 2
+                continue
+            if raw[j] == 0x22:
+                return j + 1
+            j += 1
+        return None
+    j = i
+    while j < n and raw[j] not in b",}] \t\r\n":
+        j += 1
+    return j if j > i else None
+
+
+def _scan(raw: bytes) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
+    """Structure of a results file without parsing the boxes: (meta text, [(token, start, end)]).
+
+    Every sample's list is cut out between its ``[`` and the first ``}`` + ``]`` (boxes hold no
+    nested objects); anything unusual (escapes in keys, duplicate keys, a list of non-objects,
+    other layouts) returns None and the caller parses the whole file instead.
+    """
+    i = _skip_ws(raw, 0)
+    if i >= len(raw) or raw[i] != 0x7B:
+        return None
+    i += 1
+    meta: bytes | None = None
+    spans: list[tuple[str, int, int]] | None = None
+    while True:
+        i = _skip_ws(raw, i)
+        if i < len(raw) and raw[i] == 0x7D:
+            break
+        m = _STRING.match(raw, i)
+        if m is None:
+            return None
+        key = m.group(1)
+        i = _skip_ws(raw, m.end())
+        if i >= len(raw) or raw[i] != 0x3A:
+            return None
+        i = _skip_ws(raw, i + 1)
+        if key == b"results":
+            if spans is not None or i >= len(raw) or raw[i] != 0x7B:
+                return None
+            spans, seen = [], set()
+            i = _skip_ws(raw, i + 1)
+            while i < len(raw) and raw[i] != 0x7D:
+                k = _STRING.match(raw, i)
+                if k is None:
+                    return None
+                j = _skip_ws(raw, k.end())
+                if j >= len(raw) or raw[j] != 0x3A:
+                    return None
+                j = _skip_ws(raw, j + 1)
+                if j >= len(raw) or raw[j] != 0x5B:
+                    return None
+                e = _EMPTY_LIST.match(raw, j)
+                if e is not None:
+                    end = e.end()
+                else:
+                    if raw[_skip_ws(raw, j + 1)] != 0x7B:
+                        return None
+                    e = _LIST_END.search(raw, j)
+                    if e is None:
+                        return None
+                    end = e.end()
+                token = k.group(1).decode()
+                if token in seen:
+                    return None
+                seen.add(token)
+                spans.append((token, j, end))
+                i = _skip_ws(raw, end)
+                if i < len(raw) and raw[i] == 0x2C:
+                    i = _skip_ws(raw, i + 1)
+            i += 1
+        else:
+            end = _skip_value(raw, i)
+            if end is None:
+                return None
+            if key == b"meta":
+                if meta is not None:
+                    return None
+                meta = raw[i:end]
+            i = end
+        i = _skip_ws(raw, i)
+        if i < len(raw) and raw[i] == 0x2C:
+            i += 1
+            continue
+        if i < len(raw) and raw[i] == 0x7D:
+            break
+        return None
+    if _skip_ws(raw, i + 1) != len(raw) or spans is None:
+        return None
+    return meta, spans
+
+
 def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False) -> Dataset:
     """Read and validate a nuScenes results JSON against converted ground truth ``gt``.
 
@@ -101,24 +235,54 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
     allowed); unknown detection or attribute name; a score that ``float()`` rejects or NaN;
     samples of the split missing (unless ``allow_missing_samples``); samples not in the split
     (predefined splits; a custom split ignores them, as the devkit does).
+
+    Memory: the file is scanned for its structure and each sample's box list is parsed on its
+    own and turned into arrays in batches, so the boxes never all exist as Python objects.
     """
     path = Path(path)
     det = detection_data()
     if gt.meta.dataset != "nuscenes" or gt.meta.kind != "gt":
         raise InputError(gt.meta.source or None, "the --gt file must be nuScenes ground truth (fpeval convert nuscenes)")
-    doc = _load(path)
-    if not isinstance(doc, dict):
-        raise InputError(str(path), "a results file must be a JSON object with 'meta' and 'results'")
-    if "results" not in doc:
-        raise InputError(str(path), "no field 'results' (the results format changed in 2019: {'meta': ..., 'results': ...})", field="results")
-    if "meta" not in doc:
-        raise InputError(str(path), "no field 'meta'", field="meta")
-    results = doc["results"]
-    if not isinstance(results, dict):
-        raise InputError(str(path), "must map sample tokens to lists of boxes", field="results")
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(str(path), "no such file") from None
+    scanned = None if _FORCE_WHOLE else _scan(raw)
+    loads = _loads_function()
+    if scanned is not None and scanned[0] is not None:
+        try:
+            meta_doc = loads(scanned[0])
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            scanned = None
+    if scanned is not None and scanned[0] is not None:
+        spans = {t: (a, b) for t, a, b in scanned[1]}
+        keys = [t for t, _, _ in scanned[1]]
+
+        def sample_list(tok: str) -> object:
+            a, b = spans[tok]
+            try:
+                return loads(raw[a:b])
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                raise _Fallback from None
+    else:
+        doc = _load(path)
+        if not isinstance(doc, dict):
+            raise InputError(str(path), "a results file must be a JSON object with 'meta' and 'results'")
+        if "results" not in doc:
+            raise InputError(str(path), "no field 'results' (the results format changed in 2019: {'meta': ..., 'results': ...})", field="results")
+        if "meta" not in doc:
+            raise InputError(str(path), "no field 'meta'", field="meta")
+        results = doc["results"]
+        if not isinstance(results, dict):
+            raise InputError(str(path), "must map sample tokens to lists of boxes", field="results")
+        meta_doc = doc["meta"]
+        keys = list(results)
+
+        def sample_list(tok: str) -> object:
+            return results[tok]
+    del scanned
     predefined = bool(gt.meta.extra.get("predefined_split", True))
     gt_index = gt.frame_index()
-    keys = list(results)
     extra = [k for k in keys if k not in gt_index]
     if extra and predefined:
         raise InputError(str(path), f"sample {extra[0]} is not in the ground truth's split '{gt.meta.extra.get('split')}' "
@@ -131,20 +295,93 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
     tokens = [k for k in keys if k in gt_index] if predefined else [t for t in gt.frame_id.tolist() if t in present]
 
     max_boxes = int(det["max_boxes_per_sample"])
-    boxes: list[dict] = []
-    starts: list[int] = []
-    for tok in tokens:
-        lst = results[tok]
-        if not isinstance(lst, list):
-            raise InputError(str(path), f"must be a list of boxes, got {type(lst).__name__}", field=f"results[{tok}]")
-        if len(lst) > max_boxes:
-            raise InputError(str(path), f"{len(lst)} boxes; at most {max_boxes} per sample are allowed", field=f"results[{tok}]")
-        starts.append(len(boxes))
-        boxes.extend(lst)
-    n = len(boxes)
+    parts: list[dict[str, np.ndarray]] = []
+    counts: list[int] = []
+    batch: list[dict] = []
+    batch_tokens: list[str] = []
+    batch_starts: list[int] = []
+
+    def flush() -> None:
+        if batch_tokens:
+            parts.append(_box_columns(path, det, batch, batch_tokens, batch_starts))
+        batch.clear()
+        batch_tokens.clear()
+        batch_starts.clear()
+
+    try:
+        for tok in tokens:
+            lst = sample_list(tok)
+            if not isinstance(lst, list):
+                raise InputError(str(path), f"must be a list of boxes, got {type(lst).__name__}", field=f"results[{tok}]")
+            if len(lst) > max_boxes:
+                raise InputError(str(path), f"{len(lst)} boxes; at most {max_boxes} per sample are allowed", field=f"results[{tok}]")
+            batch_tokens.append(tok)
+            batch_starts.append(len(batch))
+            batch.extend(lst)
+            counts.append(len(lst))
+            if len(batch) >= BATCH_BOXES:
+                flush()
+        flush()
+    except _Fallback:  # a box list the structural scan cut wrongly: parse the whole file
+        return _read_results_whole(path, gt, allow_missing_samples)
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else _box_columns(path, det, [], [], [])
+    wlh = cols["wlh"]
+    frame_rows = np.array([gt_index[t] for t in tokens], dtype=np.int64)
+    frames = {name: col[frame_rows] for name, col in gt.frames.items()}
+    meta = Meta(kind="pred", dataset="nuscenes", box_frame="global", class_names=gt.meta.class_names,
+                attribute_names=gt.meta.attribute_names, source=str(path), allow_zero_size=bool((wlh == 0).any()),
+                extra={"version": gt.meta.extra.get("version"), "split": gt.meta.extra.get("split"),
+                       "predefined_split": predefined, "results_meta": meta_doc,
+                       # meta.json is written with sorted keys: remember the file's own key order
+                       "results_meta_keys": list(meta_doc) if isinstance(meta_doc, dict) else None,
+                       "missing_samples": len(missing)})
+    return make_dataset(
+        meta, frames=frames,
+        boxes={"center": cols["center"], "size": wlh[:, [1, 0, 2]],
+               "yaw": quaternion_yaw(cols["rotation"]) if len(wlh) else np.zeros(0),
+               "rotation": cols["rotation"], "velocity": cols["velocity"], "label": cols["label"], "score": cols["score"],
+               "attribute": cols["attribute"], "num_points": cols["num_points"], "num_points_given": cols["given"]},
+        frame_offsets=np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))]).astype(np.int64),
+    )
+
+
+class _Fallback(Exception):
+    """The structural scan of a results file cut a box list wrongly."""
+
+
+def _read_results_whole(path: Path, gt: Dataset, allow_missing_samples: bool) -> Dataset:
+    global _FORCE_WHOLE
+    _FORCE_WHOLE = True
+    try:
+        return read_results(path, gt, allow_missing_samples)
+    finally:
+        _FORCE_WHOLE = False
+
+
+_FORCE_WHOLE = False
+
+
+def _loads_function() -> Callable[[bytes], object]:
+    try:
+        import orjson
+
+        def loads(b: bytes) -> object:
+            try:
+                return orjson.loads(b)
+            except orjson.JSONDecodeError:
+                return json.loads(b)  # NaN / Infinity tokens, which orjson refuses
+        return loads
+    except ImportError:
+        return json.loads
+
+
+def _box_columns(path: Path, det: dict, boxes: list, tokens: list[str], starts: list[int]) -> dict[str, np.ndarray]:
+    """Validate one batch of boxes (``tokens[k]``'s boxes start at ``starts[k]``) into arrays."""
 
     def where(i: int) -> tuple[str, int]:
         return _locate(path, tokens, starts, i)
+
+    n = len(boxes)
 
     try:
         fields = list(map(itemgetter(*REQUIRED), boxes))
@@ -227,23 +464,8 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
             if not ok:
                 raise _box_error(path, *where(i), "'ego_translation' must be 3 numbers without NaN")
 
-    frame_rows = np.array([gt_index[t] for t in tokens], dtype=np.int64)
-    counts = np.diff(np.append(starts, n)).astype(np.int64) if tokens else np.zeros(0, dtype=np.int64)
-    frames = {name: col[frame_rows] for name, col in gt.frames.items()}
-    meta = Meta(kind="pred", dataset="nuscenes", box_frame="global", class_names=gt.meta.class_names,
-                attribute_names=gt.meta.attribute_names, source=str(path), allow_zero_size=bool((wlh == 0).any()),
-                extra={"version": gt.meta.extra.get("version"), "split": gt.meta.extra.get("split"),
-                       "predefined_split": predefined, "results_meta": doc["meta"],
-                       # meta.json is written with sorted keys: remember the file's own key order
-                       "results_meta_keys": list(doc["meta"]) if isinstance(doc["meta"], dict) else None,
-                       "missing_samples": len(missing)})
-    return make_dataset(
-        meta, frames=frames,
-        boxes={"center": center, "size": wlh[:, [1, 0, 2]], "yaw": quaternion_yaw(rotation) if n else np.zeros(0),
-               "rotation": rotation, "velocity": velocity, "label": label, "score": score, "attribute": attribute,
-               "num_points": num_points, "num_points_given": given},
-        frame_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-    )
+    return {"center": center, "wlh": wlh, "rotation": rotation, "velocity": velocity, "label": label,
+            "attribute": attribute, "score": score, "num_points": num_points, "given": given}
 
 
 def results_document(preds: Dataset, gt: Dataset | None = None, name: str | None = None) -> dict:

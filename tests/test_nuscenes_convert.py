@@ -470,3 +470,26 @@ def test_demo_step_round_trips(tmp_path):
     assert section.metrics["lossless_export"] is True
     gt = dataset.load(section.files["nuscenes_gt"])
     assert gt.num_boxes == section.metrics["gt_boxes"] > 0
+
+
+def test_results_reader_layouts(val_gt, tmp_path):
+    """Odd but valid layouts read the same as the plain one (structural scan or whole-file parse)."""
+    doc = _results(val_gt, seed=8, nan_velocity=0.3)
+    ref = nuscenes_results.read_results(_write(tmp_path, doc), val_gt)
+    tok = next(t for t, boxes in doc["results"].items() if boxes)
+    weird = json.loads(json.dumps(doc))
+    weird["results"][tok][0]["sample_token"] = 'a}] "tricky" {['  # only checked to be a string
+    variants = {
+        "meta_last": {"results": doc["results"], "meta": doc["meta"]},
+        "indented": doc,
+        "weird_token": weird,
+        "escaped_meta": {"meta": {"note": 'x"}]\\\\', **doc["meta"]}, "results": doc["results"]},
+    }
+    for name, variant in variants.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(variant, indent=1 if name == "indented" else None))
+        got = nuscenes_results.read_results(path, val_gt)
+        assert got.frame_id.tolist() == ref.frame_id.tolist(), name
+        for k, v in ref.boxes.items():
+            np.testing.assert_array_equal(got.boxes[k], v, err_msg=f"{name} {k}")
+    assert np.isnan(ref.boxes["velocity"]).any()
