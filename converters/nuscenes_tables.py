@@ -20,6 +20,8 @@ poses referenced for ``ego_pose``) are kept, so no full table is ever held as Py
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import os
 import re
@@ -135,6 +137,7 @@ class FieldFilter:
         self.known = [(name, re.compile(rb'"' + name.encode() + rb'"\s*:\s*"([^"\\]*)"'), {v.encode() for v in values},
                        values, label) for name, (values, label) in (known or {}).items()]
         self.records_seen = 0
+        self.dense = False  # set once a block had most records selected: then parse blocks whole
         self.loads = _json_loads()
         self._separator: dict[str, bytes] = {}
 
@@ -160,6 +163,19 @@ class FieldFilter:
             self._parts = parts
         return [p[: p.find(b'"')] for p in parts[1:]]
 
+    def keep_many(self, records: list[dict]) -> list[dict]:
+        """``[r for r in records if self.keep(r)]``, column-wise."""
+        try:
+            for name, _, _, values, _ in self.known:
+                if not values.issuperset([r[name] for r in records]):
+                    raise KeyError(name)
+            selected = records
+            for name, _, _, values in self.conditions:
+                selected = [r for r in selected if r[name] in values]
+            return selected
+        except (KeyError, TypeError):  # a missing field or an unknown value: name the record
+            return [r for r in records if self.keep(r)]
+
     def keep(self, rec: dict) -> bool:
         for name, _, _, values, label in self.known:
             value = rec.get(name)
@@ -175,9 +191,9 @@ class FieldFilter:
 
     def fast(self, piece: bytes) -> list[dict] | None:
         """The selected records of ``piece`` (complete records, maybe with ``[`` / ``,`` around)."""
-        n = piece.count(b"}")
-        if not self.conditions:
+        if self.dense or not self.conditions:
             return None
+        n = piece.count(b"}")
         values: dict[str, list[bytes]] = {}
         name0 = self.conditions[0][0]
         for name, rx, *_ in (*self.conditions, *self.known):
@@ -196,6 +212,7 @@ class FieldFilter:
             found = values[name]
             selected = [i for i in selected if found[i] in accepted]
         if 2 * len(selected) > n:
+            self.dense = True
             return None  # parsing everything is cheaper
         # Record i spans from the last '{' before its i-th '"name0": "' to the first '}' after it.
         parts, sep = self._parts, self._separator[name0]
@@ -237,7 +254,7 @@ def iter_record_blocks(path: Path, block_bytes: int = BLOCK_BYTES,
         if select is None:
             return records
         select.records_seen += len(records)
-        return [r for r in records if select.keep(r)]
+        return select.keep_many(records)
 
     with fh:
         pending = b""
@@ -442,6 +459,33 @@ def _ints(path: Path, values: list, field: str, tokens: list[str]) -> np.ndarray
 
 
 def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: str = "val",
+                   progress: ProgressFn | None = None, block_bytes: int = BLOCK_BYTES, parallel: bool = True) -> Dataset:
+    """Read the nuScenes tables of ``dataroot``/``version`` and return the GT of ``split``.
+
+    ``progress(n)`` is called with the number of bytes read from ``sample_annotation.json``.
+    With ``parallel`` (and more than one CPU), ``sample_data`` / ``ego_pose`` are read by a
+    forked worker process while this process reads the annotations.
+    Raises :class:`~fpeval.errors.InputError` for a missing table, bad JSON, unknown tokens,
+    a split / version mismatch and an annotation with more than one attribute.
+    """
+    # Millions of short-lived containers and no reference cycles: the cyclic GC would only
+    # rescan the growing columns over and over (about a quarter of the time).
+    with _gc_paused():
+        return _convert_tables(dataroot, version, split, progress, block_bytes, parallel)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: str = "val",
                    progress: ProgressFn | None = None, block_bytes: int = BLOCK_BYTES, parallel: bool = True) -> Dataset:
     """Read the nuScenes tables of ``dataroot``/``version`` and return the GT of ``split``.
 
@@ -662,8 +706,9 @@ def _read_lidar(sd_path: Path, pose_path: Path, block_bytes: int, frame_tokens: 
     sweep_tokens, poses)`` with ``sample_data`` = token -> the fields of ``sd_fields``.
     """
     try:
-        return ("ok", *_read_lidar_tables(sd_path, pose_path, block_bytes, frame_tokens, all_samples, lidar_calib,
-                                          calib_tokens, max_sweeps, lidar_channel))
+        with _gc_paused():
+            return ("ok", *_read_lidar_tables(sd_path, pose_path, block_bytes, frame_tokens, all_samples, lidar_calib,
+                                              calib_tokens, max_sweeps, lidar_channel))
     except InputError as exc:
         return ("error", exc.path, exc.problem, exc.field, exc.row)
 
