@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from converters.nuscenes_tables import detection_data, quaternion_yaw
+from converters.nuscenes_tables import _gc_paused, detection_data, quaternion_yaw
 from fpeval.atomic import atomic_output
 from fpeval.dataset import Dataset, Meta, make_dataset
 from fpeval.errors import InputError
@@ -97,7 +97,7 @@ _STRING = re.compile(rb'"([^"\\]*)"')
 _LIST_END = re.compile(rb"\}\s*\]")
 _EMPTY_LIST = re.compile(rb"\[\s*\]")
 _WS = frozenset(b" \t\r\n")
-BATCH_BOXES = 200_000
+BATCH_BOXES = 100_000
 
 
 def _skip_ws(raw: bytes, i: int) -> int:
@@ -239,6 +239,23 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
     Memory: the file is scanned for its structure and each sample's box list is parsed on its
     own and turned into arrays in batches, so the boxes never all exist as Python objects.
     """
+    with _gc_paused():  # millions of short-lived containers, no cycles
+        return _read_results(path, gt, allow_missing_samples)
+
+
+def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False) -> Dataset:
+    """Read and validate a nuScenes results JSON against converted ground truth ``gt``.
+
+    Errors (one line, naming the sample token and box index): no ``meta`` / ``results``; a
+    sample that is not a list; more than ``max_boxes_per_sample`` boxes; a missing field;
+    translation / size / rotation not 3 / 3 / 4 numbers or NaN; velocity not 2 numbers (NaN
+    allowed); unknown detection or attribute name; a score that ``float()`` rejects or NaN;
+    samples of the split missing (unless ``allow_missing_samples``); samples not in the split
+    (predefined splits; a custom split ignores them, as the devkit does).
+
+    Memory: the file is scanned for its structure and each sample's box list is parsed on its
+    own and turned into arrays in batches, so the boxes never all exist as Python objects.
+    """
     path = Path(path)
     det = detection_data()
     if gt.meta.dataset != "nuscenes" or gt.meta.kind != "gt":
@@ -353,7 +370,7 @@ def _read_results_whole(path: Path, gt: Dataset, allow_missing_samples: bool) ->
     global _FORCE_WHOLE
     _FORCE_WHOLE = True
     try:
-        return read_results(path, gt, allow_missing_samples)
+        return _read_results(path, gt, allow_missing_samples)
     finally:
         _FORCE_WHOLE = False
 
