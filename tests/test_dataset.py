@@ -186,3 +186,11 @@ def test_is_fpeval_file(tmp_path):
     with zipfile.ZipFile(tmp_path / "other.zip", "w") as zf:
         zf.writestr("x.npy", b"")
     assert not dataset.is_fpeval_file(tmp_path / "other.zip")
+
+
+def test_outputs_get_ordinary_permissions(tmp_path):
+    import os
+    dataset.save(small_gt(), tmp_path / "gt.npz")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "gt.npz").stat().st_mode & 0o777 == 0o666 & ~umask
