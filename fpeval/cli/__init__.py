@@ -36,6 +36,7 @@ app.add_typer(export_app, name="export")
 # Command modules register themselves on the apps above when imported.
 from fpeval.cli import demo as _demo  # noqa: E402,F401
 from fpeval.cli import inspect as _inspect  # noqa: E402,F401
+from fpeval.cli import nuscenes_score as _nuscenes_score  # noqa: E402,F401
 from fpeval.cli import score as _score  # noqa: E402,F401
 
 

@@ -1,0 +1,211 @@
+"""The devkit's ``accumulate`` / ``calc_ap`` / ``calc_tp`` on arrays.
+
+Matching is greedy per (class, threshold): predictions in descending score, equal scores LATER
+box first (the devkit sorts ``(score, index)`` tuples ascending and reverses); each takes the
+nearest untaken GT of its sample (strict ``<``, so on equal distance the first GT in table order
+wins) and matches iff that distance is ``< dist_th`` (strict). Samples are independent, so the
+kernel loops over predictions in global order and scans only the GT of the prediction's sample.
+Curves, AP and TP errors then use the same NumPy calls as the devkit, for bit-identical APs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+NELEM = 101  # DetectionMetricData.nelem
+TP_ERROR_KEYS = ("trans_err", "vel_err", "scale_err", "orient_err", "attr_err")  # details order
+
+
+@njit(cache=True)
+def greedy_match(
+    pred_sample: np.ndarray, pred_xy: np.ndarray, gt_offsets: np.ndarray, gt_xy: np.ndarray, dist_ths: np.ndarray
+) -> np.ndarray:
+    """Greedy centre-distance matching of one class, for every threshold.
+
+    pred_sample: (P,) int64 sample row of each prediction, in processing order
+    pred_xy:     (P, 2) float64 prediction centres x, y
+    gt_offsets:  (S+1,) int64 CSR: GT rows of sample s are gt_offsets[s]:gt_offsets[s+1]
+    gt_xy:       (G, 2) float64 GT centres x, y, table order within each sample
+    dist_ths:    (T,) float64
+    returns      (T, P) int64 matched GT row per prediction, -1 for a false positive
+    """
+    n_pred = pred_sample.shape[0]
+    n_th = dist_ths.shape[0]
+    match = np.full((n_th, n_pred), -1, dtype=np.int64)
+    taken = np.zeros(gt_xy.shape[0], dtype=np.bool_)
+    for t in range(n_th):
+        taken[:] = False
+        th = dist_ths[t]
+        for k in range(n_pred):
+            s = pred_sample[k]
+            px = pred_xy[k, 0]
+            py = pred_xy[k, 1]
+            best = np.inf
+            best_g = -1
+            for g in range(gt_offsets[s], gt_offsets[s + 1]):
+                if taken[g]:
+                    continue
+                dx = px - gt_xy[g, 0]
+                dy = py - gt_xy[g, 1]
+                d = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm of a 2-vector, as center_distance
+                if d < best:
+                    best = d
+                    best_g = g
+            if best < th:
+                taken[best_g] = True
+                match[t, k] = best_g
+    return match
+
+
+@dataclass
+class MetricData:
+    """The devkit's ``DetectionMetricData``: eight (101,) float64 curves."""
+
+    recall: np.ndarray
+    precision: np.ndarray
+    confidence: np.ndarray
+    trans_err: np.ndarray
+    vel_err: np.ndarray
+    scale_err: np.ndarray
+    orient_err: np.ndarray
+    attr_err: np.ndarray
+
+    @classmethod
+    def no_predictions(cls) -> MetricData:
+        ones = np.ones(NELEM)
+        return cls(np.linspace(0, 1, NELEM), np.zeros(NELEM), np.zeros(NELEM), ones, ones.copy(), ones.copy(), ones.copy(), ones.copy())
+
+    @property
+    def max_recall_ind(self) -> int:
+        """Last index with non-zero confidence (0 if none)."""
+        nz = np.nonzero(self.confidence)[0]
+        return int(nz[-1]) if len(nz) else 0
+
+    def serialize(self) -> dict[str, list[float]]:
+        """The devkit's ``DetectionMetricData.serialize()`` key order."""
+        return {k: getattr(self, k).tolist() for k in ("recall", "precision", "confidence", *TP_ERROR_KEYS)}
+
+
+def cummean(x: np.ndarray) -> np.ndarray:
+    """NaN-aware cumulative mean (devkit ``cummean``): all-NaN -> ones; leading NaNs -> 0."""
+    if np.isnan(x).sum() == len(x):
+        return np.ones(len(x))
+    sum_vals = np.nancumsum(x.astype(float))
+    count_vals = np.cumsum(~np.isnan(x))
+    return np.divide(sum_vals, count_vals, out=np.zeros_like(sum_vals), where=count_vals != 0)
+
+
+def angle_diff(x: np.ndarray, y: np.ndarray, period: float) -> np.ndarray:
+    """Signed smallest angle from y to x (devkit ``angle_diff``, vectorised; np.mod == Python %)."""
+    diff = np.mod(x - y + period / 2, period) - period / 2
+    return np.where(diff > np.pi, diff - 2 * np.pi, diff)
+
+
+def processing_order(score: np.ndarray) -> np.ndarray:
+    """(P,) int64: descending score, ties LATER index first (the devkit's reversed tuple sort)."""
+    return np.argsort(score, kind="stable")[::-1]
+
+
+@dataclass
+class ClassBoxes:
+    """Filtered boxes of one class: GT grouped per sample in table order, predictions sorted.
+
+    gt_offsets (S+1,) CSR over samples; gt_* arrays (G, ...); pred_* arrays (P, ...) in
+    processing order. Sizes (l, w, h), velocities may be NaN, attributes -1 = none.
+    """
+
+    gt_offsets: np.ndarray
+    gt_center: np.ndarray
+    gt_size: np.ndarray
+    gt_yaw: np.ndarray
+    gt_velocity: np.ndarray
+    gt_attribute: np.ndarray
+    pred_sample: np.ndarray
+    pred_center: np.ndarray
+    pred_size: np.ndarray
+    pred_yaw: np.ndarray
+    pred_velocity: np.ndarray
+    pred_attribute: np.ndarray
+    pred_score: np.ndarray
+
+    @property
+    def npos(self) -> int:
+        return int(self.gt_offsets[-1])
+
+    def match(self, dist_ths: np.ndarray) -> np.ndarray:
+        """(T, P) matched GT rows (-1 = FP)."""
+        if len(self.pred_sample) == 0 or self.npos == 0:
+            return np.full((len(dist_ths), len(self.pred_sample)), -1, dtype=np.int64)
+        return greedy_match(
+            self.pred_sample, np.ascontiguousarray(self.pred_center[:, :2]), self.gt_offsets,
+            np.ascontiguousarray(self.gt_center[:, :2]), np.asarray(dist_ths, dtype=np.float64),
+        )
+
+
+def match_errors(boxes: ClassBoxes, pred_rows: np.ndarray, gt_rows: np.ndarray, period: float) -> dict[str, np.ndarray]:
+    """The five TP errors of matched pairs (devkit ``accumulate`` step 7), in match order."""
+    pc, gc = boxes.pred_center[pred_rows], boxes.gt_center[gt_rows]
+    dx, dy = pc[:, 0] - gc[:, 0], pc[:, 1] - gc[:, 1]
+    trans = np.sqrt(dx * dx + dy * dy)
+    dv = boxes.pred_velocity[pred_rows] - boxes.gt_velocity[gt_rows]
+    vel = np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1])
+    gs, ps = boxes.gt_size[gt_rows], boxes.pred_size[pred_rows]
+    mins = np.minimum(gs, ps)
+    inter = mins[:, 0] * mins[:, 1] * mins[:, 2]
+    union = gs[:, 0] * gs[:, 1] * gs[:, 2] + ps[:, 0] * ps[:, 1] * ps[:, 2] - inter
+    scale = 1 - inter / union
+    orient = np.abs(angle_diff(boxes.gt_yaw[gt_rows], boxes.pred_yaw[pred_rows], period))
+    ga, pa = boxes.gt_attribute[gt_rows], boxes.pred_attribute[pred_rows]
+    attr = np.where(ga < 0, np.nan, 1 - (ga == pa).astype(np.float64))
+    return {"trans_err": trans, "vel_err": vel, "scale_err": scale, "orient_err": orient, "attr_err": attr}
+
+
+def accumulate(boxes: ClassBoxes, match: np.ndarray, period: float) -> MetricData:
+    """One (class, threshold): PR / confidence curves and TP-error curves (devkit ``accumulate``).
+
+    match: (P,) int64 matched GT row per prediction in processing order (-1 = FP).
+    """
+    npos = boxes.npos
+    if npos == 0:
+        return MetricData.no_predictions()
+    is_tp = match >= 0
+    if not is_tp.any():
+        return MetricData.no_predictions()
+    tp = np.cumsum(is_tp.astype(np.int64)).astype(float)
+    fp = np.cumsum((~is_tp).astype(np.int64)).astype(float)
+    conf = boxes.pred_score
+    prec = tp / (fp + tp)
+    rec = tp / float(npos)
+    rec_interp = np.linspace(0, 1, NELEM)
+    prec = np.interp(rec_interp, rec, prec, right=0)
+    conf_i = np.interp(rec_interp, rec, conf, right=0)
+
+    pred_rows = np.flatnonzero(is_tp)
+    errors = match_errors(boxes, pred_rows, match[pred_rows], period)
+    match_conf = conf[pred_rows]
+    curves = {}
+    for key in TP_ERROR_KEYS:
+        tmp = cummean(errors[key])
+        curves[key] = np.interp(conf_i[::-1], match_conf[::-1], tmp[::-1])[::-1]
+    return MetricData(recall=rec_interp, precision=prec, confidence=conf_i, **curves)
+
+
+def calc_ap(md: MetricData, min_recall: float, min_precision: float) -> float:
+    """devkit ``calc_ap``: mean of max(precision - min_precision, 0) above min_recall, rescaled."""
+    prec = np.copy(md.precision)
+    prec = prec[round(100 * min_recall) + 1:]
+    prec -= min_precision
+    prec[prec < 0] = 0
+    return float(np.mean(prec)) / (1.0 - min_precision)
+
+
+def calc_tp(md: MetricData, min_recall: float, metric_name: str) -> float:
+    """devkit ``calc_tp``: mean error over bins min_recall+1 .. max_recall_ind; 1.0 if empty."""
+    first_ind = round(100 * min_recall) + 1
+    last_ind = md.max_recall_ind
+    if last_ind < first_ind:
+        return 1.0
+    return float(np.mean(getattr(md, metric_name)[first_ind: last_ind + 1]))
