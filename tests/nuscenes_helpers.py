@@ -128,3 +128,12 @@ def random_scene(n_samples: int = 6, per_sample: int = 12, seed: int = 0) -> Dat
     attribute = rng.integers(-1, 8, n)
     velocity = rng.normal(0, 3, (n, 2))
     return make_gt(tokens, sample, center, label, size=size, yaw=rng.uniform(-np.pi, np.pi, n), velocity=velocity, attribute=attribute, ego_xy=ego)
+
+
+def drop_frame(ds: Dataset, f: int) -> Dataset:
+    """``ds`` without frame ``f`` and its boxes (a sample missing from the results)."""
+    keep_frames = np.arange(ds.num_frames) != f
+    sub = ds.select_boxes(ds.box_frame_index() != f)
+    counts = np.diff(sub.frame_offsets)[keep_frames]
+    return make_dataset(sub.meta, {k: v[keep_frames] for k, v in sub.frames.items()}, sub.boxes,
+                        frame_offsets=np.concatenate([[0], np.cumsum(counts)]))
