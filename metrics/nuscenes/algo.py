@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from metrics.nuscenes.data import EvalArrays
+
 NELEM = 101  # DetectionMetricData.nelem
 TP_ERROR_KEYS = ("trans_err", "vel_err", "scale_err", "orient_err", "attr_err")  # details order
 
@@ -111,62 +113,86 @@ def processing_order(score: np.ndarray) -> np.ndarray:
 
 @dataclass
 class ClassBoxes:
-    """Filtered boxes of one class: GT grouped per sample in table order, predictions sorted.
+    """Filtered boxes of one class, as rows into the two sides' :class:`EvalArrays`.
 
-    gt_offsets (S+1,) CSR over samples; gt_* arrays (G, ...); pred_* arrays (P, ...) in
-    processing order. Sizes (l, w, h), velocities may be NaN, attributes -1 = none.
+    gt_rows:    (G,) int64 GT rows grouped by sample, table order within a sample
+    gt_offsets: (S+1,) int64 CSR over samples into ``gt_rows``
+    pred_rows:  (P,) int64 prediction rows in processing order (descending score, later first)
     """
 
+    gt: EvalArrays
+    gt_rows: np.ndarray
     gt_offsets: np.ndarray
-    gt_center: np.ndarray
-    gt_size: np.ndarray
-    gt_yaw: np.ndarray
-    gt_velocity: np.ndarray
-    gt_attribute: np.ndarray
-    pred_sample: np.ndarray
-    pred_center: np.ndarray
-    pred_size: np.ndarray
-    pred_yaw: np.ndarray
-    pred_velocity: np.ndarray
-    pred_attribute: np.ndarray
-    pred_score: np.ndarray
+    pred: EvalArrays
+    pred_rows: np.ndarray
+    _yaw: tuple[np.ndarray, np.ndarray] | None = None
+
+    def yaws(self, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(G,) GT yaw and (P,) prediction yaw (NaN where never matched), computed once per class.
+
+        match: (T, P) from :meth:`match`; only predictions matched at some threshold need a yaw.
+        """
+        if self._yaw is None:
+            pred_yaw = np.full(len(self.pred_rows), np.nan)
+            used = np.flatnonzero((match >= 0).any(axis=0))
+            pred_yaw[used] = self.pred.yaw_at(self.pred_rows[used])
+            self._yaw = (self.gt.yaw_at(self.gt_rows), pred_yaw)
+        return self._yaw
 
     @property
     def npos(self) -> int:
-        return int(self.gt_offsets[-1])
+        return int(len(self.gt_rows))
+
+    @property
+    def pred_score(self) -> np.ndarray:
+        return self.pred.score[self.pred_rows]
 
     def match(self, dist_ths: np.ndarray) -> np.ndarray:
-        """(T, P) matched GT rows (-1 = FP)."""
-        if len(self.pred_sample) == 0 or self.npos == 0:
-            return np.full((len(dist_ths), len(self.pred_sample)), -1, dtype=np.int64)
+        """(T, P) matched class-local GT index (into ``gt_rows``) per prediction, -1 = FP."""
+        if len(self.pred_rows) == 0 or self.npos == 0:
+            return np.full((len(dist_ths), len(self.pred_rows)), -1, dtype=np.int64)
         return greedy_match(
-            self.pred_sample, np.ascontiguousarray(self.pred_center[:, :2]), self.gt_offsets,
-            np.ascontiguousarray(self.gt_center[:, :2]), np.asarray(dist_ths, dtype=np.float64),
+            self.pred.sample[self.pred_rows], self.pred.center[self.pred_rows, :2], self.gt_offsets,
+            self.gt.center[self.gt_rows, :2], np.asarray(dist_ths, dtype=np.float64),
         )
 
 
-def match_errors(boxes: ClassBoxes, pred_rows: np.ndarray, gt_rows: np.ndarray, period: float) -> dict[str, np.ndarray]:
-    """The five TP errors of matched pairs (devkit ``accumulate`` step 7), in match order."""
-    pc, gc = boxes.pred_center[pred_rows], boxes.gt_center[gt_rows]
+def match_errors(
+    boxes: ClassBoxes, pred_k: np.ndarray, gt_k: np.ndarray, period: float, yaws: tuple[np.ndarray, np.ndarray] | None = None
+) -> dict[str, np.ndarray]:
+    """The five TP errors of matched pairs (devkit ``accumulate`` step 7), in match order.
+
+    pred_k / gt_k: positions in ``boxes.pred_rows`` / ``boxes.gt_rows``; ``yaws``: the
+    per-position yaws of :meth:`ClassBoxes.yaws` (computed here when not given).
+    """
+    pr, gr = boxes.pred_rows[pred_k], boxes.gt_rows[gt_k]
+    p, g = boxes.pred, boxes.gt
+    pc, gc = p.center[pr], g.center[gr]
     dx, dy = pc[:, 0] - gc[:, 0], pc[:, 1] - gc[:, 1]
     trans = np.sqrt(dx * dx + dy * dy)
-    dv = boxes.pred_velocity[pred_rows] - boxes.gt_velocity[gt_rows]
+    dv = p.velocity[pr] - g.velocity[gr]
     vel = np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1])
-    gs, ps = boxes.gt_size[gt_rows], boxes.pred_size[pred_rows]
+    gs, ps = g.size[gr], p.size[pr]
     mins = np.minimum(gs, ps)
     inter = mins[:, 0] * mins[:, 1] * mins[:, 2]
     union = gs[:, 0] * gs[:, 1] * gs[:, 2] + ps[:, 0] * ps[:, 1] * ps[:, 2] - inter
     scale = 1 - inter / union
-    orient = np.abs(angle_diff(boxes.gt_yaw[gt_rows], boxes.pred_yaw[pred_rows], period))
-    ga, pa = boxes.gt_attribute[gt_rows], boxes.pred_attribute[pred_rows]
+    if yaws is None:
+        gt_yaw, pred_yaw = g.yaw_at(gr), p.yaw_at(pr)
+    else:
+        gt_yaw, pred_yaw = yaws[0][gt_k], yaws[1][pred_k]
+    orient = np.abs(angle_diff(gt_yaw, pred_yaw, period))
+    ga, pa = g.attribute[gr], p.attribute[pr]
     attr = np.where(ga < 0, np.nan, 1 - (ga == pa).astype(np.float64))
     return {"trans_err": trans, "vel_err": vel, "scale_err": scale, "orient_err": orient, "attr_err": attr}
 
 
-def accumulate(boxes: ClassBoxes, match: np.ndarray, period: float) -> MetricData:
+def accumulate(
+    boxes: ClassBoxes, match: np.ndarray, period: float, yaws: tuple[np.ndarray, np.ndarray] | None = None
+) -> MetricData:
     """One (class, threshold): PR / confidence curves and TP-error curves (devkit ``accumulate``).
 
-    match: (P,) int64 matched GT row per prediction in processing order (-1 = FP).
+    match: (P,) int64 matched class-local GT index per prediction in processing order (-1 = FP).
     """
     npos = boxes.npos
     if npos == 0:
@@ -184,7 +210,7 @@ def accumulate(boxes: ClassBoxes, match: np.ndarray, period: float) -> MetricDat
     conf_i = np.interp(rec_interp, rec, conf, right=0)
 
     pred_rows = np.flatnonzero(is_tp)
-    errors = match_errors(boxes, pred_rows, match[pred_rows], period)
+    errors = match_errors(boxes, pred_rows, match[pred_rows], period, yaws)
     match_conf = conf[pred_rows]
     curves = {}
     for key in TP_ERROR_KEYS:

@@ -29,11 +29,15 @@ class EvalArrays:
     cls:       (N,) int64   index into ``cfg.class_names``
     center:    (N, 3) float64 global x, y, z
     size:      (N, 3) float64 length, width, height
-    yaw:       (N,) float64 devkit ``quaternion_yaw`` (heading of the rotated x axis)
+    yaw:       (N,) float64 stored yaw (used where there is no quaternion)
     velocity:  (N, 2) float64 global vx, vy (NaN = unknown)
     attribute: (N,) int64   index into ``ATTRIBUTE_NAMES``; -1 = '' (none)
     score:     (N,) float64 (GT: -1.0 as the devkit)
     num_pts:   (N,) int64   the devkit's ``num_pts`` (GT: lidar + radar; predictions: ``num_pts`` or -1)
+    rotation:  (N, 4) float64 quaternion [w, x, y, z] or None; rows of NaN = not given
+
+    Arrays are views of the dataset's columns where possible (no copies of the big tables);
+    ``sample`` is -1 for boxes outside the evaluated samples.
     """
 
     sample: np.ndarray
@@ -45,13 +49,23 @@ class EvalArrays:
     attribute: np.ndarray
     score: np.ndarray
     num_pts: np.ndarray
+    rotation: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(len(self.sample))
 
-    def select(self, keep: np.ndarray) -> EvalArrays:
-        """The boxes where ``keep`` ((N,) bool or int index) holds, order kept."""
-        return EvalArrays(**{k: v[keep] for k, v in self.__dict__.items()})
+    def yaw_at(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows),) devkit ``quaternion_yaw`` of the boxes ``rows`` (stored yaw without quaternion).
+
+        The devkit derives yaw from the quaternion, so where the file has one it is used.
+        """
+        yaw = self.yaw[rows].astype(np.float64)
+        if self.rotation is not None and len(rows):
+            q = self.rotation[rows]
+            given = np.isfinite(q).all(axis=1)
+            if given.any():
+                yaw[given] = quaternion_yaw(q[given])
+        return yaw
 
 
 def normalised_quaternions(q: np.ndarray) -> np.ndarray:
@@ -117,7 +131,7 @@ def eval_arrays(ds: Dataset, sample_of_frame: np.ndarray, cfg: DetectionConfig, 
     """Build :class:`EvalArrays` for the boxes of ``ds``.
 
     ``sample_of_frame``: (F,) int64 evaluation-sample row of each frame of ``ds``, -1 for frames
-    outside the evaluation (their boxes are dropped). Boxes of classes or attributes the devkit
+    outside the evaluation (the filters drop their boxes). Boxes of classes or attributes the devkit
     does not know are bad input (the devkit asserts on them).
     """
     b = ds.boxes
@@ -138,31 +152,21 @@ def eval_arrays(ds: Dataset, sample_of_frame: np.ndarray, cfg: DetectionConfig, 
         name = ds.meta.attribute_names[int(b["attribute"][row])]
         raise InputError(source, f"sample {ds.frame_id[frame[row]]}: attribute '{name}' is not a nuScenes attribute", field="attribute", row=row)
 
-    yaw = b["yaw"].astype(np.float64)
-    if "rotation" in b and len(yaw):
-        # The devkit derives yaw from the quaternion; where the file has one, do the same.
-        q = b["rotation"]
-        given = np.isfinite(q).all(axis=1)
-        if given.any():
-            yaw = yaw.copy()
-            yaw[given] = quaternion_yaw(q[given])
-
     if ds.meta.kind == "gt":
         lidar = b["num_points"].astype(np.int64)
         radar = b["num_radar_points"].astype(np.int64)
         # -1 marks an unknown count; the devkit's num_pts is lidar + radar.
         num_pts = np.maximum(lidar, 0) + np.maximum(radar, 0)
         num_pts[(lidar < 0) & (radar < 0)] = -1
-        score = np.full(len(yaw), -1.0)
+        score = np.full(len(frame), -1.0)
     else:
         num_pts = b["num_points"].astype(np.int64)
         if "num_points_given" in b:
             num_pts = np.where(b["num_points_given"], num_pts, -1)
-        score = b["score"].astype(np.float64)
-    arr = EvalArrays(
-        sample=sample, cls=cls, center=b["center"].astype(np.float64), size=b["size"].astype(np.float64),
-        yaw=yaw, velocity=b["velocity"].astype(np.float64), attribute=attribute, score=score,
-        num_pts=num_pts,
+        score = b["score"].astype(np.float64, copy=False)
+    return EvalArrays(
+        sample=sample, cls=cls, center=b["center"].astype(np.float64, copy=False),
+        size=b["size"].astype(np.float64, copy=False), yaw=b["yaw"].astype(np.float64, copy=False),
+        velocity=b["velocity"].astype(np.float64, copy=False), attribute=attribute, score=score,
+        num_pts=num_pts, rotation=b["rotation"].astype(np.float64, copy=False) if "rotation" in b else None,
     )
-    inside = sample >= 0
-    return arr if inside.all() else arr.select(inside)

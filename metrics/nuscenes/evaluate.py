@@ -37,7 +37,7 @@ from metrics.nuscenes.config import (
     DetectionConfig,
     load_config,
 )
-from metrics.nuscenes.data import EvalArrays, eval_arrays
+from metrics.nuscenes.data import eval_arrays
 from metrics.nuscenes.filters import keep_mask, rack_corners
 
 Progress = Callable[[int], None]
@@ -138,18 +138,9 @@ def _sample_sets(
     return eval_rows, gt_sample, gt_sample[pred_gt_row]
 
 
-def _class_boxes(gt: EvalArrays, pred: EvalArrays, c: int, n_samples: int) -> ClassBoxes:
-    g = gt.select(gt.cls == c)
-    p = pred.select(pred.cls == c)
-    order = processing_order(p.score)
-    p = p.select(order)
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(g.sample, minlength=n_samples))]).astype(np.int64)
-    # GT arrays are sorted by sample already (frame order), so CSR rows are the GT rows.
-    return ClassBoxes(
-        gt_offsets=offsets, gt_center=g.center, gt_size=g.size, gt_yaw=g.yaw, gt_velocity=g.velocity,
-        gt_attribute=g.attribute, pred_sample=p.sample, pred_center=p.center, pred_size=p.size,
-        pred_yaw=p.yaw, pred_velocity=p.velocity, pred_attribute=p.attribute, pred_score=p.score,
-    )
+def _class_slices(cls_sorted: np.ndarray, n_classes: int) -> np.ndarray:
+    """(C+1,) boundaries of each class in an array sorted by class."""
+    return np.searchsorted(cls_sorted, np.arange(n_classes + 1))
 
 
 def evaluate(
@@ -187,25 +178,37 @@ def evaluate(
     r = gt.racks
     corners = rack_corners(r["rack_center"][rack_rows], r["rack_size"][rack_rows], r["rack_rotation"][rack_rows]) if len(rack_rows) else np.zeros((0, 3, 8))
 
-    counts = {"gt": {"total": len(gt_arr)}, "pred": {"total": len(pred_arr)}}
+    counts = {"gt": {"total": int((gt_arr.sample >= 0).sum())}, "pred": {"total": int((pred_arr.sample >= 0).sum())}}
     gt_keep = keep_mask(gt_arr, cfg, ego, corners, rack_offsets)
     pred_keep = keep_mask(pred_arr, cfg, ego, corners, rack_offsets)
     counts["gt"]["kept"] = int(gt_keep.sum())
     counts["pred"]["kept"] = int(pred_keep.sum())
     # The devkit raises 'Invalid box type: None' when either side has no box at all before filtering.
-    all_empty = len(gt_arr) == 0 or len(pred_arr) == 0
-    gt_arr, pred_arr = gt_arr.select(gt_keep), pred_arr.select(pred_keep)
+    all_empty = counts["gt"]["total"] == 0 or counts["pred"]["total"] == 0
+
+    # Kept GT grouped by class (stable: sample, then table order within each class).
+    gt_rows = np.flatnonzero(gt_keep)
+    gt_rows = gt_rows[np.argsort(gt_arr.cls[gt_rows].astype(np.int16), kind="stable")]  # int16: radix sort
+    gt_bounds = _class_slices(gt_arr.cls[gt_rows], len(cfg.class_names))
+    # Kept predictions in processing order, then grouped by class (stable keeps that order).
+    pred_rows = np.flatnonzero(pred_keep)
+    pred_rows = pred_rows[processing_order(pred_arr.score[pred_rows])]
+    pred_rows = pred_rows[np.argsort(pred_arr.cls[pred_rows].astype(np.int16), kind="stable")]
+    pred_bounds = _class_slices(pred_arr.cls[pred_rows], len(cfg.class_names))
 
     dist_ths = np.array(cfg.dist_ths, dtype=np.float64)
     metric_data: dict[tuple[str, float], MetricData] = {}
     label_aps: dict[str, dict[float, float]] = {}
     label_tp: dict[str, dict[str, float]] = {}
     for c, name in enumerate(cfg.class_names):
-        boxes = _class_boxes(gt_arr, pred_arr, c, n_samples)
+        g_rows = gt_rows[gt_bounds[c]:gt_bounds[c + 1]]
+        g_offsets = np.concatenate([[0], np.cumsum(np.bincount(gt_arr.sample[g_rows], minlength=n_samples))]).astype(np.int64)
+        boxes = ClassBoxes(gt=gt_arr, gt_rows=g_rows, gt_offsets=g_offsets, pred=pred_arr, pred_rows=pred_rows[pred_bounds[c]:pred_bounds[c + 1]])
         match = boxes.match(dist_ths)
         period = np.pi if name in ORIENTATION_PERIOD_PI else 2 * np.pi
+        yaws = boxes.yaws(match)
         for t, th in enumerate(cfg.dist_ths):
-            metric_data[(name, th)] = accumulate(boxes, match[t], period)
+            metric_data[(name, th)] = accumulate(boxes, match[t], period, yaws)
         if progress is not None:
             progress(1)
     for name in cfg.class_names:

@@ -29,10 +29,14 @@ def ego_distance(center: np.ndarray, ego_translation: np.ndarray) -> np.ndarray:
 
 
 def range_mask(boxes: EvalArrays, ego_translation: np.ndarray, cfg: DetectionConfig) -> np.ndarray:
-    """(N,) bool: inside the class range (strict). ``ego_translation``: (S, 3) per sample."""
+    """(N,) bool: inside the class range (strict). ``ego_translation``: (S, 3) per sample.
+
+    Boxes outside the evaluated samples (``sample`` -1) are out.
+    """
     max_dist = np.array([cfg.class_range[c] for c in cfg.class_names], dtype=np.float64)
-    dist = ego_distance(boxes.center, ego_translation[boxes.sample])
-    return dist < max_dist[boxes.cls]
+    inside = boxes.sample >= 0
+    dist = ego_distance(boxes.center, ego_translation[np.where(inside, boxes.sample, 0)]) if len(ego_translation) else np.zeros(len(boxes))
+    return (dist < max_dist[boxes.cls]) & inside
 
 
 def rack_corners(rack_center: np.ndarray, rack_size: np.ndarray, rack_rotation: np.ndarray) -> np.ndarray:
@@ -72,7 +76,7 @@ def bike_rack_mask(
     """
     bike_ids = [cfg.class_names.index(c) for c in BIKE_CLASSES if c in cfg.class_names]
     in_rack = np.zeros(len(boxes), dtype=bool)
-    candidates = np.flatnonzero(np.isin(boxes.cls, bike_ids))
+    candidates = np.flatnonzero(np.isin(boxes.cls, bike_ids) & (boxes.sample >= 0))
     if not len(candidates) or not len(rack_corner_table):
         return in_rack
     start = rack_offsets[boxes.sample[candidates]]
