@@ -62,6 +62,12 @@ def greedy_match(
     return match
 
 
+class ConfidenceOrderError(ValueError):
+    """The interpolated confidence is not descending: the devkit's ``DetectionMetricData`` asserts
+    it is, so the official evaluation stops there. Happens with negative scores (a missing
+    ``detection_score`` is -1.0) followed by the ``right=0`` tail past the maximum recall."""
+
+
 @dataclass
 class MetricData:
     """The devkit's ``DetectionMetricData``: eight (101,) float64 curves."""
@@ -208,6 +214,8 @@ def accumulate(
     rec_interp = np.linspace(0, 1, NELEM)
     prec = np.interp(rec_interp, rec, prec, right=0)
     conf_i = np.interp(rec_interp, rec, conf, right=0)
+    if not (conf_i[:-1] >= conf_i[1:]).all():
+        raise ConfidenceOrderError(f"lowest matched score {conf[is_tp][-1]!r}")
 
     pred_rows = np.flatnonzero(is_tp)
     errors = match_errors(boxes, pred_rows, match[pred_rows], period, yaws)

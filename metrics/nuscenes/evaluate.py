@@ -24,6 +24,7 @@ from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 from metrics.nuscenes.algo import (
     ClassBoxes,
+    ConfidenceOrderError,
     MetricData,
     accumulate,
     calc_ap,
@@ -104,25 +105,37 @@ class DetectionResult:
         return {f"{c}:{th}": md.serialize() for (c, th), md in self.metric_data.items()}
 
 
+def is_predefined_split(gt: Dataset) -> bool:
+    """Whether the GT file comes from a predefined split (else a custom ``splits.json`` split)."""
+    extra = gt.meta.extra if isinstance(gt.meta.extra, dict) else {}
+    return bool(extra.get("predefined_split", True))
+
+
 def _sample_sets(
     gt: Dataset, pred: Dataset, cfg: DetectionConfig, allow_missing_samples: bool, gt_source: str | None, pred_source: str | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Evaluation samples (GT frame rows, GT order) and each side's frame -> sample row map."""
+    """Evaluation samples (GT frame rows, GT order) and each side's frame -> sample row map.
+
+    Predefined splits: a predicted sample outside the GT is an error (the devkit asserts equal
+    sample sets). Custom splits: such samples are ignored, as the devkit's
+    ``load_prediction_of_sample_tokens`` does.
+    """
+    predefined = is_predefined_split(gt)
     gt_index = gt.frame_index()
     pred_ids = pred.frame_id.tolist()
     pred_gt_row = np.empty(len(pred_ids), dtype=np.int64)
     for i, token in enumerate(pred_ids):
-        row = gt_index.get(token)
-        if row is None:
+        row = gt_index.get(token, -1)
+        if row < 0 and predefined:
             raise InputError(pred_source, f"sample {token} is not in the ground truth's split", field="results", row=i)
         pred_gt_row[i] = row
     per_sample = np.diff(pred.frame_offsets)
-    over = np.flatnonzero(per_sample > cfg.max_boxes_per_sample)
+    over = np.flatnonzero((per_sample > cfg.max_boxes_per_sample) & (pred_gt_row >= 0))
     if len(over):
         i = int(over[0])
         raise InputError(pred_source, f"sample {pred_ids[i]} has {per_sample[i]} boxes; at most {cfg.max_boxes_per_sample} per sample are allowed", field="results", row=i)
     present = np.zeros(gt.num_frames, dtype=bool)
-    present[pred_gt_row] = True
+    present[pred_gt_row[pred_gt_row >= 0]] = True
     if not allow_missing_samples and not present.all():
         missing = int(np.flatnonzero(~present)[0])
         n_missing = int((~present).sum())
@@ -135,7 +148,8 @@ def _sample_sets(
     eval_rows = np.flatnonzero(present)
     gt_sample = np.full(gt.num_frames, -1, dtype=np.int64)
     gt_sample[eval_rows] = np.arange(len(eval_rows))
-    return eval_rows, gt_sample, gt_sample[pred_gt_row]
+    pred_sample = np.where(pred_gt_row >= 0, gt_sample[np.maximum(pred_gt_row, 0)], -1)
+    return eval_rows, gt_sample, pred_sample
 
 
 def _class_slices(cls_sorted: np.ndarray, n_classes: int) -> np.ndarray:
@@ -191,7 +205,11 @@ def evaluate(
     gt_rows = gt_rows[np.argsort(gt_arr.cls[gt_rows].astype(np.int16), kind="stable")]  # int16: radix sort
     gt_bounds = _class_slices(gt_arr.cls[gt_rows], len(cfg.class_names))
     # Kept predictions in processing order, then grouped by class (stable keeps that order).
+    # The devkit's list order is the results key order for predefined splits, but the split's
+    # sample order (GT order) for custom splits, whose predictions it re-collects per sample.
     pred_rows = np.flatnonzero(pred_keep)
+    if not is_predefined_split(gt):
+        pred_rows = pred_rows[np.argsort(pred_arr.sample[pred_rows], kind="stable")]
     pred_rows = pred_rows[processing_order(pred_arr.score[pred_rows])]
     pred_rows = pred_rows[np.argsort(pred_arr.cls[pred_rows].astype(np.int16), kind="stable")]
     pred_bounds = _class_slices(pred_arr.cls[pred_rows], len(cfg.class_names))
@@ -208,7 +226,16 @@ def evaluate(
         period = np.pi if name in ORIENTATION_PERIOD_PI else 2 * np.pi
         yaws = boxes.yaws(match)
         for t, th in enumerate(cfg.dist_ths):
-            metric_data[(name, th)] = accumulate(boxes, match[t], period, yaws)
+            try:
+                metric_data[(name, th)] = accumulate(boxes, match[t], period, yaws)
+            except ConfidenceOrderError as exc:
+                raise InputError(
+                    pred_source,
+                    f"class {name} at dist_th {th}: negative detection scores make the interpolated confidence "
+                    f"rise past the maximum recall ({exc}); the devkit's DetectionMetricData asserts it descends "
+                    "and stops here (a missing detection_score counts as -1.0)",
+                    field="detection_score",
+                ) from None
         if progress is not None:
             progress(1)
     for name in cfg.class_names:
@@ -217,7 +244,11 @@ def evaluate(
         label_tp[name] = {
             m: (np.nan if m in NAN_OVERRIDES.get(name, ()) else calc_tp(md_tp, cfg.min_recall, m)) for m in TP_METRICS
         }
-    meta = pred.meta.extra.get("results_meta") if isinstance(pred.meta.extra, dict) else None
+    extra = pred.meta.extra if isinstance(pred.meta.extra, dict) else {}
+    meta = extra.get("results_meta")
+    if isinstance(meta, dict) and isinstance(extra.get("results_meta_keys"), list):
+        # the npz stores meta JSON with sorted keys; the converter remembers the file's order
+        meta = {k: meta[k] for k in extra["results_meta_keys"] if k in meta} | meta
     return DetectionResult(
         cfg=cfg, label_aps=label_aps, label_tp_errors=label_tp, metric_data=metric_data,
         eval_time=time.time() - start, meta=meta, counts=counts, all_empty=all_empty,
