@@ -21,6 +21,7 @@ it and raises one :class:`~fpeval.errors.FormatError` naming the file, array and
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field, replace
@@ -467,6 +468,34 @@ def save(ds: Dataset, path: str | Path) -> None:
         np.savez_compressed(handle, **arrays)
 
 
+_PARALLEL_READ_BYTES = 32 << 20
+
+
+def _read_members(path: str, npz, names: set[str]) -> dict[str, np.ndarray]:
+    """All arrays of an open npz. Big files are inflated by two threads (zlib releases the GIL),
+    each with its own handle, members split by compressed size."""
+    infos = {i.filename[:-4]: i for i in npz.zip.infolist() if i.filename.endswith(".npy")}
+    total = sum(i.compress_size for i in infos.values())
+    if total < _PARALLEL_READ_BYTES or (os.cpu_count() or 1) < 2:
+        return {name: npz[name] for name in names}
+    from concurrent.futures import ThreadPoolExecutor
+
+    halves: list[list[str]] = [[], []]
+    sizes = [0, 0]
+    for name in sorted(names, key=lambda n: -infos[n].compress_size if n in infos else 0):
+        k = int(sizes[1] < sizes[0])
+        halves[k].append(name)
+        sizes[k] += infos[name].compress_size if name in infos else 0
+
+    def read(part: list[str]) -> dict[str, np.ndarray]:
+        with np.load(path, allow_pickle=False) as own:
+            return {name: own[name] for name in part}
+
+    with ThreadPoolExecutor(2) as pool:
+        first, second = pool.map(read, halves)
+    return first | second
+
+
 def load(path: str | Path) -> Dataset:
     """Read and validate an fpeval ``.npz``; raise :class:`FormatError` on any problem."""
     p = str(path)
@@ -481,7 +510,7 @@ def load(path: str | Path) -> Dataset:
         if "meta" not in names:
             raise FormatError(p, "not an fpeval file: no 'meta' array", field="meta")
         try:
-            arrays = {name: npz[name] for name in names}
+            arrays = _read_members(p, npz, names)
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             raise FormatError(p, f"truncated or corrupt .npz ({type(exc).__name__}: {exc})") from None
     meta_arr = arrays.pop("meta")

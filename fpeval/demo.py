@@ -84,6 +84,9 @@ def step_overlap(workdir: Path) -> DemoSection:
 
 
 STEPS: list[DemoStep] = [step_format, step_overlap]
+from fpeval.demo_nuscenes import step_nuscenes  # noqa: E402
+
+STEPS.append(step_nuscenes)
 
 
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:

@@ -368,3 +368,16 @@ def test_cli_bad_input_is_one_line(tmp_path, scene):
     assert proc.stderr.startswith("fpeval: error:") and proc.stderr.count("\n") == 1
     proc = run_cli("score", str(pred_path), str(gt_path), "--json", "--allow-missing-samples")
     assert proc.returncode == 0 and json.loads(proc.stdout)["mean_ap"] < 1
+
+
+def test_demo_step_scores_its_generated_files(tmp_path):
+    from fpeval.demo import STEPS
+    from fpeval.demo_nuscenes import step_nuscenes
+
+    assert step_nuscenes in STEPS
+    section = step_nuscenes(tmp_path)
+    assert len(section.rows) == 10 and 0.2 < section.metrics["mean_ap"] < 1 and 0.2 < section.metrics["nd_score"] < 1
+    proc = run_cli("score", section.files["results"], section.files["gt"], "--json", "-q")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["mean_ap"] == section.metrics["mean_ap"] and doc["nd_score"] == section.metrics["nd_score"]
