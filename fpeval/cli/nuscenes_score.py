@@ -7,6 +7,7 @@ and the devkit's summary / per-class printout as tables on stderr. ``--details-o
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from rich.table import Table
@@ -52,15 +53,33 @@ def summary_tables(result) -> tuple[Table, Table]:
     return head, per
 
 
+def _warm_up_kernels() -> threading.Thread:
+    """Import numba and load the matching kernel on a thread while the files are read
+    (zlib / JSON parsing and numba's start-up then share the two cores)."""
+
+    def run() -> None:
+        from metrics.nuscenes.algo import warm_up
+
+        warm_up()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
 @register_scorer("nuscenes")
 def score_nuscenes(opts: ScoreOptions) -> None:
-    from metrics.nuscenes import evaluate, load_config
-
-    cfg = load_config(opts.config)
+    # Files first, metric imports after: the thread imports numba meanwhile (importing
+    # metrics.nuscenes here would wait for it).
+    warm = _warm_up_kernels()
     gt = dataset.load(opts.gt)
     if gt.meta.kind != "gt":
         raise InputError(str(opts.gt), f"GT must be a ground-truth file (kind 'gt'), got kind '{gt.meta.kind}'", field="meta")
     pred = _read_predictions(opts.preds, gt, opts.allow_missing_samples)
+    warm.join()
+    from metrics.nuscenes import evaluate, load_config
+
+    cfg = load_config(opts.config)
     result = evaluate(
         gt, pred, cfg, allow_missing_samples=opts.allow_missing_samples,
         gt_source=str(opts.gt), pred_source=str(opts.preds),

@@ -68,6 +68,14 @@ class ConfidenceOrderError(ValueError):
     ``detection_score`` is -1.0) followed by the ``right=0`` tail past the maximum recall."""
 
 
+def warm_up() -> None:
+    """Load (or compile) the matching kernel now, with the argument types of the real call.
+
+    The CLI runs this on a thread while it reads the input files, hiding numba's start-up.
+    """
+    greedy_match(np.zeros(1, np.int64), np.zeros((1, 2)), np.zeros(2, np.int64), np.zeros((1, 2)), np.ones(1))
+
+
 @dataclass
 class MetricData:
     """The devkit's ``DetectionMetricData``: eight (101,) float64 curves."""
@@ -158,8 +166,11 @@ class ClassBoxes:
         if len(self.pred_rows) == 0 or self.npos == 0:
             return np.full((len(dist_ths), len(self.pred_rows)), -1, dtype=np.int64)
         return greedy_match(
-            self.pred.sample[self.pred_rows], self.pred.center[self.pred_rows, :2], self.gt_offsets,
-            self.gt.center[self.gt_rows, :2], np.asarray(dist_ths, dtype=np.float64),
+            np.ascontiguousarray(self.pred.sample[self.pred_rows], dtype=np.int64),
+            np.ascontiguousarray(self.pred.center[self.pred_rows, :2], dtype=np.float64),
+            np.ascontiguousarray(self.gt_offsets, dtype=np.int64),
+            np.ascontiguousarray(self.gt.center[self.gt_rows, :2], dtype=np.float64),
+            np.ascontiguousarray(dist_ths, dtype=np.float64),
         )
 
 

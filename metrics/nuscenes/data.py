@@ -138,14 +138,14 @@ def eval_arrays(ds: Dataset, sample_of_frame: np.ndarray, cfg: DetectionConfig, 
     frame = ds.box_frame_index()
     sample = np.asarray(sample_of_frame, dtype=np.int64)[frame] if ds.num_frames else np.zeros(0, np.int64)
     cmap = _class_map(tuple(ds.meta.class_names), cfg, source)
-    cls = cmap[b["label"].astype(np.int64)] if len(frame) else np.zeros(0, np.int64)
+    cls = cmap[b["label"]] if len(frame) else np.zeros(0, np.int64)
     bad = np.flatnonzero(cls < 0)
     if len(bad):
         row = int(bad[0])
         name = ds.meta.class_names[int(b["label"][row])]
         raise InputError(source, f"sample {ds.frame_id[frame[row]]}: class '{name}' is not a nuScenes detection class", field="label", row=row)
     amap = _attribute_map(tuple(ds.meta.attribute_names))
-    attribute = amap[b["attribute"].astype(np.int64)] if len(frame) else np.zeros(0, np.int64)
+    attribute = amap[b["attribute"]] if len(frame) else np.zeros(0, np.int64)
     bad = np.flatnonzero(attribute == -2)
     if len(bad):
         row = int(bad[0])

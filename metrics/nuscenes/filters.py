@@ -19,7 +19,7 @@ from metrics.nuscenes.data import EvalArrays, rotation_matrices
 
 
 def ego_distance(center: np.ndarray, ego_translation: np.ndarray) -> np.ndarray:
-    """(N, 3) box centres, (N, 3) ego translations -> (N,) xy distance, as ``EvalBox.ego_dist``.
+    """(N, >=2) box centres, (N, >=2) ego translations -> (N,) xy distance, as ``EvalBox.ego_dist``.
 
     The devkit forms ``translation - pose`` per axis and takes ``sqrt(sum(d[:2] ** 2))``.
     """
@@ -35,8 +35,12 @@ def range_mask(boxes: EvalArrays, ego_translation: np.ndarray, cfg: DetectionCon
     """
     max_dist = np.array([cfg.class_range[c] for c in cfg.class_names], dtype=np.float64)
     inside = boxes.sample >= 0
-    dist = ego_distance(boxes.center, ego_translation[np.where(inside, boxes.sample, 0)]) if len(ego_translation) else np.zeros(len(boxes))
-    return (dist < max_dist[boxes.cls]) & inside
+    if not len(ego_translation):
+        return np.zeros(len(boxes), dtype=bool)
+    rows = np.where(inside, boxes.sample, 0)
+    dx = boxes.center[:, 0] - ego_translation[:, 0][rows]
+    dy = boxes.center[:, 1] - ego_translation[:, 1][rows]
+    return (np.sqrt(dx**2 + dy**2) < max_dist[boxes.cls]) & inside
 
 
 def rack_corners(rack_center: np.ndarray, rack_size: np.ndarray, rack_rotation: np.ndarray) -> np.ndarray:
