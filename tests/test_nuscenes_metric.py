@@ -381,3 +381,18 @@ def test_demo_step_scores_its_generated_files(tmp_path):
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["mean_ap"] == section.metrics["mean_ap"] and doc["nd_score"] == section.metrics["nd_score"]
+
+
+def test_parallel_npz_read_gives_the_same_arrays(tmp_path, scene, monkeypatch):
+    path = tmp_path / "pred.npz"
+    pred = copy_as_prediction(scene)
+    dataset.save(pred, path)
+    serial = dataset.load(path)
+    monkeypatch.setattr(dataset, "_PARALLEL_READ_BYTES", 0)  # force the two-thread path
+    parallel = dataset.load(path)
+    for table in ("frames", "boxes", "racks", "sweeps"):
+        a, b = getattr(serial, table), getattr(parallel, table)
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+    np.testing.assert_array_equal(serial.frame_offsets, parallel.frame_offsets)
