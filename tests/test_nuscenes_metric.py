@@ -396,3 +396,11 @@ def test_parallel_npz_read_gives_the_same_arrays(tmp_path, scene, monkeypatch):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
     np.testing.assert_array_equal(serial.frame_offsets, parallel.frame_offsets)
+
+
+def test_warm_up_compiles_the_signature_evaluate_uses(scene):
+    from metrics.nuscenes.algo import warm_up
+
+    warm_up()
+    evaluate(scene, copy_as_prediction(scene))
+    assert len(greedy_match.signatures) == 1
