@@ -496,8 +496,12 @@ def _read_members(path: str, npz, names: set[str]) -> dict[str, np.ndarray]:
     return first | second
 
 
-def load(path: str | Path) -> Dataset:
-    """Read and validate an fpeval ``.npz``; raise :class:`FormatError` on any problem."""
+def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
+    """Read and validate an fpeval ``.npz``; raise :class:`FormatError` on any problem.
+
+    ``skip_optional``: optional columns not to read (a reader that does not need them saves
+    their decompression, e.g. the nuScenes metric skips prediction quaternions).
+    """
     p = str(path)
     try:
         npz = np.load(p, allow_pickle=False)
@@ -506,7 +510,8 @@ def load(path: str | Path) -> Dataset:
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise FormatError(p, f"not a readable .npz file ({type(exc).__name__}: {exc})") from None
     with npz:
-        names = set(npz.files)
+        optional = {n for cols in TABLE_COLUMNS.values() for n, c in cols.items() if not c.required}
+        names = set(npz.files) - (set(skip_optional) & optional)
         if "meta" not in names:
             raise FormatError(p, "not an fpeval file: no 'meta' array", field="meta")
         try:

@@ -136,7 +136,11 @@ def test_quaternion_yaw_is_the_rotated_x_axis_heading():
     rng = np.random.default_rng(1)
     q = rng.normal(size=(200, 4)) * 3  # not normalised, tilted
     rot = rotation_matrices(q)
-    np.testing.assert_allclose(quaternion_yaw(q), np.arctan2(rot[:, 1, 0], rot[:, 0, 0]), atol=1e-15)
+    np.testing.assert_array_equal(quaternion_yaw(q), np.arctan2(rot[:, 1, 0], rot[:, 0, 0]))
+    # bit-identical to the converter's (verified there against pyquaternion)
+    from converters.nuscenes_tables import quaternion_yaw as converter_yaw
+
+    np.testing.assert_array_equal(quaternion_yaw(q), converter_yaw(q))
     np.testing.assert_allclose(quaternion_yaw(-q), quaternion_yaw(q), atol=1e-15)
     yaw = rng.uniform(-np.pi, np.pi, 50)
     np.testing.assert_allclose(quaternion_yaw(yaw_quaternion(yaw)), yaw, atol=1e-12)
@@ -170,7 +174,7 @@ def test_yaw_flipped_gives_8pi_over_9(scene):
 
 
 def test_yaw_plus_03(scene):
-    r = evaluate(scene, perturbed(scene, rotation=yaw_quaternion(scene.yaw + 0.3)))
+    r = evaluate(scene, perturbed(scene, rotation=yaw_quaternion(scene.yaw + 0.3), yaw=scene.yaw + 0.3))
     assert r.tp_errors["orient_err"] == pytest.approx(0.3, abs=1e-9)
     assert r.nd_score == pytest.approx(0.97, abs=1e-9)
 

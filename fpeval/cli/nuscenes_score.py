@@ -25,7 +25,9 @@ def _read_predictions(path: Path, gt: Dataset, allow_missing_samples: bool) -> D
         from converters.nuscenes_results import read_results
 
         return read_results(path, gt, allow_missing_samples)
-    return dataset.load(path)
+    # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
+    # the quaternions are not needed, so their decompression is skipped.
+    return dataset.load(path, skip_optional=("rotation",))
 
 
 def _fmt(value: float, digits: int) -> str:

@@ -140,6 +140,7 @@ class ClassBoxes:
     pred: EvalArrays
     pred_rows: np.ndarray
     _yaw: tuple[np.ndarray, np.ndarray] | None = None
+    _score: np.ndarray | None = None
 
     def yaws(self, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G,) GT yaw and (P,) prediction yaw (NaN where never matched), computed once per class.
@@ -159,7 +160,10 @@ class ClassBoxes:
 
     @property
     def pred_score(self) -> np.ndarray:
-        return self.pred.score[self.pred_rows]
+        """(P,) scores in processing order (gathered once per class)."""
+        if self._score is None:
+            self._score = self.pred.score[self.pred_rows]
+        return self._score
 
     def match(self, dist_ths: np.ndarray) -> np.ndarray:
         """(T, P) matched class-local GT index (into ``gt_rows``) per prediction, -1 = FP."""

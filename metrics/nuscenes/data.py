@@ -29,12 +29,12 @@ class EvalArrays:
     cls:       (N,) int64   index into ``cfg.class_names``
     center:    (N, 3) float64 global x, y, z
     size:      (N, 3) float64 length, width, height
-    yaw:       (N,) float64 stored yaw (used where there is no quaternion)
+    yaw:       (N,) float64 devkit ``quaternion_yaw`` of the box quaternion, as the converters
+               store it (bit-identical to pyquaternion's; see converters.nuscenes_tables)
     velocity:  (N, 2) float64 global vx, vy (NaN = unknown)
     attribute: (N,) int64   index into ``ATTRIBUTE_NAMES``; -1 = '' (none)
     score:     (N,) float64 (GT: -1.0 as the devkit)
     num_pts:   (N,) int64   the devkit's ``num_pts`` (GT: lidar + radar; predictions: ``num_pts`` or -1)
-    rotation:  (N, 4) float64 quaternion [w, x, y, z] or None; rows of NaN = not given
 
     Arrays are views of the dataset's columns where possible (no copies of the big tables);
     ``sample`` is -1 for boxes outside the evaluated samples.
@@ -49,23 +49,13 @@ class EvalArrays:
     attribute: np.ndarray
     score: np.ndarray
     num_pts: np.ndarray
-    rotation: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(len(self.sample))
 
     def yaw_at(self, rows: np.ndarray) -> np.ndarray:
-        """(len(rows),) devkit ``quaternion_yaw`` of the boxes ``rows`` (stored yaw without quaternion).
-
-        The devkit derives yaw from the quaternion, so where the file has one it is used.
-        """
-        yaw = self.yaw[rows].astype(np.float64)
-        if self.rotation is not None and len(rows):
-            q = self.rotation[rows]
-            given = np.isfinite(q).all(axis=1)
-            if given.any():
-                yaw[given] = quaternion_yaw(q[given])
-        return yaw
+        """(len(rows),) yaw of the boxes ``rows``."""
+        return self.yaw[rows]
 
 
 def normalised_quaternions(q: np.ndarray) -> np.ndarray:
@@ -85,34 +75,32 @@ def normalised_quaternions(q: np.ndarray) -> np.ndarray:
 def rotation_matrices(q: np.ndarray) -> np.ndarray:
     """(N, 4) quaternions [w, x, y, z] -> (N, 3, 3) rotation matrices, as pyquaternion computes them.
 
-    pyquaternion's ``rotation_matrix`` is ``(Q @ Qbar^T)[1:, 1:]`` of the normalised quaternion,
-    with Q / Qbar its left / right multiplication matrices; the same products are formed here.
+    pyquaternion's ``rotation_matrix`` is ``np.dot(Q, Qbar^T)[1:, 1:]`` of the normalised
+    quaternion, with Q / Qbar its left / right multiplication matrices; a batched ``np.matmul``
+    of the same matrices is used here (the converters verified it gives pyquaternion's bits).
     """
-    q = normalised_quaternions(q)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    qm = np.stack([
-        np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
-        np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1),
-    ], 1)
-    qb = np.stack([
-        np.stack([w, -x, -y, -z], -1), np.stack([x, w, z, -y], -1),
-        np.stack([y, -z, w, x], -1), np.stack([z, y, -x, w], -1),
-    ], 1)
-    return np.einsum("nik,njk->nij", qm, qb)[:, 1:, 1:]
+    w, x, y, z = normalised_quaternions(q).T
+    n = len(w)
+    left = np.empty((n, 4, 4))
+    right_t = np.empty((n, 4, 4))
+    rows_left = ((w, -x, -y, -z), (x, w, -z, y), (y, z, w, -x), (z, -y, x, w))
+    rows_right = ((w, -x, -y, -z), (x, w, z, -y), (y, -z, w, x), (z, y, -x, w))
+    for i in range(4):
+        for j in range(4):
+            left[:, i, j] = rows_left[i][j]
+            right_t[:, j, i] = rows_right[i][j]
+    return np.matmul(left, right_t)[:, 1:, 1:]
 
 
 def quaternion_yaw(q: np.ndarray) -> np.ndarray:
-    """(N, 4) [w, x, y, z] -> (N,) devkit ``quaternion_yaw``: atan2(R[1,0], R[0,0]).
+    """(N, 4) [w, x, y, z] -> (N,) devkit ``quaternion_yaw``: atan2 of ``R . [1, 0, 0]``.
 
     The heading of the rotated x (length) axis; not Euler yaw, which differs for tilted
-    quaternions. R[0,0] and R[1,0] are written as the row-by-row products of pyquaternion's
-    ``Q @ Qbar^T`` in its term order.
+    quaternions. (The metric reads the yaw the converters stored; this is for tests and for
+    callers building datasets by hand.)
     """
-    q = normalised_quaternions(q)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    r00 = x * x + w * w + (-z) * z + y * (-y)
-    r10 = y * x + z * w + w * z + (-x) * (-y)
-    return np.arctan2(r10, r00)
+    v = np.matmul(rotation_matrices(q), np.array([1.0, 0.0, 0.0]))
+    return np.arctan2(v[:, 1], v[:, 0])
 
 
 def _class_map(names: tuple[str, ...], cfg: DetectionConfig, source: str | None) -> np.ndarray:
@@ -168,5 +156,5 @@ def eval_arrays(ds: Dataset, sample_of_frame: np.ndarray, cfg: DetectionConfig, 
         sample=sample, cls=cls, center=b["center"].astype(np.float64, copy=False),
         size=b["size"].astype(np.float64, copy=False), yaw=b["yaw"].astype(np.float64, copy=False),
         velocity=b["velocity"].astype(np.float64, copy=False), attribute=attribute, score=score,
-        num_pts=num_pts, rotation=b["rotation"].astype(np.float64, copy=False) if "rotation" in b else None,
+        num_pts=num_pts,
     )
