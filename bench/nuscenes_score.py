@@ -141,7 +141,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=40)
     ap.add_argument("--annotations", type=int, default=40)
     ap.add_argument("--preds", type=int, default=400, help="predictions per sample in the results JSON")
-    ap.add_argument("--repeat", type=int, default=2, help="fpeval runs per input (the best is reported)")
+    ap.add_argument("--repeat", type=int, default=3, help="fpeval runs from the npz (the best is reported)")
+    ap.add_argument("--json-repeat", type=int, default=1, help="fpeval runs from the results JSON")
     ap.add_argument("--skip-devkit", action="store_true")
     args = ap.parse_args()
     paths = prepare(args)
@@ -157,13 +158,13 @@ def main() -> None:
 
     fpeval = str(Path(sys.executable).with_name("fpeval"))
     rows: dict[str, list[dict]] = {"fpeval score preds.npz": [], "fpeval score results.json": []}
-    for _ in range(args.repeat):
-        for name, src in (("fpeval score preds.npz", paths["npz"]), ("fpeval score results.json", paths["json"])):
-            out = out_dir / f"out_{'npz' if src.suffix == '.npz' else 'json'}.json"
-            res = finish(start([fpeval, "score", str(src), str(paths["gt"]), "--json", "-q"], out), name)
-            res["summary"] = json.loads(out.read_text())
-            rows[name].append(res)
-            print(f"  {name:<28} {res['seconds']:7.2f} s  {res['peak_rss'] / 2**30:5.2f} GB", flush=True)
+    plan = [("fpeval score preds.npz", paths["npz"])] * args.repeat + [("fpeval score results.json", paths["json"])] * args.json_repeat
+    for name, src in plan:
+        out = out_dir / f"out_{'npz' if src.suffix == '.npz' else 'json'}.json"
+        res = finish(start([fpeval, "score", str(src), str(paths["gt"]), "--json", "-q"], out), name)
+        res["summary"] = json.loads(out.read_text())
+        rows[name].append(res)
+        print(f"  {name:<28} {res['seconds']:7.2f} s  {res['peak_rss'] / 2**30:5.2f} GB", flush=True)
     if not args.skip_devkit:
         if not ORACLE.exists():
             raise SystemExit(f"devkit oracle venv missing ({ORACLE}): run scripts/setup_oracles.sh nuscenes")
