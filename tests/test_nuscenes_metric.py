@@ -408,3 +408,15 @@ def test_warm_up_compiles_the_signature_evaluate_uses(scene):
     warm_up()
     evaluate(scene, copy_as_prediction(scene))
     assert len(greedy_match.signatures) == 1
+
+
+def test_threaded_classes_give_the_same_result(scene):
+    pred = copy_as_prediction(scene)
+    pred.boxes["center"] = pred.boxes["center"] + np.random.default_rng(5).normal(0, 0.6, pred.boxes["center"].shape)
+    serial = evaluate(scene, pred, workers=1)
+    threaded = evaluate(scene, pred, workers=3)
+    from fpeval.cli.common import dumps_strict
+
+    assert dumps_strict(serial.summary() | {"eval_time": 0}) == dumps_strict(threaded.summary() | {"eval_time": 0})
+    assert 0 < serial.mean_ap < 1
+    assert serial.details() == threaded.details()

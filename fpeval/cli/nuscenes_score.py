@@ -84,7 +84,7 @@ def score_nuscenes(opts: ScoreOptions) -> None:
     cfg = load_config(opts.config)
     result = evaluate(
         gt, pred, cfg, allow_missing_samples=opts.allow_missing_samples,
-        gt_source=str(opts.gt), pred_source=str(opts.preds),
+        gt_source=str(opts.gt), pred_source=str(opts.preds), workers=opts.workers,
     )
     if result.all_empty:
         opts.out.info(

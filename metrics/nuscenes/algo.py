@@ -21,7 +21,7 @@ NELEM = 101  # DetectionMetricData.nelem
 TP_ERROR_KEYS = ("trans_err", "vel_err", "scale_err", "orient_err", "attr_err")  # details order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def greedy_match(
     pred_sample: np.ndarray, pred_xy: np.ndarray, gt_offsets: np.ndarray, gt_xy: np.ndarray, dist_ths: np.ndarray
 ) -> np.ndarray:

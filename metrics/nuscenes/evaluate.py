@@ -13,8 +13,10 @@ mAP 0 and NDS 0; :attr:`DetectionResult.all_empty` tells the caller so it can wa
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -165,13 +167,15 @@ def evaluate(
     gt_source: str | None = None,
     pred_source: str | None = None,
     progress: Progress | None = None,
+    workers: int = 0,
 ) -> DetectionResult:
     """Score ``pred`` against ``gt`` (both global-frame nuScenes datasets) as devkit 1.2.0.
 
     ``pred`` frames are the results' samples in results-JSON key order (their box order is the
     devkit's processing order for ties). Every GT sample must be present unless
     ``allow_missing_samples`` (then the GT is restricted to the predicted samples). ``progress``
-    is called with 1 after each class.
+    is called with 1 after each class. ``workers``: threads for the per-class work (0 = automatic:
+    up to 2, one per core, for large inputs only).
     """
     cfg = cfg or load_config()
     for ds, src, kind in ((gt, gt_source, "gt"), (pred, pred_source, "pred")):
@@ -218,16 +222,18 @@ def evaluate(
     metric_data: dict[tuple[str, float], MetricData] = {}
     label_aps: dict[str, dict[float, float]] = {}
     label_tp: dict[str, dict[str, float]] = {}
-    for c, name in enumerate(cfg.class_names):
+    def one_class(c: int) -> list[tuple[float, MetricData]]:
+        name = cfg.class_names[c]
         g_rows = gt_rows[gt_bounds[c]:gt_bounds[c + 1]]
         g_offsets = np.concatenate([[0], np.cumsum(np.bincount(gt_arr.sample[g_rows], minlength=n_samples))]).astype(np.int64)
         boxes = ClassBoxes(gt=gt_arr, gt_rows=g_rows, gt_offsets=g_offsets, pred=pred_arr, pred_rows=pred_rows[pred_bounds[c]:pred_bounds[c + 1]])
         match = boxes.match(dist_ths)
         period = np.pi if name in ORIENTATION_PERIOD_PI else 2 * np.pi
         yaws = boxes.yaws(match)
+        out = []
         for t, th in enumerate(cfg.dist_ths):
             try:
-                metric_data[(name, th)] = accumulate(boxes, match[t], period, yaws)
+                out.append((th, accumulate(boxes, match[t], period, yaws)))
             except ConfidenceOrderError as exc:
                 raise InputError(
                     pred_source,
@@ -236,6 +242,19 @@ def evaluate(
                     "and stops here (a missing detection_score counts as -1.0)",
                     field="detection_score",
                 ) from None
+        return out
+
+    # Classes are independent; the kernel releases the GIL and NumPy mostly does, so threads
+    # share the cores. Results are collected in class order whatever the thread timing.
+    n_workers = workers if workers > 0 else (min(2, os.cpu_count() or 1) if len(pred_rows) > 100_000 else 1)
+    if n_workers > 1:
+        with ThreadPoolExecutor(n_workers) as pool:
+            per_class = list(pool.map(one_class, range(len(cfg.class_names))))
+    else:
+        per_class = [one_class(c) for c in range(len(cfg.class_names))]
+    for name, results in zip(cfg.class_names, per_class, strict=True):
+        for th, md in results:
+            metric_data[(name, th)] = md
         if progress is not None:
             progress(1)
     for name in cfg.class_names:
