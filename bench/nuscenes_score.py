@@ -144,6 +144,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="fpeval runs from the npz (the best is reported)")
     ap.add_argument("--json-repeat", type=int, default=1, help="fpeval runs from the results JSON")
     ap.add_argument("--skip-devkit", action="store_true")
+    ap.add_argument("--reuse-devkit", action="store_true",
+                    help="take the devkit's figures from the last full run (saved in the cache) instead of rerunning it")
     args = ap.parse_args()
     paths = prepare(args)
     out_dir = paths["gt"].parent
@@ -165,7 +167,10 @@ def main() -> None:
         res["summary"] = json.loads(out.read_text())
         rows[name].append(res)
         print(f"  {name:<28} {res['seconds']:7.2f} s  {res['peak_rss'] / 2**30:5.2f} GB", flush=True)
-    if not args.skip_devkit:
+    saved = out_dir / "devkit_run.json"
+    if args.reuse_devkit and saved.exists():
+        rows["devkit NuScenes + DetectionEval (saved run)"] = [json.loads(saved.read_text())]
+    elif not args.skip_devkit:
         if not ORACLE.exists():
             raise SystemExit(f"devkit oracle venv missing ({ORACLE}): run scripts/setup_oracles.sh nuscenes")
         print("devkit DetectionEval running (minutes) ...", flush=True)
@@ -178,6 +183,7 @@ def main() -> None:
         res = finish(proc, "devkit")
         res["summary"] = json.loads(out.read_text())
         rows["devkit NuScenes + DetectionEval"] = [res]
+        saved.write_text(json.dumps(res))
 
     print(f"\n{'run':<34} {'seconds':>9} {'peak RSS':>10}   mAP      NDS")
     best = {}
@@ -185,7 +191,7 @@ def main() -> None:
         r = min(runs, key=lambda r: r["seconds"])
         best[name] = r
         print(f"{name:<34} {r['seconds']:9.2f} {r['peak_rss'] / 2**30:8.2f} GB   {r['summary']['mean_ap']:.4f}   {r['summary']['nd_score']:.4f}")
-    dev = best.get("devkit NuScenes + DetectionEval")
+    dev = best.get("devkit NuScenes + DetectionEval") or best.get("devkit NuScenes + DetectionEval (saved run)")
     if dev is not None:
         print("devkit stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in dev["summary"]["stages"].items()))
         for name in ("fpeval score preds.npz", "fpeval score results.json"):
