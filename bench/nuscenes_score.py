@@ -188,17 +188,21 @@ def main() -> None:
     print(f"\n{'run':<34} {'seconds':>9} {'peak RSS':>10}   mAP      NDS")
     best = {}
     for name, runs in rows.items():
+        if not runs:
+            continue
         r = min(runs, key=lambda r: r["seconds"])
         best[name] = r
         print(f"{name:<34} {r['seconds']:9.2f} {r['peak_rss'] / 2**30:8.2f} GB   {r['summary']['mean_ap']:.4f}   {r['summary']['nd_score']:.4f}")
     dev = best.get("devkit NuScenes + DetectionEval") or best.get("devkit NuScenes + DetectionEval (saved run)")
     if dev is not None:
         print("devkit stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in dev["summary"]["stages"].items()))
-        for name in ("fpeval score preds.npz", "fpeval score results.json"):
+        for name in [n for n in ("fpeval score preds.npz", "fpeval score results.json") if n in best]:
             print(f"ratio devkit / {name}: {dev['seconds'] / best[name]['seconds']:.1f}x time, "
                   f"{dev['peak_rss'] / best[name]['peak_rss']:.1f}x peak RSS")
             problems = compare(best[name]["summary"], dev["summary"])
             print(f"numbers vs devkit ({name}): " + ("identical APs, TP errors / NDS within 1e-9" if not problems else "; ".join(problems[:5])))
+    if "fpeval score preds.npz" not in best or "fpeval score results.json" not in best:
+        return
     a, b = best["fpeval score preds.npz"]["summary"], best["fpeval score results.json"]["summary"]
     print("npz vs results JSON: " + ("same numbers" if a["label_aps"] == b["label_aps"] and a["nd_score"] == b["nd_score"] else "DIFFERENT"))
 
