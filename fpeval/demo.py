@@ -84,9 +84,6 @@ def step_overlap(workdir: Path) -> DemoSection:
 
 
 STEPS: list[DemoStep] = [step_format, step_overlap]
-from fpeval.demo_nuscenes import step_nuscenes  # noqa: E402
-
-STEPS.append(step_nuscenes)
 
 
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:
@@ -103,3 +100,6 @@ def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callab
 from fpeval.nuscenes_demo import step_nuscenes_convert  # noqa: E402  (nuScenes conversion step)
 
 STEPS.append(step_nuscenes_convert)
+from fpeval.demo_nuscenes import step_nuscenes  # noqa: E402  (nuScenes scoring step, after the conversion)
+
+STEPS.append(step_nuscenes)
