@@ -52,12 +52,6 @@ def step_format(workdir: Path) -> DemoSection:
     )
 
 
-from fpeval.demo_model import step_model  # noqa: E402  (the NumPy FastPillars on the tiny config)
-from fpeval.demo_waymo import step_waymo  # noqa: E402  (after DemoSection: it imports it)
-
-STEPS: list[DemoStep] = [step_format, step_waymo, step_model]
-
-
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:
     """Run every demo step in ``workdir`` (created if needed); return their sections."""
     workdir.mkdir(parents=True, exist_ok=True)
@@ -69,6 +63,11 @@ def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callab
             on_step(section)
     return sections
 
-from fpeval.nuscenes_demo import step_nuscenes_convert  # noqa: E402  (nuScenes conversion step)
 
-STEPS.append(step_nuscenes_convert)
+# Steps live in their own modules, which import DemoSection from here: hence imports at the end.
+from fpeval.demo_model import step_model  # noqa: E402  (the NumPy FastPillars, tiny config)
+from fpeval.demo_nuscenes import step_nuscenes  # noqa: E402  (nuScenes metric)
+from fpeval.demo_nuscenes_convert import step_nuscenes_convert  # noqa: E402  (nuScenes tables -> npz)
+from fpeval.demo_waymo import step_waymo  # noqa: E402  (Waymo metric)
+
+STEPS: list[DemoStep] = [step_format, step_waymo, step_nuscenes_convert, step_nuscenes, step_model]
