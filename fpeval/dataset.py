@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -454,9 +455,25 @@ def validate(ds: Dataset, path: str | None = None) -> None:
 
 
 # ---- files ----------------------------------------------------------------------------------
+def _member_info(name: str, arr: np.ndarray) -> zipfile.ZipInfo:
+    """Zip entry for one array: deflated (level 1) when a sample of it compresses, else stored.
+
+    Measured float columns (centres, sizes, yaws) barely compress (ratio ~0.96) yet cost most of
+    the deflate time; ids, labels, counts and poses shrink 5-200x. Stored members also load faster.
+    """
+    info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+    sample = np.ascontiguousarray(arr).reshape(-1)[: 1 << 14].tobytes()
+    worth_it = not sample or len(zlib.compress(sample, 1)) < 0.8 * len(sample)
+    info.compress_type = zipfile.ZIP_DEFLATED if worth_it else zipfile.ZIP_STORED
+    for attr in ("compress_level", "_compresslevel"):  # the name changed in Python 3.13
+        if hasattr(info, attr):
+            setattr(info, attr, 1 if worth_it else None)
+    return info
+
+
 def save(ds: Dataset, path: str | Path) -> None:
-    """Validate, then write ``path`` atomically: a deflated zip of ``.npy`` members, as
-    ``np.savez_compressed`` writes, but at zlib level 1 (about 1.5x faster for a 1 % larger file)."""
+    """Validate, then write ``path`` atomically as a zip of ``.npy`` members (what ``np.load``
+    reads); each member is deflated only where that pays (:func:`_member_info`)."""
     validate(ds, str(path))
     arrays: dict[str, np.ndarray] = {"meta": np.array(ds.meta.to_json())}
     arrays.update(ds.frames)
@@ -466,10 +483,11 @@ def save(ds: Dataset, path: str | Path) -> None:
     arrays.update(ds.sweeps)
     arrays["rack_offsets"] = ds.rack_offsets
     arrays.update(ds.racks)
-    with atomic_output(path) as handle, zipfile.ZipFile(handle, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+    with atomic_output(path) as handle, zipfile.ZipFile(handle, "w") as zf:
         for name, arr in arrays.items():
-            with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
+            arr = np.asanyarray(arr)
+            with zf.open(_member_info(name, arr), "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, arr, allow_pickle=False)
 
 
 _PARALLEL_READ_BYTES = 32 << 20
