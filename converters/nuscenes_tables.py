@@ -33,6 +33,7 @@ import numpy as np
 
 from fpeval.dataset import Dataset, Meta, make_dataset, offsets_from_counts
 from fpeval.errors import InputError
+from fpeval.quaternion import normalised_quaternions, quaternion_yaw, rotation_matrices  # noqa: F401  (re-exported)
 
 _HERE = Path(__file__).resolve().parent
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
@@ -354,47 +355,6 @@ class _Table:
 
 
 # ---- geometry (pyquaternion / devkit formulas, vectorised) ---------------------------------
-def normalised_quaternions(q: np.ndarray) -> np.ndarray:
-    """(N, 4) [w, x, y, z] -> unit quaternions as pyquaternion's ``_normalise`` makes them.
-
-    pyquaternion leaves q alone when ``|1 - q.q| < 1e-14`` and divides by ``sqrt(q.q)`` otherwise.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    ss = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3]
-    unit = np.abs(1.0 - ss) < 1e-14
-    norm = np.sqrt(ss)
-    out = q.copy()
-    scale = ~unit & (norm > 0)
-    out[scale] = q[scale] / norm[scale, None]
-    return out
-
-
-def rotation_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 4) [w, x, y, z] -> (N, 3, 3): pyquaternion ``rotation_matrix``.
-
-    pyquaternion computes ``np.dot(Q, Qbar.conj().T)[1:, 1:]`` of the normalised quaternion's
-    4x4 left / right product matrices; a batched ``np.matmul`` of the same matrices gives the
-    same bits (verified against pyquaternion), a hand-written sum does not.
-    """
-    w, x, y, z = normalised_quaternions(q).T
-    n = len(w)
-    left = np.empty((n, 4, 4))
-    right_t = np.empty((n, 4, 4))
-    rows_left = ((w, -x, -y, -z), (x, w, -z, y), (y, z, w, -x), (z, -y, x, w))
-    rows_right = ((w, -x, -y, -z), (x, w, z, -y), (y, -z, w, x), (z, y, -x, w))
-    for i in range(4):
-        for j in range(4):
-            left[:, i, j] = rows_left[i][j]
-            right_t[:, j, i] = rows_right[i][j]
-    return np.matmul(left, right_t)[:, 1:, 1:]
-
-
-def quaternion_yaw(q: np.ndarray) -> np.ndarray:
-    """(N, 4) -> (N,) devkit ``quaternion_yaw``: atan2 of the rotated x axis, ``R . [1, 0, 0]``."""
-    v = np.matmul(rotation_matrices(q), np.array([1.0, 0.0, 0.0]))
-    return np.arctan2(v[:, 1], v[:, 0])
-
-
 def transform_matrices(translation: np.ndarray, rotation: np.ndarray, inverse: bool = False) -> np.ndarray:
     """(N, 3), (N, 4) -> (N, 4, 4): devkit ``transform_matrix`` (inverse = R^T, -R^T t)."""
     r = rotation_matrices(rotation)
@@ -571,72 +531,81 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
     lidar_args = (table_dir / "sample_data.json", table_dir / "ego_pose.json", block_bytes, frame_tokens, set(sample_ts),
                   lidar_calib, set(calib.index), int(det["max_sweeps"]), lidar_channel)
     worker = _start_worker(_read_lidar, lidar_args) if parallel else None
+    try:
 
-    # sample_annotation: keep the split's records, in table order.
-    ann_path = table_dir / "sample_annotation.json"
-    ann_fields = ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size", "rotation",
-                  "prev", "next", "num_lidar_pts", "num_radar_pts")
-    cols: list[list] = [[] for _ in ann_fields]
-    ann_filter = FieldFilter(ann_path, {"sample_token": set(frame_of)}, known={"sample_token": (set(sample_ts), "sample")},
-                             what="annotation")
-    for block in iter_record_blocks(ann_path, block_bytes, advance, select=ann_filter):
-        if block:
-            for c, values in zip(cols, zip(*_fields(ann_path, block, ann_fields, 0), strict=True), strict=True):
-                c.extend(values)
-    total_anns = ann_filter.records_seen
-    if split == "test" and total_anns == 0:
-        raise InputError(str(ann_path), "split 'test' has no annotations (the devkit refuses to evaluate it)")
-    (a_tok, a_sample, a_inst, a_attr, a_trans, a_size, a_rot, a_prev, a_next, a_lidar, a_radar) = cols
-    n_ann = len(a_tok)
-    translation = _numbers(ann_path, a_trans, 3, "translation", a_tok) if n_ann else np.zeros((0, 3))
-    size_wlh = _numbers(ann_path, a_size, 3, "size", a_tok) if n_ann else np.zeros((0, 3))
-    rotation = _numbers(ann_path, a_rot, 4, "rotation", a_tok) if n_ann else np.zeros((0, 4))
-    num_lidar = _ints(ann_path, a_lidar, "num_lidar_pts", a_tok)
-    num_radar = _ints(ann_path, a_radar, "num_radar_pts", a_tok)
-    ann_frame = np.fromiter((frame_of[s] for s in a_sample), dtype=np.int64, count=n_ann)
-    label = np.array([inst_label.get(t, -9) if type(t) is str else -9 for t in a_inst], dtype=np.int64)
-    if (label == -9).any():
-        i = int(np.flatnonzero(label == -9)[0])
-        raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown instance_token '{a_inst[i]}'", field="instance_token")
-    is_box = label >= 0
-    attribute_col = np.full(n_ann, -1, dtype=np.int64)
-    n_attr = np.array([len(t) if type(t) is list else -1 for t in a_attr], dtype=np.int64)
-    for i in np.flatnonzero(is_box & (n_attr != 0)).tolist():
-        toks = a_attr[i]
-        if n_attr[i] < 0:
-            raise InputError(str(ann_path), f"annotation {a_tok[i]}: attribute_tokens must be a list", field="attribute_tokens")
-        if n_attr[i] > 1:
-            raise InputError(str(ann_path), f"annotation {a_tok[i]} has {len(toks)} attributes; GT annotations must not have more than one (devkit load_gt)",
-                             field="attribute_tokens")
-        a = attr_of_token.get(toks[0])
-        if a is None:
-            raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown attribute token '{toks[0]}'", field="attribute_tokens")
-        if a == -99:
-            raise InputError(str(attribute.path), f"attribute '{attribute.get(toks[0], 'token', a_tok[i])['name']}' of annotation {a_tok[i]} is not a detection attribute",
-                             field="name")
-        attribute_col[i] = a
+        # sample_annotation: keep the split's records, in table order.
+        ann_path = table_dir / "sample_annotation.json"
+        ann_fields = ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size", "rotation",
+                      "prev", "next", "num_lidar_pts", "num_radar_pts")
+        cols: list[list] = [[] for _ in ann_fields]
+        ann_filter = FieldFilter(ann_path, {"sample_token": set(frame_of)}, known={"sample_token": (set(sample_ts), "sample")},
+                                 what="annotation")
+        for block in iter_record_blocks(ann_path, block_bytes, advance, select=ann_filter):
+            if block:
+                for c, values in zip(cols, zip(*_fields(ann_path, block, ann_fields, 0), strict=True), strict=True):
+                    c.extend(values)
+        total_anns = ann_filter.records_seen
+        if split == "test" and total_anns == 0:
+            raise InputError(str(ann_path), "split 'test' has no annotations (the devkit refuses to evaluate it)")
+        (a_tok, a_sample, a_inst, a_attr, a_trans, a_size, a_rot, a_prev, a_next, a_lidar, a_radar) = cols
+        n_ann = len(a_tok)
+        translation = _numbers(ann_path, a_trans, 3, "translation", a_tok) if n_ann else np.zeros((0, 3))
+        size_wlh = _numbers(ann_path, a_size, 3, "size", a_tok) if n_ann else np.zeros((0, 3))
+        rotation = _numbers(ann_path, a_rot, 4, "rotation", a_tok) if n_ann else np.zeros((0, 4))
+        num_lidar = _ints(ann_path, a_lidar, "num_lidar_pts", a_tok)
+        num_radar = _ints(ann_path, a_radar, "num_radar_pts", a_tok)
+        ann_frame = np.fromiter((frame_of[s] for s in a_sample), dtype=np.int64, count=n_ann)
+        label = np.array([inst_label.get(t, -9) if type(t) is str else -9 for t in a_inst], dtype=np.int64)
+        if (label == -9).any():
+            i = int(np.flatnonzero(label == -9)[0])
+            raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown instance_token '{a_inst[i]}'", field="instance_token")
+        is_box = label >= 0
+        attribute_col = np.full(n_ann, -1, dtype=np.int64)
+        n_attr = np.array([len(t) if type(t) is list else -1 for t in a_attr], dtype=np.int64)
+        for i in np.flatnonzero(is_box & (n_attr != 0)).tolist():
+            toks = a_attr[i]
+            if n_attr[i] < 0:
+                raise InputError(str(ann_path), f"annotation {a_tok[i]}: attribute_tokens must be a list", field="attribute_tokens")
+            if n_attr[i] > 1:
+                raise InputError(str(ann_path), f"annotation {a_tok[i]} has {len(toks)} attributes; GT annotations must not have more than one (devkit load_gt)",
+                                 field="attribute_tokens")
+            a = attr_of_token.get(toks[0])
+            if a is None:
+                raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown attribute token '{toks[0]}'", field="attribute_tokens")
+            if a == -99:
+                raise InputError(str(attribute.path), f"attribute '{attribute.get(toks[0], 'token', a_tok[i])['name']}' of annotation {a_tok[i]} is not a detection attribute",
+                                 field="name")
+            attribute_col[i] = a
 
-    # Velocity exactly as NuScenes.box_velocity: centred difference over prev / next.
-    velocity = _box_velocity(ann_path, is_box, a_tok, a_prev, a_next, a_sample, translation, sample_ts, block_bytes)
+        # Velocity exactly as NuScenes.box_velocity: centred difference over prev / next.
+        velocity = _box_velocity(ann_path, is_box, a_tok, a_prev, a_next, a_sample, translation, sample_ts, block_bytes)
 
-    # Racks per sample and the in-rack flags of bicycles / motorcycles.
-    is_rack = label == -2
-    rack_rows = np.flatnonzero(is_rack)
-    rack_frame = ann_frame[rack_rows]
-    rack_order = np.argsort(rack_frame, kind="stable")
-    rack_rows, rack_frame = rack_rows[rack_order], rack_frame[rack_order]
-    cycle_labels = [class_index[c] for c in det["bike_rack_filtered_classes"]]
-    in_rack = np.zeros(n_ann, dtype=bool)
-    if len(rack_rows):
-        cyc = np.flatnonzero(is_box & np.isin(label, cycle_labels))
-        cyc = cyc[np.argsort(ann_frame[cyc], kind="stable")]
-        rack_start = offsets_from_counts(np.bincount(rack_frame, minlength=n_frames))
-        cyc_start = offsets_from_counts(np.bincount(ann_frame[cyc], minlength=n_frames))
-        for f in np.flatnonzero((np.diff(rack_start) > 0) & (np.diff(cyc_start) > 0)).tolist():
-            rs = rack_rows[rack_start[f]: rack_start[f + 1]]
-            bikes = cyc[cyc_start[f]: cyc_start[f + 1]]
-            inside = centres_in_boxes(translation[bikes], translation[rs], size_wlh[rs], rotation[rs])
-            in_rack[bikes] = inside.any(axis=1)
+        # Racks per sample and the in-rack flags of bicycles / motorcycles.
+        is_rack = label == -2
+        rack_rows = np.flatnonzero(is_rack)
+        rack_frame = ann_frame[rack_rows]
+        rack_order = np.argsort(rack_frame, kind="stable")
+        rack_rows, rack_frame = rack_rows[rack_order], rack_frame[rack_order]
+        cycle_labels = [class_index[c] for c in det["bike_rack_filtered_classes"]]
+        in_rack = np.zeros(n_ann, dtype=bool)
+        if len(rack_rows):
+            cyc = np.flatnonzero(is_box & np.isin(label, cycle_labels))
+            cyc = cyc[np.argsort(ann_frame[cyc], kind="stable")]
+            rack_start = offsets_from_counts(np.bincount(rack_frame, minlength=n_frames))
+            cyc_start = offsets_from_counts(np.bincount(ann_frame[cyc], minlength=n_frames))
+            for f in np.flatnonzero((np.diff(rack_start) > 0) & (np.diff(cyc_start) > 0)).tolist():
+                rs = rack_rows[rack_start[f]: rack_start[f + 1]]
+                bikes = cyc[cyc_start[f]: cyc_start[f + 1]]
+                inside = centres_in_boxes(translation[bikes], translation[rs], size_wlh[rs], rotation[rs])
+                in_rack[bikes] = inside.any(axis=1)
+
+    except BaseException:
+        # Let the forked reader finish before the error propagates: a process pool torn down at
+        # interpreter exit while its worker still writes prints a traceback after our one line.
+        if worker is not None:
+            with contextlib.suppress(Exception):
+                worker.result()
+        raise
 
     pose_path = table_dir / "ego_pose.json"
     lidar_job = worker.result() if worker is not None else _read_lidar(*lidar_args)

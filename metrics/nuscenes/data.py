@@ -18,6 +18,7 @@ import numpy as np
 
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
+from fpeval.quaternion import normalised_quaternions, quaternion_yaw, rotation_matrices  # noqa: F401  (re-exported)
 from metrics.nuscenes.config import ATTRIBUTE_NAMES, DetectionConfig
 
 
@@ -56,51 +57,6 @@ class EvalArrays:
     def yaw_at(self, rows: np.ndarray) -> np.ndarray:
         """(len(rows),) yaw of the boxes ``rows``."""
         return self.yaw[rows]
-
-
-def normalised_quaternions(q: np.ndarray) -> np.ndarray:
-    """(N, 4) [w, x, y, z] -> (N, 4), as pyquaternion's ``_normalise``.
-
-    pyquaternion only divides by the norm when ``|1 - |q|^2| >= 1e-14``; nearly-unit quaternions
-    are used as they are.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    ss = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3]
-    unit = np.abs(1.0 - ss) < 1e-14
-    norm = np.sqrt(ss)
-    scale = np.where(unit | (norm == 0), 1.0, norm)
-    return q / scale[:, None]
-
-
-def rotation_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternions [w, x, y, z] -> (N, 3, 3) rotation matrices, as pyquaternion computes them.
-
-    pyquaternion's ``rotation_matrix`` is ``np.dot(Q, Qbar^T)[1:, 1:]`` of the normalised
-    quaternion, with Q / Qbar its left / right multiplication matrices; a batched ``np.matmul``
-    of the same matrices is used here (the converters verified it gives pyquaternion's bits).
-    """
-    w, x, y, z = normalised_quaternions(q).T
-    n = len(w)
-    left = np.empty((n, 4, 4))
-    right_t = np.empty((n, 4, 4))
-    rows_left = ((w, -x, -y, -z), (x, w, -z, y), (y, z, w, -x), (z, -y, x, w))
-    rows_right = ((w, -x, -y, -z), (x, w, z, -y), (y, -z, w, x), (z, y, -x, w))
-    for i in range(4):
-        for j in range(4):
-            left[:, i, j] = rows_left[i][j]
-            right_t[:, j, i] = rows_right[i][j]
-    return np.matmul(left, right_t)[:, 1:, 1:]
-
-
-def quaternion_yaw(q: np.ndarray) -> np.ndarray:
-    """(N, 4) [w, x, y, z] -> (N,) devkit ``quaternion_yaw``: atan2 of ``R . [1, 0, 0]``.
-
-    The heading of the rotated x (length) axis; not Euler yaw, which differs for tilted
-    quaternions. (The metric reads the yaw the converters stored; this is for tests and for
-    callers building datasets by hand.)
-    """
-    v = np.matmul(rotation_matrices(q), np.array([1.0, 0.0, 0.0]))
-    return np.arctan2(v[:, 1], v[:, 0])
 
 
 def _class_map(names: tuple[str, ...], cfg: DetectionConfig, source: str | None) -> np.ndarray:
