@@ -226,7 +226,8 @@ def _scan(raw: bytes) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
     return meta, spans
 
 
-def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False) -> Dataset:
+def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False,
+                 gt_path: str | None = None) -> Dataset:
     """Read and validate a nuScenes results JSON against converted ground truth ``gt``.
 
     Errors (one line, naming the sample token and box index): no ``meta`` / ``results``; a
@@ -239,6 +240,9 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
     Memory: the file is scanned for its structure and each sample's box list is parsed on its
     own and turned into arrays in batches, so the boxes never all exist as Python objects.
     """
+    if gt.meta.dataset != "nuscenes" or gt.meta.kind != "gt":
+        raise InputError(gt_path, f"the ground truth must be a nuScenes GT file (fpeval convert nuscenes), got {gt.meta.dataset} {gt.meta.kind}",
+                         field="meta")
     with _gc_paused():  # millions of short-lived containers, no cycles
         return _read_results(path, gt, allow_missing_samples)
 
@@ -258,8 +262,6 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
     """
     path = Path(path)
     det = detection_data()
-    if gt.meta.dataset != "nuscenes" or gt.meta.kind != "gt":
-        raise InputError(gt.meta.source or None, "the --gt file must be nuScenes ground truth (fpeval convert nuscenes)")
     try:
         raw = path.read_bytes()
     except FileNotFoundError:

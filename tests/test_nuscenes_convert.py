@@ -493,3 +493,16 @@ def test_results_reader_layouts(val_gt, tmp_path):
         for k, v in ref.boxes.items():
             np.testing.assert_array_equal(got.boxes[k], v, err_msg=f"{name} {k}")
     assert np.isnan(ref.boxes["velocity"]).any()
+
+
+def test_results_against_non_nuscenes_gt_names_the_gt_file(tmp_path):
+    from fpeval import dataset
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth
+
+    waymo_gt = tmp_path / "waymo_gt.npz"
+    dataset.save(synthetic_ground_truth(SceneSpec(frames=2, gt_per_frame=3)), waymo_gt)
+    results = tmp_path / "r.json"
+    results.write_text('{"meta": {}, "results": {}}')
+    proc = run_cli("convert", "nuscenes-results", results, "--gt", waymo_gt, "-o", tmp_path / "p.npz")
+    assert_one_line_error(proc, f"{waymo_gt}: meta: ", "nuScenes GT file", "got waymo gt")
+    assert not (tmp_path / "p.npz").exists()
