@@ -248,18 +248,7 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
 
 
 def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False) -> Dataset:
-    """Read and validate a nuScenes results JSON against converted ground truth ``gt``.
-
-    Errors (one line, naming the sample token and box index): no ``meta`` / ``results``; a
-    sample that is not a list; more than ``max_boxes_per_sample`` boxes; a missing field;
-    translation / size / rotation not 3 / 3 / 4 numbers or NaN; velocity not 2 numbers (NaN
-    allowed); unknown detection or attribute name; a score that ``float()`` rejects or NaN;
-    samples of the split missing (unless ``allow_missing_samples``); samples not in the split
-    (predefined splits; a custom split ignores them, as the devkit does).
-
-    Memory: the file is scanned for its structure and each sample's box list is parsed on its
-    own and turned into arrays in batches, so the boxes never all exist as Python objects.
-    """
+    """:func:`read_results` with the GT already checked (garbage collection paused by the caller)."""
     path = Path(path)
     det = detection_data()
     try:
