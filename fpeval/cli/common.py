@@ -45,7 +45,7 @@ class Output:
     @contextmanager
     def progress(self, description: str, total: int | None, unit: str = "frames") -> Iterator[Callable[[int], None]]:
         """A progress bar on stderr; yields ``advance(n)`` for the library's callback."""
-        if self.quiet or total is None:
+        if self.quiet or total is None or not stderr.is_terminal:  # no bar in logs and pipes
             yield lambda n=1: None
             return
         bar = Progress(
