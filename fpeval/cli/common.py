@@ -37,6 +37,18 @@ class Output:
         if not self.quiet:
             stderr.print(text)
 
+    def summary(self, title: str, doc: dict[str, Any]) -> None:
+        """A flat result: JSON on stdout with --json, else a two-column table on stderr."""
+        if self.json_mode:
+            self.json(doc)
+            return
+        from rich.table import Table
+
+        table = Table(title=title, show_header=False)
+        for key, value in doc.items():
+            table.add_row(key, str(value))
+        self.table(table)
+
     def json(self, doc: Any) -> None:
         """Strict JSON on stdout (NaN / inf written as null)."""
         sys.stdout.write(dumps_strict(doc) + "\n")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import typer
-from rich.table import Table
 
 from fpeval import dataset
 from fpeval.cli import convert_app, export_app
@@ -41,14 +41,8 @@ def convert_nuscenes(
     dataset.save(gt, output)
     summary = {"output": str(output), "version": version, "split": split, "samples": gt.num_frames,
                "boxes": gt.num_boxes, "sweeps": int(gt.sweep_offsets[-1]), "bike_racks": int(gt.rack_offsets[-1]),
-               "velocity_nan": int(gt.boxes["velocity"][:, 0].__ne__(gt.boxes["velocity"][:, 0]).sum())}
-    if json_out:
-        out.json(summary)
-        return
-    table = Table(title=f"nuScenes {version} {split} -> {output}", show_header=False)
-    for key, value in summary.items():
-        table.add_row(key, str(value))
-    out.table(table)
+               "velocity_nan": int(np.isnan(gt.boxes["velocity"][:, 0]).sum())}
+    out.summary(f"nuScenes {version} {split} -> {output}", summary)
 
 
 @convert_app.command("nuscenes-results")
@@ -73,13 +67,7 @@ def convert_nuscenes_results(
     summary = {"output": str(output), "samples": preds.num_frames, "boxes": preds.num_boxes,
                "missing_samples": preds.meta.extra.get("missing_samples", 0),
                "num_pts_given": int(preds.boxes["num_points_given"].sum())}
-    if json_out:
-        out.json(summary)
-        return
-    table = Table(title=f"{results} -> {output}", show_header=False)
-    for key, value in summary.items():
-        table.add_row(key, str(value))
-    out.table(table)
+    out.summary(f"{results} -> {output}", summary)
 
 
 @export_app.command("nuscenes")
