@@ -40,7 +40,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=4000)
     ap.add_argument("--preds", type=float, default=200.0)
     args = ap.parse_args()
-    from converters.waymo_objects import write_objects
+    from fpeval.converters.waymo_objects import write_objects
+
     from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 
     oracle = Path(os.environ.get("FPEVAL_ORACLE_HOME", Path.home() / ".cache" / "fpeval-oracles")) / "waymo" / "bin" / "python"
@@ -56,7 +57,7 @@ def main() -> None:
         t_write_rt = time.perf_counter() - t
         print(f"{pred.num_boxes} predictions, {path.stat().st_size / 1e6:.1f} MB")
         print(f"fpeval write_objects: numba encoder {t_write:.2f} s, protobuf runtime engine {t_write_rt:.2f} s")
-        from converters.waymo_objects import read_objects
+        from fpeval.converters.waymo_objects import read_objects
 
         read_objects([path])  # compile / load the numba cache
         t = time.perf_counter()

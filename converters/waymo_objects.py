@@ -8,13 +8,13 @@ time: memory stays bounded by the chunk size plus the output columns.
 
 Two engines, giving the same Dataset (tested, also on damaged files):
 
-* ``fast`` (default): the numba decoder of :mod:`converters.waymo_objects_wire` decodes the kept
+* ``fast`` (default): the numba decoder of :mod:`fpeval.converters.waymo_objects_wire` decodes the kept
   fields; a record it cannot decode is parsed by the protobuf runtime, which has the last word.
 * ``protobuf``: :func:`iter_objects` hands each run of whole records (itself a valid
-  ``Objects`` message) to the runtime messages of :mod:`converters.waymo_protos`.
+  ``Objects`` message) to the runtime messages of :mod:`fpeval.converters.waymo_protos`.
 
 The writer likewise has a numba encoder and the runtime encoder (:func:`encode_objects`),
-writing identical bytes. Mapping, kind detection and validation: :mod:`converters.waymo_labels`
+writing identical bytes. Mapping, kind detection and validation: :mod:`fpeval.converters.waymo_labels`
 and docs/waymo.md. :func:`write_objects` writes the kept fields back (each only when it holds a
 value) in the source order (``source_index``), so ``.bin -> .npz -> .bin`` reproduces the same
 objects in the same order (minus TYPE_UNKNOWN objects, which are dropped on reading).
@@ -31,20 +31,20 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
-
-from converters.waymo_labels import (
+from fpeval.converters.waymo_labels import (
     WAYMO_CLASS_NAMES,
     Progress,
     _Columns,
     frame_columns,
     labels_to_dataset,
 )
-from converters.waymo_protos import (
+from fpeval.converters.waymo_protos import (
     OBJECTS_FIELD_NO_LABEL_ZONES,
     OBJECTS_FIELD_OBJECTS,
     TYPE_UNKNOWN,
     messages,
 )
+
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 
@@ -254,7 +254,7 @@ def _read_fast(handle: IO[bytes], path: str, file_index: int, cols: _Columns, ch
                progress: Progress | None, stats: ObjectsStats) -> None:
     """Stream one Objects file through the numba decoder into ``cols`` (same contract as
     :func:`iter_objects` + ``_Columns.add``)."""
-    from converters import waymo_objects_wire as wire
+    from fpeval.converters import waymo_objects_wire as wire
 
     out = wire.Buffers(cap=1 << 15)
     size = _file_size(handle)
@@ -317,7 +317,7 @@ def _field_end(buf: bytes, start: int) -> int:
 
 
 def _add_decoded(cols: _Columns, out, arr: np.ndarray, rows: int, file_index: int, first_record: int, path: str) -> None:
-    from converters import waymo_objects_wire as wire
+    from fpeval.converters import waymo_objects_wire as wire
 
     sl = slice(0, rows)
     off, length, ts = out.str_off[sl], out.str_len[sl], out.timestamp[sl]
@@ -378,7 +378,7 @@ def read_objects(
     """Read Waymo Objects ``.bin`` files (e.g. the shards of one submission) into one Dataset.
 
     ``engine``: 'fast' (default) decodes the kept fields with the numba kernel of
-    :mod:`converters.waymo_objects_wire`, falling back to the protobuf runtime for any record it
+    :mod:`fpeval.converters.waymo_objects_wire`, falling back to the protobuf runtime for any record it
     cannot decode; 'protobuf' parses every record with the runtime. Both give the same Dataset.
 
     ``kind``: 'gt', 'pred', or None to decide from the fields (:func:`decide_kind`); an explicit
@@ -491,7 +491,7 @@ def _utf8_matrix(values: list[str] | np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def _fast_export(ds: Dataset, path: str):
     """Inputs of the numba encoder: (order, sizes, encode(lo, hi) -> bytes)."""
-    from converters import waymo_objects_wire as wire
+    from fpeval.converters import waymo_objects_wire as wire
 
     ctx, ts = _check_exportable(ds, path)
     b = ds.boxes

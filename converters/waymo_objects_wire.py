@@ -4,11 +4,11 @@ Why it exists: through the protobuf runtime, reading costs about 15 us per objec
 (message parse plus ~20 attribute reads), i.e. 12 s for 800 k predictions (4,000 frames x 200)
 and two minutes for a validation-size file; this kernel decodes the same fields at well under
 1 us per object. It implements protobuf's wire rules for exactly these messages (field numbers
-from :mod:`converters.waymo_protos`): last value wins for repeated scalars, repeated embedded
+from :mod:`fpeval.converters.waymo_protos`): last value wins for repeated scalars, repeated embedded
 messages merge, fields with an unexpected wire type or number are skipped as unknown, varints
 are truncated to 32 bits for int32 fields. Anything it cannot decode (malformed varints, groups,
 lengths past the record) is handed back to the caller, which re-parses that one record with the
-protobuf runtime (:func:`converters.waymo_objects.read_objects`), so the runtime stays the
+protobuf runtime (:func:`fpeval.converters.waymo_objects.read_objects`), so the runtime stays the
 arbiter; the tests check both paths give identical datasets, also on corrupted files.
 """
 

@@ -10,7 +10,7 @@ width / height), checked against the 1.6.7 wheel.
 Frames: per segment file (sorted by name), the vehicle_pose rows in file order (so frames
 without boxes are kept), then any lidar_box frame missing from vehicle_pose is an error; with no
 vehicle_pose folder, frames in order of first appearance in lidar_box and identity poses.
-Boxes: lidar_box rows in file order; mapping as in :mod:`converters.waymo_objects`.
+Boxes: lidar_box rows in file order; mapping as in :mod:`fpeval.converters.waymo_objects`.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+from fpeval.converters.waymo_labels import _ROW_FIELDS, Progress, frame_columns, labels_to_dataset
+from fpeval.converters.waymo_protos import TYPE_UNKNOWN
 
-from converters.waymo_labels import _ROW_FIELDS, Progress, frame_columns, labels_to_dataset
-from converters.waymo_protos import TYPE_UNKNOWN
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError, MissingExtraError
 

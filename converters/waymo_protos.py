@@ -10,10 +10,10 @@ generated ``*_pb2`` modules by ``tests/test_waymo_convert.py``):
   ``LaserCalibration`` (reduced), ``Transform``.
 
 Only what fpeval reads is declared, and nothing more (so the runtime and the numba decoder of
-:mod:`converters.waymo_objects_wire` agree on what a valid record is). Anything else in a
+:mod:`fpeval.converters.waymo_objects_wire` agree on what a valid record is). Anything else in a
 message (camera images, range images, keypoints, camera-synced boxes, ...) is an unknown field
 to the runtime: kept as bytes, never interpreted. For ``Frame``,
-:mod:`converters.waymo_tfrecord` goes further and never hands the image / laser fields to the
+:mod:`fpeval.converters.waymo_tfrecord` goes further and never hands the image / laser fields to the
 parser at all.
 
 Enums are declared as ``int32`` (same varint wire format). Why: proto2 enums are closed, so

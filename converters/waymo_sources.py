@@ -1,10 +1,10 @@
 """Which Waymo source a path is, and one entry point that reads any of them.
 
-* a v2 folder: holds ``lidar_box/`` (or is ``lidar_box/``) -> :mod:`converters.waymo_parquet`
+* a v2 folder: holds ``lidar_box/`` (or is ``lidar_box/``) -> :mod:`fpeval.converters.waymo_parquet`
 * ``.tfrecord`` files (name contains ``.tfrecord``, or a valid TFRecord header), or folders of
-  them -> :mod:`converters.waymo_tfrecord`
+  them -> :mod:`fpeval.converters.waymo_tfrecord`
 * Objects ``.bin`` files (anything else that is a file), or folders of ``*.bin`` shards ->
-  :mod:`converters.waymo_objects`
+  :mod:`fpeval.converters.waymo_objects`
 
 All sources given at once must be of one type.
 """
@@ -16,8 +16,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from converters import waymo_objects, waymo_parquet, waymo_tfrecord
-from converters.waymo_labels import Progress
+from fpeval.converters import waymo_objects, waymo_parquet, waymo_tfrecord
+from fpeval.converters.waymo_labels import Progress
+
 from fpeval.dataset import Dataset, concatenate
 from fpeval.errors import InputError
 

@@ -7,12 +7,12 @@ the file and the record index.
 
 Each record is a ``dataset_pb2.Frame``. Only its top-level fields ``context`` (1),
 ``timestamp_micros`` (2), ``pose`` (3) and ``laser_labels`` (6) are handed to the protobuf
-runtime (the reduced ``Frame`` of :mod:`converters.waymo_protos`); camera images (4), lasers /
+runtime (the reduced ``Frame`` of :mod:`fpeval.converters.waymo_protos`); camera images (4), lasers /
 range images (5) and the rest are stepped over by their length, never parsed or copied.
 
 Per frame: ``frame_id = f"{context.name}_{timestamp_micros}"``, ``ego_pose`` = ``pose`` (4x4 row
 major, vehicle -> global), ``lidar_to_ego`` = the TOP laser's calibration extrinsic when present.
-Boxes: ``laser_labels`` in file order, mapped as in :mod:`converters.waymo_objects` (TYPE_UNKNOWN
+Boxes: ``laser_labels`` in file order, mapped as in :mod:`fpeval.converters.waymo_objects` (TYPE_UNKNOWN
 dropped and counted). Ground truth only.
 """
 
@@ -24,11 +24,11 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
+from fpeval.converters.waymo_labels import Progress, _Columns, frame_columns, labels_to_dataset
+from fpeval.converters.waymo_objects import scan_fields
+from fpeval.converters.waymo_protos import FRAME_FIELDS_READ, LASER_NAME_TOP, messages
 from numba import njit
 
-from converters.waymo_labels import Progress, _Columns, frame_columns, labels_to_dataset
-from converters.waymo_objects import scan_fields
-from converters.waymo_protos import FRAME_FIELDS_READ, LASER_NAME_TOP, messages
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 

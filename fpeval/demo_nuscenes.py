@@ -14,10 +14,10 @@ from fpeval.demo import DemoSection
 
 
 def step_nuscenes(workdir: Path) -> DemoSection:
-    from converters.nuscenes_results import read_results
+    from fpeval.converters.nuscenes_results import read_results
     from fpeval.demo_nuscenes_convert import step_nuscenes_convert
-    from metrics.nuscenes import evaluate
-    from metrics.nuscenes.config import TP_METRICS
+    from fpeval.metrics.nuscenes import evaluate
+    from fpeval.metrics.nuscenes.config import TP_METRICS
 
     gt_path, results_path, pred_path = workdir / "nuscenes_gt.npz", workdir / "nuscenes_results.json", workdir / "nuscenes_score_pred.npz"
     if not (gt_path.exists() and results_path.exists()):

@@ -28,8 +28,8 @@ if TYPE_CHECKING:
 
 def step_nuscenes_convert(workdir: Path) -> DemoSection:
     """Generate v1.0-mini-like tables, convert mini_val, make a results JSON, convert and export it."""
-    from converters.nuscenes_results import read_results, results_document
-    from converters.nuscenes_tables import convert_tables
+    from fpeval.converters.nuscenes_results import read_results, results_document
+    from fpeval.converters.nuscenes_tables import convert_tables
     from fpeval.demo import DemoSection  # demo.py imports this module at its end
 
     root = workdir / "nuscenes_dataroot"

@@ -11,7 +11,7 @@ from fpeval.demo import DemoSection
 
 def step_waymo(workdir: Path) -> DemoSection:
     """Score synthetic_pred.npz against synthetic_gt.npz: AP / APH at LEVEL_1 / LEVEL_2 (percent)."""
-    from metrics.waymo import evaluate
+    from fpeval.metrics.waymo import evaluate
 
     gt = dataset.load(workdir / "synthetic_gt.npz")
     pred = dataset.load(workdir / "synthetic_pred.npz")

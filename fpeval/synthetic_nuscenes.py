@@ -37,13 +37,13 @@ from fpeval.atomic import atomic_output
 
 
 def _detection_data() -> dict:
-    from converters import nuscenes_tables  # the mapping is data owned by the converter
+    from fpeval.converters import nuscenes_tables  # the mapping is data owned by the converter
 
     return nuscenes_tables.detection_data()
 
 
 def _splits() -> dict[str, list[str]]:
-    from converters import nuscenes_tables
+    from fpeval.converters import nuscenes_tables
 
     return nuscenes_tables.predefined_splits()
 

@@ -10,11 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
-from metrics import iou as iou_mod
-from metrics.iou import (
+from fpeval.metrics import iou as iou_mod
+from fpeval.metrics.iou import (
     iou_3d_aligned,
     iou_3d_matrix,
     iou_3d_sparse,
@@ -22,6 +19,9 @@ from metrics.iou import (
     iou_bev_matrix,
     iou_bev_sparse,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
 from tests.iou_reference import iou_reference, iou_reference_matrix, waymo_like_scene
 
 PI = math.pi

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fpeval.converters import nuscenes_results, nuscenes_tables
+from fpeval.converters.nuscenes_tables import convert_tables, iter_record_blocks, quaternion_yaw
 
-from converters import nuscenes_results, nuscenes_tables
-from converters.nuscenes_tables import convert_tables, iter_record_blocks, quaternion_yaw
 from fpeval import dataset
 from fpeval.errors import InputError
 from fpeval.synthetic_nuscenes import (
@@ -224,7 +224,7 @@ def test_record_blocks_match_json_load(tmp_path):
 
 
 def test_field_filter_selects_exactly_what_a_full_parse_selects(tmp_path):
-    from converters.nuscenes_tables import FieldFilter
+    from fpeval.converters.nuscenes_tables import FieldFilter
 
     rng = np.random.default_rng(1)
     samples = [f"s{i:03d}" for i in range(40)]

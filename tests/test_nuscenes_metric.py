@@ -9,11 +9,8 @@ import sys
 
 import numpy as np
 import pytest
-
-from fpeval import dataset
-from fpeval.errors import InputError
-from metrics.nuscenes import evaluate, load_config
-from metrics.nuscenes.algo import (
+from fpeval.metrics.nuscenes import evaluate, load_config
+from fpeval.metrics.nuscenes.algo import (
     MetricData,
     calc_ap,
     calc_tp,
@@ -21,8 +18,11 @@ from metrics.nuscenes.algo import (
     greedy_match,
     processing_order,
 )
-from metrics.nuscenes.config import DEFAULT_CONFIG, DetectionConfig
-from metrics.nuscenes.data import quaternion_yaw, rotation_matrices
+from fpeval.metrics.nuscenes.config import DEFAULT_CONFIG, DetectionConfig
+from fpeval.metrics.nuscenes.data import quaternion_yaw, rotation_matrices
+
+from fpeval import dataset
+from fpeval.errors import InputError
 from tests.nuscenes_helpers import (
     copy_as_prediction,
     drop_frame,
@@ -138,7 +138,7 @@ def test_quaternion_yaw_is_the_rotated_x_axis_heading():
     rot = rotation_matrices(q)
     np.testing.assert_array_equal(quaternion_yaw(q), np.arctan2(rot[:, 1, 0], rot[:, 0, 0]))
     # bit-identical to the converter's (verified there against pyquaternion)
-    from converters.nuscenes_tables import quaternion_yaw as converter_yaw
+    from fpeval.converters.nuscenes_tables import quaternion_yaw as converter_yaw
 
     np.testing.assert_array_equal(quaternion_yaw(q), converter_yaw(q))
     np.testing.assert_allclose(quaternion_yaw(-q), quaternion_yaw(q), atol=1e-15)
@@ -403,7 +403,7 @@ def test_parallel_npz_read_gives_the_same_arrays(tmp_path, scene, monkeypatch):
 
 
 def test_warm_up_compiles_the_signature_evaluate_uses(scene):
-    from metrics.nuscenes.algo import warm_up
+    from fpeval.metrics.nuscenes.algo import warm_up
 
     warm_up()
     evaluate(scene, copy_as_prediction(scene))

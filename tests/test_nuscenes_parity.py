@@ -16,9 +16,11 @@ import math
 
 import numpy as np
 import pytest
+from fpeval.converters.nuscenes_results import read_results
+from fpeval.converters.nuscenes_tables import convert_tables
+from fpeval.metrics.nuscenes import evaluate, load_config
+from fpeval.metrics.nuscenes.config import DEFAULT_CONFIG
 
-from converters.nuscenes_results import read_results
-from converters.nuscenes_tables import convert_tables
 from fpeval import dataset
 from fpeval.errors import InputError
 from fpeval.synthetic_nuscenes import (
@@ -29,8 +31,6 @@ from fpeval.synthetic_nuscenes import (
     write_dataroot,
     write_results,
 )
-from metrics.nuscenes import evaluate, load_config
-from metrics.nuscenes.config import DEFAULT_CONFIG
 from tests.oracles import oracle_python, run_oracle
 
 pytestmark = pytest.mark.oracle

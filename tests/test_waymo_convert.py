@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fpeval.converters import waymo_objects as wo
+from fpeval.converters import waymo_parquet as wp
+from fpeval.converters import waymo_protos
+from fpeval.converters import waymo_tfrecord as wt
+from fpeval.converters.waymo_sources import classify
 
-from converters import waymo_objects as wo
-from converters import waymo_parquet as wp
-from converters import waymo_protos
-from converters import waymo_tfrecord as wt
-from converters.waymo_sources import classify
 from fpeval import dataset
 from fpeval.errors import InputError, MissingExtraError
 from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions

@@ -8,13 +8,13 @@ import sys
 
 import numpy as np
 import pytest
+from fpeval.metrics.matching import hungarian, matching_is_unique, max_weight_matching
+from fpeval.metrics.waymo import evaluate, evaluate_arrays, resolve_difficulty
+from fpeval.metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
+from fpeval.metrics.waymo.config import load_config
+from fpeval.metrics.waymo.measurements import heading_accuracy, quantized_weight
 
 from fpeval import dataset
-from metrics.matching import hungarian, matching_is_unique, max_weight_matching
-from metrics.waymo import evaluate, evaluate_arrays, resolve_difficulty
-from metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
-from metrics.waymo.config import load_config
-from metrics.waymo.measurements import heading_accuracy, quantized_weight
 from tests.waymo_cases import box, crowd, duplicates, gt_dataset, pred_dataset
 from tests.waymo_twins import brute_force_matchings, hungarian_py, match_py, reference_counts
 
@@ -70,7 +70,7 @@ def test_equal_iou_goes_to_the_first_prediction():
 
 def _reference_frames(gt, pred, cname, cfg):
     """Op-level inputs of one class, frame by frame, for the literal reference loop."""
-    from metrics.waymo import _can_pairs
+    from fpeval.metrics.waymo import _can_pairs
 
     t = cfg.type_id(cname)
     ci = list(cfg.reported_types).index(cname)
@@ -445,7 +445,8 @@ def test_demo_step_scores_the_synthetic_predictions(tmp_path):
 @pytest.mark.slow
 def test_cli_scores_objects_bin_like_npz(tmp_path):
     pytest.importorskip("google.protobuf")
-    from converters.waymo_objects import write_objects
+    from fpeval.converters.waymo_objects import write_objects
+
     from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 
     spec = SceneSpec(frames=6, gt_per_frame=30, pred_per_frame=60, seed=21)
@@ -472,8 +473,8 @@ def test_cli_scores_objects_bin_like_npz(tmp_path):
 
 def test_candidate_pairs_hold_every_overlapping_pair():
     """Pruning must never drop a same-class pair with IoU > 0 (checked against the dense matrix)."""
-    from metrics.iou import iou_3d_matrix
-    from metrics.waymo.measurements import candidate_pairs
+    from fpeval.metrics.iou import iou_3d_matrix
+    from fpeval.metrics.waymo.measurements import candidate_pairs
 
     for gt, pred in (crowd(8, frames=3, n_gt=30, n_pred=90), duplicates(9)):
         g7, p7 = gt.boxes7(), pred.boxes7()

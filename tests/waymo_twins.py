@@ -103,7 +103,7 @@ def reference_counts(frames, n_cut: int, use_numba_km: bool = False):
     """The op's loop literally. ``frames``: list of dicts with kmax (P,), nlz (P,), level (G,),
     e_p, e_g, e_w, e_ha (pairs, local indices). Returns counts (K, 4) [TP, FP, FN1, FN2] and the
     float32 sum of heading accuracy (K,), frames summed in order."""
-    from metrics.matching import max_weight_matching
+    from fpeval.metrics.matching import max_weight_matching
 
     counts = np.zeros((n_cut, 4), dtype=np.int64)
     sha = np.zeros(n_cut, dtype=np.float32)

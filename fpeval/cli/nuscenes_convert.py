@@ -25,7 +25,7 @@ def convert_nuscenes(
 
     Example: fpeval convert nuscenes /data/nuscenes --version v1.0-trainval --split val -o val_gt.npz
     """
-    from converters import nuscenes_tables
+    from fpeval.converters import nuscenes_tables
 
     out = Output(json_out, quiet)
     total = nuscenes_tables.table_bytes(dataroot, version)
@@ -58,7 +58,7 @@ def convert_nuscenes_results(
 
     Example: fpeval convert nuscenes-results results_val.json --gt val_gt.npz -o val_pred.npz
     """
-    from converters import nuscenes_results
+    from fpeval.converters import nuscenes_results
 
     out = Output(json_out, quiet)
     gt_ds = dataset.load(gt)
@@ -81,7 +81,7 @@ def export_nuscenes(
 
     Example: fpeval export nuscenes val_pred.npz --gt val_gt.npz -o results_val.json
     """
-    from converters import nuscenes_results
+    from fpeval.converters import nuscenes_results
 
     out = Output(False, quiet)
     ds = dataset.load(preds)

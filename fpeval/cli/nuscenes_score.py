@@ -22,7 +22,7 @@ from fpeval.errors import InputError
 
 def _read_predictions(path: Path, gt: Dataset, allow_missing_samples: bool) -> Dataset:
     if path.suffix.lower() == ".json":
-        from converters.nuscenes_results import read_results
+        from fpeval.converters.nuscenes_results import read_results
 
         return read_results(path, gt, allow_missing_samples)
     # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
@@ -36,7 +36,7 @@ def _fmt(value: float, digits: int) -> str:
 
 def summary_tables(result) -> tuple[Table, Table]:
     """The devkit's printout as two rich tables: headline numbers and per-class results."""
-    from metrics.nuscenes.config import TP_METRIC_LABELS, TP_METRICS
+    from fpeval.metrics.nuscenes.config import TP_METRIC_LABELS, TP_METRICS
 
     head = Table(title="nuScenes detection (devkit 1.2.0 rules)", show_header=False)
     head.add_column("metric")
@@ -60,7 +60,7 @@ def _warm_up_kernels() -> threading.Thread:
     (zlib / JSON parsing and numba's start-up then share the two cores)."""
 
     def run() -> None:
-        from metrics.nuscenes.algo import warm_up
+        from fpeval.metrics.nuscenes.algo import warm_up
 
         warm_up()
 
@@ -79,7 +79,7 @@ def score_nuscenes(opts: ScoreOptions) -> None:
         raise InputError(str(opts.gt), f"GT must be a ground-truth file (kind 'gt'), got kind '{gt.meta.kind}'", field="meta")
     pred = _read_predictions(opts.preds, gt, opts.allow_missing_samples)
     warm.join()
-    from metrics.nuscenes import evaluate, load_config
+    from fpeval.metrics.nuscenes import evaluate, load_config
 
     cfg = load_config(opts.config)
     result = evaluate(

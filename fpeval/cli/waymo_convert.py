@@ -32,7 +32,7 @@ def convert_waymo(
       fpeval convert waymo validation/ -o gt.npz            (a folder of .tfrecord segments)
       fpeval convert waymo waymo_v2/validation -o gt.npz    (v2: lidar_box/ + vehicle_pose/)
     """
-    from converters.waymo_sources import classify, read_sources
+    from fpeval.converters.waymo_sources import classify, read_sources
 
     out = Output(quiet=quiet)
     sources = classify(src)
@@ -56,7 +56,7 @@ def export_waymo(
 
     Example: fpeval export waymo preds.npz -o preds.bin
     """
-    from converters.waymo_objects import write_objects
+    from fpeval.converters.waymo_objects import write_objects
 
     out = Output(quiet=quiet)
     ds = dataset.load(npz)

@@ -1,7 +1,7 @@
 """``fpeval score`` for Waymo: AP / APH at LEVEL_1 / LEVEL_2 (the official op's numbers).
 
 Parses nothing itself (``fpeval.cli.score`` does); loads both sides (fpeval .npz, or Waymo
-``Objects`` .bin converted on the fly), calls :func:`metrics.waymo.evaluate`, prints.
+``Objects`` .bin converted on the fly), calls :func:`fpeval.metrics.waymo.evaluate`, prints.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def load_side(path: Path, expected_kind: str) -> dataset.Dataset:
     """An fpeval .npz, or an Objects .bin (converted in memory); checks its kind."""
     if path.suffix.lower() == ".bin":
         try:
-            from converters.waymo_objects import read_objects
+            from fpeval.converters.waymo_objects import read_objects
         except ImportError as exc:
             raise MissingExtraError("protobuf", "waymo", f"reading {path.name} ({exc})") from None
         # The side's role settles an ambiguous file; a clear file of the other kind is an error.
@@ -57,7 +57,7 @@ def metrics_table(title: str, table: dict) -> Table:
 def score_waymo(opts: ScoreOptions) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from metrics.waymo import evaluate_inputs, prepare, slim, warm_up
+    from fpeval.metrics.waymo import evaluate_inputs, prepare, slim, warm_up
 
     if opts.workers > 0:
         import numba

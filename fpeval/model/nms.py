@@ -1,6 +1,6 @@
 """Rotated BEV IoU and greedy NMS exactly as the official pcdet kernel computes them.
 
-Why not :mod:`metrics.iou`: the official NMS IoU (``iou3d_nms_kernel.cu`` ``box_overlap`` /
+Why not :mod:`fpeval.metrics.iou`: the official NMS IoU (``iou3d_nms_kernel.cu`` ``box_overlap`` /
 ``iou_bev``, spec section 9) is not the exact geometric overlap. It admits corners that lie
 within a 1 cm margin outside the other box, finds edge crossings with a strict sign test and
 a bounding-box pre-check, sorts the polygon by ``atan2`` with a bubble sort, and divides by

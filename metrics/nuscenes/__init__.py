@@ -5,7 +5,7 @@ Layout follows the devkit's ``nuscenes/eval/detection``: ``config`` (DetectionCo
 AP, TP errors), ``evaluate`` (the whole evaluation and the summary document).
 """
 
-from metrics.nuscenes.config import DetectionConfig, load_config
-from metrics.nuscenes.evaluate import DetectionResult, evaluate
+from fpeval.metrics.nuscenes.config import DetectionConfig, load_config
+from fpeval.metrics.nuscenes.evaluate import DetectionResult, evaluate
 
 __all__ = ["DetectionConfig", "DetectionResult", "evaluate", "load_config"]

@@ -21,10 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from fpeval.dataset import Dataset
-from fpeval.errors import InputError
-from metrics.nuscenes.algo import (
+from fpeval.metrics.nuscenes.algo import (
     ClassBoxes,
     ConfidenceOrderError,
     MetricData,
@@ -33,15 +30,18 @@ from metrics.nuscenes.algo import (
     calc_tp,
     processing_order,
 )
-from metrics.nuscenes.config import (
+from fpeval.metrics.nuscenes.config import (
     NAN_OVERRIDES,
     ORIENTATION_PERIOD_PI,
     TP_METRICS,
     DetectionConfig,
     load_config,
 )
-from metrics.nuscenes.data import eval_arrays
-from metrics.nuscenes.filters import keep_mask, rack_corners
+from fpeval.metrics.nuscenes.data import eval_arrays
+from fpeval.metrics.nuscenes.filters import keep_mask, rack_corners
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
 
 Progress = Callable[[int], None]
 

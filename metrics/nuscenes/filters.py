@@ -13,9 +13,8 @@ a per-box predicate the order does not change the result):
 from __future__ import annotations
 
 import numpy as np
-
-from metrics.nuscenes.config import BIKE_CLASSES, DetectionConfig
-from metrics.nuscenes.data import EvalArrays, rotation_matrices
+from fpeval.metrics.nuscenes.config import BIKE_CLASSES, DetectionConfig
+from fpeval.metrics.nuscenes.data import EvalArrays, rotation_matrices
 
 
 def ego_distance(center: np.ndarray, ego_translation: np.ndarray) -> np.ndarray:

@@ -18,12 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-
-from fpeval.dataset import Dataset
-from fpeval.errors import InputError
-from metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
-from metrics.waymo.config import WaymoConfig, load_config
-from metrics.waymo.measurements import (
+from fpeval.metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
+from fpeval.metrics.waymo.config import WaymoConfig, load_config
+from fpeval.metrics.waymo.measurements import (
     FN1,
     FN2,
     FP,
@@ -34,6 +31,9 @@ from metrics.waymo.measurements import (
     ordered_sum_ha,
     quantized_weight,
 )
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
 
 __all__ = [
     "BreakdownEntry", "ScoringInputs", "WaymoResult", "evaluate", "evaluate_arrays", "evaluate_inputs",
@@ -350,7 +350,7 @@ def _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfi
     Returns pred index, gt index, quantised weight (int64), heading accuracy (float32), and the
     CSR offsets of the pairs over frames.
     """
-    from metrics.iou import iou_3d_aligned
+    from fpeval.metrics.iou import iou_3d_aligned
 
     cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off)
     if len(cand_p):
