@@ -759,9 +759,25 @@ def _start_worker(fn: Callable, args: tuple):
     except (ImportError, ValueError):
         return None
     pool = ProcessPoolExecutor(1, mp_context=ctx)
-    future = pool.submit(fn, *args)
-    pool.shutdown(wait=False)
-    return future
+    return _Worker(pool, pool.submit(fn, *args))
+
+
+class _Worker:
+    """A one-task process pool whose ``result()`` also joins the pool.
+
+    ``shutdown(wait=False)`` left the pool's manager thread running; at interpreter exit
+    ``concurrent.futures``' atexit hook could then write to its closed wake-up pipe and print an
+    ``OSError`` traceback after the one-line error. Joining once the result is in avoids that.
+    """
+
+    def __init__(self, pool, future) -> None:
+        self._pool, self._future = pool, future
+
+    def result(self):
+        try:
+            return self._future.result()
+        finally:
+            self._pool.shutdown(wait=True)
 
 
 def _box_velocity(path: Path, is_box: np.ndarray, tokens: list[str], prev: list[str], nxt: list[str],
