@@ -25,7 +25,6 @@ import shapely
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fpeval.metrics.iou import iou_3d_aligned, iou_3d_matrix, iou_3d_sparse  # noqa: E402
-
 from tests.iou_reference import waymo_like_scene  # noqa: E402
 
 

@@ -82,9 +82,8 @@ def finish(proc: subprocess.Popen, what: str) -> dict:
 
 
 def prepare(args) -> dict[str, Path]:
-    from fpeval.converters.nuscenes_results import read_results
-
     from fpeval import dataset
+    from fpeval.converters.nuscenes_results import read_results
     from fpeval.synthetic_nuscenes import (
         NuScenesSpec,
         ResultsSpec,

@@ -41,7 +41,6 @@ def main() -> None:
     ap.add_argument("--preds", type=float, default=200.0)
     args = ap.parse_args()
     from fpeval.converters.waymo_objects import write_objects
-
     from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 
     oracle = Path(os.environ.get("FPEVAL_ORACLE_HOME", Path.home() / ".cache" / "fpeval-oracles")) / "waymo" / "bin" / "python"

@@ -23,9 +23,9 @@ from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
-from fpeval.converters.nuscenes_tables import _gc_paused, detection_data, quaternion_yaw
 
 from fpeval.atomic import atomic_output
+from fpeval.converters.nuscenes_tables import _gc_paused, detection_data, quaternion_yaw
 from fpeval.dataset import Dataset, Meta, make_dataset
 from fpeval.errors import InputError
 

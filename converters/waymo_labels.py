@@ -14,8 +14,8 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from fpeval.converters.waymo_protos import TYPE_CYCLIST, TYPE_UNKNOWN
 
+from fpeval.converters.waymo_protos import TYPE_CYCLIST, TYPE_UNKNOWN
 from fpeval.dataset import Dataset, Meta, make_dataset
 from fpeval.errors import InputError
 

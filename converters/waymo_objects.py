@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
+
 from fpeval.converters.waymo_labels import (
     WAYMO_CLASS_NAMES,
     Progress,
@@ -44,7 +45,6 @@ from fpeval.converters.waymo_protos import (
     TYPE_UNKNOWN,
     messages,
 )
-
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 

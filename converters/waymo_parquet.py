@@ -20,9 +20,9 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
 from fpeval.converters.waymo_labels import _ROW_FIELDS, Progress, frame_columns, labels_to_dataset
 from fpeval.converters.waymo_protos import TYPE_UNKNOWN
-
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError, MissingExtraError
 

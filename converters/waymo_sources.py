@@ -18,7 +18,6 @@ from pathlib import Path
 
 from fpeval.converters import waymo_objects, waymo_parquet, waymo_tfrecord
 from fpeval.converters.waymo_labels import Progress
-
 from fpeval.dataset import Dataset, concatenate
 from fpeval.errors import InputError
 

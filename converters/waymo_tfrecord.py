@@ -24,11 +24,11 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
+from numba import njit
+
 from fpeval.converters.waymo_labels import Progress, _Columns, frame_columns, labels_to_dataset
 from fpeval.converters.waymo_objects import scan_fields
 from fpeval.converters.waymo_protos import FRAME_FIELDS_READ, LASER_NAME_TOP, messages
-from numba import njit
-
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 

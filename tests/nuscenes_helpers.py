@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from fpeval.metrics.nuscenes.config import ATTRIBUTE_NAMES, DETECTION_NAMES
 
 from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.metrics.nuscenes.config import ATTRIBUTE_NAMES, DETECTION_NAMES
 
 
 def yaw_quaternion(yaw: np.ndarray) -> np.ndarray:

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
 from fpeval.metrics import iou as iou_mod
 from fpeval.metrics.iou import (
     iou_3d_aligned,
@@ -19,9 +22,6 @@ from fpeval.metrics.iou import (
     iou_bev_matrix,
     iou_bev_sparse,
 )
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
 from tests.iou_reference import iou_reference, iou_reference_matrix, waymo_like_scene
 
 PI = math.pi

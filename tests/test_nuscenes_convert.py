@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fpeval.converters import nuscenes_results, nuscenes_tables
-from fpeval.converters.nuscenes_tables import convert_tables, iter_record_blocks, quaternion_yaw
 
 from fpeval import dataset
+from fpeval.converters import nuscenes_results, nuscenes_tables
+from fpeval.converters.nuscenes_tables import convert_tables, iter_record_blocks, quaternion_yaw
 from fpeval.errors import InputError
 from fpeval.synthetic_nuscenes import (
     NuScenesSpec,

@@ -9,6 +9,9 @@ import sys
 
 import numpy as np
 import pytest
+
+from fpeval import dataset
+from fpeval.errors import InputError
 from fpeval.metrics.nuscenes import evaluate, load_config
 from fpeval.metrics.nuscenes.algo import (
     MetricData,
@@ -20,9 +23,6 @@ from fpeval.metrics.nuscenes.algo import (
 )
 from fpeval.metrics.nuscenes.config import DEFAULT_CONFIG, DetectionConfig
 from fpeval.metrics.nuscenes.data import quaternion_yaw, rotation_matrices
-
-from fpeval import dataset
-from fpeval.errors import InputError
 from tests.nuscenes_helpers import (
     copy_as_prediction,
     drop_frame,

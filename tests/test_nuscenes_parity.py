@@ -16,13 +16,13 @@ import math
 
 import numpy as np
 import pytest
-from fpeval.converters.nuscenes_results import read_results
-from fpeval.converters.nuscenes_tables import convert_tables
-from fpeval.metrics.nuscenes import evaluate, load_config
-from fpeval.metrics.nuscenes.config import DEFAULT_CONFIG
 
 from fpeval import dataset
+from fpeval.converters.nuscenes_results import read_results
+from fpeval.converters.nuscenes_tables import convert_tables
 from fpeval.errors import InputError
+from fpeval.metrics.nuscenes import evaluate, load_config
+from fpeval.metrics.nuscenes.config import DEFAULT_CONFIG
 from fpeval.synthetic_nuscenes import (
     NuScenesSpec,
     ResultsSpec,

@@ -5,11 +5,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"fpeval": ROOT / "fpeval", "fpeval.converters": ROOT / "converters", "fpeval.metrics": ROOT / "metrics"}

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from fpeval import dataset
 from fpeval.converters import waymo_objects as wo
 from fpeval.converters import waymo_parquet as wp
 from fpeval.converters import waymo_protos
 from fpeval.converters import waymo_tfrecord as wt
 from fpeval.converters.waymo_sources import classify
-
-from fpeval import dataset
 from fpeval.errors import InputError, MissingExtraError
 from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 from tests.oracles import run_oracle

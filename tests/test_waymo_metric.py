@@ -8,13 +8,13 @@ import sys
 
 import numpy as np
 import pytest
+
+from fpeval import dataset
 from fpeval.metrics.matching import hungarian, matching_is_unique, max_weight_matching
 from fpeval.metrics.waymo import evaluate, evaluate_arrays, resolve_difficulty
 from fpeval.metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
 from fpeval.metrics.waymo.config import load_config
 from fpeval.metrics.waymo.measurements import heading_accuracy, quantized_weight
-
-from fpeval import dataset
 from tests.waymo_cases import box, crowd, duplicates, gt_dataset, pred_dataset
 from tests.waymo_twins import brute_force_matchings, hungarian_py, match_py, reference_counts
 
@@ -446,7 +446,6 @@ def test_demo_step_scores_the_synthetic_predictions(tmp_path):
 def test_cli_scores_objects_bin_like_npz(tmp_path):
     pytest.importorskip("google.protobuf")
     from fpeval.converters.waymo_objects import write_objects
-
     from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 
     spec = SceneSpec(frames=6, gt_per_frame=30, pred_per_frame=60, seed=21)

@@ -13,8 +13,8 @@ import json
 
 import numpy as np
 import pytest
-from fpeval.metrics.waymo import evaluate
 
+from fpeval.metrics.waymo import evaluate
 from tests.oracles import run_oracle
 from tests.waymo_cases import parity_cases
 

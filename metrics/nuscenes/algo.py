@@ -13,8 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from fpeval.metrics.nuscenes.data import EvalArrays
 from numba import njit
+
+from fpeval.metrics.nuscenes.data import EvalArrays
 
 NELEM = 101  # DetectionMetricData.nelem
 TP_ERROR_KEYS = ("trans_err", "vel_err", "scale_err", "orient_err", "attr_err")  # details order

@@ -15,10 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from fpeval.metrics.nuscenes.config import ATTRIBUTE_NAMES, DetectionConfig
 
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
+from fpeval.metrics.nuscenes.config import ATTRIBUTE_NAMES, DetectionConfig
 from fpeval.quaternion import normalised_quaternions, quaternion_yaw, rotation_matrices  # noqa: F401  (re-exported)
 
 

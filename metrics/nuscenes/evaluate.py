@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
 from fpeval.metrics.nuscenes.algo import (
     ClassBoxes,
     ConfidenceOrderError,
@@ -39,9 +42,6 @@ from fpeval.metrics.nuscenes.config import (
 )
 from fpeval.metrics.nuscenes.data import eval_arrays
 from fpeval.metrics.nuscenes.filters import keep_mask, rack_corners
-
-from fpeval.dataset import Dataset
-from fpeval.errors import InputError
 
 Progress = Callable[[int], None]
 

@@ -13,6 +13,7 @@ a per-box predicate the order does not change the result):
 from __future__ import annotations
 
 import numpy as np
+
 from fpeval.metrics.nuscenes.config import BIKE_CLASSES, DetectionConfig
 from fpeval.metrics.nuscenes.data import EvalArrays, rotation_matrices
 

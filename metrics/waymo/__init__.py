@@ -18,6 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
 from fpeval.metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
 from fpeval.metrics.waymo.config import WaymoConfig, load_config
 from fpeval.metrics.waymo.measurements import (
@@ -31,9 +34,6 @@ from fpeval.metrics.waymo.measurements import (
     ordered_sum_ha,
     quantized_weight,
 )
-
-from fpeval.dataset import Dataset
-from fpeval.errors import InputError
 
 __all__ = [
     "BreakdownEntry", "ScoringInputs", "WaymoResult", "evaluate", "evaluate_arrays", "evaluate_inputs",

@@ -21,8 +21,9 @@ Heading accuracy and the float32 sum of it follow ``ComputeHeadingAccuracy`` and
 from __future__ import annotations
 
 import numpy as np
-from fpeval.metrics.matching import matching_is_unique, max_weight_matching
 from numba import njit, prange
+
+from fpeval.metrics.matching import matching_is_unique, max_weight_matching
 
 # Counts stored per (frame, shard, cutoff): TP, FP, FN at LEVEL_1, FN at LEVEL_2.
 TP, FP, FN1, FN2 = 0, 1, 2, 3
