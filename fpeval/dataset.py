@@ -543,7 +543,11 @@ def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
     meta_arr = arrays.pop("meta")
     if meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:
         raise FormatError(p, "must be a 0-d unicode array holding JSON", field="meta")
-    meta = Meta.from_json(str(meta_arr), p)
+    return from_members(Meta.from_json(str(meta_arr), p), arrays, p)
+
+
+def from_members(meta: Meta, arrays: Mapping[str, np.ndarray], p: str) -> Dataset:
+    """A validated dataset from the non-meta arrays of an fpeval file, by their on-disk names."""
     tables: dict[str, dict[str, np.ndarray]] = {t: {} for t in TABLE_COLUMNS}
     offsets: dict[str, np.ndarray] = {}
     owner = {name: t for t, cols in TABLE_COLUMNS.items() for name in cols}

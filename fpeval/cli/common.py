@@ -7,16 +7,15 @@ stderr (rich honours NO_COLOR and plain output when stderr is not a terminal). E
 
 from __future__ import annotations
 
-import json
-import math
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from fpeval.jsonio import dumps_strict
 
 stderr = Console(stderr=True, highlight=False)
 
@@ -55,6 +54,15 @@ class Output:
         sys.stdout.flush()
 
     @contextmanager
+    def progress_sink(self) -> Iterator[_BarSink]:
+        """A progress sink for the library (bars only where :meth:`progress` draws them)."""
+        sink = _BarSink(self)
+        try:
+            yield sink
+        finally:
+            sink.close()
+
+    @contextmanager
     def progress(self, description: str, total: int | None, unit: str = "frames") -> Iterator[Callable[[int], None]]:
         """A progress bar on stderr; yields ``advance(n)`` for the library's callback."""
         if self.quiet or total is None or not stderr.is_terminal:  # no bar in logs and pipes
@@ -82,26 +90,43 @@ class Output:
             yield advance
 
 
-def _strict(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _strict(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_strict(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _strict(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
+class _BarSink:
+    """A :class:`fpeval.protocols.base.Progress` drawing a rich bar (started on demand)."""
+
+    def __init__(self, out: Output) -> None:
+        self.out = out
+        self._stack: list[Any] = []
+        self._advance: Callable[[int], None] | None = None
+
+    def start(self, description: str, total: int, unit: str) -> None:
+        self.close()
+        cm = self.out.progress(description, total, unit=unit)
+        self._advance = cm.__enter__()
+        self._stack.append(cm)
+
+    def advance(self, n: int = 1) -> None:
+        if self._advance is not None:
+            self._advance(n)
+
+    def close(self) -> None:
+        while self._stack:
+            self._stack.pop().__exit__(None, None, None)
+        self._advance = None
 
 
-def dumps_strict(doc: Any, indent: int | None = 2) -> str:
-    """JSON that strict parsers accept: NaN and infinities become null."""
-    return json.dumps(_strict(doc), indent=indent, allow_nan=False)
+def render_report(out: Output, tables: list[Any], notes: list[str]) -> None:
+    """The protocol's report tables (:class:`fpeval.protocols.ReportTable`) and notes on stderr."""
+    from rich.table import Table
+
+    for t in tables:
+        table = Table(title=t.title, show_header=t.show_header)
+        for i, col in enumerate(t.columns):
+            table.add_column(col, justify="left" if i == 0 else "right")
+        for row in t.rows:
+            table.add_row(*row)
+        out.table(table)
+    for note in notes:
+        out.info(note.replace("warning:", "[yellow]warning:[/]", 1) if note.startswith("warning:") else note)
 
 
 def fail(message: str, code: int = 1) -> None:

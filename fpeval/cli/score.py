@@ -1,127 +1,119 @@
-"""``fpeval score PREDS GT``: recognise the protocol from the files, hand over to it.
+"""``fpeval score PREDS GT``: parse, look up the protocol, evaluate, print.
 
-Protocol modules (``fpeval.cli.waymo``, ``fpeval.cli.nuscenes``) register a scorer with
-:func:`register_scorer`; this module only parses the shared options and dispatches.
+The flags are built from the protocols' declared options (:mod:`fpeval.protocols`), so a new
+protocol's options appear here without editing this module; a flag of another protocol than
+the one the files hold is a usage error naming that protocol.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+import inspect
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 import typer
 
-from fpeval import dataset
+from fpeval import protocols
 from fpeval.cli import app
-from fpeval.cli.common import Output
-from fpeval.errors import InputError
+from fpeval.cli.common import Output, render_report
+from fpeval.protocols import OptionSpec
+
+HELP = """Score PREDS against GT with the official metrics of their dataset.
+
+The protocol (waymo, nuscenes) is recognised from the files; options of another protocol are refused.
+
+Examples:
+  fpeval score preds.npz gt.npz --json
+  fpeval score preds.bin gt.npz --breakdown range
+  fpeval score results_nusc.json gt.npz --details-out details.json
+"""
+
+_TITLES = {"waymo": "Waymo", "nuscenes": "nuScenes"}
 
 
-class Breakdown(str, Enum):
-    none = "none"
-    range = "range"
+def _declared() -> dict[str, tuple[OptionSpec, list[str]]]:
+    """Every option of every protocol: ``name -> (spec, [protocols that take it])``."""
+    out: dict[str, tuple[OptionSpec, list[str]]] = {}
+    helps: dict[str, list[str]] = {}
+    common = {o.name for o in protocols.COMMON_OPTIONS}
+    for name in protocols.names():
+        for spec in protocols.get(name).all_options():
+            if spec.name in out:
+                if (spec.type, spec.choices) != (out[spec.name][0].type, out[spec.name][0].choices):
+                    raise TypeError(f"option '{spec.name}' is declared with different types by two protocols")
+                out[spec.name][1].append(name)
+            else:
+                out[spec.name] = (spec, [name])
+            if spec.name not in common:
+                helps.setdefault(spec.name, []).append(f"{_TITLES.get(name, name)}: {spec.help[0].lower()}{spec.help[1:]}")
+    for key, texts in helps.items():
+        spec, owners = out[key]
+        out[key] = (OptionSpec(spec.name, spec.type, spec.default, " ".join(texts), spec.choices, spec.metavar, spec.output), owners)
+    return out
 
 
-class DifficultyRule(str, Enum):
-    official = "official"
-    centerpoint = "centerpoint"
+def _annotation(spec: OptionSpec) -> Any:
+    if spec.choices:
+        return Enum(spec.name.title().replace("_", ""), {c: c for c in spec.choices}, type=str)
+    if spec.type is Path:
+        return Path | None
+    return spec.type
 
 
-@dataclass(frozen=True)
-class ScoreOptions:
-    """Everything ``fpeval score`` was told; each protocol reads the options it knows."""
-
-    preds: Path
-    gt: Path
-    out: Output
-    breakdown: Breakdown = Breakdown.none
-    difficulty_rule: DifficultyRule = DifficultyRule.official
-    legacy_ap: bool = False
-    pr_out: Path | None = None
-    config: Path | None = None
-    details_out: Path | None = None
-    allow_missing_samples: bool = False
-    workers: int = 0
-
-
-Scorer = Callable[[ScoreOptions], None]
-SCORERS: dict[str, Scorer] = {}
-
-
-def register_scorer(protocol: str) -> Callable[[Scorer], Scorer]:
-    def deco(fn: Scorer) -> Scorer:
-        SCORERS[protocol] = fn
-        return fn
-
-    return deco
+def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspect.Parameter]:
+    kw = inspect.Parameter.KEYWORD_ONLY
+    params = [
+        inspect.Parameter("ctx", kw, annotation=typer.Context),
+        inspect.Parameter("preds", kw, annotation=Path, default=typer.Argument(
+            ..., metavar="PREDS", help="Predictions: fpeval .npz, Waymo Objects .bin, or nuScenes results .json.")),
+        inspect.Parameter("gt", kw, annotation=Path, default=typer.Argument(
+            ..., metavar="GT", help="Ground truth: fpeval .npz (or a Waymo Objects .bin).")),
+        inspect.Parameter("json_out", kw, annotation=bool, default=typer.Option(
+            False, "--json", help="Print the metrics document as JSON on stdout.")),
+        inspect.Parameter("quiet", kw, annotation=bool, default=typer.Option(
+            False, "--quiet", "-q", help="No tables or progress on stderr.")),
+        inspect.Parameter("protocol", kw, annotation=str | None, default=typer.Option(
+            None, "--protocol", metavar="NAME", help=f"Force the protocol ({', '.join(protocols.names())}) instead of detecting it.")),
+    ]
+    for name, (spec, _owners) in declared.items():
+        default = spec.default
+        if spec.choices:
+            default = _annotation(spec)(spec.default)
+        params.append(inspect.Parameter(name, kw, annotation=_annotation(spec), default=typer.Option(
+            default, spec.flag, help=spec.help, metavar=spec.metavar, show_default=spec.type is not bool and default is not None)))
+    return params
 
 
-def sniff_protocol(path: Path) -> str | None:
-    """'waymo' / 'nuscenes' / 'custom' from a file's content or type; None if unknown."""
-    suffix = path.suffix.lower()
-    if suffix == ".npz":
-        if not path.exists():
-            return None
-        # Only the meta document is read here: the scorer loads (and validates) the whole file.
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                return dataset.Meta.from_json(str(npz["meta"]), str(path)).dataset
-        except Exception:
-            return dataset.load(path).meta.dataset  # raises the precise FormatError
-    if suffix == ".bin":
-        return "waymo"
-    if suffix == ".json":
-        return "nuscenes"
-    return None
+_DECLARED = _declared()
 
 
-def detect_protocol(preds: Path, gt: Path) -> str:
-    for p in (preds, gt):
-        if not p.exists():
-            raise InputError(str(p), "no such file")
-    gt_kind = sniff_protocol(gt)
-    pred_kind = sniff_protocol(preds)
-    if gt_kind is None:
-        raise InputError(str(gt), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin")
-    if pred_kind is None:
-        raise InputError(str(preds), "cannot tell the dataset: expected .npz, Waymo .bin or nuScenes results .json")
-    if gt_kind != pred_kind:
-        raise InputError(str(preds), f"predictions are {pred_kind} but the ground truth is {gt_kind}")
-    return gt_kind
+def score(ctx: typer.Context, **kwargs: Any) -> None:
+    preds: Path = kwargs.pop("preds")
+    gt: Path = kwargs.pop("gt")
+    out = Output(kwargs.pop("json_out"), kwargs.pop("quiet"))
+    forced = kwargs.pop("protocol")
+    if forced is not None and forced not in protocols.names():
+        raise typer.BadParameter(f"unknown protocol '{forced}' (known: {', '.join(protocols.names())})", param_hint="--protocol")
+    proto = protocols.detect(preds, gt, forced)
+    given = {name: value for name, value in kwargs.items() if ctx.get_parameter_source(name).name != "DEFAULT"}
+    for name in given:
+        spec, owners = _DECLARED[name]
+        if proto.name not in owners:
+            raise typer.BadParameter(
+                f"applies to {', '.join(owners)} only; these files are {proto.name}", param_hint=spec.flag)
+    options = proto.resolve_options({k: getattr(v, "value", v) for k, v in given.items()})
+    with out.progress_sink() as sink:
+        pred_ds, gt_ds = proto.load(preds, gt, options)
+        result = proto.evaluate(pred_ds, gt_ds, options, (str(preds), str(gt)), sink)
+    proto.write_outputs(result, options)
+    render_report(out, proto.report(result), result.notes)
+    if out.json_mode:
+        out.json(result.to_json())
 
 
-@app.command()
-def score(
-    preds: Path = typer.Argument(..., help="Predictions: fpeval .npz, Waymo Objects .bin, or nuScenes results .json."),
-    gt: Path = typer.Argument(..., help="Ground truth: fpeval .npz (or a Waymo Objects .bin)."),
-    json_out: bool = typer.Option(False, "--json", help="Print the metrics document as JSON on stdout."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No tables or progress on stderr."),
-    breakdown: Breakdown = typer.Option(Breakdown.none, help="Waymo: also report the official range shards [0,30), [30,50), [50,inf)."),
-    difficulty_rule: DifficultyRule = typer.Option(DifficultyRule.official, help="Waymo: 'official' keeps labelled LEVEL_2; 'centerpoint' applies the points rule to every box, as det3d's GT export does."),
-    legacy_ap: bool = typer.Option(False, "--legacy-ap", help="Waymo: the AP integration of packages <= 1.3 (used by older papers)."),
-    pr_out: Path | None = typer.Option(None, help="Waymo: write precision / recall / TP / FP / FN per cutoff to this .npz."),
-    config: Path | None = typer.Option(None, help="nuScenes: a detection config JSON (default detection_cvpr_2019)."),
-    details_out: Path | None = typer.Option(None, help="nuScenes: write the per-class PR and TP curves (metrics_details.json)."),
-    allow_missing_samples: bool = typer.Option(False, help="nuScenes: score only the samples present in the results."),
-    workers: int = typer.Option(0, help="Worker processes (0 = one per core)."),
-) -> None:
-    """Score PREDS against GT with the official metrics of their dataset.
+score.__signature__ = inspect.Signature(_parameters(_DECLARED))  # type: ignore[attr-defined]
+score.__annotations__ = {p.name: p.annotation for p in score.__signature__.parameters.values()}  # type: ignore[attr-defined]
+score.__doc__ = HELP
+app.command(name="score", help=HELP)(score)
 
-    Examples:
-      fpeval score preds.npz gt.npz --json
-      fpeval score preds.bin gt.npz --breakdown range
-      fpeval score results_nusc.json gt.npz --details-out details.json
-    """
-    opts = ScoreOptions(
-        preds=preds, gt=gt, out=Output(json_out, quiet), breakdown=breakdown,
-        difficulty_rule=difficulty_rule, legacy_ap=legacy_ap, pr_out=pr_out, config=config,
-        details_out=details_out, allow_missing_samples=allow_missing_samples, workers=workers,
-    )
-    protocol = detect_protocol(preds, gt)
-    scorer = SCORERS.get(protocol)
-    if scorer is None:
-        raise InputError(str(gt), f"no scoring protocol for dataset '{protocol}' (known: {', '.join(sorted(SCORERS)) or 'none'})")
-    scorer(opts)

@@ -1,0 +1,193 @@
+"""What a user calls from Python: ``read``, ``score``, ``convert``, ``export``, ``infer``.
+
+Every function takes paths, :class:`~fpeval.dataset.Dataset` objects or (for scoring) plain
+dicts of NumPy arrays, validates them as the CLI does and raises
+:class:`~fpeval.errors.FpevalError` (one readable message) for bad input. Nothing here prints;
+long steps report through an optional ``progress`` object (``start(description, total, unit)``
+and ``advance(n)``). The CLI is a thin layer over these functions.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from fpeval import dataset
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+from fpeval.protocols import ScoreResult
+from fpeval.protocols.base import Progress, Source
+
+PathLike = str | os.PathLike[str]
+
+__all__ = ["ScoreResult", "convert", "export", "infer", "read", "score"]
+
+
+def _is_nuscenes_dataroot(path: Path) -> bool:
+    return path.is_dir() and any((child / "sample.json").is_file() for child in path.iterdir() if child.is_dir())
+
+
+def read(
+    source: PathLike | Sequence[PathLike],
+    kind: str | None = None,
+    *,
+    gt: Dataset | PathLike | None = None,
+    version: str = "v1.0-trainval",
+    split: str = "val",
+    allow_missing_samples: bool = False,
+    warnings: list[str] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Dataset:
+    """Read any input fpeval reads into a validated :class:`Dataset`.
+
+    * an fpeval ``.npz``;
+    * Waymo: Objects ``.bin`` file(s), v1 ``.tfrecord`` segment(s) or folders of them, a v2
+      parquet folder (``kind`` settles an ambiguous Objects file: ``"gt"`` or ``"pred"``);
+    * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples);
+    * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth).
+
+    ``warnings`` collects notes (e.g. dropped TYPE_UNKNOWN objects); ``progress(n)`` is called as
+    units (files, records or MiB) are read.
+    """
+    paths = [Path(source)] if isinstance(source, (str, os.PathLike)) else [Path(p) for p in source]
+    if not paths:
+        raise InputError(None, "nothing to read: no path given")
+    for p in paths:
+        if not p.exists():
+            raise InputError(str(p), "no such file or folder")
+    first = paths[0]
+    if len(paths) == 1 and first.is_file() and dataset.is_fpeval_file(first):
+        ds = dataset.load(first)
+        if kind is not None and ds.meta.kind != kind:
+            raise InputError(str(first), f"holds kind '{ds.meta.kind}', expected '{kind}'", field="meta.kind")
+        return ds
+    if len(paths) == 1 and first.suffix.lower() == ".json":
+        from fpeval.converters.nuscenes_results import read_results
+
+        if gt is None:
+            raise InputError(str(first), "a nuScenes results JSON is read against its ground truth: pass gt=")
+        gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
+        return read_results(first, gt_ds, allow_missing_samples=allow_missing_samples,
+                            gt_path=None if isinstance(gt, Dataset) else str(gt))
+    if len(paths) == 1 and _is_nuscenes_dataroot(first):
+        from fpeval.converters import nuscenes_tables
+
+        return nuscenes_tables.convert_tables(first, version, split, progress=progress)
+    from fpeval.converters.waymo_sources import classify, read_sources
+
+    return read_sources(classify(paths), kind=kind, progress=progress, warnings=warnings)
+
+
+def score(
+    preds: Source,
+    gt: Source,
+    protocol: str | None = None,
+    *,
+    progress: Progress | None = None,
+    **options: Any,
+) -> ScoreResult:
+    """Score ``preds`` against ``gt`` with the official metrics of their dataset.
+
+    ``preds`` / ``gt``: paths (what ``fpeval score`` takes), :class:`Dataset` objects, or dicts
+    of NumPy arrays: the members of an fpeval .npz (``meta`` included), or for predictions the
+    per-box form of :mod:`fpeval.arrays` (``frame_id``, ``boxes``, ``score``, ``label``...).
+    ``protocol`` forces ``"waymo"`` or ``"nuscenes"`` (default: recognised from the inputs).
+    ``options`` are the protocol's own (the CLI's flags with underscores: ``breakdown="range"``,
+    ``legacy_ap=True``, ``pr_out="pr.npz"``, ``details_out=...``, ``config=...``, ``workers=2``);
+    an option of another protocol is a ``TypeError``. The result's ``metrics`` is the CLI's
+    ``--json`` document.
+    """
+    from fpeval import protocols
+
+    return protocols.score(preds, gt, protocol, progress, **options)
+
+
+def convert(source: PathLike | Sequence[PathLike], output: PathLike, kind: str | None = None,
+            **read_options: Any) -> Dataset:
+    """:func:`read` ``source`` and write it as an fpeval .npz (atomically); returns the dataset."""
+    ds = read(source, kind, **read_options)
+    dataset.save(ds, output)
+    return ds
+
+
+def export(preds: Dataset | PathLike, output: PathLike, *, gt: Dataset | PathLike | None = None,
+           max_shard_bytes: float = 1.5e9) -> list[Path]:
+    """Write an fpeval dataset in its official format: a Waymo Objects ``.bin`` (sharded past
+    ``max_shard_bytes``) or a nuScenes results JSON (``gt``: samples without boxes written as
+    ``[]``). Returns the files written."""
+    ds = preds if isinstance(preds, Dataset) else dataset.load(preds)
+    name = ds.meta.source or "<predictions>" if isinstance(preds, Dataset) else str(preds)
+    if ds.meta.dataset == "waymo":
+        from fpeval.converters.waymo_objects import write_objects
+
+        return list(write_objects(ds, Path(output), max_bytes=max_shard_bytes))
+    if ds.meta.dataset == "nuscenes":
+        from fpeval.converters import nuscenes_results
+
+        gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
+        nuscenes_results.write_results(nuscenes_results.results_document(ds, gt_ds, name=name), output)
+        return [Path(output)]
+    raise InputError(name, f"no official format for dataset '{ds.meta.dataset}'", field="meta.dataset")
+
+
+def infer(
+    weights: PathLike,
+    *,
+    points: PathLike | Sequence[PathLike] | None = None,
+    dataset_gt: Dataset | PathLike | None = None,
+    dataroot: PathLike | None = None,
+    config: str | None = None,
+    backend: str = "numpy",
+    nsweeps: int = 10,
+    limit: int | None = None,
+    shard: tuple[int, int] | None = None,
+    on_frame: Callable[[int], None] | None = None,
+) -> Dataset:
+    """Run FastPillars on point files (``points``) or on the frames of a converted split
+    (``dataset_gt`` + ``dataroot``, as the official loader builds them); returns predictions.
+
+    ``weights``: an official checkpoint (``.pth``, train or deploy form) or an exported
+    model.npz; ``config``: a model YAML or shipped config name. ``shard=(k, n)`` runs the k-th
+    (1-based) of n blocks of frames.
+    """
+    from fpeval.model.infer import infer_dataset, infer_point_files, select_frames
+    from fpeval.model.inputs import list_point_files
+
+    if (points is None) == (dataset_gt is None):
+        raise ValueError("give exactly one of points= or dataset_gt=")
+    if dataset_gt is not None and dataroot is None:
+        raise ValueError("dataset_gt= needs dataroot= (the folder its lidar paths are relative to)")
+    net = _load_model(Path(weights), config, backend)
+    source = f"fpeval.infer --weights {Path(weights).name} (model {net.cfg.name})"
+    if points is not None:
+        items = [points] if isinstance(points, (str, os.PathLike)) else list(points)
+        files = list_point_files([Path(p) for p in items])
+        rows = select_frames(len(files), limit, shard)
+        preds, _, _ = infer_point_files(net, [files[int(r)] for r in rows], on_frame, False, source)
+        return preds
+    gt = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
+    rows = select_frames(gt.num_frames, limit, shard)
+    gt_name = gt.meta.source if isinstance(dataset_gt, Dataset) else str(dataset_gt)
+    preds, _, _ = infer_dataset(net, gt, Path(dataroot), rows, nsweeps, on_frame, False, source, gt_name)
+    return preds
+
+
+def _load_model(weights: Path, config: str | None, backend: str):
+    if backend != "numpy":
+        raise InputError(None, f"unknown backend '{backend}' (known: numpy)", field="backend")
+    if not weights.exists():
+        raise InputError(str(weights), "no such weights file", field="weights")
+    from fpeval.model.config import load_config
+    from fpeval.model.network import FastPillarsNet
+    from fpeval.model.weights import is_fused_npz, load_fused_npz, load_model_weights
+
+    if config is None and is_fused_npz(weights):
+        fused, cfg = load_fused_npz(weights)
+    else:
+        cfg = load_config(config or "nuscenes_fastpillars_6631")
+        fused = load_model_weights(weights, cfg)
+    return FastPillarsNet(cfg, fused)
+
+

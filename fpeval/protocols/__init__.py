@@ -1,0 +1,144 @@
+"""The scoring protocols and how an input is matched to one.
+
+:data:`REGISTRY` names each protocol's class as ``"module:Class"``, imported on first use (so
+``fpeval --help`` does not import every metric). Adding a protocol is one module with one
+:class:`~fpeval.protocols.base.ScoringProtocol` subclass and one entry here; third-party
+packages can add theirs through the ``fpeval.protocols`` entry-point group instead.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fpeval import dataset
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+from fpeval.protocols.base import (
+    COMMON_OPTIONS,
+    OptionSpec,
+    ReportTable,
+    ScoreResult,
+    ScoringProtocol,
+    Source,
+)
+
+__all__ = [
+    "COMMON_OPTIONS", "REGISTRY", "OptionSpec", "ReportTable", "ScoreResult", "ScoringProtocol",
+    "detect", "get", "names",
+]
+
+REGISTRY: dict[str, str] = {
+    "waymo": "fpeval.protocols.waymo:WaymoProtocol",
+    "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
+}
+
+
+@cache
+def _entry_points() -> dict[str, str]:
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.value for ep in entry_points(group="fpeval.protocols") if ep.name not in REGISTRY}
+
+
+def names() -> list[str]:
+    """Every protocol name: the built-in ones, then those of installed plug-ins."""
+    return [*REGISTRY, *_entry_points()]
+
+
+@cache
+def get(name: str) -> ScoringProtocol:
+    """The protocol called ``name``; ``InputError`` listing the known ones otherwise."""
+    target = REGISTRY.get(name) or _entry_points().get(name)
+    if target is None:
+        raise InputError(None, f"unknown protocol '{name}' (known: {', '.join(names())})")
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)()
+
+
+def _dataset_name(source: Source) -> str | None:
+    """``meta.dataset`` of an in-memory side or an fpeval .npz; None for other files."""
+    if isinstance(source, Dataset):
+        return source.meta.dataset
+    if isinstance(source, Mapping):
+        meta = source.get("meta")
+        if meta is None:
+            return None  # per-box predictions: they take the GT's dataset
+        if isinstance(meta, Mapping):
+            return str(meta.get("dataset"))
+        return dataset.Meta.from_json(str(np.asarray(meta)), "<arrays>").dataset
+    path = Path(source)
+    if not dataset.is_fpeval_file(path):
+        return None
+    # Only the meta document is read here: the protocol loads (and validates) the whole file.
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return dataset.Meta.from_json(str(npz["meta"]), str(path)).dataset
+    except Exception:
+        return dataset.load(path).meta.dataset  # raises the precise FormatError
+
+
+def _for_source(source: Source, role: str) -> ScoringProtocol | None:
+    label = "predictions" if role == "pred" else "ground truth"
+    if isinstance(source, (str, Path)) and not Path(source).exists():
+        raise InputError(str(source), "no such file")
+    if isinstance(source, (str, Path)) and Path(source).is_dir():
+        raise InputError(str(source), f"is a directory, expected a {label} file")
+    ds_name = _dataset_name(source)
+    if ds_name is not None:
+        for name in names():
+            if ds_name in get(name).datasets:
+                return get(name)
+        raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
+                         field="meta.dataset")
+    if isinstance(source, (str, Path)):
+        for name in names():
+            if get(name).claims(Path(source)):
+                return get(name)
+    return None
+
+
+def _label(source: Source, role: str) -> str:
+    if isinstance(source, (str, Path)):
+        return str(source)
+    return "<predictions>" if role == "pred" else "<ground truth>"
+
+
+def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
+    """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name)."""
+    gt_proto = _for_source(gt, "gt")
+    pred_proto = _for_source(preds, "pred")
+    if protocol is not None:
+        forced = get(protocol)
+        for side, found, role in ((gt, gt_proto, "gt"), (preds, pred_proto, "pred")):
+            if found is not None and found is not forced:
+                raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
+        return forced
+    if gt_proto is None:
+        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin")
+    if pred_proto is None:
+        if isinstance(preds, Mapping):
+            return gt_proto  # per-box predictions are scored by the GT's protocol
+        raise InputError(_label(preds, "pred"), "cannot tell the dataset: expected .npz, Waymo .bin or nuScenes results .json")
+    if gt_proto is not pred_proto:
+        raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")
+    return gt_proto
+
+
+def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
+          **options: Any) -> ScoreResult:
+    """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`."""
+    proto = detect(preds, gt, protocol)
+    try:
+        opts = proto.resolve_options(options)
+    except ValueError as exc:
+        raise TypeError(str(exc)) from None
+    pred_ds, gt_ds = proto.load(preds, gt, opts)
+    result = proto.evaluate(pred_ds, gt_ds, opts, (_label(preds, "pred"), _label(gt, "gt")), progress)
+    proto.write_outputs(result, opts)
+    return result

@@ -1,0 +1,134 @@
+"""The nuScenes detection protocol: mAP, TP errors and NDS (nuscenes-devkit 1.2.0)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fpeval import dataset
+from fpeval.atomic import atomic_output
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+from fpeval.jsonio import dumps_strict
+from fpeval.protocols.base import (
+    OptionSpec,
+    Progress,
+    ReportTable,
+    ScoreResult,
+    ScoringProtocol,
+    Source,
+    advance_of,
+    per_frame_counts,
+)
+from fpeval.protocols.sources import dataset_from_source
+
+
+def _fmt(value: float, digits: int) -> str:
+    return "nan" if value != value else f"{value:.{digits}f}"
+
+
+class NuScenesProtocol(ScoringProtocol):
+    name = "nuscenes"
+    title = "nuScenes detection (mAP, TP errors, NDS; devkit 1.2.0 rules)"
+    datasets = ("nuscenes",)
+    options = (
+        OptionSpec("config", Path, None, "A detection config JSON (default: detection_cvpr_2019).",
+                   metavar="PATH"),
+        OptionSpec("details_out", Path, None, "Write the per-class PR and TP curves (metrics_details.json).",
+                   metavar="PATH", output=True),
+        OptionSpec("allow_missing_samples", bool, False, "Score only the samples present in the results."),
+    )
+
+    def claims(self, path: Path) -> bool:
+        return path.suffix.lower() == ".json"
+
+    def warm_up(self) -> threading.Thread:
+        """Import numba and load the matching kernel on a thread while the files are read
+        (zlib / JSON parsing and numba's start-up then share the two cores)."""
+
+        def run() -> None:
+            from fpeval.metrics.nuscenes.algo import warm_up
+
+            warm_up()
+
+        thread = threading.Thread(target=run, daemon=True)
+        thread.start()
+        return thread
+
+    def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
+        if isinstance(source, (str, Path)):
+            gt, name = dataset.load(source), str(source)
+        else:
+            gt, name = dataset_from_source(source, None, "<ground truth>")
+        if gt.meta.kind != "gt":
+            raise InputError(name, f"GT must be a ground-truth file (kind 'gt'), got kind '{gt.meta.kind}'", field="meta")
+        return gt
+
+    def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
+        if not isinstance(source, (str, Path)):
+            return dataset_from_source(source, gt, "<predictions>")[0]
+        path = Path(source)
+        if path.suffix.lower() == ".json":
+            from fpeval.converters.nuscenes_results import read_results
+
+            return read_results(path, gt, options["allow_missing_samples"])
+        # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
+        # the quaternions are not needed, so their decompression is skipped.
+        return dataset.load(path, skip_optional=("rotation",))
+
+    def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
+                 sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
+        from fpeval.metrics.nuscenes import evaluate, load_config
+
+        cfg = load_config(options["config"])
+        if progress is not None:
+            progress.start("scoring", len(cfg.class_names), "classes")
+        result = evaluate(
+            gt, pred, cfg, allow_missing_samples=options["allow_missing_samples"],
+            gt_source=sources[1], pred_source=sources[0], workers=options["workers"], progress=advance_of(progress),
+        )
+        pr = {
+            f"{c}:{th}": {"precision": np.asarray(md.precision), "recall": np.asarray(md.recall),
+                          "confidence": np.asarray(md.confidence)}
+            for (c, th), md in result.metric_data.items()
+        }
+        notes = []
+        if result.all_empty:
+            side = "predictions" if result.counts["pred"]["total"] == 0 else "ground truth"
+            notes.append(f"warning: no boxes at all in the {side} (the devkit raises 'Invalid box type: None' "
+                         "here; fpeval reports mAP 0, NDS 0)")
+        return ScoreResult("nuscenes", result.summary(), pr, per_frame_counts(gt, pred), dict(options),
+                           raw=result, notes=notes)
+
+    def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
+        if options["details_out"] is None:
+            return []
+        with atomic_output(options["details_out"], "w") as handle:
+            handle.write(dumps_strict(result.raw.details()) + "\n")
+        return [options["details_out"]]
+
+    def report(self, result: ScoreResult) -> list[ReportTable]:
+        from fpeval.metrics.nuscenes.config import TP_METRIC_LABELS, TP_METRICS
+
+        raw = result.raw
+        head = [("mAP", _fmt(raw.mean_ap, 4))]
+        head += [(TP_METRIC_LABELS[m], _fmt(err, 4)) for m, err in raw.tp_errors.items()]
+        head += [("NDS", _fmt(raw.nd_score, 4)), ("Eval time", f"{raw.eval_time:.1f}s")]
+        aps = raw.mean_dist_aps
+        per = tuple(
+            (name, _fmt(aps[name], 3), *[_fmt(raw.label_tp_errors[name][m], 3) for m in TP_METRICS])
+            for name in raw.cfg.class_names
+        )
+        c = raw.counts
+        result.notes.append(
+            f"GT boxes {c['gt']['kept']} of {c['gt']['total']} kept by the filters; "
+            f"predictions {c['pred']['kept']} of {c['pred']['total']}"
+        )
+        return [
+            ReportTable("nuScenes detection (devkit 1.2.0 rules)", ("metric", "value"), tuple(head), show_header=False),
+            ReportTable("Per-class results", ("Object Class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE"), per),
+        ]

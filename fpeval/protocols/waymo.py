@@ -1,0 +1,158 @@
+"""The Waymo Open Dataset detection protocol: AP / APH at LEVEL_1 / LEVEL_2 (op 1.6.7)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fpeval import dataset
+from fpeval.atomic import atomic_output
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError, MissingExtraError
+from fpeval.protocols.base import (
+    OptionSpec,
+    Progress,
+    ReportTable,
+    ScoreResult,
+    ScoringProtocol,
+    Source,
+    advance_of,
+    per_frame_counts,
+)
+from fpeval.protocols.sources import dataset_from_source
+
+
+def _check_side(ds: Dataset, source: str, expected_kind: str) -> Dataset:
+    if ds.meta.dataset != "waymo":
+        raise InputError(source, f"dataset is '{ds.meta.dataset}', expected 'waymo'", field="meta.dataset")
+    if ds.meta.kind != expected_kind:
+        what = "ground truth" if expected_kind == "gt" else "predictions"
+        hint = " (a ground-truth file given as predictions?)" if expected_kind == "pred" else " (predictions given as ground truth?)"
+        raise InputError(source, f"expected {what} (kind '{expected_kind}'), got kind '{ds.meta.kind}'{hint}", field="meta.kind")
+    return ds
+
+
+def read_side(path: Path, expected_kind: str) -> Dataset:
+    """An fpeval .npz, or an Objects .bin (converted in memory); checks its kind."""
+    if path.suffix.lower() == ".bin":
+        try:
+            from fpeval.converters.waymo_objects import read_objects
+        except ImportError as exc:
+            raise MissingExtraError("protobuf", "waymo", f"reading {path.name} ({exc})") from None
+        # The side's role settles an ambiguous file; a clear file of the other kind is an error.
+        ds = read_objects([path], kind=expected_kind)
+        dataset.validate(ds, str(path))
+    else:
+        ds = dataset.load(path)
+    return _check_side(ds, str(path), expected_kind)
+
+
+def _percent_table(title: str, table: Mapping[str, Any]) -> ReportTable:
+    """Percent with two decimals, the way papers report them."""
+    levels = ("LEVEL_1", "LEVEL_2")
+    columns = ("class", *(f"{lv} {m}" for lv in levels for m in ("AP", "APH")))
+    rows = tuple(
+        (cls, *(f"{100 * v[lv][m]:.2f}" for lv in levels for m in ("AP", "APH"))) for cls, v in table.items()
+    )
+    return ReportTable(title, columns, rows)
+
+
+class WaymoProtocol(ScoringProtocol):
+    name = "waymo"
+    title = "Waymo Open Dataset 3D detection (AP / APH, LEVEL_1 / LEVEL_2)"
+    datasets = ("waymo",)
+    options = (
+        OptionSpec("breakdown", str, "none", "Also report the official range shards [0,30), [30,50), [50,inf).",
+                   choices=("none", "range")),
+        OptionSpec("difficulty_rule", str, "official",
+                   "'official' keeps labelled LEVEL_2; 'centerpoint' applies the points rule to every box, as det3d's GT export does.",
+                   choices=("official", "centerpoint")),
+        OptionSpec("legacy_ap", bool, False, "The AP integration of packages <= 1.3 (used by older papers)."),
+        OptionSpec("pr_out", Path, None, "Write precision / recall / TP / FP / FN per cutoff to this .npz.",
+                   metavar="PATH", output=True),
+        OptionSpec("config", Path, None, "A metrics config JSON (default: the community config, waymo_detection.json).",
+                   metavar="PATH"),
+    )
+
+    def claims(self, path: Path) -> bool:
+        return path.suffix.lower() == ".bin"
+
+    def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
+        """Both files at once (decompression releases the GIL) while numba loads its kernels."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from fpeval.metrics.waymo import slim, warm_up
+
+        if not isinstance(preds, (str, Path)):  # in-memory predictions may need the GT
+            gt_ds = self.load_gt(gt, options)
+            return slim(self.load_pred(preds, gt_ds, options)), slim(gt_ds)
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            gt_future = pool.submit(self.load_gt, gt, options)
+            pred_future = pool.submit(self.load_pred, preds, None, options)
+            warm_up()
+            gt_ds = slim(gt_future.result())
+            pred_ds = slim(pred_future.result())
+        return pred_ds, gt_ds
+
+    def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
+        if isinstance(source, (str, Path)):
+            return read_side(Path(source), "gt")
+        ds, name = dataset_from_source(source, None, "<ground truth>")
+        return _check_side(ds, name, "gt")
+
+    def load_pred(self, source: Source, gt: Dataset | None, options: Mapping[str, Any]) -> Dataset:
+        if isinstance(source, (str, Path)):
+            return read_side(Path(source), "pred")
+        ds, name = dataset_from_source(source, gt, "<predictions>")
+        return _check_side(ds, name, "pred")
+
+    def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
+                 sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
+        from fpeval.metrics.waymo import evaluate_inputs, load_config, prepare
+
+        if options["workers"] > 0:
+            import numba
+
+            numba.set_num_threads(min(options["workers"], numba.config.NUMBA_NUM_THREADS))
+        cfg = load_config(options["config"])
+        per_frame = per_frame_counts(gt, pred)
+        inputs = prepare(gt, pred, difficulty_rule=options["difficulty_rule"], config=cfg,
+                         gt_path=sources[1], pred_path=sources[0])
+        if progress is not None:
+            progress.start("scoring", inputs.n_frames, "frames")
+        result = evaluate_inputs(inputs, breakdown=options["breakdown"], legacy_ap=options["legacy_ap"],
+                                 config=cfg, progress=advance_of(progress))
+        result.options = {k: options[k] for k in ("breakdown", "difficulty_rule", "legacy_ap")}
+        arrays = result.pr_arrays()
+        pr = {
+            str(name): {key: arrays[key][i] for key in ("precision", "recall", "precision_ha", "tp", "fp", "fn")}
+            | {"score_cutoffs": arrays["score_cutoffs"]}
+            for i, name in enumerate(arrays["names"].tolist())
+        }
+        return ScoreResult("waymo", result.to_json(), pr, per_frame, dict(options), raw=result)
+
+    def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
+        if options["pr_out"] is None:
+            return []
+        with atomic_output(options["pr_out"]) as handle:
+            np.savez_compressed(handle, **result.raw.pr_arrays())
+        return [options["pr_out"]]
+
+    def report(self, result: ScoreResult) -> list[ReportTable]:
+        opts = result.options
+        integration = "packages <= 1.3 (--legacy-ap)" if opts["legacy_ap"] else "packages >= 1.4"
+        doc = result.metrics
+        tables = [_percent_table(
+            f"Waymo 3D detection, OBJECT_TYPE, difficulty rule '{opts['difficulty_rule']}', AP integration of {integration}",
+            doc["metrics"],
+        )]
+        tables += [_percent_table(name, table) for name, table in doc["breakdowns"].items()]
+        c = doc["counts"]
+        result.notes.append(
+            f"{c['frames']} frames ({c['frames_only_in_predictions']} only in predictions), "
+            f"{c['gt_boxes']} GT boxes ({c['gt_dropped_zero_points']} 0-point GT dropped), {c['predictions']} predictions"
+        )
+        return tables
