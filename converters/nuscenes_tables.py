@@ -58,8 +58,10 @@ def _json_loads() -> Callable[[bytes], object]:
 
 # ---- protocol data ------------------------------------------------------------------------
 def detection_data() -> dict:
-    """converters/nuscenes_detection.json: class / attribute names, category mapping, limits."""
-    return json.loads((_HERE / "nuscenes_detection.json").read_text())
+    """metrics/configs/nuscenes_detection.json: class / attribute names, category mapping, limits."""
+    from fpeval.protocol_data import nuscenes_detection
+
+    return nuscenes_detection()
 
 
 def predefined_splits() -> dict[str, list[str]]:

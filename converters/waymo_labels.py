@@ -18,8 +18,9 @@ import numpy as np
 from fpeval.converters.waymo_protos import TYPE_CYCLIST, TYPE_UNKNOWN
 from fpeval.dataset import Dataset, Meta, make_dataset
 from fpeval.errors import InputError
+from fpeval.protocol_data import waymo_class_names, waymo_type_names
 
-WAYMO_CLASS_NAMES = ("VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
+WAYMO_CLASS_NAMES = waymo_class_names()  # Label.Type = label + 1
 Progress = Callable[[int], None]
 
 
@@ -204,7 +205,7 @@ def labels_to_dataset(
 
     _check(where, ~arr["has_box"].astype(bool), "box", lambda i: "missing (every object needs a box)")
     _check(where, (typ < TYPE_UNKNOWN) | (typ > TYPE_CYCLIST), "type",
-           lambda i: f"unknown class id {typ[i]} (Label.Type is 0..4: UNKNOWN, VEHICLE, PEDESTRIAN, SIGN, CYCLIST)")
+           lambda i: f"unknown class id {typ[i]} (Label.Type is 0..{TYPE_CYCLIST}: {', '.join(waymo_type_names())})")
     for k, name in enumerate(("center_x", "center_y", "center_z")):
         _check(where, ~np.isfinite(center[:, k]), f"box.{name}", lambda i, k=k: f"not finite ({center[i, k]})")
     for k, name in enumerate(("length", "width", "height")):

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fpeval.errors import MissingExtraError
+from fpeval.protocol_data import waymo_type_names
 
 PACKAGE = "fpeval.waymo"  # our own package name: never clashes with official modules in a pool
 
@@ -112,7 +113,7 @@ FRAME_FIELDS_READ = frozenset({FRAME_FIELD_CONTEXT, FRAME_FIELD_TIMESTAMP, FRAME
 
 # label.proto enums (values, not declared as enums: see the module docstring)
 TYPE_UNKNOWN, TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_CYCLIST = 0, 1, 2, 3, 4
-TYPE_NAMES = ("TYPE_UNKNOWN", "TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_SIGN", "TYPE_CYCLIST")
+TYPE_NAMES = tuple(f"TYPE_{name}" for name in waymo_type_names())  # Label.Type, in enum order
 DIFFICULTY_LEVELS = (0, 1, 2)  # UNKNOWN, LEVEL_1, LEVEL_2
 LASER_NAME_TOP = 1
 

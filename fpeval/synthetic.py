@@ -12,8 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.protocol_data import waymo_class_names
 
-WAYMO_CLASS_NAMES = ("VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
+WAYMO_CLASS_NAMES = waymo_class_names()
 
 # Per class: (share of objects, mean [l, w, h], relative size spread, centre height).
 _CLASS_SHAPES = {

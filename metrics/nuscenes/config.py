@@ -14,18 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from fpeval.errors import InputError
+from fpeval.protocol_data import nuscenes_detection
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "detection_cvpr_2019.json"
 
-# nuscenes/eval/detection/constants.py
-DETECTION_NAMES: tuple[str, ...] = (
-    "car", "truck", "bus", "trailer", "construction_vehicle",
-    "pedestrian", "motorcycle", "bicycle", "traffic_cone", "barrier",
-)
-ATTRIBUTE_NAMES: tuple[str, ...] = (
-    "pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing",
-    "cycle.with_rider", "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped",
-)
+# nuscenes/eval/detection/constants.py, as data in metrics/configs/nuscenes_detection.json
+DETECTION_NAMES: tuple[str, ...] = tuple(nuscenes_detection()["class_names"])
+ATTRIBUTE_NAMES: tuple[str, ...] = tuple(nuscenes_detection()["attribute_names"])
 # Summation order of NDS and of the summary tables.
 TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 TP_METRIC_LABELS = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}

@@ -368,7 +368,7 @@ def _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfi
 
 
 # ---- fpeval datasets -------------------------------------------------------------------------
-WAYMO_TYPES = {"UNKNOWN": 0, "VEHICLE": 1, "PEDESTRIAN": 2, "SIGN": 3, "CYCLIST": 4}
+WAYMO_TYPES = {name: i for i, name in enumerate(load_config().type_names)}  # Label.Type ids
 
 
 def _types(ds: Dataset, path: str | None) -> np.ndarray:

@@ -1,0 +1,45 @@
+"""The protocols' config data, read where converters and generators need it.
+
+Class lists, type names and attribute names are written once, in the JSON files of
+``metrics/configs/`` (installed as ``fpeval/metrics/configs/``): the Waymo community config
+(``waymo_detection.json``: ``type_names`` is ``Label.Type`` in enum order) and the nuScenes
+detection data (``nuscenes_detection.json``: class and attribute names, category mapping).
+This leaf reads those files by location, so converters use the same lists without importing
+the metric code.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from functools import cache
+from pathlib import Path
+
+
+def config_dir() -> Path:
+    """Folder of the protocol config files (found without importing ``fpeval.metrics``)."""
+    spec = importlib.util.find_spec("fpeval.metrics")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError("fpeval.metrics is not installed")
+    return Path(list(spec.submodule_search_locations)[0]) / "configs"
+
+
+@cache
+def load(name: str) -> dict:
+    """A config file of ``metrics/configs`` by name (``waymo_detection``, ``nuscenes_detection``)."""
+    return json.loads((config_dir() / f"{name}.json").read_text())
+
+
+def waymo_type_names() -> tuple[str, ...]:
+    """``Label.Type`` names in enum order: ``("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")``."""
+    return tuple(load("waymo_detection")["type_names"])
+
+
+def waymo_class_names() -> tuple[str, ...]:
+    """``meta.class_names`` of every Waymo dataset: the types but UNKNOWN, so ``Label.Type = label + 1``."""
+    return waymo_type_names()[1:]
+
+
+def nuscenes_detection() -> dict:
+    """The nuScenes detection data: ``class_names``, ``attribute_names``, category mapping, limits."""
+    return load("nuscenes_detection")
