@@ -155,3 +155,26 @@ def test_read_and_convert_round_trip(waymo_files, tmp_path):
     back = fpeval.convert(bins, tmp_path / "back.npz", kind="pred")
     assert back.num_boxes == dataset.load(pred).num_boxes
     assert fpeval.score(tmp_path / "back.npz", gt).metrics["metrics"] == fpeval.score(pred, gt).metrics["metrics"]
+
+
+def test_infer_equals_the_cli(tmp_path):
+    from tests.test_model_forward import (
+        TINY,
+        export_fused,
+        nuscenes_like_split,
+        random_fused,
+        run_cli,
+    )
+
+    weights = tmp_path / "tiny.npz"
+    export_fused(weights, random_fused(TINY), TINY)
+    gt, root = nuscenes_like_split(tmp_path, n_frames=2)
+    preds = fpeval.infer(weights, dataset_gt=gt, dataroot=root, nsweeps=3)
+    r = run_cli("infer", "--weights", weights, "--dataset", gt, "--dataroot", root, "--nsweeps", 3, "-q", "-o", tmp_path / "cli.npz")
+    assert r.returncode == 0, r.stderr
+    cli = dataset.load(tmp_path / "cli.npz")
+    assert preds.num_frames == 2 and preds.num_boxes == cli.num_boxes > 0
+    for key in ("center", "size", "yaw", "score", "label", "attribute"):
+        np.testing.assert_array_equal(preds.boxes[key], cli.boxes[key])
+    with pytest.raises(ValueError, match="exactly one of points= or dataset_gt="):
+        fpeval.infer(weights)
