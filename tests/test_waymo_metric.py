@@ -70,7 +70,7 @@ def test_equal_iou_goes_to_the_first_prediction():
 
 def _reference_frames(gt, pred, cname, cfg):
     """Op-level inputs of one class, frame by frame, for the literal reference loop."""
-    from fpeval.metrics.waymo import _can_pairs
+    from fpeval.metrics.waymo.algo import can_match_pairs as _can_pairs
 
     t = cfg.type_id(cname)
     ci = list(cfg.reported_types).index(cname)
