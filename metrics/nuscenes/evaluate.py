@@ -159,6 +159,70 @@ def _class_slices(cls_sorted: np.ndarray, n_classes: int) -> np.ndarray:
     return np.searchsorted(cls_sorted, np.arange(n_classes + 1))
 
 
+def _rack_corners(gt: Dataset, eval_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bike-rack corners (R, 3, 8) of the evaluated samples and their CSR offsets over them."""
+    rack_counts = np.diff(gt.rack_offsets)[eval_rows]
+    rack_offsets = np.concatenate([[0], np.cumsum(rack_counts)]).astype(np.int64)
+    rack_rows = np.concatenate([np.arange(gt.rack_offsets[r], gt.rack_offsets[r + 1]) for r in eval_rows[rack_counts > 0]] or [np.zeros(0, np.int64)]).astype(np.int64)
+    r = gt.racks
+    corners = rack_corners(r["rack_center"][rack_rows], r["rack_size"][rack_rows], r["rack_rotation"][rack_rows]) if len(rack_rows) else np.zeros((0, 3, 8))
+    return corners, rack_offsets
+
+
+def _class_groups(gt_arr, gt_keep: np.ndarray, pred_arr, pred_keep: np.ndarray, gt: Dataset,
+                  n_classes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Kept rows grouped by class: ``(gt_rows, gt_bounds, pred_rows, pred_bounds)``.
+
+    GT: stable, so sample then table order within each class. Predictions in processing order,
+    then grouped by class (stable keeps that order). The devkit's list order is the results key
+    order for predefined splits, but the split's sample order (GT order) for custom splits, whose
+    predictions it re-collects per sample.
+    """
+    gt_rows = np.flatnonzero(gt_keep)
+    gt_rows = gt_rows[np.argsort(gt_arr.cls[gt_rows].astype(np.int16), kind="stable")]  # int16: radix sort
+    pred_rows = np.flatnonzero(pred_keep)
+    if not is_predefined_split(gt):
+        pred_rows = pred_rows[np.argsort(pred_arr.sample[pred_rows], kind="stable")]
+    pred_rows = pred_rows[processing_order(pred_arr.score[pred_rows])]
+    pred_rows = pred_rows[np.argsort(pred_arr.cls[pred_rows].astype(np.int16), kind="stable")]
+    return gt_rows, _class_slices(gt_arr.cls[gt_rows], n_classes), pred_rows, _class_slices(pred_arr.cls[pred_rows], n_classes)
+
+
+def _class_curves(c: int, cfg: DetectionConfig, gt_arr, gt_rows: np.ndarray, gt_bounds: np.ndarray, pred_arr,
+                  pred_rows: np.ndarray, pred_bounds: np.ndarray, n_samples: int,
+                  pred_source: str | None) -> list[tuple[float, MetricData]]:
+    """Match class ``c`` at every distance threshold: ``[(dist_th, MetricData)]``."""
+    name = cfg.class_names[c]
+    g_rows = gt_rows[gt_bounds[c]:gt_bounds[c + 1]]
+    g_offsets = np.concatenate([[0], np.cumsum(np.bincount(gt_arr.sample[g_rows], minlength=n_samples))]).astype(np.int64)
+    boxes = ClassBoxes(gt=gt_arr, gt_rows=g_rows, gt_offsets=g_offsets, pred=pred_arr, pred_rows=pred_rows[pred_bounds[c]:pred_bounds[c + 1]])
+    match = boxes.match(np.array(cfg.dist_ths, dtype=np.float64))
+    period = np.pi if name in ORIENTATION_PERIOD_PI else 2 * np.pi
+    yaws = boxes.yaws(match)
+    out = []
+    for t, th in enumerate(cfg.dist_ths):
+        try:
+            out.append((th, accumulate(boxes, match[t], period, yaws)))
+        except ConfidenceOrderError as exc:
+            raise InputError(
+                pred_source,
+                f"class {name} at dist_th {th}: negative detection scores make the interpolated confidence "
+                f"rise past the maximum recall ({exc}); the devkit's DetectionMetricData asserts it descends "
+                "and stops here (a missing detection_score counts as -1.0)",
+                field="detection_score",
+            ) from None
+    return out
+
+
+def _results_meta(pred: Dataset) -> dict | None:
+    extra = pred.meta.extra if isinstance(pred.meta.extra, dict) else {}
+    meta = extra.get("results_meta")
+    if isinstance(meta, dict) and isinstance(extra.get("results_meta_keys"), list):
+        # the npz stores meta JSON with sorted keys; the converter remembers the file's order
+        meta = {k: meta[k] for k in extra["results_meta_keys"] if k in meta} | meta
+    return meta
+
+
 def evaluate(
     gt: Dataset,
     pred: Dataset,
@@ -190,12 +254,7 @@ def evaluate(
     pred_arr = eval_arrays(pred, pred_sample, cfg, pred_source)
 
     ego = gt.frames["ego_pose"][eval_rows, :3, 3].astype(np.float64)
-    rack_counts = np.diff(gt.rack_offsets)[eval_rows]
-    rack_offsets = np.concatenate([[0], np.cumsum(rack_counts)]).astype(np.int64)
-    rack_rows = np.concatenate([np.arange(gt.rack_offsets[r], gt.rack_offsets[r + 1]) for r in eval_rows[rack_counts > 0]] or [np.zeros(0, np.int64)]).astype(np.int64)
-    r = gt.racks
-    corners = rack_corners(r["rack_center"][rack_rows], r["rack_size"][rack_rows], r["rack_rotation"][rack_rows]) if len(rack_rows) else np.zeros((0, 3, 8))
-
+    corners, rack_offsets = _rack_corners(gt, eval_rows)
     counts = {"gt": {"total": int((gt_arr.sample >= 0).sum())}, "pred": {"total": int((pred_arr.sample >= 0).sum())}}
     gt_keep = keep_mask(gt_arr, cfg, ego, corners, rack_offsets)
     pred_keep = keep_mask(pred_arr, cfg, ego, corners, rack_offsets)
@@ -203,72 +262,34 @@ def evaluate(
     counts["pred"]["kept"] = int(pred_keep.sum())
     # The devkit raises 'Invalid box type: None' when either side has no box at all before filtering.
     all_empty = counts["gt"]["total"] == 0 or counts["pred"]["total"] == 0
+    groups = _class_groups(gt_arr, gt_keep, pred_arr, pred_keep, gt, len(cfg.class_names))
 
-    # Kept GT grouped by class (stable: sample, then table order within each class).
-    gt_rows = np.flatnonzero(gt_keep)
-    gt_rows = gt_rows[np.argsort(gt_arr.cls[gt_rows].astype(np.int16), kind="stable")]  # int16: radix sort
-    gt_bounds = _class_slices(gt_arr.cls[gt_rows], len(cfg.class_names))
-    # Kept predictions in processing order, then grouped by class (stable keeps that order).
-    # The devkit's list order is the results key order for predefined splits, but the split's
-    # sample order (GT order) for custom splits, whose predictions it re-collects per sample.
-    pred_rows = np.flatnonzero(pred_keep)
-    if not is_predefined_split(gt):
-        pred_rows = pred_rows[np.argsort(pred_arr.sample[pred_rows], kind="stable")]
-    pred_rows = pred_rows[processing_order(pred_arr.score[pred_rows])]
-    pred_rows = pred_rows[np.argsort(pred_arr.cls[pred_rows].astype(np.int16), kind="stable")]
-    pred_bounds = _class_slices(pred_arr.cls[pred_rows], len(cfg.class_names))
-
-    dist_ths = np.array(cfg.dist_ths, dtype=np.float64)
-    metric_data: dict[tuple[str, float], MetricData] = {}
-    label_aps: dict[str, dict[float, float]] = {}
-    label_tp: dict[str, dict[str, float]] = {}
     def one_class(c: int) -> list[tuple[float, MetricData]]:
-        name = cfg.class_names[c]
-        g_rows = gt_rows[gt_bounds[c]:gt_bounds[c + 1]]
-        g_offsets = np.concatenate([[0], np.cumsum(np.bincount(gt_arr.sample[g_rows], minlength=n_samples))]).astype(np.int64)
-        boxes = ClassBoxes(gt=gt_arr, gt_rows=g_rows, gt_offsets=g_offsets, pred=pred_arr, pred_rows=pred_rows[pred_bounds[c]:pred_bounds[c + 1]])
-        match = boxes.match(dist_ths)
-        period = np.pi if name in ORIENTATION_PERIOD_PI else 2 * np.pi
-        yaws = boxes.yaws(match)
-        out = []
-        for t, th in enumerate(cfg.dist_ths):
-            try:
-                out.append((th, accumulate(boxes, match[t], period, yaws)))
-            except ConfidenceOrderError as exc:
-                raise InputError(
-                    pred_source,
-                    f"class {name} at dist_th {th}: negative detection scores make the interpolated confidence "
-                    f"rise past the maximum recall ({exc}); the devkit's DetectionMetricData asserts it descends "
-                    "and stops here (a missing detection_score counts as -1.0)",
-                    field="detection_score",
-                ) from None
-        return out
+        return _class_curves(c, cfg, gt_arr, groups[0], groups[1], pred_arr, groups[2], groups[3], n_samples, pred_source)
 
     # Classes are independent; the kernel releases the GIL and NumPy mostly does, so threads
     # share the cores. Results are collected in class order whatever the thread timing.
-    n_workers = workers if workers > 0 else (min(2, os.cpu_count() or 1) if len(pred_rows) > 100_000 else 1)
+    n_workers = workers if workers > 0 else (min(2, os.cpu_count() or 1) if len(groups[2]) > 100_000 else 1)
     if n_workers > 1:
         with ThreadPoolExecutor(n_workers) as pool:
             per_class = list(pool.map(one_class, range(len(cfg.class_names))))
     else:
         per_class = [one_class(c) for c in range(len(cfg.class_names))]
+    metric_data: dict[tuple[str, float], MetricData] = {}
     for name, results in zip(cfg.class_names, per_class, strict=True):
         for th, md in results:
             metric_data[(name, th)] = md
         if progress is not None:
             progress(1)
+    label_aps: dict[str, dict[float, float]] = {}
+    label_tp: dict[str, dict[str, float]] = {}
     for name in cfg.class_names:
         label_aps[name] = {th: calc_ap(metric_data[(name, th)], cfg.min_recall, cfg.min_precision) for th in cfg.dist_ths}
         md_tp = metric_data[(name, cfg.dist_th_tp)]
         label_tp[name] = {
             m: (np.nan if m in NAN_OVERRIDES.get(name, ()) else calc_tp(md_tp, cfg.min_recall, m)) for m in TP_METRICS
         }
-    extra = pred.meta.extra if isinstance(pred.meta.extra, dict) else {}
-    meta = extra.get("results_meta")
-    if isinstance(meta, dict) and isinstance(extra.get("results_meta_keys"), list):
-        # the npz stores meta JSON with sorted keys; the converter remembers the file's order
-        meta = {k: meta[k] for k in extra["results_meta_keys"] if k in meta} | meta
     return DetectionResult(
         cfg=cfg, label_aps=label_aps, label_tp_errors=label_tp, metric_data=metric_data,
-        eval_time=time.time() - start, meta=meta, counts=counts, all_empty=all_empty,
+        eval_time=time.time() - start, meta=_results_meta(pred), counts=counts, all_empty=all_empty,
     )
