@@ -72,7 +72,7 @@ def child(args: argparse.Namespace) -> None:
     from fpeval.model.config import load_config
     from fpeval.model.decode import postprocess
     from fpeval.model.network import FastPillarsNet
-    from fpeval.model.weights import load_model_weights
+    from fpeval.model.weights_npz import load_model_weights
 
     cfg = load_config(args.config)
     net = FastPillarsNet(cfg, load_model_weights(args.ckpt, cfg))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fpeval.model.weights import fused_key_shapes
+from fpeval.model.fusion import fused_key_shapes
 
 DEMO_CONFIG = "tiny"
 MATCH_DISTANCE = 2.0  # metres, BEV centre distance (the nuScenes 2 m threshold)
@@ -60,7 +60,7 @@ def step_model(workdir: Path):
     from fpeval.model.config import load_config
     from fpeval.model.infer import infer_point_files
     from fpeval.model.network import FastPillarsNet
-    from fpeval.model.weights import export_fused
+    from fpeval.model.weights_npz import export_fused
 
     cfg = load_config(DEMO_CONFIG)
     weights = workdir / "tiny_model.npz"

@@ -21,12 +21,13 @@ from fpeval.model.decode import (
     postprocess_task,
     rotate_nms,
 )
+from fpeval.model.fusion import fused_key_shapes
 from fpeval.model.infer import boxes_to_frame, parse_shard, select_frames
 from fpeval.model.inputs import multi_sweep_cloud, remove_close
 from fpeval.model.network import FastPillarsNet
 from fpeval.model.nms import iou_bev, iou_bev_matrix, nms_sorted
 from fpeval.model.pillars import mape, pillarize, scatter_to_canvas
-from fpeval.model.weights import export_fused, fused_key_shapes
+from fpeval.model.weights_npz import export_fused
 from tests.model_twins import (
     bev_iou_shapely,
     conv3x3_twin,

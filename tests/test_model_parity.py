@@ -16,7 +16,7 @@ import pytest
 from fpeval.model.config import load_config
 from fpeval.model.decode import decode_task, postprocess, postprocess_task
 from fpeval.model.network import FastPillarsNet
-from fpeval.model.weights import load_model_weights
+from fpeval.model.weights_npz import load_model_weights
 from tests.oracles import run_oracle
 
 pytestmark = pytest.mark.oracle

@@ -16,21 +16,16 @@ import shapely.affinity
 import shapely.geometry
 
 from fpeval.errors import FpevalError, InputError
+from fpeval.model.checkpoint import LEGACY_MAGIC_NUMBER, CheckpointError, read_state_dict
 from fpeval.model.config import config_from_dict, load_config, shipped_configs
-from fpeval.model.weights import (
-    LEGACY_MAGIC_NUMBER,
-    CheckpointError,
-    export_fused,
+from fpeval.model.fusion import (
     fuse_state_dict,
     fused_key_shapes,
-    is_fused_npz,
-    load_fused_npz,
-    load_model_weights,
     neck_layers,
-    read_state_dict,
     rep_units,
     source_key_shapes,
 )
+from fpeval.model.weights_npz import export_fused, is_fused_npz, load_fused_npz, load_model_weights
 from tests.oracles import run_oracle
 
 KEYS_FILE = Path(__file__).parent / "data" / "fastpillars_state_dict_keys.txt"

@@ -15,7 +15,7 @@ from fpeval.errors import InputError
 def _load_net(weights: Path, config: str | None):
     from fpeval.model.config import load_config
     from fpeval.model.network import FastPillarsNet
-    from fpeval.model.weights import is_fused_npz, load_fused_npz, load_model_weights
+    from fpeval.model.weights_npz import is_fused_npz, load_fused_npz, load_model_weights
 
     if config is None and is_fused_npz(weights):
         fused, cfg = load_fused_npz(weights)

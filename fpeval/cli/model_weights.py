@@ -25,7 +25,7 @@ def export_weights(
     Example: fpeval export-weights fastpillars_nusc.pth --config nuscenes_fastpillars_6631 -o model.npz
     """
     from fpeval.model.config import load_config
-    from fpeval.model.weights import export_fused, load_model_weights
+    from fpeval.model.weights_npz import export_fused, load_model_weights
 
     out = Output(json_out, quiet)
     cfg = load_config(config)

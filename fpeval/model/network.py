@@ -1,6 +1,6 @@
 """The FastPillars network (backbone, neck, head) from a :class:`ModelConfig` and fused weights.
 
-``fused`` is the dict of :func:`fpeval.model.weights.load_model_weights`: every BatchNorm folded,
+``fused`` is the dict of :func:`fpeval.model.weights_npz.load_model_weights`: every BatchNorm folded,
 every RepVGG unit re-parameterised, float32, keyed by the official deploy-form names (see
 docs/model.md). The forward keeps activations channels-last with a zero border (see
 :mod:`fpeval.model.layers`) and can hand out intermediate tensors ("taps") in the official
