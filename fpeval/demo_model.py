@@ -57,9 +57,9 @@ def step_model(workdir: Path):
     """Run the tiny model on the demo scene; a :class:`fpeval.demo.DemoSection`."""
     from fpeval import dataset
     from fpeval.demo import DemoSection
+    from fpeval.model.backends.numpy import NumpyBackend
     from fpeval.model.config import load_config
     from fpeval.model.infer import infer_point_files
-    from fpeval.model.network import FastPillarsNet
     from fpeval.model.weights_npz import export_fused
 
     cfg = load_config(DEMO_CONFIG)
@@ -68,8 +68,8 @@ def step_model(workdir: Path):
     points, centres, labels = demo_scene(cfg)
     cloud = workdir / "demo_scene.npy"
     np.save(cloud, points)
-    net = FastPillarsNet(cfg, seeded_weights(cfg))
-    preds, results, stats = infer_point_files(net, [cloud], source="fpeval demo (tiny, random weights)")
+    backend = NumpyBackend(cfg, seeded_weights(cfg))
+    preds, results, stats = infer_point_files(backend, [cloud], source="fpeval demo (tiny, random weights)")
     out = workdir / "model_preds.npz"
     dataset.save(preds, out)
     rows = []

@@ -206,10 +206,11 @@ def test_empty_and_out_of_range_clouds_give_zero_boxes():
     for pts in (np.zeros((0, 5), np.float32), np.array([[500.0, 0, 0, 1, 0]], np.float32)):
         res = net.forward(pts, ["canvas"])
         assert res.num_pillars == 0 and not res.taps["canvas"].any()
+        from fpeval.model.backends.numpy import NumpyBackend
         from fpeval.model.infer import run_frame
         from fpeval.model.inputs import PointCloud
 
-        fr = run_frame(net, PointCloud(pts))
+        fr = run_frame(NumpyBackend(TINY, net._fused), PointCloud(pts))
         assert len(fr.detections) == 0 and fr.detections.boxes.shape == (0, 9)
     # whereas the heads alone, on the all-zero canvas, would produce bias-driven "boxes"
     det, _ = postprocess(res.heads, TINY)

@@ -12,24 +12,12 @@ from fpeval.cli.common import Output, stderr
 from fpeval.errors import InputError
 
 
-def _load_net(weights: Path, config: str | None):
-    from fpeval.model.config import load_config
-    from fpeval.model.network import FastPillarsNet
-    from fpeval.model.weights_npz import is_fused_npz, load_fused_npz, load_model_weights
-
-    if config is None and is_fused_npz(weights):
-        fused, cfg = load_fused_npz(weights)
-    else:
-        cfg = load_config(config or "nuscenes_fastpillars_6631")
-        fused = load_model_weights(weights, cfg)
-    return FastPillarsNet(cfg, fused)
-
-
 @app.command()
 def infer(
     weights: Path = typer.Option(..., "--weights", help="Official Det3D checkpoint (.pth, zip or legacy, train or deploy form) or an exported model.npz."),
     output: Path = typer.Option(..., "--output", "-o", help="Predictions .npz to write."),
-    numpy_backend: bool = typer.Option(True, "--numpy", help="Run the NumPy + numba reference forward (the only backend)."),
+    backend: str | None = typer.Option(None, "--backend", help="Model backend: numpy (the default: the NumPy + numba reference forward)."),
+    numpy_backend: bool = typer.Option(False, "--numpy", help="Alias of --backend numpy."),
     config: str | None = typer.Option(None, "--config", help="Model YAML or shipped config name (default: the model.npz's own config, else nuscenes_fastpillars_6631)."),
     points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, or .npy N x C) or folder of them; one frame each. Repeatable."),
     dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz: run its frames as the official loader does."),
@@ -48,12 +36,14 @@ def infer(
     """
     from fpeval import dataset as fds
     from fpeval.atomic import atomic_output
+    from fpeval.model import backends
     from fpeval.model.infer import infer_dataset, infer_point_files, parse_shard, select_frames
     from fpeval.model.inputs import list_point_files
 
     out = Output(quiet=quiet)
-    if not numpy_backend:
-        raise InputError(None, "only the NumPy backend exists: pass --numpy", field="--numpy")
+    if numpy_backend and backend not in (None, "numpy"):
+        raise InputError(None, f"'{backend}' conflicts with --numpy (an alias of --backend numpy)", field="--backend")
+    backend_factory = backends.get_backend(backend or backends.DEFAULT_BACKEND)
     if (points is None) == (dataset_path is None):
         raise InputError(None, "give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", field="--points/--dataset")
     if dataset_path is not None and dataroot is None:
@@ -66,8 +56,8 @@ def infer(
     if not weights.exists():
         raise InputError(str(weights), "no such weights file", field="--weights")
 
-    net = _load_net(weights, config)
-    source = f"fpeval infer --numpy --weights {weights.name} (model {net.cfg.name})"
+    net = backend_factory(weights, config)
+    source = f"fpeval infer --backend {net.name} --weights {weights.name} (model {net.cfg.name})"
     if points is not None:
         files = list_point_files(list(points))
         rows = select_frames(len(files), limit, shard_kn)

@@ -1,4 +1,7 @@
-"""Frames -> predictions: run the NumPy FastPillars over point files or a converted split.
+"""Frames -> predictions: run a model backend over point files or a converted split.
+
+The backend (:mod:`fpeval.model.backends`, e.g. the NumPy forward) gives raw head outputs; the
+decode and NMS here are the same for every backend.
 
 The model detects in the lidar frame (det3d boxes ``[x, y, z, w, l, h, vx, vy, rot]``). Boxes go
 to the fpeval convention (:func:`fpeval.model.decode.det3d_to_fpeval`) and then to the ground
@@ -21,10 +24,10 @@ import numpy as np
 
 from fpeval.dataset import Dataset, Meta, make_dataset
 from fpeval.errors import InputError
+from fpeval.model.backends.base import Backend
 from fpeval.model.config import CONFIG_DIR, ModelConfig
 from fpeval.model.decode import Detections, det3d_to_fpeval, postprocess
 from fpeval.model.inputs import PointCloud, multi_sweep_cloud, read_point_file, single_frame_cloud
-from fpeval.model.network import FastPillarsNet
 
 NUSCENES_NSWEEPS = 10
 RAW_TAPS = ("canvas", "x_conv4", "x_conv5", "neck")
@@ -54,14 +57,19 @@ class RunStats:
     times: dict[str, float] = field(default_factory=dict)
 
 
-def run_frame(net: FastPillarsNet, cloud: PointCloud, dump_raw: bool = False) -> FrameResult:
-    """Forward + post-processing of one cloud. A cloud with no point in the grid gives zero boxes."""
-    cfg = net.cfg
+def run_frame(backend: Backend, cloud: PointCloud, dump_raw: bool = False) -> FrameResult:
+    """Forward + post-processing of one cloud. A cloud with no point in the grid gives zero boxes.
+
+    ``dump_raw``: also the raw taps (those of ``canvas``, the last two stages, ``neck`` and the
+    head maps that the backend lists in ``tap_names()``) and the final boxes.
+    """
+    cfg = backend.cfg
     taps: list[str] = []
     if dump_raw:
         stage_taps = [f"x_{s.name}" for s in cfg.backbone.stages[-2:]]
-        taps = ["canvas", *stage_taps, "neck"] + [n for n in net.tap_names() if n.startswith("task")]
-    fwd = net.forward(cloud.points, taps)
+        available = backend.tap_names()
+        taps = [n for n in ("canvas", *stage_taps, "neck") if n in available] + [n for n in available if n.startswith("task")]
+    fwd = backend.forward(cloud.points, taps)
     t0 = time.perf_counter()
     if fwd.num_pillars == 0:
         # No point in the grid: the canvas is all zeros and the heads see only their biases, so
@@ -75,7 +83,8 @@ def run_frame(net: FastPillarsNet, cloud: PointCloud, dump_raw: bool = False) ->
         # the contract names the last two stages x_conv4 / x_conv5 whatever the config calls them
         names = [s.name for s in cfg.backbone.stages[-2:]]
         for official, name in zip(("x_conv4", "x_conv5"), names, strict=True):
-            raw[official] = raw.pop(f"x_{name}")
+            if f"x_{name}" in raw:
+                raw[official] = raw.pop(f"x_{name}")
         raw["boxes"] = det.boxes
         raw["scores"] = det.scores
         raw["labels"] = det.labels
@@ -217,7 +226,7 @@ def _box_table(results: list[FrameResult], transforms: list[np.ndarray], lab_map
     return boxes, offsets
 
 
-def infer_clouds(net: FastPillarsNet, clouds: Sequence[Callable[[], PointCloud]], on_frame: ProgressFn | None = None,
+def infer_clouds(backend: Backend, clouds: Sequence[Callable[[], PointCloud]], on_frame: ProgressFn | None = None,
                  dump_raw: bool = False) -> tuple[list[FrameResult], RunStats]:
     """Run every cloud (given as loaders, so only one is in memory at a time)."""
     stats = RunStats()
@@ -225,7 +234,7 @@ def infer_clouds(net: FastPillarsNet, clouds: Sequence[Callable[[], PointCloud]]
     t_start = time.perf_counter()
     for i, load in enumerate(clouds):
         cloud = load()
-        res = run_frame(net, cloud, dump_raw=dump_raw and i == 0)
+        res = run_frame(backend, cloud, dump_raw=dump_raw and i == 0)
         if i > 0:
             res.raw = {}
         results.append(res)
@@ -241,12 +250,12 @@ def infer_clouds(net: FastPillarsNet, clouds: Sequence[Callable[[], PointCloud]]
     return results, stats
 
 
-def infer_point_files(net: FastPillarsNet, files: Sequence[Path], on_frame: ProgressFn | None = None,
+def infer_point_files(backend: Backend, files: Sequence[Path], on_frame: ProgressFn | None = None,
                       dump_raw: bool = False, source: str = "fpeval infer") -> tuple[Dataset, list[FrameResult], RunStats]:
     """One frame per file; boxes stay in the lidar frame; frame_id = file name stem (made unique)."""
-    cfg = net.cfg
+    cfg = backend.cfg
     loaders = [lambda p=p: single_frame_cloud(p, cfg.input.point_features) for p in files]
-    results, stats = infer_clouds(net, loaders, on_frame, dump_raw)
+    results, stats = infer_clouds(backend, loaders, on_frame, dump_raw)
     meta = Meta(kind="pred", dataset="custom", box_frame="lidar", class_names=tuple(cfg.class_names),
                 source=source, extra={"model": cfg.name})
     ids, seen = [], set()
@@ -280,14 +289,14 @@ def dataset_cloud(gt: Dataset, row: int, dataroot: Path, cfg: ModelConfig, nswee
     return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
 
 
-def infer_dataset(net: FastPillarsNet, gt: Dataset, dataroot: Path, rows: np.ndarray, nsweeps: int = NUSCENES_NSWEEPS,
+def infer_dataset(backend: Backend, gt: Dataset, dataroot: Path, rows: np.ndarray, nsweeps: int = NUSCENES_NSWEEPS,
                   on_frame: ProgressFn | None = None, dump_raw: bool = False, source: str = "fpeval infer",
                   gt_path: str = "<ground truth>") -> tuple[Dataset, list[FrameResult], RunStats]:
     """Run frames ``rows`` of a converted split; predictions in the split's box frame and classes."""
-    cfg = net.cfg
+    cfg = backend.cfg
     lab_map = label_map(cfg.class_names, gt.meta.class_names, gt_path)
     loaders = [lambda r=int(r): dataset_cloud(gt, r, dataroot, cfg, nsweeps) for r in rows]
-    results, stats = infer_clouds(net, loaders, on_frame, dump_raw)
+    results, stats = infer_clouds(backend, loaders, on_frame, dump_raw)
     extra: dict[str, object] = {"model": cfg.name}
     if gt.meta.dataset == "nuscenes":
         extra["results_meta"] = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}

@@ -5,17 +5,18 @@ every RepVGG unit re-parameterised, float32, keyed by the official deploy-form n
 docs/model.md). The forward keeps activations channels-last with a zero border (see
 :mod:`fpeval.model.layers`) and can hand out intermediate tensors ("taps") in the official
 C x H x W layout: ``canvas``, ``x_<stage>`` (``x_conv4``, ``x_conv5``...), ``neck`` and
-``task{t}_{branch}`` (raw head logits).
+``task{t}_{branch}`` (raw head logits). :class:`fpeval.model.backends.numpy.NumpyBackend` serves
+it as the ``numpy`` backend; :class:`ForwardResult` is the backend interface's.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
 
 import numpy as np
 
+from fpeval.model.backends.base import ForwardResult
 from fpeval.model.config import ModelConfig
 from fpeval.model.layers import (
     ConvWeights,
@@ -30,23 +31,6 @@ from fpeval.model.layers import (
 from fpeval.model.pillars import mape, pillarize, scatter_to_canvas
 
 MAPE_PREFIX = "backbone.pillar_pooling1"
-
-
-@dataclass
-class ForwardResult:
-    """One forward pass.
-
-    ``heads[t][branch]``: (H, W, n) float32 raw head outputs of task ``t`` (channels last, as the
-    official decode permutes them). ``taps``: requested tensors, (C, H, W) float32.
-    ``times``: seconds per stage (``pillars``, ``backbone``, ``neck``, ``head``).
-    ``num_points_used`` / ``num_pillars``: grid statistics.
-    """
-
-    heads: list[dict[str, np.ndarray]]
-    taps: dict[str, np.ndarray] = field(default_factory=dict)
-    times: dict[str, float] = field(default_factory=dict)
-    num_points_used: int = 0
-    num_pillars: int = 0
 
 
 def _chw(x: np.ndarray) -> np.ndarray:

@@ -1,0 +1,54 @@
+"""Model backends by name: ``load("numpy", weights, config) -> Backend``.
+
+Each entry of :data:`BACKENDS` is a :class:`~fpeval.model.backends.base.BackendFactory` that
+imports its implementation only when called, so an optional runtime (e.g. onnxruntime) is
+imported only by the runs that use it. The interface is :mod:`fpeval.model.backends.base`.
+"""
+
+from __future__ import annotations
+
+import os
+
+from fpeval.errors import FpevalError
+from fpeval.model.backends.base import Backend, BackendFactory, ForwardResult
+from fpeval.model.config import ModelConfig
+
+DEFAULT_BACKEND = "numpy"
+
+
+class UnknownBackendError(FpevalError):
+    """A backend name that is not registered; the message lists the known ones."""
+
+
+def _numpy(weights: str | os.PathLike[str], config: str | ModelConfig | None = None) -> Backend:
+    from fpeval.model.backends.numpy import NumpyBackend
+
+    return NumpyBackend.load(weights, config)
+
+
+BACKENDS: dict[str, BackendFactory] = {
+    "numpy": _numpy,
+}
+
+
+def known_backends() -> list[str]:
+    """Registered backend names, sorted."""
+    return sorted(BACKENDS)
+
+
+def get_backend(name: str) -> BackendFactory:
+    """The factory registered as ``name``; :class:`UnknownBackendError` lists the known names."""
+    try:
+        return BACKENDS[name]
+    except KeyError:
+        raise UnknownBackendError(f"unknown model backend '{name}' (known backends: {', '.join(known_backends())})") from None
+
+
+def load(name: str, weights: str | os.PathLike[str], config: str | ModelConfig | None = None) -> Backend:
+    """Backend ``name`` loaded with ``weights`` for ``config`` (``None``: the weights' own config,
+    else the default, see :func:`fpeval.model.weights_npz.load_weights_and_config`)."""
+    return get_backend(name)(weights, config)
+
+
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "Backend", "BackendFactory", "ForwardResult", "UnknownBackendError",
+           "get_backend", "known_backends", "load"]

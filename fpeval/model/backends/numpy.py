@@ -1,0 +1,35 @@
+"""The NumPy + numba reference backend: :class:`fpeval.model.network.FastPillarsNet`."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+
+import numpy as np
+
+from fpeval.model.backends.base import ForwardResult
+from fpeval.model.config import ModelConfig
+from fpeval.model.network import FastPillarsNet
+from fpeval.model.weights_npz import load_weights_and_config
+
+
+class NumpyBackend:
+    """The reference forward over fused weights (BN folded, RepVGG merged)."""
+
+    name = "numpy"
+
+    def __init__(self, cfg: ModelConfig, fused: dict[str, np.ndarray]) -> None:
+        self.cfg = cfg
+        self.net = FastPillarsNet(cfg, fused)
+
+    @classmethod
+    def load(cls, weights: str | os.PathLike[str], config: str | ModelConfig | None = None) -> NumpyBackend:
+        """From an official checkpoint or a model.npz (see :func:`load_weights_and_config`)."""
+        fused, cfg = load_weights_and_config(weights, config)
+        return cls(cfg, fused)
+
+    def forward(self, points: np.ndarray, taps: Iterable[str] = ()) -> ForwardResult:
+        return self.net.forward(points, taps)
+
+    def tap_names(self) -> list[str]:
+        return self.net.tap_names()
