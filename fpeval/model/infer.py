@@ -60,8 +60,8 @@ class RunStats:
 def run_frame(backend: Backend, cloud: PointCloud, dump_raw: bool = False) -> FrameResult:
     """Forward + post-processing of one cloud. A cloud with no point in the grid gives zero boxes.
 
-    ``dump_raw``: also the raw taps (those of ``canvas``, the last two stages, ``neck`` and the
-    head maps that the backend lists in ``tap_names()``) and the final boxes.
+    ``dump_raw``: also the final boxes and the raw taps ``canvas``, the last two stages, ``neck``
+    and the head maps, each if the backend lists it in ``tap_names()``.
     """
     cfg = backend.cfg
     taps: list[str] = []
