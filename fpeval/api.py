@@ -149,7 +149,8 @@ def infer(
     (``dataset_gt`` + ``dataroot``, as the official loader builds them); returns predictions.
 
     ``weights``: an official checkpoint (``.pth``, train or deploy form) or an exported
-    model.npz; ``config``: a model YAML or shipped config name. ``shard=(k, n)`` runs the k-th
+    model.npz; ``config``: a model YAML or shipped config name; ``backend``: a registered model
+    backend (:mod:`fpeval.model.backends`). ``shard=(k, n)`` runs the k-th
     (1-based) of n blocks of frames.
     """
     from fpeval.model.infer import infer_dataset, infer_point_files, select_frames
@@ -160,7 +161,7 @@ def infer(
     if dataset_gt is not None and dataroot is None:
         raise ValueError("dataset_gt= needs dataroot= (the folder its lidar paths are relative to)")
     net = _load_model(Path(weights), config, backend)
-    source = f"fpeval.infer --weights {Path(weights).name} (model {net.cfg.name})"
+    source = f"fpeval.infer --backend {backend} --weights {Path(weights).name} (model {net.cfg.name})"
     if points is not None:
         items = [points] if isinstance(points, (str, os.PathLike)) else list(points)
         files = list_point_files([Path(p) for p in items])
@@ -175,19 +176,8 @@ def infer(
 
 
 def _load_model(weights: Path, config: str | None, backend: str):
-    if backend != "numpy":
-        raise InputError(None, f"unknown backend '{backend}' (known: numpy)", field="backend")
+    from fpeval.model import backends
+
     if not weights.exists():
         raise InputError(str(weights), "no such weights file", field="weights")
-    from fpeval.model.config import load_config
-    from fpeval.model.network import FastPillarsNet
-    from fpeval.model.weights import is_fused_npz, load_fused_npz, load_model_weights
-
-    if config is None and is_fused_npz(weights):
-        fused, cfg = load_fused_npz(weights)
-    else:
-        cfg = load_config(config or "nuscenes_fastpillars_6631")
-        fused = load_model_weights(weights, cfg)
-    return FastPillarsNet(cfg, fused)
-
-
+    return backends.load(backend, weights, config)
