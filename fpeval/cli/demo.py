@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from fpeval.cli import app
+from fpeval.cli.app import app
 from fpeval.cli.common import Output
 from fpeval.demo import DemoSection, run_demo
 

@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from fpeval import dataset
-from fpeval.cli import app
+from fpeval.cli.app import app
 from fpeval.cli.common import Output
 from fpeval.summary import summarize
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from fpeval.cli import app
+from fpeval.cli.app import app
 from fpeval.cli.common import Output
 
 

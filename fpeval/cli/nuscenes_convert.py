@@ -8,7 +8,7 @@ import numpy as np
 import typer
 
 from fpeval import dataset
-from fpeval.cli import convert_app, export_app
+from fpeval.cli.app import convert_app, export_app
 from fpeval.cli.common import Output
 
 

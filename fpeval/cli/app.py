@@ -1,0 +1,147 @@
+"""The typer app and its sub-apps. Command modules import these and register their verbs.
+
+This module imports no command module (so there is no import cycle): :func:`build_command`
+imports the modules listed in :data:`COMMAND_MODULES` and returns the finished click command,
+with help metavars named after the value they take (``PATH``, ``N``, ``TEXT``...).
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from fpeval import __version__
+
+app = typer.Typer(
+    name="fpeval",
+    help=(
+        "FastPillars evaluation and dataset conversion: official Waymo and nuScenes metrics "
+        "without TensorFlow or the devkits, and a NumPy reference forward of the model.\n\n"
+        "Results and --json documents go to stdout; tables and progress go to stderr. "
+        "Exit codes: 0 ok, 1 bad input, 2 usage."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    # Plain click help: option names and defaults are never cut to fit a table column.
+    rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+)
+convert_app = typer.Typer(
+    help="Convert official annotations or predictions into an fpeval .npz.", no_args_is_help=True,
+    rich_markup_mode=None,
+)
+export_app = typer.Typer(
+    help="Write an fpeval .npz back out in an official submission format.", no_args_is_help=True,
+    rich_markup_mode=None,
+)
+app.add_typer(convert_app, name="convert")
+app.add_typer(export_app, name="export")
+
+# Transitional: fpeval/cli/score.py (to be replaced by protocol plug-ins) does
+# ``from fpeval.cli import app``, which yields this module; it only calls ``app.command()``.
+command = app.command
+
+#: Modules under fpeval.cli that register verbs; a new command module is added here.
+COMMAND_MODULES = (
+    "demo",
+    "inspect",
+    "model_infer",
+    "model_weights",
+    "nuscenes_convert",
+    "score",
+    "nuscenes_score",
+    "waymo_score",
+    "waymo_convert",
+)
+
+
+def _show_version(value: bool) -> None:
+    if value:
+        sys.stdout.write(f"fpeval {__version__}\n")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", is_eager=True, callback=_show_version,
+                                 help="Print the fpeval version and exit."),
+) -> None:
+    """Global options only; the verbs do the work."""
+
+
+def load_commands() -> typer.Typer:
+    """Import every command module (each registers its verbs on the apps above); the app."""
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"fpeval.cli.{name}")
+    return app
+
+
+_TYPE_METAVARS = {Path: "PATH", int: "N", float: "X", str: "TEXT"}
+
+
+def _metavar(param: Any) -> str | None:
+    """A help metavar from the parameter's annotation: PATH, N, X, TEXT, [a|b] for choices."""
+    desc = getattr(param, "type_descriptor", None)
+    if desc is None:
+        return None
+    if desc.is_choice:
+        return "[" + "|".join(str(getattr(c, "value", c)) for c in desc.choices or ()) + "]"
+    annotation = desc.annotation
+    if desc.is_list:
+        args = getattr(annotation, "__args__", ())
+        annotation = args[0] if args else str
+    if desc.is_path:
+        return "PATH"
+    return _TYPE_METAVARS.get(annotation, "VALUE")
+
+
+def _keep_layout(help_text: str) -> str:
+    """Mark indented paragraphs (example blocks) with click's no-rewrap marker ``\\b``."""
+    paragraphs = help_text.split("\n\n")
+    for i, para in enumerate(paragraphs):
+        lines = para.split("\n")
+        if len(lines) > 1 and all(line.startswith(" ") for line in lines[1:]) and not para.startswith("\b"):
+            paragraphs[i] = "\b\n" + para
+    return "\n\n".join(paragraphs)
+
+
+def _polish(cmd: Any) -> None:
+    if getattr(cmd, "help", None):
+        cmd.help = _keep_layout(cmd.help)
+        if not cmd.short_help:  # the whole first sentence in command lists, not 45 characters + "..."
+            first = cmd.help.split("\n\n")[0].replace("\n", " ")
+            cmd.short_help = re.split(r"(?<=\.)\s", first)[0]
+    for param in getattr(cmd, "params", ()):
+        if getattr(param, "is_flag", False):
+            param.show_default = False  # "[default: no-...]" says nothing the flag name does not
+            continue
+        if param.metavar is not None:
+            continue
+        if param.param_type_name == "argument":
+            param.metavar = param.name.upper() + ("..." if param.nargs != 1 else "")
+        else:
+            param.metavar = _metavar(param)
+    for sub in getattr(cmd, "commands", {}).values():
+        _polish(sub)
+
+
+def build_command() -> Any:
+    """The whole CLI as a click command (every verb registered, metavars set)."""
+    cmd = typer.main.get_command(load_commands())
+    _polish(cmd)
+    return cmd
+
+
+def iter_verbs(cmd: Any | None = None, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Every leaf command as its word path, e.g. ``('convert', 'waymo')``."""
+    cmd = build_command() if cmd is None else cmd
+    subs = getattr(cmd, "commands", None)
+    if not subs:
+        return [prefix]
+    return [v for name, sub in sorted(subs.items()) for v in iter_verbs(sub, (*prefix, name))]
