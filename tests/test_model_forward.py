@@ -512,7 +512,7 @@ def test_select_frames_and_shards():
 
 def test_demo_step_runs_the_tiny_model(tmp_path):
     from fpeval.demo import STEPS
-    from fpeval.demo_model import step_model
+    from fpeval.demo.model import step_model
 
     assert step_model in STEPS
     section = step_model(tmp_path)

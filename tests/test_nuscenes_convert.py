@@ -463,7 +463,7 @@ def test_generator_is_deterministic(tmp_path):
 
 def test_demo_step_round_trips(tmp_path):
     from fpeval.demo import STEPS
-    from fpeval.demo_nuscenes_convert import step_nuscenes_convert
+    from fpeval.demo.nuscenes_convert import step_nuscenes_convert
 
     assert step_nuscenes_convert in STEPS
     section = step_nuscenes_convert(tmp_path)

@@ -376,7 +376,7 @@ def test_cli_bad_input_is_one_line(tmp_path, scene):
 
 def test_demo_step_scores_its_generated_files(tmp_path):
     from fpeval.demo import STEPS
-    from fpeval.demo_nuscenes import step_nuscenes
+    from fpeval.demo.nuscenes import step_nuscenes
 
     assert step_nuscenes in STEPS
     section = step_nuscenes(tmp_path)

@@ -431,7 +431,7 @@ def test_cli_bad_input_one_line_exit_1(files, problem):
 
 def test_demo_step_scores_the_synthetic_predictions(tmp_path):
     from fpeval.demo import STEPS, step_format
-    from fpeval.demo_waymo import step_waymo
+    from fpeval.demo.waymo import step_waymo
 
     assert STEPS.index(step_waymo) == STEPS.index(step_format) + 1
     step_format(tmp_path)

@@ -33,9 +33,14 @@ class Output:
         if not self.quiet:
             stderr.print(renderable)
 
-    def info(self, text: str) -> None:
+    def info(self, text: str, verbatim: bool = False) -> None:
+        """A message on stderr (not with --quiet); ``verbatim``: no markup, never re-wrapped
+        (command lines to copy)."""
         if not self.quiet:
-            stderr.print(text)
+            if verbatim:
+                stderr.print(text, markup=False, soft_wrap=True)
+            else:
+                stderr.print(text)
 
     def summary(self, title: str, doc: dict[str, Any]) -> None:
         """A flat result: JSON on stdout with --json, else a two-column table on stderr."""

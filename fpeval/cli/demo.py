@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -12,6 +11,8 @@ from rich.table import Table
 from fpeval.cli.app import app
 from fpeval.cli.common import Output
 from fpeval.demo import DemoSection, run_demo
+
+DEFAULT_WORKDIR = Path("fpeval-demo")
 
 
 def _render(section: DemoSection) -> Table:
@@ -25,20 +26,27 @@ def _render(section: DemoSection) -> Table:
 
 @app.command()
 def demo(
-    workdir: Path | None = typer.Option(None, "--workdir", "-w", help="Keep the generated files here (default: a temporary folder)."),
+    workdir: Path = typer.Option(DEFAULT_WORKDIR, "--workdir", "-w", help="Folder the generated files are written to and kept in (created if needed)."),
     json_out: bool = typer.Option(False, "--json", help="Print every section as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No tables on stderr."),
 ) -> None:
     """Generate demo data, convert it, score it: no downloads, a few seconds.
 
+    The files stay in WORKDIR (default ./fpeval-demo), so the printed commands work afterwards.
+
     Example: fpeval demo --workdir demo_out
     """
     out = Output(json_out, quiet)
-    if workdir is None:
-        with tempfile.TemporaryDirectory(prefix="fpeval-demo-") as tmp:
-            sections = run_demo(Path(tmp), on_step=lambda s: out.table(_render(s)))
-    else:
-        sections = run_demo(workdir, on_step=lambda s: out.table(_render(s)))
-        out.info(f"files kept in {workdir}")
+    if workdir.exists() and not workdir.is_dir():
+        raise typer.BadParameter(f"{workdir} exists and is not a folder", param_hint="'--workdir'")
+    out.info(f"demo files go to {workdir}/ (kept; choose another folder with --workdir)")
+
+    def show(section: DemoSection) -> None:
+        out.table(_render(section))
+        for command in section.commands:
+            out.info(f"  try: {command}", verbatim=True)
+
+    sections = run_demo(workdir, on_step=show)
+    out.info(f"files kept in {workdir}/")
     if json_out:
-        out.json([asdict(s) for s in sections])
+        out.json({"workdir": str(workdir), "sections": [asdict(s) for s in sections]})

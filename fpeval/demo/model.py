@@ -54,9 +54,10 @@ def demo_scene(cfg, seed: int = 0, n_objects: int = 12) -> tuple[np.ndarray, np.
 
 
 def step_model(workdir: Path):
-    """Run the tiny model on the demo scene; a :class:`fpeval.demo.DemoSection`."""
+    """Run the tiny model on the demo scene; a :class:`fpeval.demo.section.DemoSection`."""
     from fpeval import dataset
-    from fpeval.demo import DemoSection
+    from fpeval.atomic import atomic_output
+    from fpeval.demo.section import DemoSection, command_line
     from fpeval.model.config import load_config
     from fpeval.model.infer import infer_point_files
     from fpeval.model.network import FastPillarsNet
@@ -67,7 +68,8 @@ def step_model(workdir: Path):
     export_fused(weights, seeded_weights(cfg), cfg)
     points, centres, labels = demo_scene(cfg)
     cloud = workdir / "demo_scene.npy"
-    np.save(cloud, points)
+    with atomic_output(cloud) as handle:
+        np.save(handle, points)
     net = FastPillarsNet(cfg, seeded_weights(cfg))
     preds, results, stats = infer_point_files(net, [cloud], source="fpeval demo (tiny, random weights)")
     out = workdir / "model_preds.npz"
@@ -92,4 +94,5 @@ def step_model(workdir: Path):
         ],
         files={"weights": str(weights), "points": str(cloud), "pred": str(out)},
         metrics={"boxes": int(preds.num_boxes), "frames": preds.num_frames, "dropped_points": stats.dropped_points},
+        commands=[command_line("infer", "--numpy", "--weights", weights, "--points", cloud, "-o", out)],
     )

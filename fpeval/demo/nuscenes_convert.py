@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fpeval import dataset
+from fpeval.demo.section import DemoSection, command_line
 from fpeval.synthetic_nuscenes import (
     NuScenesSpec,
     ResultsSpec,
@@ -22,15 +22,11 @@ from fpeval.synthetic_nuscenes import (
     write_results,
 )
 
-if TYPE_CHECKING:
-    from fpeval.demo import DemoSection
-
 
 def step_nuscenes_convert(workdir: Path) -> DemoSection:
     """Generate v1.0-mini-like tables, convert mini_val, make a results JSON, convert and export it."""
     from fpeval.converters.nuscenes_results import read_results, results_document
     from fpeval.converters.nuscenes_tables import convert_tables
-    from fpeval.demo import DemoSection  # demo.py imports this module at its end
 
     root = workdir / "nuscenes_dataroot"
     spec = NuScenesSpec(version="v1.0-mini", scenes={"mini_val": 2, "mini_train": 2}, samples_per_scene=20,
@@ -66,5 +62,7 @@ def step_nuscenes_convert(workdir: Path) -> DemoSection:
         notes=["Generated tables load in the official devkit; the converter reads them without it."],
         files={"nuscenes_dataroot": str(root), "nuscenes_gt": str(gt_path), "nuscenes_results": str(results_path),
                "nuscenes_pred": str(pred_path)},
+        commands=[command_line("convert", "nuscenes", root, "--version", spec.version, "--split", "mini_val", "-o", gt_path),
+                  command_line("convert", "nuscenes-results", results_path, "--gt", gt_path, "-o", pred_path)],
         metrics={"gt_boxes": gt.num_boxes, "pred_boxes": preds.num_boxes, "lossless_export": lossless},
     )

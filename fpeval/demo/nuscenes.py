@@ -1,6 +1,6 @@
 """``fpeval demo`` step: nuScenes scoring with the devkit-identical metric.
 
-Scores the files the conversion step (:mod:`fpeval.demo_nuscenes_convert`) left in the demo folder
+Scores the files the conversion step (:mod:`fpeval.demo.nuscenes_convert`) left in the demo folder
 (``nuscenes_gt.npz``, ``nuscenes_results.json``); run alone, it runs that step first. Shows mAP, the TP errors and NDS per
 class, and checks that the results JSON and its converted npz give the same numbers.
 """
@@ -10,12 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from fpeval import dataset
-from fpeval.demo import DemoSection
+from fpeval.demo.section import DemoSection, command_line
 
 
 def step_nuscenes(workdir: Path) -> DemoSection:
     from fpeval.converters.nuscenes_results import read_results
-    from fpeval.demo_nuscenes_convert import step_nuscenes_convert
+    from fpeval.demo.nuscenes_convert import step_nuscenes_convert
     from fpeval.metrics.nuscenes import evaluate
     from fpeval.metrics.nuscenes.config import TP_METRICS
 
@@ -38,7 +38,8 @@ def step_nuscenes(workdir: Path) -> DemoSection:
         rows=rows,
         notes=[f"mAP {result.mean_ap:.4f}  NDS {result.nd_score:.4f}  ({errors})",
                f"{gt.num_frames} samples, {gt.num_boxes} GT boxes, {pred.num_boxes} predictions; results JSON and "
-               f"npz give {'the same' if same else 'DIFFERENT'} numbers; CLI: fpeval score {results_path.name} {gt_path.name}"],
+               f"npz give {'the same' if same else 'DIFFERENT'} numbers"],
         files={"gt": str(gt_path), "results": str(results_path), "pred": str(pred_path)},
         metrics={"mean_ap": result.mean_ap, "nd_score": result.nd_score},
+        commands=[command_line("score", results_path, gt_path)],
     )

@@ -6,15 +6,16 @@ import time
 from pathlib import Path
 
 from fpeval import dataset
-from fpeval.demo import DemoSection
+from fpeval.demo.section import DemoSection, command_line
 
 
 def step_waymo(workdir: Path) -> DemoSection:
     """Score synthetic_pred.npz against synthetic_gt.npz: AP / APH at LEVEL_1 / LEVEL_2 (percent)."""
     from fpeval.metrics.waymo import evaluate
 
-    gt = dataset.load(workdir / "synthetic_gt.npz")
-    pred = dataset.load(workdir / "synthetic_pred.npz")
+    gt_path, pred_path = workdir / "synthetic_gt.npz", workdir / "synthetic_pred.npz"
+    gt = dataset.load(gt_path)
+    pred = dataset.load(pred_path)
     t0 = time.perf_counter()
     result = evaluate(gt, pred, breakdown="range")
     seconds = time.perf_counter() - t0
@@ -32,7 +33,8 @@ def step_waymo(workdir: Path) -> DemoSection:
         notes=[
             f"{c['frames']} frames, {c['gt_boxes']} GT ({c['gt_dropped_zero_points']} 0-point GT dropped), "
             f"{c['predictions']} predictions, scored in {seconds:.2f} s (OBJECT_TYPE + RANGE)",
-            "same as: fpeval score synthetic_pred.npz synthetic_gt.npz --breakdown range",
         ],
+        files={"gt": str(gt_path), "pred": str(pred_path)},
         metrics=result.to_json(),
+        commands=[command_line("score", pred_path, gt_path, "--breakdown", "range")],
     )
