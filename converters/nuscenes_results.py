@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fpeval import filetype
 from fpeval.atomic import atomic_output
 from fpeval.converters.nuscenes_tables import _gc_paused, detection_data, quaternion_yaw
 from fpeval.dataset import Dataset, Meta, make_dataset
@@ -38,6 +39,11 @@ def _load(path: Path) -> object:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise InputError(str(path), "no such file") from None
+    except IsADirectoryError:
+        raise InputError(str(path), "is a folder, expected a results JSON file") from None
+    kind = filetype.guess(raw[:64])
+    if kind not in ("json", "text"):
+        raise InputError(str(path), f"not a results JSON ({filetype.DESCRIPTIONS[kind]})")
     try:
         import orjson  # optional speed-up; it refuses the NaN token, then the stdlib parser is used
 
@@ -255,6 +261,11 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
         raw = path.read_bytes()
     except FileNotFoundError:
         raise InputError(str(path), "no such file") from None
+    except IsADirectoryError:
+        raise InputError(str(path), "is a folder, expected a results JSON file") from None
+    kind = filetype.guess(raw[:64])
+    if kind not in ("json", "text"):
+        raise InputError(str(path), f"not a results JSON ({filetype.DESCRIPTIONS[kind]})")
     scanned = None if _FORCE_WHOLE else _scan(raw)
     loads = _loads_function()
     if scanned is not None and scanned[0] is not None:

@@ -25,13 +25,13 @@ from __future__ import annotations
 import contextlib
 import io
 import os
-import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
+from fpeval.atomic import temp_beside
 from fpeval.converters.waymo_labels import (
     WAYMO_CLASS_NAMES,
     Progress,
@@ -599,7 +599,7 @@ def shard_names(path: Path, count: int) -> list[Path]:
 
 def write_objects(
     ds: Dataset, path: str | os.PathLike[str], max_bytes: float = MAX_SHARD_BYTES, progress: Progress | None = None,
-    engine: str = "fast",
+    engine: str = "fast", source: str | None = None,
 ) -> list[Path]:
     """Write ``ds`` as Waymo Objects file(s); returns the files written.
 
@@ -608,18 +608,19 @@ def write_objects(
     to temporary files first and renamed at the end, so a failure leaves no output.
     ``progress(n)`` is called with the number of boxes written. ``engine``: 'fast' (a numba
     encoder of the same bytes) or 'protobuf' (:func:`encode_objects`, the runtime); the tests
-    check both write identical files.
+    check both write identical files. ``source``: the name of ``ds``'s file, used in errors about
+    its content (default: ``path``). Outputs get the permissions ``open()`` would give.
     """
     if engine not in ("fast", "protobuf"):
         raise ValueError(f"engine must be 'fast' or 'protobuf', got {engine!r}")
     if engine == "fast":
-        return _write_fast(ds, path, max_bytes, progress)
+        return _write_fast(ds, path, max_bytes, progress, source)
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     temps: list[tuple[str, IO[bytes]]] = []
 
     def new_shard() -> IO[bytes]:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        fd, tmp = temp_beside(target)
         handle = os.fdopen(fd, "wb")
         temps.append((tmp, handle))
         return handle
@@ -628,7 +629,7 @@ def write_objects(
         out = new_shard()
         size = 0
         done = 0
-        for payload in encode_objects(ds, str(path)):
+        for payload in encode_objects(ds, source or str(path)):
             record = _record_header(len(payload)) + payload
             if size and size + len(record) > max_bytes:
                 out = new_shard()
@@ -656,8 +657,9 @@ def write_objects(
         raise
 
 
-def _write_fast(ds: Dataset, path: str | os.PathLike[str], max_bytes: float, progress: Progress | None) -> list[Path]:
-    order, sizes, encode = _fast_export(ds, str(path))
+def _write_fast(ds: Dataset, path: str | os.PathLike[str], max_bytes: float, progress: Progress | None,
+                source: str | None = None) -> list[Path]:
+    order, sizes, encode = _fast_export(ds, source or str(path))
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     # shard boundaries: a new shard before a record that would take the current one past max_bytes
@@ -676,7 +678,7 @@ def _write_fast(ds: Dataset, path: str | os.PathLike[str], max_bytes: float, pro
     temps: list[str] = []
     try:
         for lo, hi in bounds:
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            fd, tmp = temp_beside(target)
             temps.append(tmp)
             with os.fdopen(fd, "wb") as handle:
                 a = lo

@@ -19,6 +19,20 @@ def _current_umask() -> int:
     return mask
 
 
+def temp_beside(target: str | os.PathLike[str]) -> tuple[int, str]:
+    """``(fd, name)`` of a new temporary file next to ``target`` (its folder created), with the
+    permissions ``open()`` would give ``target`` (mkstemp alone makes it owner-only).
+
+    For writers that rename several temporaries at the end (sharded outputs); the caller
+    removes the temporaries on failure. Single files use :func:`atomic_output`.
+    """
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.fchmod(fd, 0o666 & ~_current_umask())
+    return fd, tmp
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO]:
     """Open a temporary file next to ``path``; on success rename it onto ``path``.
@@ -26,10 +40,7 @@ def atomic_output(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO
     On any exception the temporary file is removed and ``path`` is left untouched.
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    # mkstemp makes the file owner-only; give the output the permissions open() would.
-    os.fchmod(fd, 0o666 & ~_current_umask())
+    fd, tmp = temp_beside(target)
     try:
         with os.fdopen(fd, mode) as handle:
             yield handle

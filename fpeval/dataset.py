@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fpeval import __version__
+from fpeval import __version__, filetype
 from fpeval.atomic import atomic_output
-from fpeval.errors import FormatError
+from fpeval.errors import FormatError, InputError
 
 FORMAT_VERSION = 1
 KINDS = ("gt", "pred")
@@ -526,16 +526,17 @@ def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
     """
     p = str(path)
     try:
-        npz = np.load(p, allow_pickle=False)
-    except FileNotFoundError:
-        raise FormatError(p, "no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise FormatError(p, f"not a readable .npz file ({type(exc).__name__}: {exc})") from None
+        npz = filetype.open_npz(p, "fpeval .npz")
+    except FormatError:
+        raise
+    except InputError as exc:  # not a zip of arrays at all: same message, the format's error type
+        raise FormatError(exc.path, exc.problem) from None
     with npz:
         optional = {n for cols in TABLE_COLUMNS.values() for n, c in cols.items() if not c.required}
         names = set(npz.files) - (set(skip_optional) & optional)
         if "meta" not in names:
-            raise FormatError(p, "not an fpeval file: no 'meta' array", field="meta")
+            hint = " (a model.npz from export-weights?)" if "__fpeval_meta__" in names else ""
+            raise FormatError(p, f"not an fpeval .npz: no 'meta' array{hint}", field="meta")
         try:
             arrays = _read_members(p, npz, names)
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:

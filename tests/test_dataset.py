@@ -130,7 +130,7 @@ def test_bad_meta_and_non_npz(tmp_path):
     with pytest.raises(FormatError, match="kind 'truth'"):
         dataset.load(path)
     (tmp_path / "t.npz").write_bytes(b"not a zip")
-    with pytest.raises(FormatError, match="not a readable .npz"):
+    with pytest.raises(FormatError, match="not an npz archive"):
         dataset.load(tmp_path / "t.npz")
     with pytest.raises(FormatError, match="no such file"):
         dataset.load(tmp_path / "missing.npz")

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fpeval import filetype
 from fpeval.errors import InputError
 
 NUSCENES_BIN_COLUMNS = 5
@@ -51,6 +52,9 @@ def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
                 raise InputError(str(p), f"{raw.size * 4} bytes is not a whole number of {NUSCENES_BIN_COLUMNS}-float32 points (nuScenes .bin layout)")
             return raw.reshape(-1, NUSCENES_BIN_COLUMNS)[:, :columns].copy()
         if suffix == ".npy":
+            kind = filetype.guess(filetype.read_head(p, what="point file"))
+            if kind != "npy":
+                raise InputError(str(p), f"not a .npy array ({filetype.DESCRIPTIONS[kind]})")
             arr = np.load(p, allow_pickle=False)
         else:
             raise InputError(str(p), f"unsupported point file type '{suffix}' (use .bin or .npy)")
