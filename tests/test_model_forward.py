@@ -481,10 +481,6 @@ def test_cli_points_empty_nan_and_dump_raw(tmp_path, tiny_model):
     (["--points", "nope.bin"], "no such point file"),
     (["--points", "bad.bin"], "not a whole number"),
     (["--points", "wide.npy"], "columns, the model takes 5"),
-    (["--points", "a.npy", "--dataset", "gt.npz"], "exactly one of"),
-    (["--points", "a.npy", "--shard", "3/2"], "1 <= K <= N"),
-    (["--points", "a.npy", "--shard", "x"], "K/N"),
-    (["--dataset", "gt.npz"], "--dataroot"),
 ])
 def test_cli_bad_input_is_one_line_exit_1(tmp_path, tiny_model, args, needle):
     np.zeros(7, np.float32).tofile(tmp_path / "bad.bin")
@@ -494,6 +490,22 @@ def test_cli_bad_input_is_one_line_exit_1(tmp_path, tiny_model, args, needle):
     assert r.returncode == 1, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fpeval: error:") and needle in lines[0], r.stderr
+    assert not (tmp_path / "out.npz").exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--points", "a.npy", "--dataset", "gt.npz"], "exactly one of"),
+    ([], "exactly one of"),
+    (["--points", "a.npy", "--shard", "3/2"], "1 <= K <= N"),
+    (["--points", "a.npy", "--shard", "x"], "K/N"),
+    (["--dataset", "gt.npz"], "--dataroot"),
+    (["--points", "a.npy", "--limit", "-1"], "--limit"),
+])
+def test_cli_usage_errors_exit_2(tmp_path, tiny_model, args, needle):
+    np.save(tmp_path / "a.npy", random_cloud(100))
+    r = run_cli("infer", "--numpy", "--weights", tiny_model, *args, "-o", tmp_path / "out.npz", cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "Usage:" in r.stderr and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "out.npz").exists()
 
 

@@ -12,6 +12,7 @@ import math
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -107,6 +108,18 @@ def _strict(obj: Any) -> Any:
 def dumps_strict(doc: Any, indent: int | None = 2) -> str:
     """JSON that strict parsers accept: NaN and infinities become null."""
     return json.dumps(_strict(doc), indent=indent, allow_nan=False)
+
+
+def require_output(output: Path | None, alias: Path | None) -> Path:
+    """The ``-o/--output`` value, or that of a hidden legacy alias (``--out``); usage error if neither."""
+    import typer
+
+    if output is not None and alias is not None and output != alias:
+        raise typer.BadParameter(f"given twice ('{output}' and '{alias}')", param_hint="'-o' / '--output'")
+    chosen = output if output is not None else alias
+    if chosen is None:
+        raise typer.BadParameter("missing: the file to write", param_hint="'-o' / '--output'")
+    return chosen
 
 
 def fail(message: str, code: int = 1) -> None:

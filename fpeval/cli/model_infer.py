@@ -30,14 +30,15 @@ def infer(
     weights: Path = typer.Option(..., "--weights", help="Official Det3D checkpoint (.pth, zip or legacy, train or deploy form) or an exported model.npz."),
     output: Path = typer.Option(..., "--output", "-o", help="Predictions .npz to write."),
     numpy_backend: bool = typer.Option(True, "--numpy", help="Run the NumPy + numba reference forward (the only backend)."),
-    config: str | None = typer.Option(None, "--config", help="Model YAML or shipped config name (default: the model.npz's own config, else nuscenes_fastpillars_6631)."),
+    config: str | None = typer.Option(None, "--config", metavar="NAME|PATH", help="Model YAML or shipped config name (default: the model.npz's own config, else nuscenes_fastpillars_6631)."),
     points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, or .npy N x C) or folder of them; one frame each. Repeatable."),
     dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz: run its frames as the official loader does."),
     dataroot: Path | None = typer.Option(None, "--dataroot", help="Folder the dataset's lidar_path / sweep_path are relative to."),
-    nsweeps: int = typer.Option(10, "--nsweeps", help="nuScenes: key frame + previous sweeps per input (official: 10)."),
-    limit: int | None = typer.Option(None, "--limit", help="Only the first N frames."),
-    shard: str | None = typer.Option(None, "--shard", help="K/N: run the K-th of N contiguous blocks of frames (1-based), merge with 'fpeval merge'."),
+    nsweeps: int = typer.Option(10, "--nsweeps", min=1, help="nuScenes: key frame + previous sweeps per input (official: 10)."),
+    limit: int | None = typer.Option(None, "--limit", min=0, help="Only the first N frames."),
+    shard: str | None = typer.Option(None, "--shard", metavar="K/N", help="K/N: run the K-th of N contiguous blocks of frames (1-based), merge with 'fpeval merge'."),
     dump_raw: Path | None = typer.Option(None, "--dump-raw", help="Also write the first frame's raw tensors (canvas, x_conv4, x_conv5, neck, task heads, C x H x W) and final det3d boxes."),
+    json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr."),
 ) -> None:
     """Run FastPillars with NumPy on point clouds; write predictions as an fpeval .npz.
@@ -51,18 +52,16 @@ def infer(
     from fpeval.model.infer import infer_dataset, infer_point_files, parse_shard, select_frames
     from fpeval.model.inputs import list_point_files
 
-    out = Output(quiet=quiet)
-    if not numpy_backend:
-        raise InputError(None, "only the NumPy backend exists: pass --numpy", field="--numpy")
+    out = Output(json_out, quiet)
+    # Usage errors (exit 2, with the usage line): what was asked cannot be run whatever the files hold.
     if (points is None) == (dataset_path is None):
-        raise InputError(None, "give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", field="--points/--dataset")
+        raise typer.BadParameter("give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", param_hint="'--points' / '--dataset'")
     if dataset_path is not None and dataroot is None:
-        raise InputError(str(dataset_path), "--dataset needs --dataroot (the folder its lidar paths are relative to)", field="--dataroot")
-    if limit is not None and limit < 0:
-        raise InputError(None, f"--limit must be >= 0, got {limit}", field="--limit")
-    if nsweeps < 1:
-        raise InputError(None, f"--nsweeps must be >= 1, got {nsweeps}", field="--nsweeps")
-    shard_kn = parse_shard(shard) if shard is not None else None
+        raise typer.BadParameter("--dataset needs --dataroot (the folder its lidar paths are relative to)", param_hint="'--dataroot'")
+    try:
+        shard_kn = parse_shard(shard) if shard is not None else None
+    except InputError as exc:
+        raise typer.BadParameter(exc.problem, param_hint="'--shard'") from None
     if not weights.exists():
         raise InputError(str(weights), "no such weights file", field="--weights")
 
@@ -90,13 +89,19 @@ def infer(
     rate = stats.frames / stats.seconds if stats.seconds > 0 else float("nan")
     parts = ", ".join(f"{k} {v:.2f}s" for k, v in stats.times.items())
     out.info(f"{stats.frames} frames, {stats.boxes} boxes -> {output} ({rate:.2f} frames/s; {parts})")
+    if json_out:
+        out.json({"output": str(output), "frames": stats.frames, "boxes": stats.boxes, "seconds": stats.seconds,
+                  "frames_per_second": rate, "times": dict(stats.times), "dropped_points": stats.dropped_points,
+                  "frames_with_dropped": stats.frames_with_dropped,
+                  "dump_raw": str(dump_raw) if dump_raw is not None and results else None})
 
 
 @app.command()
 def merge(
     parts: list[Path] = typer.Argument(..., help="Prediction (or GT) .npz files, in frame order."),
     output: Path = typer.Option(..., "--output", "-o", help="Merged .npz to write."),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No message on stderr."),
 ) -> None:
     """Join inference shards (or any fpeval files of one kind) frame-wise into one .npz.
 
@@ -104,8 +109,11 @@ def merge(
     """
     from fpeval import dataset as fds
 
-    out = Output(quiet=quiet)
+    out = Output(json_out, quiet)
     loaded = [fds.load(p) for p in parts]
     merged = fds.concatenate(loaded, [str(p) for p in parts])
     fds.save(merged, output)
     out.info(f"{len(parts)} files, {merged.num_frames} frames, {merged.num_boxes} boxes -> {output}")
+    if json_out:
+        out.json({"output": str(output), "parts": [str(p) for p in parts], "frames": merged.num_frames,
+                  "boxes": merged.num_boxes})

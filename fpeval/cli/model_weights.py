@@ -14,7 +14,7 @@ from fpeval.cli.common import Output
 @app.command("export-weights")
 def export_weights(
     checkpoint: Path = typer.Argument(..., help="Det3D checkpoint (.pth, zip or legacy format; train or deploy form) or a model.npz."),
-    config: str = typer.Option(..., "--config", "-c", help="Model YAML, or a shipped config name (nuscenes_fastpillars_6631, waymo_fastpillars_6631, tiny)."),
+    config: str = typer.Option(..., "--config", "-c", metavar="NAME|PATH", help="Model YAML, or a shipped config name (nuscenes_fastpillars_6631, waymo_fastpillars_6631, tiny)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output model.npz (fused float32 weights + the config)."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No messages on stderr."),

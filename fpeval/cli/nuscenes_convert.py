@@ -15,8 +15,8 @@ from fpeval.cli.common import Output
 @convert_app.command("nuscenes")
 def convert_nuscenes(
     dataroot: Path = typer.Argument(..., help="nuScenes dataroot (holds <version>/*.json and maps/)."),
-    version: str = typer.Option("v1.0-trainval", "--version", help="Table folder: v1.0-trainval, v1.0-mini, v1.0-test, ..."),
-    split: str = typer.Option("val", "--split", help="A devkit split (val, train, mini_val, ...) or one of <version>/splits.json."),
+    version: str = typer.Option("v1.0-trainval", "--version", metavar="NAME", help="Table folder: v1.0-trainval, v1.0-mini, v1.0-test, ..."),
+    split: str = typer.Option("val", "--split", metavar="NAME", help="A devkit split (val, train, mini_val, ...) or one of <version>/splits.json."),
     output: Path = typer.Option(..., "--output", "-o", help="Ground-truth .npz to write."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or table on stderr."),
@@ -75,6 +75,7 @@ def export_nuscenes(
     preds: Path = typer.Argument(..., help="nuScenes predictions .npz (global frame)."),
     output: Path = typer.Option(..., "--output", "-o", help="Results JSON to write (official submission format)."),
     gt: Path | None = typer.Option(None, "--gt", help="Ground truth of the split: samples without predictions are written as []."),
+    json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No message on stderr."),
 ) -> None:
     """Write predictions as an official nuScenes results JSON (sample order and values kept).
@@ -83,9 +84,11 @@ def export_nuscenes(
     """
     from fpeval.converters import nuscenes_results
 
-    out = Output(False, quiet)
+    out = Output(json_out, quiet)
     ds = dataset.load(preds)
     gt_ds = dataset.load(gt) if gt is not None else None
     doc = nuscenes_results.results_document(ds, gt_ds, name=str(preds))
     nuscenes_results.write_results(doc, output)
     out.info(f"wrote {output}: {len(doc['results'])} samples, {ds.num_boxes} boxes")
+    if json_out:
+        out.json({"output": str(output), "samples": len(doc["results"]), "boxes": ds.num_boxes})

@@ -9,7 +9,7 @@ import typer
 
 from fpeval import dataset
 from fpeval.cli.app import convert_app, export_app
-from fpeval.cli.common import Output
+from fpeval.cli.common import Output, require_output
 
 
 class Kind(str, Enum):
@@ -20,9 +20,11 @@ class Kind(str, Enum):
 @convert_app.command("waymo")
 def convert_waymo(
     src: list[Path] = typer.Argument(..., help="Objects .bin file(s), v1 .tfrecord segment(s) or folders of them, or a v2 folder (holding lidar_box/)."),
-    out_path: Path = typer.Option(..., "--out", "-o", help="The fpeval .npz to write."),
+    output: Path | None = typer.Option(None, "--output", "-o", help="The fpeval .npz to write (required)."),
+    out_alias: Path | None = typer.Option(None, "--out", hidden=True),
     kind: Kind | None = typer.Option(None, "--kind", help="Objects .bin only: ground truth or predictions (default: decided from the fields present)."),
     no_verify_crc: bool = typer.Option(False, "--no-verify-crc", help=".tfrecord: skip the CRC32C checks."),
+    json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr."),
 ) -> None:
     """Convert Waymo ground truth or predictions into an fpeval .npz.
@@ -34,7 +36,8 @@ def convert_waymo(
     """
     from fpeval.converters.waymo_sources import classify, read_sources
 
-    out = Output(quiet=quiet)
+    out_path = require_output(output, out_alias)
+    out = Output(json_out, quiet)
     sources = classify(src)
     warnings: list[str] = []
     with out.progress(f"reading {sources.type}", sources.total, unit=sources.unit) as advance:
@@ -43,13 +46,19 @@ def convert_waymo(
     for w in warnings:
         out.info(f"note: {w}")
     out.info(f"wrote {out_path}: {ds.meta.kind}, {ds.num_frames} frames, {ds.num_boxes} boxes (from {len(sources.paths)} {sources.type} source(s))")
+    if json_out:
+        out.json({"output": str(out_path), "kind": ds.meta.kind, "source_type": sources.type,
+                  "sources": [str(p) for p in sources.paths], "frames": ds.num_frames, "boxes": ds.num_boxes,
+                  "warnings": warnings})
 
 
 @export_app.command("waymo")
 def export_waymo(
     npz: Path = typer.Argument(..., help="An fpeval .npz of Waymo predictions (or ground truth)."),
-    out_path: Path = typer.Option(..., "--out", "-o", help="The Objects .bin to write (sharded as NAME-00000-of-0000N.bin past --max-shard-bytes)."),
-    max_shard_bytes: float = typer.Option(1.5e9, help="Start a new shard before a file would exceed this size."),
+    output: Path | None = typer.Option(None, "--output", "-o", help="The Objects .bin to write (required; sharded as NAME-00000-of-0000N.bin past --max-shard-bytes)."),
+    out_alias: Path | None = typer.Option(None, "--out", hidden=True),
+    max_shard_bytes: float = typer.Option(1.5e9, "--max-shard-bytes", metavar="BYTES", min=1, help="Start a new shard before a file would exceed this size."),
+    json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr."),
 ) -> None:
     """Write an fpeval .npz as a Waymo Objects .bin the official tools read.
@@ -58,10 +67,14 @@ def export_waymo(
     """
     from fpeval.converters.waymo_objects import write_objects
 
-    out = Output(quiet=quiet)
+    out_path = require_output(output, out_alias)
+    out = Output(json_out, quiet)
     ds = dataset.load(npz)
     with out.progress("writing objects", ds.num_boxes, unit="boxes") as advance:
-        files = write_objects(ds, out_path, max_bytes=max_shard_bytes, progress=advance)
+        files = write_objects(ds, out_path, max_bytes=max_shard_bytes, progress=advance, source=str(npz))
     for f in files:
         out.info(f"wrote {f} ({f.stat().st_size} bytes)")
     out.info(f"{ds.num_boxes} objects in {ds.num_frames} frames, {len(files)} file(s)")
+    if json_out:
+        out.json({"input": str(npz), "files": [{"path": str(f), "bytes": f.stat().st_size} for f in files],
+                  "objects": ds.num_boxes, "frames": ds.num_frames})
