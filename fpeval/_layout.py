@@ -42,4 +42,6 @@ def install(package_dir: str) -> None:
     if not all(os.path.isfile(os.path.join(root, name, "__init__.py")) for name in MAPPED):
         return
     if not any(isinstance(f, CheckoutFinder) for f in sys.meta_path):
-        sys.meta_path.append(CheckoutFinder(root))
+        # First: an editable install of another checkout (its finder maps these names to its
+        # own folders) must not serve this checkout's fpeval with that checkout's converters.
+        sys.meta_path.insert(0, CheckoutFinder(root))

@@ -1,38 +1,26 @@
-"""``fpeval inspect``: what an fpeval .npz holds."""
+"""``fpeval inspect``: what any file fpeval reads is and holds."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.table import Table
 
-from fpeval import dataset
 from fpeval.cli.app import app
 from fpeval.cli.common import Output
-from fpeval.summary import summarize
+from fpeval.summary import summarize_file
+
+DATASET_TYPES = ("dataset", "waymo_objects", "tfrecord", "waymo_v2")
 
 
 def _fmt_range(r: list[float] | None, digits: int = 3) -> str:
     return "-" if r is None else f"{r[0]:.{digits}f} .. {r[1]:.{digits}f}"
 
 
-@app.command()
-def inspect(
-    file: Path = typer.Argument(..., help="An fpeval .npz (ground truth or predictions)."),
-    json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No table on stderr."),
-) -> None:
-    """Validate FILE and summarise it: frames, boxes per class, score range, box frame.
-
-    Example: fpeval inspect gt.npz --json
-    """
-    out = Output(json_out, quiet)
-    info = summarize(dataset.load(file))
-    if json_out:
-        out.json(info)
-        return
-    head = Table(title=f"{file}", show_header=False)
+def _dataset_tables(info: dict[str, Any]) -> list[Table]:
+    head = Table(title=f"{info['path']} ({info['description']})", show_header=False)
     for key in ("kind", "dataset", "box_frame", "source", "frames", "boxes", "empty_frames"):
         head.add_row(key, str(info[key]))
     bpf = info["boxes_per_frame"]
@@ -43,7 +31,6 @@ def inspect(
     head.add_row("sweeps / bike racks", f"{info['sweeps']} / {info['bike_racks']}")
     if info["optional_columns"]:
         head.add_row("optional columns", ", ".join(info["optional_columns"]))
-    out.table(head)
     cls = Table(title="boxes per class")
     cls.add_column("class")
     cls.add_column("boxes", justify="right")
@@ -54,4 +41,40 @@ def inspect(
         if info["kind"] == "pred":
             row.append(_fmt_range(entry["score_range"]))
         cls.add_row(*row)
-    out.table(cls)
+    return [head, cls]
+
+
+def _generic_table(info: dict[str, Any]) -> Table:
+    table = Table(title=f"{info['path']} ({info['description']})", show_header=False)
+    for key, value in info.items():
+        if key in ("path", "description"):
+            continue
+        if isinstance(value, dict) and value and all(not isinstance(v, (dict, list)) or k for k, v in value.items()):
+            for sub, v in value.items():
+                table.add_row(f"{key}: {sub}", _fmt_range(v) if key == "ranges" else str(v))
+        else:
+            table.add_row(key, str(value))
+    return table
+
+
+@app.command()
+def inspect(
+    file: Path = typer.Argument(..., help="Any file fpeval reads: fpeval .npz, Waymo Objects .bin, .tfrecord, v2 parquet folder, nuScenes results JSON or dataroot, checkpoint .pth, model.npz, point .bin / .npy."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No table on stderr."),
+) -> None:
+    """Tell what FILE is (by content) and summarise it: frames, boxes per class, score range...
+
+    \b
+    Examples:
+      fpeval inspect gt.npz --json
+      fpeval inspect preds.bin        (an Objects .bin or a point cloud: told apart by content)
+    """
+    out = Output(json_out, quiet)
+    info = summarize_file(file)
+    if json_out:
+        out.json(info)
+        return
+    tables = _dataset_tables(info) if info["type"] in DATASET_TYPES else [_generic_table(info)]
+    for table in tables:
+        out.table(table)
