@@ -458,6 +458,10 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
     det = detection_data()
     root = Path(dataroot)
     table_dir = root / version
+    if not root.exists():
+        raise InputError(str(root), "no such folder (the nuScenes dataroot)")
+    if not root.is_dir():
+        raise InputError(str(root), "not a folder (a nuScenes dataroot is the folder holding <version>/*.json)")
     if not table_dir.is_dir():
         raise InputError(str(table_dir), f"no tables for version '{version}' (folder missing)")
     for name in TABLES:

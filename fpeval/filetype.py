@@ -39,7 +39,7 @@ def read_head(path: str | os.PathLike[str], n: int = 64, what: str = "file") -> 
     except FileNotFoundError:
         raise InputError(str(p), "no such file") from None
     except IsADirectoryError:
-        raise InputError(str(p), f"is a folder, expected a {what}") from None
+        raise InputError(str(p), f"is a folder (expected: {what})") from None
     except PermissionError:
         raise InputError(str(p), "permission denied") from None
 

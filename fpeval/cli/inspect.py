@@ -68,7 +68,7 @@ def inspect(
     \b
     Examples:
       fpeval inspect gt.npz --json
-      fpeval inspect preds.bin        (an Objects .bin or a point cloud: told apart by content)
+      fpeval inspect preds.bin   (Objects .bin or point cloud: told by content)
     """
     out = Output(json_out, quiet)
     info = summarize_file(file)

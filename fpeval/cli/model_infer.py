@@ -45,7 +45,8 @@ def infer(
 
     Examples:
       fpeval infer --numpy --weights model.npz --points scan.bin -o preds.npz
-      fpeval infer --numpy --weights latest.pth --dataset nusc_val.npz --dataroot /data/nuscenes -o preds.npz
+      fpeval infer --numpy --weights latest.pth --dataset nusc_val.npz \\
+        --dataroot /data/nuscenes -o preds.npz
     """
     from fpeval import dataset as fds
     from fpeval.atomic import atomic_output

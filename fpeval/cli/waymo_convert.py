@@ -31,8 +31,8 @@ def convert_waymo(
 
     Examples:
       fpeval convert waymo preds.bin -o preds.npz
-      fpeval convert waymo validation/ -o gt.npz            (a folder of .tfrecord segments)
-      fpeval convert waymo waymo_v2/validation -o gt.npz    (v2: lidar_box/ + vehicle_pose/)
+      fpeval convert waymo validation/ -o gt.npz          (.tfrecord segments)
+      fpeval convert waymo waymo_v2/validation -o gt.npz  (v2: lidar_box/)
     """
     from fpeval.converters.waymo_sources import classify, read_sources
 

@@ -1,0 +1,311 @@
+"""One CLI contract for every verb (docs/cli.md), the verbs enumerated from the typer app.
+
+For every verb: ``--help`` at 80 columns is whole (no cut option names, no ``…``, no ``<bool>``);
+``--json`` prints one parseable document; usage errors exit 2 with the usage line; a matrix of
+wrong inputs (missing, empty, ``.npy``, text renamed ``.npz``, JSON, an Objects ``.bin``, a folder)
+exits 1 with one line naming the wrong file, no traceback and no output file; outputs get the
+permissions ``open()`` gives. A new verb fails ``test_every_verb_has_a_contract_case`` until it
+is given a case below.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fpeval import dataset
+from fpeval.cli import main
+from fpeval.cli.app import build_command, iter_verbs
+
+ROOT = Path(__file__).resolve().parents[1]
+SCORE_XFAIL = pytest.mark.xfail(strict=False, reason="score is being moved to protocol plug-ins")
+
+
+def run(capsys, *args: object) -> tuple[int, str, str]:
+    """``fpeval ARGS`` in-process through the real entry point (its error guard included)."""
+    capsys.readouterr()
+    try:
+        main([str(a) for a in args])
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# ---- inputs -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    """Good inputs of every kind and the wrong-input matrix (``bad_*``)."""
+    from fpeval.converters.waymo_objects import write_objects
+    from fpeval.demo.model import demo_scene, seeded_weights
+    from fpeval.model.config import load_config
+    from fpeval.model.weights import export_fused
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+    from fpeval.synthetic_nuscenes import (
+        NuScenesSpec,
+        ResultsSpec,
+        synthetic_results,
+        write_dataroot,
+        write_results,
+    )
+
+    d = tmp_path_factory.mktemp("inputs")
+    spec = SceneSpec(frames=3, gt_per_frame=10, pred_per_frame=20, seed=3)
+    gt = synthetic_ground_truth(spec)
+    f = {"gt": d / "gt.npz", "pred": d / "pred.npz", "objects": d / "pred.bin"}
+    dataset.save(gt, f["gt"])
+    dataset.save(synthetic_predictions(gt, spec), f["pred"])
+    write_objects(dataset.load(f["pred"]), f["objects"])
+
+    from fpeval.converters.nuscenes_tables import convert_tables
+
+    f["dataroot"] = d / "nuscenes"
+    nspec = NuScenesSpec(version="v1.0-mini", scenes={"mini_val": 1, "mini_train": 1}, samples_per_scene=3,
+                         annotations_per_sample=5, seed=1)
+    write_dataroot(f["dataroot"], nspec)
+    ngt = convert_tables(f["dataroot"], "v1.0-mini", "mini_val")
+    f["nus_gt"], f["nus_results"], f["nus_pred"] = d / "nus_gt.npz", d / "nus_results.json", d / "nus_pred.npz"
+    dataset.save(ngt, f["nus_gt"])
+    write_results(f["nus_results"], synthetic_results(ngt, ResultsSpec(seed=1)))
+    from fpeval.converters.nuscenes_results import read_results
+
+    dataset.save(read_results(f["nus_results"], ngt), f["nus_pred"])
+
+    cfg = load_config("tiny")
+    f["model"] = d / "model.npz"
+    export_fused(f["model"], seeded_weights(cfg), cfg)
+    points, _, _ = demo_scene(cfg, n_objects=2)
+    f["points"] = d / "scan.npy"
+    np.save(f["points"], points[::8])
+
+    bad = d / "bad"
+    bad.mkdir()
+    f["bad_missing"] = bad / "missing.npz"
+    (bad / "empty.npz").write_bytes(b"")
+    f["bad_empty"] = bad / "empty.npz"
+    np.save(bad / "array.npy", np.arange(10.0))
+    f["bad_npy"] = bad / "array.npy"
+    (bad / "text.npz").write_text("frame_id,x,y\n0,1,2\n")
+    f["bad_text_npz"] = bad / "text.npz"
+    (bad / "doc.json").write_text('{"hello": [1, 2, 3]}\n')
+    f["bad_json"] = bad / "doc.json"
+    f["bad_objects_bin"] = bad / "objects.bin"
+    f["bad_objects_bin"].write_bytes(f["objects"].read_bytes())
+    (bad / "folder").mkdir()
+    f["bad_folder"] = bad / "folder"
+    return f
+
+
+BAD_KINDS = ("missing", "empty", "npy", "text_npz", "json", "objects_bin", "folder")
+
+
+@dataclass
+class Case:
+    """How a verb is run: ``ok`` a valid command line (``{out}`` = the output file, names of
+    :func:`files` in braces); ``slots`` command lines with ``{bad}`` where a wrong input goes,
+    each with the wrong kinds that are valid there (skipped) and those expected to fail (xfail)."""
+
+    ok: list[str]
+    out_suffix: str = ".npz"
+    slots: list[tuple[list[str], tuple[str, ...], tuple[str, ...]]] = field(default_factory=list)
+    usage: list[list[str]] = field(default_factory=list)
+    xfail_json: bool = False
+
+
+CASES: dict[tuple[str, ...], Case] = {
+    ("demo",): Case(ok=["demo", "--workdir", "{outdir}", "--json"], usage=[["demo", "--workdir", "{gt}"]]),
+    ("inspect",): Case(ok=["inspect", "{gt}", "--json"],
+                       slots=[(["inspect", "{bad}"], ("npy", "objects_bin"), ())]),
+    ("merge",): Case(ok=["merge", "{pred}", "-o", "{out}", "--json"],
+                     slots=[(["merge", "{bad}", "-o", "{out}"], (), ()),
+                            (["merge", "{pred}", "{bad}", "-o", "{out}"], (), ())]),
+    ("score",): Case(ok=["score", "{pred}", "{gt}", "--json", "-q"],
+                     slots=[(["score", "{bad}", "{gt}"], ("objects_bin",), ()),
+                            (["score", "{pred}", "{bad}"], (), ("json",))],
+                     usage=[["score", "{nus_results}", "{nus_gt}", "--breakdown", "range"]]),
+    ("infer",): Case(ok=["infer", "--numpy", "--weights", "{model}", "--points", "{points}", "-o", "{out}", "--json"],
+                     slots=[(["infer", "--weights", "{bad}", "--points", "{points}", "-o", "{out}"], (), ()),
+                            (["infer", "--weights", "{model}", "--points", "{bad}", "-o", "{out}"], ("objects_bin",), ()),
+                            (["infer", "--weights", "{model}", "--dataset", "{bad}", "--dataroot", "{dataroot}", "-o", "{out}"], (), ())],
+                     usage=[["infer", "--weights", "{model}", "-o", "{out}"],
+                            ["infer", "--weights", "{model}", "--points", "{points}", "--dataset", "{nus_gt}", "-o", "{out}"],
+                            ["infer", "--weights", "{model}", "--dataset", "{nus_gt}", "-o", "{out}"],
+                            ["infer", "--weights", "{model}", "--points", "{points}", "--shard", "2of3", "-o", "{out}"]]),
+    ("export-weights",): Case(ok=["export-weights", "{model}", "--config", "tiny", "-o", "{out}", "--json"],
+                              slots=[(["export-weights", "{bad}", "--config", "tiny", "-o", "{out}"], (), ())]),
+    ("convert", "waymo"): Case(ok=["convert", "waymo", "{objects}", "-o", "{out}", "--json"],
+                               slots=[(["convert", "waymo", "{bad}", "-o", "{out}"], ("objects_bin",), ())],
+                               usage=[["convert", "waymo", "{objects}"]]),
+    ("convert", "nuscenes"): Case(ok=["convert", "nuscenes", "{dataroot}", "--version", "v1.0-mini", "--split", "mini_val", "-o", "{out}", "--json"],
+                                  slots=[(["convert", "nuscenes", "{bad}", "--version", "v1.0-mini", "--split", "mini_val", "-o", "{out}"], (), ())]),
+    ("convert", "nuscenes-results"): Case(ok=["convert", "nuscenes-results", "{nus_results}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
+                                          slots=[(["convert", "nuscenes-results", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], (), ()),
+                                                 (["convert", "nuscenes-results", "{nus_results}", "--gt", "{bad}", "-o", "{out}"], (), ())]),
+    ("export", "waymo"): Case(ok=["export", "waymo", "{pred}", "-o", "{out}", "--json"], out_suffix=".bin",
+                              slots=[(["export", "waymo", "{bad}", "-o", "{out}"], (), ()),
+                                     (["export", "waymo", "{nus_pred}", "-o", "{out}"], (), ())],
+                              usage=[["export", "waymo", "{pred}"]]),
+    ("export", "nuscenes"): Case(ok=["export", "nuscenes", "{nus_pred}", "--gt", "{nus_gt}", "-o", "{out}", "--json"], out_suffix=".json",
+                                 slots=[(["export", "nuscenes", "{bad}", "-o", "{out}"], (), ()),
+                                        (["export", "nuscenes", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], (), ())]),
+}
+
+VERBS = iter_verbs()
+
+
+def _fill(words: list[str], files: dict[str, Path], **extra: Path) -> list[str]:
+    names = {k: str(v) for k, v in files.items()} | {k: str(v) for k, v in extra.items()}
+    return [w.format(**names) if "{" in w else w for w in words]
+
+
+def _find(verb: tuple[str, ...]):
+    cmd = build_command()
+    for word in verb:
+        cmd = cmd.commands[word]
+    return cmd
+
+
+# ---- structure --------------------------------------------------------------------------------
+def test_every_verb_has_a_contract_case():
+    assert set(VERBS) == set(CASES), "give each new verb a Case in tests/test_cli_contract.py"
+
+
+def test_cli_package_exposes_main_only_and_has_no_import_cycle():
+    import fpeval.cli
+
+    assert fpeval.cli.__all__ == ["main"]
+    # the app module imports no command module; a fresh interpreter imports each command module alone
+    code = ("import importlib, sys; import fpeval.cli.app as a; "
+            "assert not [m for m in sys.modules if m.startswith('fpeval.cli.') and m.split('.')[-1] in a.COMMAND_MODULES]; "
+            "[importlib.import_module('fpeval.cli.' + m) for m in a.COMMAND_MODULES]")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+
+def test_version(capsys):
+    import fpeval
+
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and out.strip() == f"fpeval {fpeval.__version__}"
+
+
+# ---- help ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("verb", [(), *sorted({v[:1] for v in VERBS if len(v) > 1}), *VERBS], ids=lambda v: " ".join(v) or "fpeval")
+def test_help_is_whole_at_80_columns(capsys, monkeypatch, verb):
+    monkeypatch.setenv("COLUMNS", "80")
+    code, out, err = run(capsys, *verb, "--help")
+    assert code == 0, err
+    assert "…" not in out and "<bool>" not in out
+    assert max(len(line) for line in out.splitlines()) <= 80
+    cmd = _find(verb)
+    for param in cmd.params:
+        if getattr(param, "hidden", False):
+            continue
+        for name in [*param.opts, *param.secondary_opts]:
+            if name.startswith("-"):
+                assert name in out, f"option {name} missing from the help of {' '.join(verb)}"
+    for sub in getattr(cmd, "commands", {}):
+        assert sub in out
+
+
+# ---- --json -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("verb", sorted(CASES), ids=" ".join)
+def test_json_parses_and_outputs_get_open_permissions(capsys, files, tmp_path, verb):
+    case = CASES[verb]
+    out_path = tmp_path / f"out{case.out_suffix}"
+    old = os.umask(0o022)
+    try:
+        code, out, err = run(capsys, *_fill(case.ok, files, out=out_path, outdir=tmp_path / "demo"))
+    finally:
+        os.umask(old)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert isinstance(doc, (dict, list))
+    if "{out}" in case.ok:
+        assert out_path.exists()
+        assert out_path.stat().st_mode & 0o777 == 0o644
+        assert doc.get("output", doc.get("files", [{}])[0].get("path")) == str(out_path)
+
+
+# ---- usage errors ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("verb", sorted(CASES), ids=" ".join)
+def test_unknown_option_and_missing_argument_exit_2(capsys, verb):
+    code, _, err = run(capsys, *verb, "--no-such-option")
+    assert code == 2 and "Usage:" in err and "Traceback" not in err
+    if any(p.required for p in _find(verb).params):
+        code, _, err = run(capsys, *verb)
+        assert code == 2 and "Usage:" in err, err
+
+
+USAGE = [(verb, i) for verb, case in sorted(CASES.items()) for i in range(len(case.usage))]
+
+
+@pytest.mark.parametrize("verb,i", [pytest.param(v, i, marks=[SCORE_XFAIL] if v == ("score",) else [])
+                                    for v, i in USAGE], ids=[f"{' '.join(v)}-{i}" for v, i in USAGE])
+def test_usage_errors_exit_2(capsys, files, tmp_path, verb, i):
+    out_path = tmp_path / "out.npz"
+    code, out, err = run(capsys, *_fill(CASES[verb].usage[i], files, out=out_path))
+    assert code == 2, err
+    assert "Usage:" in err and "Traceback" not in err
+    assert not out_path.exists()
+
+
+# ---- wrong inputs ---------------------------------------------------------------------------------
+def _matrix():
+    for verb, case in sorted(CASES.items()):
+        for s, (words, valid, expected_fail) in enumerate(case.slots):
+            kinds = BAD_KINDS if "{bad}" in words else ("wrong_dataset",)
+            for kind in kinds:
+                if kind in valid:
+                    continue
+                marks = [SCORE_XFAIL] if kind in expected_fail else []
+                yield pytest.param(verb, s, kind, marks=marks, id=f"{' '.join(verb)}-{s}-{kind}")
+
+
+@pytest.mark.parametrize("verb,slot,kind", list(_matrix()))
+def test_wrong_input_is_one_line_naming_the_file(capsys, files, tmp_path, verb, slot, kind):
+    case = CASES[verb]
+    words = case.slots[slot][0]
+    out_path = tmp_path / f"out{case.out_suffix}"
+    bad = files.get(f"bad_{kind}", files["nus_pred"])
+    code, out, err = run(capsys, *_fill(words, files, out=out_path, bad=bad))
+    assert code == 1, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fpeval: error: "), err
+    assert f"fpeval: error: {bad}" in lines[0], f"the error does not start by naming {bad}: {lines[0]}"
+    assert "Traceback" not in err and out == ""
+    assert not out_path.exists() and not list(tmp_path.iterdir()), "output (or a temporary) left behind"
+
+
+# ---- the demo keeps what it tells the user to use ------------------------------------------------------
+def test_demo_files_and_printed_commands_work(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run(capsys, "demo", "--json")
+    assert code == 0, err
+    assert "fpeval-demo" in err.splitlines()[0]  # the default folder is said first
+    doc = json.loads(out)
+    assert doc["workdir"] == "fpeval-demo"
+    paths = [p for s in doc["sections"] for p in s["files"].values()]
+    assert paths and all(Path(p).exists() for p in paths)
+    commands = [c for s in doc["sections"] for c in s["commands"]]
+    assert any(c.startswith("fpeval score ") for c in commands)
+    for command in commands:
+        assert f"try: {command}" in err  # printed as the user sees it, on one line
+        if command.startswith("fpeval score "):
+            words = shlex.split(command)
+            code, out, err2 = run(capsys, *words[1:], "--json", "-q")
+            assert code == 0, err2
+            assert json.loads(out)
+    # and from a shell, the way the user runs it
+    score = next(c for c in commands if c.startswith("fpeval score "))
+    proc = subprocess.run([sys.executable, "-m", "fpeval", *shlex.split(score)[1:], "-q"], cwd=tmp_path,
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr
