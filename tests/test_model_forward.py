@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -394,7 +395,9 @@ def test_multi_sweep_cloud_follows_the_official_loader(tmp_path):
 # ---- CLI --------------------------------------------------------------------------------------
 def run_cli(*args, cwd=None):
     cmd = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()", *map(str, args)]
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+    # this checkout's fpeval even from another cwd (where an installed fpeval would be imported)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
 
 
 @pytest.fixture(scope="module")
