@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -396,7 +397,9 @@ def test_multi_sweep_cloud_follows_the_official_loader(tmp_path):
 # ---- CLI --------------------------------------------------------------------------------------
 def run_cli(*args, cwd=None):
     cmd = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()", *map(str, args)]
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+    # this checkout's fpeval even from another cwd (where an installed fpeval would be imported)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -483,10 +486,6 @@ def test_cli_points_empty_nan_and_dump_raw(tmp_path, tiny_model):
     (["--points", "nope.bin"], "no such point file"),
     (["--points", "bad.bin"], "not a whole number"),
     (["--points", "wide.npy"], "columns, the model takes 5"),
-    (["--points", "a.npy", "--dataset", "gt.npz"], "exactly one of"),
-    (["--points", "a.npy", "--shard", "3/2"], "1 <= K <= N"),
-    (["--points", "a.npy", "--shard", "x"], "K/N"),
-    (["--dataset", "gt.npz"], "--dataroot"),
 ])
 def test_cli_bad_input_is_one_line_exit_1(tmp_path, tiny_model, args, needle):
     np.zeros(7, np.float32).tofile(tmp_path / "bad.bin")
@@ -496,6 +495,22 @@ def test_cli_bad_input_is_one_line_exit_1(tmp_path, tiny_model, args, needle):
     assert r.returncode == 1, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fpeval: error:") and needle in lines[0], r.stderr
+    assert not (tmp_path / "out.npz").exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--points", "a.npy", "--dataset", "gt.npz"], "exactly one of"),
+    ([], "exactly one of"),
+    (["--points", "a.npy", "--shard", "3/2"], "1 <= K <= N"),
+    (["--points", "a.npy", "--shard", "x"], "K/N"),
+    (["--dataset", "gt.npz"], "--dataroot"),
+    (["--points", "a.npy", "--limit", "-1"], "--limit"),
+])
+def test_cli_usage_errors_exit_2(tmp_path, tiny_model, args, needle):
+    np.save(tmp_path / "a.npy", random_cloud(100))
+    r = run_cli("infer", "--numpy", "--weights", tiny_model, *args, "-o", tmp_path / "out.npz", cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "Usage:" in r.stderr and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "out.npz").exists()
 
 
@@ -514,7 +529,7 @@ def test_select_frames_and_shards():
 
 def test_demo_step_runs_the_tiny_model(tmp_path):
     from fpeval.demo import STEPS
-    from fpeval.demo_model import step_model
+    from fpeval.demo.model import step_model
 
     assert step_model in STEPS
     section = step_model(tmp_path)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -32,9 +33,14 @@ class Output:
         if not self.quiet:
             stderr.print(renderable)
 
-    def info(self, text: str) -> None:
+    def info(self, text: str, verbatim: bool = False) -> None:
+        """A message on stderr (not with --quiet); ``verbatim``: no markup, never re-wrapped
+        (command lines to copy)."""
         if not self.quiet:
-            stderr.print(text)
+            if verbatim:
+                stderr.print(text, markup=False, soft_wrap=True)
+            else:
+                stderr.print(text)
 
     def summary(self, title: str, doc: dict[str, Any]) -> None:
         """A flat result: JSON on stdout with --json, else a two-column table on stderr."""
@@ -127,6 +133,18 @@ def render_report(out: Output, tables: list[Any], notes: list[str]) -> None:
         out.table(table)
     for note in notes:
         out.info(note.replace("warning:", "[yellow]warning:[/]", 1) if note.startswith("warning:") else note)
+
+
+def require_output(output: Path | None, alias: Path | None) -> Path:
+    """The ``-o/--output`` value, or that of a hidden legacy alias (``--out``); usage error if neither."""
+    import typer
+
+    if output is not None and alias is not None and output != alias:
+        raise typer.BadParameter(f"given twice ('{output}' and '{alias}')", param_hint="'-o' / '--output'")
+    chosen = output if output is not None else alias
+    if chosen is None:
+        raise typer.BadParameter("missing: the file to write", param_hint="'-o' / '--output'")
+    return chosen
 
 
 def fail(message: str, code: int = 1) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 import typer
 
 from fpeval import protocols
-from fpeval.cli import app
+from fpeval.cli.app import app
 from fpeval.cli.common import Output, render_report
 from fpeval.protocols import OptionSpec
 
