@@ -312,13 +312,13 @@ def summarize_file(path: str | Path) -> dict[str, Any]:
         raw = np.fromfile(p, dtype=np.float32).reshape(-1, _POINT_BIN_BYTES // 4)
         return head | _points_summary(raw, "nuscenes_bin")
     if kind == "model":
-        from fpeval.model.weights import load_fused_npz
+        from fpeval.model.weights_npz import load_fused_npz
 
         fused, cfg = load_fused_npz(p)
         return head | {"config": cfg.name, "classes": list(cfg.class_names), "layers": len(fused) // 2,
                        "parameters": int(sum(a.size for a in fused.values()))}
     if kind == "checkpoint":
-        from fpeval.model.weights import read_state_dict
+        from fpeval.model.checkpoint import read_state_dict
 
         sd = read_state_dict(p)
         dtypes = sorted({str(a.dtype) for a in sd.values()})

@@ -26,7 +26,6 @@ from fpeval.cli import main
 from fpeval.cli.app import build_command, iter_verbs
 
 ROOT = Path(__file__).resolve().parents[1]
-SCORE_XFAIL = pytest.mark.xfail(strict=False, reason="score is being moved to protocol plug-ins")
 
 
 def run(capsys, *args: object) -> tuple[int, str, str]:
@@ -48,7 +47,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
     from fpeval.converters.waymo_objects import write_objects
     from fpeval.demo.model import demo_scene, seeded_weights
     from fpeval.model.config import load_config
-    from fpeval.model.weights import export_fused
+    from fpeval.model.weights_npz import export_fused
     from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
     from fpeval.synthetic_nuscenes import (
         NuScenesSpec,
@@ -112,11 +111,11 @@ BAD_KINDS = ("missing", "empty", "npy", "text_npz", "json", "objects_bin", "fold
 class Case:
     """How a verb is run: ``ok`` a valid command line (``{out}`` = the output file, names of
     :func:`files` in braces); ``slots`` command lines with ``{bad}`` where a wrong input goes,
-    each with the wrong kinds that are valid there (skipped) and those expected to fail (xfail)."""
+    each with the wrong kinds that are valid there (skipped)."""
 
     ok: list[str]
     out_suffix: str = ".npz"
-    slots: list[tuple[list[str], tuple[str, ...], tuple[str, ...]]] = field(default_factory=list)
+    slots: list[tuple[list[str], tuple[str, ...]]] = field(default_factory=list)
     usage: list[list[str]] = field(default_factory=list)
     xfail_json: bool = False
 
@@ -124,39 +123,39 @@ class Case:
 CASES: dict[tuple[str, ...], Case] = {
     ("demo",): Case(ok=["demo", "--workdir", "{outdir}", "--json"], usage=[["demo", "--workdir", "{gt}"]]),
     ("inspect",): Case(ok=["inspect", "{gt}", "--json"],
-                       slots=[(["inspect", "{bad}"], ("npy", "objects_bin"), ())]),
+                       slots=[(["inspect", "{bad}"], ("npy", "objects_bin"))]),
     ("merge",): Case(ok=["merge", "{pred}", "-o", "{out}", "--json"],
-                     slots=[(["merge", "{bad}", "-o", "{out}"], (), ()),
-                            (["merge", "{pred}", "{bad}", "-o", "{out}"], (), ())]),
+                     slots=[(["merge", "{bad}", "-o", "{out}"], ()),
+                            (["merge", "{pred}", "{bad}", "-o", "{out}"], ())]),
     ("score",): Case(ok=["score", "{pred}", "{gt}", "--json", "-q"],
-                     slots=[(["score", "{bad}", "{gt}"], ("objects_bin",), ()),
-                            (["score", "{pred}", "{bad}"], (), ("json",))],
+                     slots=[(["score", "{bad}", "{gt}"], ("objects_bin",)),
+                            (["score", "{pred}", "{bad}"], ())],
                      usage=[["score", "{nus_results}", "{nus_gt}", "--breakdown", "range"]]),
     ("infer",): Case(ok=["infer", "--numpy", "--weights", "{model}", "--points", "{points}", "-o", "{out}", "--json"],
-                     slots=[(["infer", "--weights", "{bad}", "--points", "{points}", "-o", "{out}"], (), ()),
-                            (["infer", "--weights", "{model}", "--points", "{bad}", "-o", "{out}"], ("objects_bin",), ()),
-                            (["infer", "--weights", "{model}", "--dataset", "{bad}", "--dataroot", "{dataroot}", "-o", "{out}"], (), ())],
+                     slots=[(["infer", "--weights", "{bad}", "--points", "{points}", "-o", "{out}"], ()),
+                            (["infer", "--weights", "{model}", "--points", "{bad}", "-o", "{out}"], ("objects_bin",)),
+                            (["infer", "--weights", "{model}", "--dataset", "{bad}", "--dataroot", "{dataroot}", "-o", "{out}"], ())],
                      usage=[["infer", "--weights", "{model}", "-o", "{out}"],
                             ["infer", "--weights", "{model}", "--points", "{points}", "--dataset", "{nus_gt}", "-o", "{out}"],
                             ["infer", "--weights", "{model}", "--dataset", "{nus_gt}", "-o", "{out}"],
                             ["infer", "--weights", "{model}", "--points", "{points}", "--shard", "2of3", "-o", "{out}"]]),
     ("export-weights",): Case(ok=["export-weights", "{model}", "--config", "tiny", "-o", "{out}", "--json"],
-                              slots=[(["export-weights", "{bad}", "--config", "tiny", "-o", "{out}"], (), ())]),
+                              slots=[(["export-weights", "{bad}", "--config", "tiny", "-o", "{out}"], ())]),
     ("convert", "waymo"): Case(ok=["convert", "waymo", "{objects}", "-o", "{out}", "--json"],
-                               slots=[(["convert", "waymo", "{bad}", "-o", "{out}"], ("objects_bin",), ())],
+                               slots=[(["convert", "waymo", "{bad}", "-o", "{out}"], ("objects_bin",))],
                                usage=[["convert", "waymo", "{objects}"]]),
     ("convert", "nuscenes"): Case(ok=["convert", "nuscenes", "{dataroot}", "--version", "v1.0-mini", "--split", "mini_val", "-o", "{out}", "--json"],
-                                  slots=[(["convert", "nuscenes", "{bad}", "--version", "v1.0-mini", "--split", "mini_val", "-o", "{out}"], (), ())]),
+                                  slots=[(["convert", "nuscenes", "{bad}", "--version", "v1.0-mini", "--split", "mini_val", "-o", "{out}"], ())]),
     ("convert", "nuscenes-results"): Case(ok=["convert", "nuscenes-results", "{nus_results}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
-                                          slots=[(["convert", "nuscenes-results", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], (), ()),
-                                                 (["convert", "nuscenes-results", "{nus_results}", "--gt", "{bad}", "-o", "{out}"], (), ())]),
+                                          slots=[(["convert", "nuscenes-results", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
+                                                 (["convert", "nuscenes-results", "{nus_results}", "--gt", "{bad}", "-o", "{out}"], ())]),
     ("export", "waymo"): Case(ok=["export", "waymo", "{pred}", "-o", "{out}", "--json"], out_suffix=".bin",
-                              slots=[(["export", "waymo", "{bad}", "-o", "{out}"], (), ()),
-                                     (["export", "waymo", "{nus_pred}", "-o", "{out}"], (), ())],
+                              slots=[(["export", "waymo", "{bad}", "-o", "{out}"], ()),
+                                     (["export", "waymo", "{nus_pred}", "-o", "{out}"], ())],
                               usage=[["export", "waymo", "{pred}"]]),
     ("export", "nuscenes"): Case(ok=["export", "nuscenes", "{nus_pred}", "--gt", "{nus_gt}", "-o", "{out}", "--json"], out_suffix=".json",
-                                 slots=[(["export", "nuscenes", "{bad}", "-o", "{out}"], (), ()),
-                                        (["export", "nuscenes", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], (), ())]),
+                                 slots=[(["export", "nuscenes", "{bad}", "-o", "{out}"], ()),
+                                        (["export", "nuscenes", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], ())]),
 }
 
 VERBS = iter_verbs()
@@ -248,8 +247,7 @@ def test_unknown_option_and_missing_argument_exit_2(capsys, verb):
 USAGE = [(verb, i) for verb, case in sorted(CASES.items()) for i in range(len(case.usage))]
 
 
-@pytest.mark.parametrize("verb,i", [pytest.param(v, i, marks=[SCORE_XFAIL] if v == ("score",) else [])
-                                    for v, i in USAGE], ids=[f"{' '.join(v)}-{i}" for v, i in USAGE])
+@pytest.mark.parametrize("verb,i", USAGE, ids=[f"{' '.join(v)}-{i}" for v, i in USAGE])
 def test_usage_errors_exit_2(capsys, files, tmp_path, verb, i):
     out_path = tmp_path / "out.npz"
     code, out, err = run(capsys, *_fill(CASES[verb].usage[i], files, out=out_path))
@@ -261,13 +259,12 @@ def test_usage_errors_exit_2(capsys, files, tmp_path, verb, i):
 # ---- wrong inputs ---------------------------------------------------------------------------------
 def _matrix():
     for verb, case in sorted(CASES.items()):
-        for s, (words, valid, expected_fail) in enumerate(case.slots):
+        for s, (words, valid) in enumerate(case.slots):
             kinds = BAD_KINDS if "{bad}" in words else ("wrong_dataset",)
             for kind in kinds:
                 if kind in valid:
                     continue
-                marks = [SCORE_XFAIL] if kind in expected_fail else []
-                yield pytest.param(verb, s, kind, marks=marks, id=f"{' '.join(verb)}-{s}-{kind}")
+                yield pytest.param(verb, s, kind, id=f"{' '.join(verb)}-{s}-{kind}")
 
 
 @pytest.mark.parametrize("verb,slot,kind", list(_matrix()))

@@ -15,7 +15,8 @@ import pytest
 
 import fpeval
 
-LEAVES = ("fpeval.dataset", "fpeval.errors", "fpeval.atomic", "fpeval.quaternion")
+LEAVES = ("fpeval.dataset", "fpeval.errors", "fpeval.atomic", "fpeval.quaternion", "fpeval.filetype", "fpeval.jsonio",
+          "fpeval.cache", "fpeval.protocol_data")
 
 
 def _modules() -> dict[str, Path]:

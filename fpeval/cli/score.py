@@ -66,9 +66,9 @@ def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspe
     params = [
         inspect.Parameter("ctx", kw, annotation=typer.Context),
         inspect.Parameter("preds", kw, annotation=Path, default=typer.Argument(
-            ..., metavar="PREDS", help="Predictions: fpeval .npz, Waymo Objects .bin, or nuScenes results .json.")),
+            ..., help="Predictions: fpeval .npz, Waymo Objects .bin, or nuScenes results .json.")),
         inspect.Parameter("gt", kw, annotation=Path, default=typer.Argument(
-            ..., metavar="GT", help="Ground truth: fpeval .npz (or a Waymo Objects .bin).")),
+            ..., help="Ground truth: fpeval .npz (or a Waymo Objects .bin).")),
         inspect.Parameter("json_out", kw, annotation=bool, default=typer.Option(
             False, "--json", help="Print the metrics document as JSON on stdout.")),
         inspect.Parameter("quiet", kw, annotation=bool, default=typer.Option(

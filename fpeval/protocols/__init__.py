@@ -98,7 +98,7 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
         for name in names():
-            if get(name).claims(Path(source)):
+            if get(name).claims(Path(source), role):
                 return get(name)
     return None
 

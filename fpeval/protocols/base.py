@@ -135,8 +135,9 @@ class ScoringProtocol:
     options: ClassVar[tuple[OptionSpec, ...]] = ()
 
     # ---- inputs -------------------------------------------------------------------------
-    def claims(self, path: Path) -> bool:
-        """Whether a file that is not an fpeval .npz is one of this protocol's own formats."""
+    def claims(self, path: Path, role: str) -> bool:
+        """Whether a file that is not an fpeval .npz is one of this protocol's own formats for
+        ``role`` (``"gt"`` or ``"pred"``)."""
         return False
 
     def warm_up(self) -> Any:

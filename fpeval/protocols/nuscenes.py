@@ -43,8 +43,8 @@ class NuScenesProtocol(ScoringProtocol):
         OptionSpec("allow_missing_samples", bool, False, "Score only the samples present in the results."),
     )
 
-    def claims(self, path: Path) -> bool:
-        return path.suffix.lower() == ".json"
+    def claims(self, path: Path, role: str) -> bool:
+        return role == "pred" and path.suffix.lower() == ".json"  # a results JSON; GT is always an npz
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read

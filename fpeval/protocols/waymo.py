@@ -77,8 +77,8 @@ class WaymoProtocol(ScoringProtocol):
                    metavar="PATH"),
     )
 
-    def claims(self, path: Path) -> bool:
-        return path.suffix.lower() == ".bin"
+    def claims(self, path: Path, role: str) -> bool:
+        return path.suffix.lower() == ".bin"  # Objects files hold either side
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
         """Both files at once (decompression releases the GIL) while numba loads its kernels."""
