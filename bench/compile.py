@@ -1,0 +1,227 @@
+"""Benchmark: numba compile cost of a first run, and the fixed cost of a warm one.
+
+    python bench/compile.py                      # Waymo 600 frames, a nuScenes case, the demo
+    python bench/compile.py --repeat 5 --json out.json --skip-demo
+
+Every measured run is a fresh ``fpeval`` process (``python -c 'from fpeval.cli import main'``)
+with ``FPEVAL_CACHE_DIR`` pointing at a folder of its own (``NUMBA_CACHE_DIR`` unset):
+
+* cold: the first run in an empty cache folder (numba compiles every kernel the command uses);
+  numba's ``numba:compile`` events are recorded in that run, giving each kernel's compile seconds
+  (self time: a kernel's nested callees are counted under the callee);
+* warm: ``--repeat`` more runs on the now filled cache (min and median reported);
+* fixed cost: a warm ``fpeval score`` on a one-frame Waymo set (process start to the first frame
+  scored and printed), and ``fpeval --help`` (whether it imports numba at all).
+
+Cases: ``fpeval score preds.bin gt.bin`` on ``--frames`` synthetic Waymo frames (Objects .bin,
+~60 GT and ~200 predictions per frame), ``fpeval score results.json gt.npz`` on a synthetic
+nuScenes val-like split, and ``fpeval demo``. The CPU is shared: the load average is printed
+next to the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+# The fpeval process; with FPEVAL_BENCH_EVENTS set it also records numba's compile events
+# (self time per dispatcher and signature) and whether numba was imported, into that file.
+RUNNER = r"""
+import atexit, json, os, sys, time
+events_path = os.environ.pop("FPEVAL_BENCH_EVENTS", None)
+record = {"compiles": [], "numba_imported": False}
+if events_path:
+    def _dump():
+        record["numba_imported"] = "numba" in sys.modules
+        with open(events_path, "w") as fh:
+            json.dump(record, fh)
+    atexit.register(_dump)
+    if os.environ.pop("FPEVAL_BENCH_LISTEN", None):
+        from numba.core import event as _ev
+
+        class _Compiles(_ev.Listener):
+            def __init__(self):
+                self.stack = []
+            def on_start(self, event):
+                self.stack.append([time.perf_counter(), 0.0])
+            def on_end(self, event):
+                t0, child = self.stack.pop()
+                dur = time.perf_counter() - t0
+                if self.stack:
+                    self.stack[-1][1] += dur
+                d = event.data["dispatcher"]
+                f = d.py_func
+                record["compiles"].append({"kernel": f.__module__ + "." + f.__qualname__,
+                                           "args": str(event.data["args"]), "self": dur - child, "total": dur})
+        _ev.register("numba:compile", _Compiles())
+sys.argv[0] = "fpeval"
+from fpeval.cli import main
+main()
+"""
+
+
+def _env(cache: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["FPEVAL_CACHE_DIR"] = str(cache)
+    env["PYTHONPATH"] = str(ROOT)
+    return env
+
+
+def run(args: list[str], cache: Path, events: Path | None = None, listen: bool = False) -> tuple[float, str, dict]:
+    """(wall seconds, stdout, event record) of one fpeval process."""
+    env = _env(cache)
+    if events is not None:
+        env["FPEVAL_BENCH_EVENTS"] = str(events)
+        if listen:
+            env["FPEVAL_BENCH_LISTEN"] = "1"
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", RUNNER, *args], env=env, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode not in (0,) and args != ["--help"]:
+        raise SystemExit(f"fpeval {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    record = json.loads(events.read_text()) if events is not None else {}
+    return wall, proc.stdout, record
+
+
+def make_data(folder: Path, frames: int) -> None:
+    """Generated in a child process (its own cache folder), so this script never imports numba."""
+    code = r"""
+import sys
+from pathlib import Path
+from fpeval import dataset
+from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+from fpeval.synthetic_nuscenes import NuScenesSpec, ResultsSpec, synthetic_results, write_dataroot, write_results
+from fpeval.converters.waymo_objects import write_objects
+from fpeval.converters.nuscenes_tables import convert_tables
+folder, frames = Path(sys.argv[1]), int(sys.argv[2])
+spec = SceneSpec(frames=frames, gt_per_frame=60, pred_per_frame=200, seed=11)
+gt = synthetic_ground_truth(spec)
+pred = synthetic_predictions(gt, spec)
+write_objects(gt, folder / "waymo_gt.bin")
+write_objects(pred, folder / "waymo_pred.bin")
+tiny = SceneSpec(frames=1, gt_per_frame=60, pred_per_frame=200, seed=12)
+tgt = synthetic_ground_truth(tiny)
+dataset.save(tgt, folder / "tiny_gt.npz")
+dataset.save(synthetic_predictions(tgt, tiny), folder / "tiny_pred.npz")
+nspec = NuScenesSpec(version="v1.0-trainval", scenes={"val": 10}, samples_per_scene=40, annotations_per_sample=40, seed=5)
+write_dataroot(folder / "nusc_root", nspec)
+ngt = convert_tables(folder / "nusc_root", nspec.version, "val")
+dataset.save(ngt, folder / "nusc_gt.npz")
+write_results(folder / "nusc_results.json", synthetic_results(ngt, ResultsSpec(seed=5, false_positives=100)))
+print(gt.num_boxes, pred.num_boxes, ngt.num_frames, ngt.num_boxes)
+"""
+    out = subprocess.run([sys.executable, "-c", code, str(folder), str(frames)], env=_env(folder / "gen-cache"),
+                         cwd=ROOT, check=True, capture_output=True, text=True).stdout.split()
+    print(f"data: Waymo {frames} frames, {out[0]} GT / {out[1]} predictions (.bin); "
+          f"nuScenes {out[2]} samples, {out[3]} GT boxes (results JSON vs gt.npz)")
+
+
+def per_kernel(record: dict) -> dict[str, tuple[int, float]]:
+    """kernel -> (specialisations compiled, self seconds)."""
+    out: dict[str, tuple[int, float]] = {}
+    for c in record.get("compiles", []):
+        n, s = out.get(c["kernel"], (0, 0.0))
+        out[c["kernel"]] = (n + 1, s + c["self"])
+    return out
+
+
+def measure_case(name: str, args: list[str], folder: Path, repeat: int) -> dict:
+    cache = folder / f"cache-{name}"
+    shutil.rmtree(cache, ignore_errors=True)
+    cold, out, record = run(args, cache, folder / f"events-{name}.json", listen=True)
+    load_cold = os.getloadavg()
+    warm = [run(args, cache)[0] for _ in range(repeat)]
+    res = {"case": name, "args": args, "cold": cold, "warm_min": min(warm), "warm_median": statistics.median(warm),
+           "load_cold": load_cold, "load_warm": os.getloadavg(), "kernels": per_kernel(record),
+           "compile_seconds": sum(c["self"] for c in record.get("compiles", [])),
+           "specialisations": len(record.get("compiles", []))}
+    if name == "demo":
+        try:
+            doc = json.loads(out)
+            res["demo_waymo_note"] = next(s["notes"][0] for s in doc if s["name"] == "waymo")
+        except (ValueError, StopIteration, KeyError):
+            pass
+    print(f"  {name}: cold {cold:.2f} s, warm min {res['warm_min']:.2f} s / median {res['warm_median']:.2f} s "
+          f"(numba compile {res['compile_seconds']:.1f} s in {res['specialisations']} specialisations; "
+          f"loadavg {' '.join(f'{x:.2f}' for x in res['load_warm'])})", flush=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--repeat", type=int, default=3, help="warm runs per case")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep data and cache folders here")
+    ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="fpeval-bench-compile-") as tmp:
+        folder = args.workdir or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        print(f"loadavg at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} cores)")
+        make_data(folder, args.frames)
+        cases = [
+            ("waymo", ["score", str(folder / "waymo_pred.bin"), str(folder / "waymo_gt.bin"), "--json", "--quiet"]),
+            ("nuscenes", ["score", str(folder / "nusc_results.json"), str(folder / "nusc_gt.npz"), "--json", "--quiet"]),
+        ]
+        if not args.skip_demo:
+            cases.append(("demo", ["demo", "--json", "--quiet"]))
+        results = [measure_case(name, a, folder, args.repeat) for name, a in cases]
+
+        # Fixed cost: warm score of one frame (the Waymo case's cache is warm now), and --help.
+        waymo_cache = folder / "cache-waymo"
+        tiny = ["score", str(folder / "tiny_pred.npz"), str(folder / "tiny_gt.npz"), "--json", "--quiet"]
+        run(tiny, waymo_cache)
+        fixed = sorted(run(tiny, waymo_cache)[0] for _ in range(args.repeat))
+        helps = []
+        for _ in range(args.repeat):
+            wall, _, rec = run(["--help"], waymo_cache, folder / "events-help.json")
+            helps.append(wall)
+        fixed_doc = {"score_1_frame_min": fixed[0], "score_1_frame_median": statistics.median(fixed),
+                     "help_min": min(helps), "help_imports_numba": rec.get("numba_imported"), "load": os.getloadavg()}
+
+        names = sorted({k for r in results for k in r["kernels"]},
+                       key=lambda k: -max(r["kernels"].get(k, (0, 0.0))[1] for r in results))
+        print()
+        head = f"{'kernel (self compile seconds, specialisations)':<64}" + "".join(f"{r['case']:>14}" for r in results)
+        print(head)
+        print("-" * len(head))
+        for k in names:
+            cells = []
+            for r in results:
+                n, s = r["kernels"].get(k, (0, 0.0))
+                cells.append(f"{s:8.2f} ({n:2d})" if n else f"{'-':>14}")
+            print(f"{k.removeprefix('fpeval.'):<64}" + "".join(f"{c:>14}" for c in cells))
+        print("-" * len(head))
+        print(f"{'numba compile, total':<64}" + "".join(f"{r['compile_seconds']:14.2f}" for r in results))
+        print(f"{'specialisations compiled':<64}" + "".join(f"{r['specialisations']:14d}" for r in results))
+        print(f"{'cold whole process (s)':<64}" + "".join(f"{r['cold']:14.2f}" for r in results))
+        print(f"{'warm whole process, min (s)':<64}" + "".join(f"{r['warm_min']:14.2f}" for r in results))
+        print(f"{'warm whole process, median (s)':<64}" + "".join(f"{r['warm_median']:14.2f}" for r in results))
+        print(f"{'ratio cold / warm min':<64}" + "".join(f"{r['cold'] / r['warm_min']:13.1f}x" for r in results))
+        print(f"{'loadavg after cold run (1 min)':<64}" + "".join(f"{r['load_cold'][0]:14.2f}" for r in results))
+        print()
+        print(f"fixed cost, warm 'fpeval score' of 1 Waymo frame: min {fixed_doc['score_1_frame_min']:.2f} s, "
+              f"median {fixed_doc['score_1_frame_median']:.2f} s")
+        print(f"'fpeval --help': min {fixed_doc['help_min']:.2f} s, imports numba: {fixed_doc['help_imports_numba']}")
+        for r in results:
+            if "demo_waymo_note" in r:
+                print(f"demo Waymo section (cold run): {r['demo_waymo_note']}")
+        print(f"loadavg at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())} (2 cores shared: other jobs slow every figure)")
+        if args.json is not None:
+            args.json.write_text(json.dumps({"cases": results, "fixed": fixed_doc}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
