@@ -42,4 +42,6 @@ def install(package_dir: str) -> None:
     if not all(os.path.isfile(os.path.join(root, name, "__init__.py")) for name in MAPPED):
         return
     if not any(isinstance(f, CheckoutFinder) for f in sys.meta_path):
-        sys.meta_path.append(CheckoutFinder(root))
+        # First, ahead of an editable install's finder: that one maps the two names to the
+        # checkout it was installed from, which need not be this one (a git worktree).
+        sys.meta_path.insert(0, CheckoutFinder(root))
