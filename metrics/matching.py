@@ -148,7 +148,9 @@ def max_weight_matching(weights: np.ndarray) -> np.ndarray:
         return out
     n = max(n_rows, n_cols)
     edge = np.zeros((n, n), dtype=np.int64)
-    edge[:n_rows, :n_cols] = weights
+    for i in range(n_rows):  # a loop, not slice assignment: far cheaper to compile
+        for j in range(n_cols):
+            edge[i, j] = weights[i, j]
     perm, _, _ = hungarian(edge)
     for i in range(n_rows):
         j = perm[i]

@@ -59,10 +59,6 @@ def score_waymo(opts: ScoreOptions) -> None:
 
     from fpeval.metrics.waymo import evaluate_inputs, prepare, slim, warm_up
 
-    if opts.workers > 0:
-        import numba
-
-        numba.set_num_threads(min(opts.workers, numba.config.NUMBA_NUM_THREADS))
     # Decompression releases the GIL: read both files while numba loads its kernels.
     with ThreadPoolExecutor(max_workers=2) as pool:
         gt_future = pool.submit(load_side, opts.gt, "gt")
@@ -75,7 +71,8 @@ def score_waymo(opts: ScoreOptions) -> None:
     # The prepared arrays are all scoring needs: free the datasets.
     del gt, pred
     with opts.out.progress("scoring", inputs.n_frames) as advance:
-        result = evaluate_inputs(inputs, breakdown=opts.breakdown.value, legacy_ap=opts.legacy_ap, progress=advance)
+        result = evaluate_inputs(inputs, breakdown=opts.breakdown.value, legacy_ap=opts.legacy_ap, progress=advance,
+                                 workers=opts.workers)
     doc = result.to_json()
     if opts.pr_out is not None:
         with atomic_output(opts.pr_out) as handle:

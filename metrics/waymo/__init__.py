@@ -244,8 +244,12 @@ def evaluate_inputs(
     legacy_ap: bool = False,
     config: WaymoConfig | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 0,
 ) -> WaymoResult:
-    """Score prepared inputs, FRAME_CHUNK frames at a time (memory stays bounded)."""
+    """Score prepared inputs, FRAME_CHUNK frames at a time (memory stays bounded).
+
+    ``workers``: threads the frame kernels run on (0 = one per core); results do not depend on it.
+    """
     cfg = config or load_config()
     if breakdown not in BREAKDOWNS:
         raise ValueError(f"breakdown must be one of {BREAKDOWNS}")
@@ -278,7 +282,7 @@ def evaluate_inputs(
         kmax = np.searchsorted(cutoffs, score32, side="right").astype(np.int64)
         kmax[np.isnan(score32)] = 0
         nlz = inputs.p_nlz[pa:pb]
-        e_p, e_g, e_w, e_ha, e_off = _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg)
+        e_p, e_g, e_w, e_ha, e_off = _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg, workers)
         n_pairs += len(e_p)
         for gi, (gen, n_sh, _names) in enumerate(gens):
             if gen == "OBJECT_TYPE":
@@ -287,7 +291,7 @@ def evaluate_inputs(
                 g_shard = 3 * g_cls + _range_bin(g_box, cfg)
                 p_shard = 3 * p_cls + _range_bin(p_box, cfg)
             c, s = frame_measurements(0, f1 - f0, n_sh, n_cut, p_off, p_shard, kmax, nlz,
-                                      g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha)
+                                      g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, workers=workers)
             counts[gi] += c.sum(axis=0, dtype=np.int64)
             ordered_sum_ha(sum_ha[gi], s)
         if progress is not None:
@@ -344,7 +348,7 @@ def _range_bin(box: np.ndarray, cfg: WaymoConfig) -> np.ndarray:
     return np.where(r < near, 0, np.where(r < mid, 1, 2)).astype(np.int64)
 
 
-def _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfig):
+def _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfig, workers: int = 0):
     """Pairs that can match: IoU (float32, as the op caches it) >= threshold of the prediction type.
 
     Returns pred index, gt index, quantised weight (int64), heading accuracy (float32), and the
@@ -352,7 +356,7 @@ def _can_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfi
     """
     from fpeval.metrics.iou import iou_3d_aligned
 
-    cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off)
+    cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off, workers)
     if len(cand_p):
         iou32 = np.asarray(iou_3d_aligned(p_box[cand_p], g_box[cand_g]), dtype=np.float64).astype(np.float32)
     else:
@@ -515,10 +519,12 @@ def evaluate(
     gt_path: str | None = None,
     pred_path: str | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 0,
 ) -> WaymoResult:
     """Score ``pred`` against ``gt`` (fpeval datasets). Raises InputError for bad input."""
     cfg = config or load_config()
     inputs = prepare(gt, pred, difficulty_rule=difficulty_rule, config=cfg, gt_path=gt_path, pred_path=pred_path)
-    result = evaluate_inputs(inputs, breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress)
+    result = evaluate_inputs(inputs, breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress,
+                             workers=workers)
     result.options = {"breakdown": breakdown, "difficulty_rule": difficulty_rule, "legacy_ap": legacy_ap}
     return result

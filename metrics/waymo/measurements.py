@@ -20,13 +20,86 @@ Heading accuracy and the float32 sum of it follow ``ComputeHeadingAccuracy`` and
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from fpeval.metrics.matching import matching_is_unique, max_weight_matching
 
 # Counts stored per (frame, shard, cutoff): TP, FP, FN at LEVEL_1, FN at LEVEL_2.
 TP, FP, FN1, FN2 = 0, 1, 2, 3
+
+# Frames are shared out to this many threads running serial ``nogil`` kernels (0 = one per core).
+# numba's ``parallel=True`` would do the same, but costs ~30 s of extra compile time on a first run.
+_CPUS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+BLOCKS_PER_THREAD = 4  # frames are cut into blocks, handed to the threads as they free up
+
+
+def _threads(workers: int) -> int:
+    return workers if workers > 0 else _CPUS
+
+
+def _frame_blocks(n_frames: int, threads: int) -> list[tuple[int, int]]:
+    n_blocks = max(1, min(n_frames, threads * BLOCKS_PER_THREAD)) if threads > 1 else 1
+    edges = np.linspace(0, n_frames, n_blocks + 1).astype(np.int64)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+# ---- small helpers with one specialisation each (numba's generic versions cost seconds) ------
+@njit(cache=True)
+def _argsort_stable(key: np.ndarray) -> np.ndarray:
+    """``np.argsort(key, kind="mergesort")`` of a (N,) float64 array (int64 keys are cast first)."""
+    return np.argsort(key, kind="mergesort")
+
+
+@njit(cache=True)
+def _sorted_unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique`` of (N,) int64 values below 2**53 (exact as float64)."""
+    n = x.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    if n == 0:
+        return out
+    key = np.empty(n, dtype=np.float64)
+    for i in range(n):
+        key[i] = x[i]
+    order = _argsort_stable(key)
+    m = 0
+    for t in range(n):
+        v = x[order[t]]
+        if m == 0 or v != out[m - 1]:
+            out[m] = v
+            m += 1
+    return out[:m]
+
+
+@njit(cache=True)
+def _first_ge_float(a: np.ndarray, lo: int, hi: int, value: float) -> int:
+    """``lo + np.searchsorted(a[lo:hi], value)`` (side 'left') for ascending float64 ``a``,
+    NaN sorting last as in NumPy (numba's ``searchsorted`` compares the same way)."""
+    while lo < hi:
+        mid = lo + ((hi - lo) >> 1)
+        v = a[mid]
+        if v < value or (np.isnan(value) and not np.isnan(v)):
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True)
+def _first_ge_int(a: np.ndarray, value: np.int64) -> int:
+    """``np.searchsorted(a, value)`` (side 'left') for ascending int64 ``a``."""
+    lo = 0
+    hi = a.shape[0]
+    while lo < hi:
+        mid = lo + ((hi - lo) >> 1)
+        if a[mid] < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 # ---- pair preparation -----------------------------------------------------------------------
@@ -47,7 +120,7 @@ def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, 
     key = np.empty(n_g, dtype=np.float64)
     for j in range(n_g):
         key[j] = g_box[g0 + j, 0]
-    order = np.argsort(key, kind="mergesort")
+    order = _argsort_stable(key)
     n_cls = 0
     for j in range(n_g):
         if g_cls[g0 + j] + 1 > n_cls:
@@ -78,7 +151,7 @@ def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, 
             continue
         ri = _circle_radius(p_box[i])
         lo_x = p_box[i, 0] - (ri + r_max[c]) * (1.0 + 1e-9) - 1e-9
-        a = cls_start[c] + np.searchsorted(sorted_x[cls_start[c]:cls_start[c + 1]], lo_x)
+        a = _first_ge_float(sorted_x, cls_start[c], cls_start[c + 1], lo_x)
         hi_x = p_box[i, 0] + (ri + r_max[c]) * (1.0 + 1e-9) + 1e-9
         for t in range(a, cls_start[c + 1]):
             if sorted_x[t] > hi_x:
@@ -99,38 +172,54 @@ def _frame_candidates(p_box, p_cls, g_box, g_cls, p0, p1, g0, g1, out_p, out_g, 
     return n
 
 
-@njit(cache=True, parallel=True)
-def candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off) -> tuple[np.ndarray, np.ndarray]:
+@njit(cache=True, nogil=True)
+def _candidate_pairs_block(p_box, p_cls, p_off, g_box, g_cls, g_off, fa, fb) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`candidate_pairs` of frames fa..fb-1 (global indices). One pass: each frame writes
+    into a slot of 8 pairs per prediction; the rare frame with more candidates is searched again
+    into its exact place."""
+    n_frames = fb - fa
+    slot = np.zeros(n_frames + 1, dtype=np.int64)
+    for f in range(n_frames):
+        slot[f + 1] = slot[f] + 8 * (p_off[fa + f + 1] - p_off[fa + f])
+    buf_p = np.empty(slot[n_frames], dtype=np.int64)
+    buf_g = np.empty(slot[n_frames], dtype=np.int64)
+    counts = np.zeros(n_frames, dtype=np.int64)
+    for f in range(n_frames):
+        counts[f] = _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[fa + f], p_off[fa + f + 1], g_off[fa + f],
+                                      g_off[fa + f + 1], buf_p, buf_g, slot[f], slot[f + 1]) - slot[f]
+    offs = np.zeros(n_frames + 1, dtype=np.int64)
+    for f in range(n_frames):
+        offs[f + 1] = offs[f] + counts[f]
+    out_p = np.empty(offs[n_frames], dtype=np.int64)
+    out_g = np.empty(offs[n_frames], dtype=np.int64)
+    for f in range(n_frames):
+        if counts[f] <= slot[f + 1] - slot[f]:
+            for t in range(counts[f]):  # loops, not slice assignment: far cheaper to compile
+                out_p[offs[f] + t] = buf_p[slot[f] + t]
+                out_g[offs[f] + t] = buf_g[slot[f] + t]
+        else:
+            _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[fa + f], p_off[fa + f + 1], g_off[fa + f],
+                              g_off[fa + f + 1], out_p, out_g, offs[f], offs[f + 1])
+    return out_p, out_g
+
+
+def candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off, workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Same-frame, same-class pairs whose footprints' bounding circles and z ranges touch.
 
     p_box: (P, 7) float64, p_cls: (P,) int64, p_off: (F+1,) CSR over frames; same for g_*.
     Returns (pred index, gt index) int64 arrays, grouped by frame. Every pair with IoU > 0 is in.
-    One pass: each frame writes into a slot of 8 pairs per prediction; the rare frame with more
-    candidates is searched again into its exact place.
+    Blocks of frames run on ``workers`` threads (0 = one per core); the result does not depend
+    on it.
     """
-    n_frames = p_off.shape[0] - 1
-    slot = np.zeros(n_frames + 1, dtype=np.int64)
-    for f in range(n_frames):
-        slot[f + 1] = slot[f] + 8 * (p_off[f + 1] - p_off[f])
-    buf_p = np.empty(slot[-1], dtype=np.int64)
-    buf_g = np.empty(slot[-1], dtype=np.int64)
-    counts = np.zeros(n_frames, dtype=np.int64)
-    for f in prange(n_frames):
-        counts[f] = _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1], g_off[f],
-                                      g_off[f + 1], buf_p, buf_g, slot[f], slot[f + 1]) - slot[f]
-    offs = np.zeros(n_frames + 1, dtype=np.int64)
-    for f in range(n_frames):
-        offs[f + 1] = offs[f] + counts[f]
-    out_p = np.empty(offs[-1], dtype=np.int64)
-    out_g = np.empty(offs[-1], dtype=np.int64)
-    for f in prange(n_frames):
-        if counts[f] <= slot[f + 1] - slot[f]:
-            out_p[offs[f]:offs[f + 1]] = buf_p[slot[f]:slot[f] + counts[f]]
-            out_g[offs[f]:offs[f + 1]] = buf_g[slot[f]:slot[f] + counts[f]]
-        else:
-            _frame_candidates(p_box, p_cls, g_box, g_cls, p_off[f], p_off[f + 1], g_off[f],
-                              g_off[f + 1], out_p, out_g, offs[f], offs[f + 1])
-    return out_p, out_g
+    args = (np.ascontiguousarray(p_box, dtype=np.float64), np.ascontiguousarray(p_cls, dtype=np.int64),
+            np.ascontiguousarray(p_off, dtype=np.int64), np.ascontiguousarray(g_box, dtype=np.float64),
+            np.ascontiguousarray(g_cls, dtype=np.int64), np.ascontiguousarray(g_off, dtype=np.int64))
+    blocks = _frame_blocks(len(args[2]) - 1, _threads(workers))
+    if len(blocks) == 1:
+        return _candidate_pairs_block(*args, blocks[0][0], blocks[0][1])
+    with ThreadPoolExecutor(max_workers=_threads(workers)) as pool:
+        parts = list(pool.map(lambda b: _candidate_pairs_block(*args, b[0], b[1]), blocks))
+    return np.concatenate([p for p, _ in parts]), np.concatenate([g for _, g in parts])
 
 
 @njit(cache=True)
@@ -269,7 +358,7 @@ def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_o
         e_root = np.empty(n_e, dtype=np.int64)
         for e in range(n_e):
             e_root[e] = root[e_p[e]]
-        order = np.argsort(e_root, kind="mergesort")
+        order = _argsort_stable(e_root.astype(np.float64))
         s = 0
         while s < n_e:
             t = s
@@ -334,18 +423,18 @@ def _solve_component(edges, kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
     for a in range(n_ce):
         cp[a] = e_p[edges[a]]
         cg[a] = e_g[edges[a]]
-    preds = np.unique(cp)
-    gts = np.unique(cg)
+    preds = _sorted_unique(cp)
+    gts = _sorted_unique(cg)
     n_cp = preds.shape[0]
     n_cg = gts.shape[0]
     w_full = np.zeros((n_cp, n_cg), dtype=np.int64)
     ha_full = np.zeros((n_cp, n_cg), dtype=np.float32)
     for a in range(n_ce):
-        i = np.searchsorted(preds, cp[a])
-        j = np.searchsorted(gts, cg[a])
+        i = _first_ge_int(preds, cp[a])
+        j = _first_ge_int(gts, cg[a])
         w_full[i, j] = e_w[edges[a]]
         ha_full[i, j] = e_ha[edges[a]]
-    levels = np.unique(kmax[preds])  # ascending distinct cutoff counts
+    levels = _sorted_unique(kmax[preds])  # ascending distinct cutoff counts
     lo = 0
     for li in range(levels.shape[0]):
         hi = levels[li]
@@ -361,7 +450,8 @@ def _solve_component(edges, kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
         rows = rows[:n_rows]
         w = np.empty((n_rows, n_cg), dtype=np.int64)
         for a in range(n_rows):
-            w[a, :] = w_full[rows[a], :]
+            for j in range(n_cg):
+                w[a, j] = w_full[rows[a], j]
         unique = True
         match = np.full(n_rows, -1, dtype=np.int64)
         if n_rows == 1:
@@ -407,20 +497,12 @@ def _solve_component(edges, kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
         lo = hi
 
 
-@njit(cache=True, parallel=True)
-def frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
-                       g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha):
-    """Measurements of frames f0..f1-1 for one breakdown generator.
-
-    p_off / g_off / e_off: CSR over frames of predictions, GT and CAN pairs (pairs hold global
-    pred / gt indices). p_shard / g_shard: (N,) shard id, -1 = not evaluated. Returns counts
-    (f1-f0, n_shards, n_cut, 4) int64 and sum_ha (f1-f0, n_shards, n_cut) float32.
-    """
-    n_f = f1 - f0
-    counts = np.zeros((n_f, n_shards, n_cut, 4), dtype=np.int64)
-    sha = np.zeros((n_f, n_shards, n_cut), dtype=np.float32)
-    for fi in prange(n_f):
-        f = f0 + fi
+@njit(cache=True, nogil=True)
+def _frame_measurements_block(f0, fa, fb, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
+                              g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, counts, sha):
+    """:func:`frame_measurements` of frames fa..fb-1 into rows fa-f0..fb-f0-1 of counts / sha."""
+    for f in range(fa, fb):
+        fi = f - f0
         pa, pb = p_off[f], p_off[f + 1]
         ga, gb = g_off[f], g_off[f + 1]
         ea, eb = e_off[f], e_off[f + 1]
@@ -472,6 +554,36 @@ def frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
                     c += 1
             _shard_measurements(kmax, nlz, lev, le_p, le_g, le_w, le_ha, n_cut,
                                 counts[fi, s], sha[fi, s])
+
+
+def frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
+                       g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, workers: int = 0):
+    """Measurements of frames f0..f1-1 for one breakdown generator.
+
+    p_off / g_off / e_off: CSR over frames of predictions, GT and CAN pairs (pairs hold global
+    pred / gt indices). p_shard / g_shard: (N,) shard id, -1 = not evaluated. Returns counts
+    (f1-f0, n_shards, n_cut, 4) int64 and sum_ha (f1-f0, n_shards, n_cut) float32. Blocks of
+    frames run on ``workers`` threads (0 = one per core); frames are independent, so the
+    result does not depend on it.
+    """
+    f0, f1, n_shards, n_cut = int(f0), int(f1), int(n_shards), int(n_cut)
+    n_f = f1 - f0
+    counts = np.zeros((n_f, n_shards, n_cut, 4), dtype=np.int64)
+    sha = np.zeros((n_f, n_shards, n_cut), dtype=np.float32)
+    i64 = (p_off, p_shard, p_kmax)
+    arrays = (*(np.ascontiguousarray(a, dtype=np.int64) for a in i64), np.ascontiguousarray(p_nlz, dtype=np.bool_),
+              *(np.ascontiguousarray(a, dtype=np.int64) for a in (g_off, g_shard, g_level, e_off, e_p, e_g, e_w)),
+              np.ascontiguousarray(e_ha, dtype=np.float32))
+
+    def run(block: tuple[int, int]) -> None:
+        _frame_measurements_block(f0, f0 + block[0], f0 + block[1], n_shards, n_cut, *arrays, counts, sha)
+
+    blocks = _frame_blocks(n_f, _threads(workers))
+    if len(blocks) == 1:
+        run(blocks[0])
+    else:
+        with ThreadPoolExecutor(max_workers=_threads(workers)) as pool:
+            list(pool.map(run, blocks))
     return counts, sha
 
 
