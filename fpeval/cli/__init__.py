@@ -39,6 +39,7 @@ from fpeval.cli import model_weights as _model_weights  # noqa: E402,F401
 from fpeval.cli import nuscenes_convert as _nuscenes_convert  # noqa: E402,F401
 from fpeval.cli import nuscenes_score as _nuscenes_score  # noqa: E402,F401
 from fpeval.cli import score as _score  # noqa: E402,F401
+from fpeval.cli import warmup as _warmup  # noqa: E402,F401
 from fpeval.cli import waymo_convert as _waymo_convert  # noqa: E402,F401
 from fpeval.cli import waymo_score as _waymo_score  # noqa: E402,F401
 

@@ -5,13 +5,16 @@ from __future__ import annotations
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.table import Table
 
 from fpeval.cli import app
 from fpeval.cli.common import Output
-from fpeval.demo import DemoSection, run_demo
+
+if TYPE_CHECKING:  # the demo steps (model, synthetic data) load only when the command runs
+    from fpeval.demo import DemoSection
 
 
 def _render(section: DemoSection) -> Table:
@@ -33,7 +36,11 @@ def demo(
 
     Example: fpeval demo --workdir demo_out
     """
+    from fpeval.cli.warmup import compile_notice
+    from fpeval.demo import run_demo
+
     out = Output(json_out, quiet)
+    compile_notice(["waymo", "nuscenes", "model"], quiet)
     if workdir is None:
         with tempfile.TemporaryDirectory(prefix="fpeval-demo-") as tmp:
             sections = run_demo(Path(tmp), on_step=lambda s: out.table(_render(s)))

@@ -66,6 +66,9 @@ def infer(
     if not weights.exists():
         raise InputError(str(weights), "no such weights file", field="--weights")
 
+    from fpeval.cli.warmup import compile_notice
+
+    compile_notice(["model"], quiet)
     net = _load_net(weights, config)
     source = f"fpeval infer --numpy --weights {weights.name} (model {net.cfg.name})"
     if points is not None:

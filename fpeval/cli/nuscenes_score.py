@@ -73,6 +73,9 @@ def _warm_up_kernels() -> threading.Thread:
 def score_nuscenes(opts: ScoreOptions) -> None:
     # Files first, metric imports after: the thread imports numba meanwhile (importing
     # metrics.nuscenes here would wait for it).
+    from fpeval.cli.warmup import compile_notice
+
+    compile_notice(["nuscenes"], opts.out.quiet)
     warm = _warm_up_kernels()
     gt = dataset.load(opts.gt)
     if gt.meta.kind != "gt":

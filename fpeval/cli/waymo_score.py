@@ -57,6 +57,10 @@ def metrics_table(title: str, table: dict) -> Table:
 def score_waymo(opts: ScoreOptions) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
+    from fpeval.cli.warmup import compile_notice
+
+    bins = any(p.suffix.lower() == ".bin" for p in (opts.gt, opts.preds))
+    compile_notice(["waymo", "waymo_io"] if bins else ["waymo"], opts.out.quiet)
     from fpeval.metrics.waymo import evaluate_inputs, prepare, slim, warm_up
 
     # Decompression releases the GIL: read both files while numba loads its kernels.

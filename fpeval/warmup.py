@@ -1,0 +1,249 @@
+"""numba kernels ahead of use: which exist, whether a first run will compile them, compile them all.
+
+fpeval's kernels are compiled by numba on their first call and cached on disk
+(:mod:`fpeval.cache`); a first run therefore spends tens of seconds compiling. This module groups
+the kernels by the part of fpeval that uses them (:data:`GROUPS`), so that
+
+* a command can tell *before* calling kernels that the cache is cold (:func:`cold_seconds`: a
+  marker file per group, written once its kernels are compiled, keyed by the numba and Python
+  versions and the kernel source files; no numba import) and have them compiled behind one
+  notice (:func:`prepare`, whose ``on_compile`` callback the CLI turns into a spinner);
+* ``fpeval warmup`` compiles every kernel (:func:`compile_all`, with a progress callback), for
+  images and CI.
+
+Importing this module imports neither numba nor any kernel module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from fpeval import cache
+
+
+@dataclass(frozen=True)
+class KernelGroup:
+    """Kernel modules used together, and a function that calls each of their kernels once.
+
+    ``modules``: importable names of the modules holding the kernels; ``warm``: ``module:function``
+    calling every kernel with the argument types of real calls (tiny inputs); ``estimate``: cold
+    compile seconds measured on a 2-core machine (for the notice only).
+    """
+
+    name: str
+    description: str
+    modules: tuple[str, ...]
+    warm: str
+    estimate: float
+
+
+GROUPS: dict[str, KernelGroup] = {g.name: g for g in (
+    KernelGroup("waymo", "Waymo metric (candidate pairs, 3D IoU, matching, measurements)",
+                ("fpeval.metrics.iou", "fpeval.metrics.matching", "fpeval.metrics.waymo.measurements"),
+                "fpeval.warmup:_warm_waymo", 12.0),
+    KernelGroup("waymo_io", "Waymo Objects .bin decoder / encoder",
+                ("fpeval.converters.waymo_objects_wire",), "fpeval.warmup:_warm_waymo_io", 6.0),
+    KernelGroup("tfrecord", "TFRecord CRC32C", ("fpeval.converters.waymo_tfrecord",),
+                "fpeval.warmup:_warm_tfrecord", 1.0),
+    KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
+                "fpeval.metrics.nuscenes.algo:warm_up", 2.0),
+    KernelGroup("model", "NumPy FastPillars (pillars, convolutions, NMS)",
+                ("fpeval.model.pillars", "fpeval.model.layers", "fpeval.model.nms"),
+                "fpeval.warmup:_warm_model", 12.0),
+)}
+
+OnCompile = Callable[[float], None]
+Progress = Callable[[str, int, int], None]
+
+
+# ---- cold cache detection (no numba import) -----------------------------------------------
+def _source_file(module: str) -> Path | None:
+    """The .py file of ``module`` without importing it (only its parent packages' specs)."""
+    parent, _, leaf = module.rpartition(".")
+    try:
+        spec = importlib.util.find_spec(parent)
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    for folder in spec.submodule_search_locations:
+        path = Path(folder, *leaf.split(".")).with_suffix(".py")
+        if path.is_file():
+            return path
+    return None
+
+
+def _numba_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("numba")
+    except Exception:
+        return "?"
+
+
+def _stamp(group: KernelGroup) -> str:
+    """What the cached machine code depends on: numba, Python, the kernel sources."""
+    h = hashlib.sha1(f"{_numba_version()}|{sys.version}|{sys.platform}".encode())
+    for module in group.modules:
+        path = _source_file(module)
+        if path is None:
+            h.update(f"{module}:missing".encode())
+            continue
+        st = path.stat()
+        h.update(f"{path}:{st.st_mtime_ns}:{st.st_size}".encode())
+    return h.hexdigest()[:16]
+
+
+def marker_dir() -> Path:
+    """Markers live inside numba's cache folder: deleting that folder resets them too."""
+    return Path(cache.numba_cache_dir()) / "fpeval-warm"
+
+
+def _marker(group: KernelGroup) -> Path:
+    return marker_dir() / f"{group.name}-{_stamp(group)}.ok"
+
+
+def is_warm(name: str) -> bool:
+    """True once the group's kernels were compiled into the current cache folder by this code."""
+    return _marker(GROUPS[name]).is_file()
+
+
+def cold_seconds(names: Iterable[str]) -> float:
+    """Estimated compile seconds of the groups whose kernels are not cached yet (0.0: all warm)."""
+    return sum(GROUPS[n].estimate for n in names if not is_warm(n))
+
+
+def _mark(group: KernelGroup) -> None:
+    folder = marker_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        for old in folder.glob(f"{group.name}-*.ok"):
+            old.unlink(missing_ok=True)
+        _marker(group).write_text(f"{time.time():.0f}\n")
+    except OSError:
+        pass  # a read-only cache folder: numba could not cache either; nothing to remember
+
+
+# ---- compiling ----------------------------------------------------------------------------
+def _call(target: str) -> None:
+    module, _, function = target.partition(":")
+    getattr(importlib.import_module(module), function)()
+
+
+def _dispatchers(group: KernelGroup) -> list:
+    from numba.core.registry import CPUDispatcher
+
+    out = []
+    for name in group.modules:
+        module = importlib.import_module(name)
+        out += [v for v in vars(module).values() if isinstance(v, CPUDispatcher) and v.__module__ == name]
+    return out
+
+
+def warm_group(name: str) -> dict[str, object]:
+    """Compile (or load from the cache) every kernel of one group; mark it warm. A summary."""
+    group = GROUPS[name]
+    t0 = time.perf_counter()
+    _call(group.warm)
+    seconds = time.perf_counter() - t0
+    _mark(group)
+    kernels = _dispatchers(group)
+    compiled = sum(sum(d.stats.cache_misses.values()) for d in kernels)
+    return {"group": name, "seconds": round(seconds, 3), "kernels": sum(1 for d in kernels if d.signatures),
+            "specialisations": sum(len(d.signatures) for d in kernels), "compiled": compiled}
+
+
+def prepare(names: Iterable[str], on_compile: OnCompile | None = None) -> float:
+    """Compile the kernels of the groups that are still cold, calling ``on_compile(estimate)``
+    once before (the CLI shows its notice then). Returns the seconds spent (0.0 when all warm:
+    nothing is imported then; kernels load from the cache on first use as usual)."""
+    cold = [n for n in names if not is_warm(n)]
+    if not cold:
+        return 0.0
+    if on_compile is not None:
+        on_compile(sum(GROUPS[n].estimate for n in cold))
+    t0 = time.perf_counter()
+    for n in cold:
+        warm_group(n)
+    return time.perf_counter() - t0
+
+
+def compile_all(names: Iterable[str] | None = None, progress: Progress | None = None) -> dict[str, object]:
+    """Compile every kernel of ``names`` (default: all groups); ``progress(group, done, total)``
+    after each group. Returns a summary: groups, kernels, specialisations compiled, seconds,
+    cache folder."""
+    chosen = list(names) if names is not None else list(GROUPS)
+    for n in chosen:
+        if n not in GROUPS:
+            raise ValueError(f"unknown kernel group {n!r} (known: {', '.join(GROUPS)})")
+    t0 = time.perf_counter()
+    groups = []
+    for i, n in enumerate(chosen):
+        groups.append(warm_group(n))
+        if progress is not None:
+            progress(n, i + 1, len(chosen))
+    return {
+        "cache_dir": cache.numba_cache_dir(),
+        "seconds": round(time.perf_counter() - t0, 3),
+        "kernels": sum(g["kernels"] for g in groups),
+        "specialisations": sum(g["specialisations"] for g in groups),
+        "compiled": sum(g["compiled"] for g in groups),
+        "groups": groups,
+    }
+
+
+# ---- warm functions: every kernel once, with the argument types of real calls ---------------
+def _warm_waymo() -> None:
+    import numpy as np
+
+    from fpeval.metrics import iou
+    from fpeval.metrics.waymo import warm_up
+
+    warm_up()  # candidate pairs, aligned 3D IoU, weights, heading accuracy, measurements
+    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0], [10.5, 0.0, 1.0, 4.0, 2.0, 1.5, 0.1]])
+    iou.iou_3d_sparse(box, box)  # the sparse kernel (API, tests)
+
+
+def _warm_waymo_io() -> None:
+    from fpeval.converters.waymo_objects import read_objects, write_objects
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+
+    spec = SceneSpec(frames=2, gt_per_frame=3, pred_per_frame=4, seed=1)
+    gt = synthetic_ground_truth(spec)
+    with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
+        for kind, ds in (("gt", gt), ("pred", synthetic_predictions(gt, spec))):
+            path = os.path.join(tmp, f"{kind}.bin")
+            write_objects(ds, path)
+            read_objects([path], kind=kind)
+
+
+def _warm_tfrecord() -> None:
+    from fpeval.converters.waymo_tfrecord import crc32c
+
+    crc32c(b"fpeval")
+
+
+def _warm_model() -> None:
+    import numpy as np
+
+    from fpeval.demo_model import DEMO_CONFIG, demo_scene, seeded_weights
+    from fpeval.model.config import load_config
+    from fpeval.model.infer import infer_point_files
+    from fpeval.model.network import FastPillarsNet
+
+    cfg = load_config(DEMO_CONFIG)
+    points, _, _ = demo_scene(cfg)
+    with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
+        cloud = os.path.join(tmp, "scene.npy")
+        np.save(cloud, points)
+        infer_point_files(FastPillarsNet(cfg, seeded_weights(cfg)), [Path(cloud)])
