@@ -195,7 +195,7 @@ def decode_objects(buf, pos, cap, box, has_box, speed, type_, score, has_score, 
     b8 = np.zeros(8, dtype=np.uint8)
     b4 = np.zeros(4, dtype=np.uint8)
     scratch = (b8, b8.view(np.float64), b4, b4.view(np.float32))
-    rows = 0
+    rows = np.int64(0)  # not a literal 0: numba would also compile the _parse_* callees for Literal[int](0)
     nlz = 0
     unknown = 0
     while pos < n and rows < cap:
