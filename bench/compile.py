@@ -7,8 +7,11 @@ Every measured run is a fresh ``fpeval`` process (``python -c 'from fpeval.cli i
 with ``FPEVAL_CACHE_DIR`` pointing at a folder of its own (``NUMBA_CACHE_DIR`` unset):
 
 * cold: the first run in an empty cache folder (numba compiles every kernel the command uses);
-  numba's ``numba:compile`` events are recorded in that run, giving each kernel's compile seconds
-  (self time: a kernel's nested callees are counted under the callee);
+  numba's ``numba:compile`` events are recorded in that process, giving each kernel's compile
+  seconds (self time: a kernel's nested callees are counted under the callee). Where the command
+  compiles in helper processes too (``fpeval.warmup``), only its own process is in the table:
+  the ``warmup-serial`` case (``fpeval warmup --jobs 1``) compiles every kernel in one process
+  and gives the per-kernel figures;
 * warm: ``--repeat`` more runs on the now filled cache (min and median reported);
 * fixed cost: a warm ``fpeval score`` on a one-frame Waymo set (process start to the first frame
   scored and printed), and ``fpeval --help`` (whether it imports numba at all).
@@ -164,6 +167,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="warm runs per case")
     ap.add_argument("--workdir", type=Path, default=None, help="keep data and cache folders here")
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--skip-warmup", action="store_true", help="no serial 'fpeval warmup' case")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="fpeval-bench-compile-") as tmp:
@@ -177,6 +181,9 @@ def main() -> None:
         ]
         if not args.skip_demo:
             cases.append(("demo", ["demo", "--json", "--quiet"]))
+        if (ROOT / "fpeval" / "warmup.py").exists() and not args.skip_warmup:
+            # Every kernel compiled in this one process: the per-kernel figures of the table.
+            cases.insert(0, ("warmup-serial", ["warmup", "--jobs", "1", "--json", "--quiet"]))
         results = [measure_case(name, a, folder, args.repeat) for name, a in cases]
 
         # Fixed cost: warm score of one frame (the Waymo case's cache is warm now), and --help.

@@ -20,6 +20,7 @@ import hashlib
 import importlib
 import importlib.util
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -32,33 +33,36 @@ from fpeval import cache
 
 @dataclass(frozen=True)
 class KernelGroup:
-    """Kernel modules used together, and a function that calls each of their kernels once.
+    """Kernel modules used together, and functions that call each of their kernels once.
 
     ``modules``: importable names of the modules holding the kernels; ``warm``: ``module:function``
-    calling every kernel with the argument types of real calls (tiny inputs); ``estimate``: cold
-    compile seconds measured on a 2-core machine (for the notice only).
+    names that together call every kernel with the argument types of real calls (tiny inputs),
+    each compiling a separate chain of kernels, so that they can run in parallel processes;
+    ``estimate``: cold compile seconds on a 2-core machine (for the notice only).
     """
 
     name: str
     description: str
     modules: tuple[str, ...]
-    warm: str
+    warm: tuple[str, ...]
     estimate: float
 
 
+_W = "fpeval.warmup:"
 GROUPS: dict[str, KernelGroup] = {g.name: g for g in (
     KernelGroup("waymo", "Waymo metric (candidate pairs, 3D IoU, matching, measurements)",
                 ("fpeval.metrics.iou", "fpeval.metrics.matching", "fpeval.metrics.waymo.measurements"),
-                "fpeval.warmup:_warm_waymo", 12.0),
-    KernelGroup("waymo_io", "Waymo Objects .bin decoder / encoder",
-                ("fpeval.converters.waymo_objects_wire",), "fpeval.warmup:_warm_waymo_io", 6.0),
-    KernelGroup("tfrecord", "TFRecord CRC32C", ("fpeval.converters.waymo_tfrecord",),
-                "fpeval.warmup:_warm_tfrecord", 1.0),
+                (_W + "_warm_waymo_measurements", _W + "_warm_waymo_pairs"), 15.0),
+    KernelGroup("waymo_read", "Waymo Objects .bin decoder", ("fpeval.converters.waymo_objects_wire",),
+                (_W + "_warm_waymo_read",), 5.0),
+    KernelGroup("waymo_write", "Waymo Objects .bin encoder", ("fpeval.converters.waymo_objects_wire",),
+                (_W + "_warm_waymo_write",), 4.0),
+    KernelGroup("iou", "sparse / matrix 3D and BEV IoU (API)", ("fpeval.metrics.iou",), (_W + "_warm_iou",), 5.0),
+    KernelGroup("tfrecord", "TFRecord CRC32C", ("fpeval.converters.waymo_tfrecord",), (_W + "_warm_tfrecord",), 1.0),
     KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
-                "fpeval.metrics.nuscenes.algo:warm_up", 2.0),
+                ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0),
     KernelGroup("model", "NumPy FastPillars (pillars, convolutions, NMS)",
-                ("fpeval.model.pillars", "fpeval.model.layers", "fpeval.model.nms"),
-                "fpeval.warmup:_warm_model", 12.0),
+                ("fpeval.model.pillars", "fpeval.model.layers", "fpeval.model.nms"), (_W + "_warm_model",), 15.0),
 )}
 
 OnCompile = Callable[[float], None]
@@ -150,11 +154,62 @@ def _dispatchers(group: KernelGroup) -> list:
     return out
 
 
-def warm_group(name: str) -> dict[str, object]:
+def _run_elsewhere(targets: list[str]) -> subprocess.Popen:
+    """A child process calling ``targets`` (same fpeval, same cache folder: the environment
+    carries NUMBA_CACHE_DIR, set by :mod:`fpeval.cache`)."""
+    import fpeval
+
+    env = dict(os.environ)
+    env["NUMBA_CACHE_DIR"] = cache.numba_cache_dir()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(fpeval.__file__)))
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    code = "import sys; from fpeval.warmup import _call; [_call(t) for t in sys.argv[1:]]"
+    return subprocess.Popen([sys.executable, "-c", code, *targets], env=env, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _compile(targets: list[str], jobs: int, strict: bool = True) -> bool:
+    """Call the warm functions, spread over ``jobs`` processes (numba compiles one function at
+    a time per process). This process takes the first share; the children fill the same cache,
+    then this process calls their share too (loading from the cache: quick; a child's failure
+    is repeated, and raised, here). ``strict=False``: failures are skipped (the real call will
+    raise its own error); returns whether every call succeeded."""
+    jobs = max(1, min(jobs, len(targets)))
+    shares = [targets[i::jobs] for i in range(jobs)]
+    children = [_run_elsewhere(share) for share in shares[1:]]
+    ok = True
+    try:
+        for t in shares[0]:
+            ok = _try_call(t, strict) and ok
+    finally:
+        for c in children:
+            c.wait()
+    for share in shares[1:]:
+        for t in share:
+            ok = _try_call(t, strict) and ok
+    return ok
+
+
+def _try_call(target: str, strict: bool) -> bool:
+    if strict:
+        _call(target)
+        return True
+    try:
+        _call(target)
+    except Exception:
+        return False
+    return True
+
+
+def warm_group(name: str, jobs: int = 1) -> dict[str, object]:
     """Compile (or load from the cache) every kernel of one group; mark it warm. A summary."""
     group = GROUPS[name]
     t0 = time.perf_counter()
-    _call(group.warm)
+    _compile(list(group.warm), jobs)
     seconds = time.perf_counter() - t0
     _mark(group)
     kernels = _dispatchers(group)
@@ -163,25 +218,29 @@ def warm_group(name: str) -> dict[str, object]:
             "specialisations": sum(len(d.signatures) for d in kernels), "compiled": compiled}
 
 
-def prepare(names: Iterable[str], on_compile: OnCompile | None = None) -> float:
+def prepare(names: Iterable[str], on_compile: OnCompile | None = None, jobs: int = 0) -> float:
     """Compile the kernels of the groups that are still cold, calling ``on_compile(estimate)``
-    once before (the CLI shows its notice then). Returns the seconds spent (0.0 when all warm:
-    nothing is imported then; kernels load from the cache on first use as usual)."""
+    once before (the CLI shows its notice then). The groups' warm functions run on ``jobs``
+    processes (0 = one per core). Returns the seconds spent (0.0 when all warm: nothing is
+    imported then; kernels load from the cache on first use as usual)."""
     cold = [n for n in names if not is_warm(n)]
     if not cold:
         return 0.0
     if on_compile is not None:
-        on_compile(sum(GROUPS[n].estimate for n in cold))
+        on_compile(sum(GROUPS[n].estimate for n in cold) / max(1, min(jobs or _cpus(), 2)) * 1.2)
     t0 = time.perf_counter()
-    for n in cold:
-        warm_group(n)
+    targets = list(dict.fromkeys(t for n in cold for t in GROUPS[n].warm))
+    if _compile(targets, jobs or _cpus(), strict=False):
+        for n in cold:
+            _mark(GROUPS[n])
     return time.perf_counter() - t0
 
 
-def compile_all(names: Iterable[str] | None = None, progress: Progress | None = None) -> dict[str, object]:
+def compile_all(names: Iterable[str] | None = None, progress: Progress | None = None, jobs: int = 1) -> dict[str, object]:
     """Compile every kernel of ``names`` (default: all groups); ``progress(group, done, total)``
-    after each group. Returns a summary: groups, kernels, specialisations compiled, seconds,
-    cache folder."""
+    after each group; each group's warm functions run on ``jobs`` processes (0 = one per
+    core). Returns a summary: groups, kernels, specialisations compiled here, seconds, cache
+    folder."""
     chosen = list(names) if names is not None else list(GROUPS)
     for n in chosen:
         if n not in GROUPS:
@@ -189,11 +248,12 @@ def compile_all(names: Iterable[str] | None = None, progress: Progress | None = 
     t0 = time.perf_counter()
     groups = []
     for i, n in enumerate(chosen):
-        groups.append(warm_group(n))
+        groups.append(warm_group(n, jobs or _cpus()))
         if progress is not None:
             progress(n, i + 1, len(chosen))
     return {
         "cache_dir": cache.numba_cache_dir(),
+        "jobs": jobs or _cpus(),
         "seconds": round(time.perf_counter() - t0, 3),
         "kernels": sum(g["kernels"] for g in groups),
         "specialisations": sum(g["specialisations"] for g in groups),
@@ -203,28 +263,66 @@ def compile_all(names: Iterable[str] | None = None, progress: Progress | None = 
 
 
 # ---- warm functions: every kernel once, with the argument types of real calls ---------------
-def _warm_waymo() -> None:
+def _warm_waymo_measurements() -> None:
+    """The per-frame measurements (matching, components, Hungarian): the longest chain."""
+    import numpy as np
+
+    from fpeval.metrics.waymo.measurements import frame_measurements
+
+    one, zero = np.ones(1, np.int64), np.zeros(1, np.int64)
+    off = np.array([0, 1])
+    frame_measurements(0, 1, 1, 2, off, zero, one, np.zeros(1, bool), off, zero, one, off, zero, zero,
+                       np.array([900_000]), np.ones(1, np.float32), workers=1)
+
+
+def _warm_waymo_pairs() -> None:
+    """Candidate pairs, aligned 3D IoU, quantised weights, heading accuracy, the ordered sum."""
+    import numpy as np
+
+    from fpeval.metrics.waymo import _can_pairs
+    from fpeval.metrics.waymo.config import load_config
+    from fpeval.metrics.waymo.measurements import ordered_sum_ha
+
+    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
+    cls, typ, off = np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, 1])
+    _can_pairs(box, cls, typ, off, box.copy(), cls, off, load_config(), 1)
+    ordered_sum_ha(np.zeros((1, 2), np.float32), np.zeros((1, 1, 2), np.float32))
+
+
+def _warm_iou() -> None:
     import numpy as np
 
     from fpeval.metrics import iou
-    from fpeval.metrics.waymo import warm_up
 
-    warm_up()  # candidate pairs, aligned 3D IoU, weights, heading accuracy, measurements
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0], [10.5, 0.0, 1.0, 4.0, 2.0, 1.5, 0.1]])
-    iou.iou_3d_sparse(box, box)  # the sparse kernel (API, tests)
+    iou.iou_3d_sparse(box, box)
+    iou.iou_bev_aligned(box, box)
 
 
-def _warm_waymo_io() -> None:
-    from fpeval.converters.waymo_objects import read_objects, write_objects
+def _tiny_waymo(kind: str):
     from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
 
     spec = SceneSpec(frames=2, gt_per_frame=3, pred_per_frame=4, seed=1)
     gt = synthetic_ground_truth(spec)
+    return gt if kind == "gt" else synthetic_predictions(gt, spec)
+
+
+def _warm_waymo_read() -> None:
+    from fpeval.converters.waymo_objects import read_objects, write_objects
+
     with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
-        for kind, ds in (("gt", gt), ("pred", synthetic_predictions(gt, spec))):
+        for kind in ("gt", "pred"):
             path = os.path.join(tmp, f"{kind}.bin")
-            write_objects(ds, path)
+            write_objects(_tiny_waymo(kind), path, engine="protobuf")  # the runtime: no encoder kernel
             read_objects([path], kind=kind)
+
+
+def _warm_waymo_write() -> None:
+    from fpeval.converters.waymo_objects import write_objects
+
+    with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
+        for kind in ("gt", "pred"):
+            write_objects(_tiny_waymo(kind), os.path.join(tmp, f"{kind}.bin"))
 
 
 def _warm_tfrecord() -> None:

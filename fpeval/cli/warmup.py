@@ -33,7 +33,8 @@ def compile_notice(groups: list[str], quiet: bool = False) -> None:
 
 @app.command()
 def warmup(
-    group: list[str] | None = typer.Option(None, "--group", "-g", help="Only these kernel groups (repeatable): waymo, waymo_io, tfrecord, nuscenes, model."),
+    group: list[str] | None = typer.Option(None, "--group", "-g", help="Only these kernel groups (repeatable): waymo, waymo_read, waymo_write, iou, tfrecord, nuscenes, model."),
+    jobs: int = typer.Option(0, "--jobs", "-j", help="Processes compiling at once (0 = one per core)."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout (groups, kernels, seconds, cache folder)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or table on stderr."),
 ) -> None:
@@ -51,14 +52,14 @@ def warmup(
     if unknown:
         raise InputError(None, f"unknown kernel group(s) {', '.join(unknown)} (known: {', '.join(GROUPS)})", field="--group")
     with out.progress("compiling kernels", len(names), unit="groups") as advance:
-        summary = compile_all(names, progress=lambda name, done, total: advance(1))
+        summary = compile_all(names, progress=lambda name, done, total: advance(1), jobs=jobs)
     if json_out:
         out.json(summary)
         return
     from rich.table import Table
 
     table = Table(title=f"numba kernels in {summary['cache_dir']}")
-    for col in ("group", "kernels", "compiled now", "seconds"):
+    for col in ("group", "kernels", "compiled here", "seconds"):
         table.add_column(col, justify="left" if col == "group" else "right")
     for g in summary["groups"]:
         table.add_row(str(g["group"]), str(g["kernels"]), str(g["compiled"]), f"{g['seconds']:.1f}")

@@ -60,7 +60,7 @@ def score_waymo(opts: ScoreOptions) -> None:
     from fpeval.cli.warmup import compile_notice
 
     bins = any(p.suffix.lower() == ".bin" for p in (opts.gt, opts.preds))
-    compile_notice(["waymo", "waymo_io"] if bins else ["waymo"], opts.out.quiet)
+    compile_notice(["waymo", "waymo_read"] if bins else ["waymo"], opts.out.quiet)
     from fpeval.metrics.waymo import evaluate_inputs, prepare, slim, warm_up
 
     # Decompression releases the GIL: read both files while numba loads its kernels.
