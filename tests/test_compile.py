@@ -146,3 +146,28 @@ def test_frame_kernels_do_not_depend_on_the_thread_count(workers):
             assert (x.ap, x.aph) == (y.ap, y.aph)
             for key in ("tp", "fp", "fn", "precision", "recall", "precision_ha"):
                 np.testing.assert_array_equal(getattr(x, key), getattr(y, key))
+
+
+def test_single_specialisation_helpers_match_numpy():
+    """The helpers that replaced np.argsort / np.unique / np.searchsorted in the Waymo kernels."""
+    from fpeval.metrics.waymo.measurements import (
+        _argsort_stable,
+        _first_ge_float,
+        _first_ge_int,
+        _sorted_unique,
+    )
+
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 7, 300):
+        x = rng.integers(-5, 40, n)
+        np.testing.assert_array_equal(_sorted_unique(x), np.unique(x))
+        key = rng.choice([0.5, 1.0, np.nan, -2.0, 3.25], n)
+        np.testing.assert_array_equal(_argsort_stable(key), np.argsort(key, kind="mergesort"))
+        s = np.sort(key)
+        si = np.sort(x)
+        for v in (-3.0, 0.5, 1.0, 2.0, 5.0, np.nan):
+            for lo, hi in ((0, n), (n // 3, n - n // 4)):
+                hi = max(lo, hi)
+                assert _first_ge_float(s, lo, hi, v) == lo + np.searchsorted(s[lo:hi], v)
+        for v in (-9, 0, 3, 50):
+            assert _first_ge_int(si, np.int64(v)) == np.searchsorted(si, v)
