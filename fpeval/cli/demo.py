@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.table import Table
 
 from fpeval.cli.app import app
 from fpeval.cli.common import Output
-from fpeval.demo import DemoSection, run_demo
+
+if TYPE_CHECKING:  # the demo steps (model, synthetic data) load only when the command runs
+    from fpeval.demo import DemoSection
 
 DEFAULT_WORKDIR = Path("fpeval-demo")
 
@@ -36,10 +39,14 @@ def demo(
 
     Example: fpeval demo --workdir demo_out
     """
+    from fpeval.cli.warmup import compile_notice
+    from fpeval.demo import run_demo
+
     out = Output(json_out, quiet)
     if workdir.exists() and not workdir.is_dir():
         raise typer.BadParameter(f"{workdir} exists and is not a folder", param_hint="'--workdir'")
     out.info(f"demo files go to {workdir}/ (kept; choose another folder with --workdir)")
+    compile_notice(["waymo", "nuscenes", "model"], quiet)
 
     def show(section: DemoSection) -> None:
         out.table(_render(section))

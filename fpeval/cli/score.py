@@ -103,6 +103,9 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
             raise typer.BadParameter(
                 f"applies to {', '.join(owners)} only; these files are {proto.name}", param_hint=spec.flag)
     options = proto.resolve_options({k: getattr(v, "value", v) for k, v in given.items()})
+    from fpeval.cli.warmup import compile_notice
+
+    compile_notice(proto.kernel_groups(preds, gt), out.quiet)
     with out.progress_sink() as sink:
         pred_ds, gt_ds = proto.load(preds, gt, options)
         result = proto.evaluate(pred_ds, gt_ds, options, (str(preds), str(gt)), sink)

@@ -140,6 +140,11 @@ class ScoringProtocol:
         ``role`` (``"gt"`` or ``"pred"``)."""
         return False
 
+    def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
+        """The :mod:`fpeval.warmup` kernel groups scoring these inputs compiles (for the
+        first-run notice)."""
+        return []
+
     def warm_up(self) -> Any:
         """Start loading the kernels in the background (returns something with ``join()``)."""
         return None

@@ -43,6 +43,9 @@ class NuScenesProtocol(ScoringProtocol):
         OptionSpec("allow_missing_samples", bool, False, "Score only the samples present in the results."),
     )
 
+    def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
+        return ["nuscenes"]
+
     def claims(self, path: Path, role: str) -> bool:
         return role == "pred" and path.suffix.lower() == ".json"  # a results JSON; GT is always an npz
 

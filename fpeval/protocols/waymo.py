@@ -77,6 +77,10 @@ class WaymoProtocol(ScoringProtocol):
                    metavar="PATH"),
     )
 
+    def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
+        bins = any(isinstance(s, (str, Path)) and Path(s).suffix.lower() == ".bin" for s in (preds, gt))
+        return ["waymo", "waymo_read"] if bins else ["waymo"]
+
     def claims(self, path: Path, role: str) -> bool:
         return path.suffix.lower() == ".bin"  # Objects files hold either side
 
@@ -113,10 +117,6 @@ class WaymoProtocol(ScoringProtocol):
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
         from fpeval.metrics.waymo import evaluate_inputs, load_config, prepare
 
-        if options["workers"] > 0:
-            import numba
-
-            numba.set_num_threads(min(options["workers"], numba.config.NUMBA_NUM_THREADS))
         cfg = load_config(options["config"])
         per_frame = per_frame_counts(gt, pred)
         inputs = prepare(gt, pred, difficulty_rule=options["difficulty_rule"], config=cfg,
@@ -124,7 +124,7 @@ class WaymoProtocol(ScoringProtocol):
         if progress is not None:
             progress.start("scoring", inputs.n_frames, "frames")
         result = evaluate_inputs(inputs, breakdown=options["breakdown"], legacy_ap=options["legacy_ap"],
-                                 config=cfg, progress=advance_of(progress))
+                                 config=cfg, progress=advance_of(progress), workers=options["workers"])
         result.options = {k: options[k] for k in ("breakdown", "difficulty_rule", "legacy_ap")}
         arrays = result.pr_arrays()
         pr = {

@@ -31,7 +31,7 @@ def range_bin(box: np.ndarray, cfg: WaymoConfig) -> np.ndarray:
     return np.where(r < near, 0, np.where(r < mid, 1, 2)).astype(np.int64)
 
 
-def can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfig):
+def can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: WaymoConfig, workers: int = 0):
     """Pairs that can match: IoU (float32, as the op caches it) >= threshold of the prediction type.
 
     Returns pred index, gt index, quantised weight (int64), heading accuracy (float32), and the
@@ -39,7 +39,7 @@ def can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: Waymo
     """
     from fpeval.metrics.iou import iou_3d_aligned
 
-    cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off)
+    cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off, workers)
     if len(cand_p):
         iou32 = np.asarray(iou_3d_aligned(p_box[cand_p], g_box[cand_g]), dtype=np.float64).astype(np.float32)
     else:
@@ -55,7 +55,8 @@ def can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: Waymo
 
 
 def accumulate(inputs: ScoringInputs, gens: list[tuple[str, int, list[str]]], cfg: WaymoConfig,
-               progress: Callable[[int], None] | None = None) -> tuple[list[np.ndarray], list[np.ndarray], int]:
+               progress: Callable[[int], None] | None = None,
+               workers: int = 0) -> tuple[list[np.ndarray], list[np.ndarray], int]:
     """TP / FP / FN counts and heading-weighted TP sums of every shard at every cutoff.
 
     ``gens``: ``(generator, shards, shard names)`` per breakdown generator. Returns, per
@@ -89,7 +90,7 @@ def accumulate(inputs: ScoringInputs, gens: list[tuple[str, int, list[str]]], cf
         kmax = np.searchsorted(cutoffs, score32, side="right").astype(np.int64)
         kmax[np.isnan(score32)] = 0
         nlz = inputs.p_nlz[pa:pb]
-        e_p, e_g, e_w, e_ha, e_off = can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg)
+        e_p, e_g, e_w, e_ha, e_off = can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg, workers)
         n_pairs += len(e_p)
         for gi, (gen, n_sh, _names) in enumerate(gens):
             if gen == "OBJECT_TYPE":
@@ -98,7 +99,7 @@ def accumulate(inputs: ScoringInputs, gens: list[tuple[str, int, list[str]]], cf
                 g_shard = 3 * g_cls + range_bin(g_box, cfg)
                 p_shard = 3 * p_cls + range_bin(p_box, cfg)
             c, s = frame_measurements(0, f1 - f0, n_sh, n_cut, p_off, p_shard, kmax, nlz,
-                                      g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha)
+                                      g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, workers=workers)
             counts[gi] += c.sum(axis=0, dtype=np.int64)
             ordered_sum_ha(sum_ha[gi], s)
         if progress is not None:

@@ -130,8 +130,12 @@ def evaluate_inputs(
     legacy_ap: bool = False,
     config: WaymoConfig | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 0,
 ) -> WaymoResult:
-    """Score prepared inputs, FRAME_CHUNK frames at a time (memory stays bounded)."""
+    """Score prepared inputs, FRAME_CHUNK frames at a time (memory stays bounded).
+
+    ``workers``: threads the frame kernels run on (0 = one per core); results do not depend on it.
+    """
     cfg = config or load_config()
     if breakdown not in BREAKDOWNS:
         raise ValueError(f"breakdown must be one of {BREAKDOWNS}")
@@ -139,7 +143,7 @@ def evaluate_inputs(
     gens = [("OBJECT_TYPE", n_classes, [""])]
     if breakdown == "range":
         gens.append(("RANGE", 3 * n_classes, list(cfg.range_shard_names)))
-    counts, sum_ha, n_pairs = accumulate(inputs, gens, cfg, progress)
+    counts, sum_ha, n_pairs = accumulate(inputs, gens, cfg, progress, workers)
     n_frames = inputs.n_frames
     entries = breakdown_entries(counts, sum_ha, gens, cfg, legacy_ap)
     extra = dict(inputs.counts)
@@ -203,11 +207,13 @@ def evaluate(
     gt_path: str | None = None,
     pred_path: str | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 0,
 ) -> WaymoResult:
     """Score ``pred`` against ``gt`` (fpeval datasets). Raises InputError for bad input."""
     cfg = config or load_config()
     inputs = prepare(gt, pred, difficulty_rule=difficulty_rule, config=cfg, gt_path=gt_path, pred_path=pred_path)
-    result = evaluate_inputs(inputs, breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress)
+    result = evaluate_inputs(inputs, breakdown=breakdown, legacy_ap=legacy_ap, config=cfg, progress=progress,
+                             workers=workers)
     result.options = {"breakdown": breakdown, "difficulty_rule": difficulty_rule, "legacy_ap": legacy_ap}
     return result
 
