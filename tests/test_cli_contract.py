@@ -139,6 +139,7 @@ CASES: dict[tuple[str, ...], Case] = {
                             ["infer", "--weights", "{model}", "--points", "{points}", "--dataset", "{nus_gt}", "-o", "{out}"],
                             ["infer", "--weights", "{model}", "--dataset", "{nus_gt}", "-o", "{out}"],
                             ["infer", "--weights", "{model}", "--points", "{points}", "--shard", "2of3", "-o", "{out}"]]),
+    ("warmup",): Case(ok=["warmup", "-g", "iou", "--json"], usage=[["warmup", "-g", "nope"]]),
     ("export-weights",): Case(ok=["export-weights", "{model}", "--config", "tiny", "-o", "{out}", "--json"],
                               slots=[(["export-weights", "{bad}", "--config", "tiny", "-o", "{out}"], ())]),
     ("convert", "waymo"): Case(ok=["convert", "waymo", "{objects}", "-o", "{out}", "--json"],

@@ -82,7 +82,7 @@ def test_warmup_json_summary_and_second_run_loads_from_cache(tmp_path):
 
 def test_warmup_rejects_an_unknown_group(tmp_path):
     proc = _run(["warmup", "--group", "nope"], tmp_path)
-    assert proc.returncode == 1 and proc.stderr.startswith("fpeval: error: ") and "nope" in proc.stderr
+    assert proc.returncode == 2 and "Usage:" in proc.stderr and "nope" in proc.stderr  # a usage error
 
 
 def test_compile_notice_only_on_a_terminal(tmp_path, nusc_files):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from fpeval.cli import app
+from fpeval.cli.app import app
 from fpeval.cli.common import Output, stderr
 
 
@@ -43,14 +43,13 @@ def warmup(
 
     Example: fpeval warmup --json
     """
-    from fpeval.errors import InputError
     from fpeval.warmup import GROUPS, compile_all
 
     out = Output(json_out, quiet)
     names = list(group) if group else list(GROUPS)
     unknown = [n for n in names if n not in GROUPS]
     if unknown:
-        raise InputError(None, f"unknown kernel group(s) {', '.join(unknown)} (known: {', '.join(GROUPS)})", field="--group")
+        raise typer.BadParameter(f"unknown kernel group(s) {', '.join(unknown)} (known: {', '.join(GROUPS)})", param_hint="'--group'")
     with out.progress("compiling kernels", len(names), unit="groups") as advance:
         summary = compile_all(names, progress=lambda name, done, total: advance(1), jobs=jobs)
     if json_out:
