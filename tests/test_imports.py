@@ -16,7 +16,7 @@ import pytest
 import fpeval
 
 LEAVES = ("fpeval.dataset", "fpeval.errors", "fpeval.atomic", "fpeval.quaternion", "fpeval.filetype", "fpeval.jsonio",
-          "fpeval.cache", "fpeval.protocol_data")
+          "fpeval.cache", "fpeval.protocol_data", "fpeval.torchpickle")
 
 
 def _modules() -> dict[str, Path]:
@@ -108,6 +108,7 @@ RULES = [
     ("fpeval.metrics", "fpeval.model", "metrics never import the model"),
     ("fpeval.metrics", "fpeval.engine", "metrics never import the engine"),
     ("fpeval.converters", "fpeval.metrics", "converters never import metrics"),
+    ("fpeval.converters", "fpeval.model", "converters never import the model (shared code lives in leaves)"),
     ("fpeval.model", "fpeval.metrics", "the model never imports metrics"),
     ("fpeval.model", "fpeval.converters", "the model never imports converters"),
 ]
