@@ -25,11 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fpeval.det3d_boxes import det3d_to_fpeval, fpeval_to_det3d, wrap_angle
 from fpeval.model.config import ModelConfig
 from fpeval.model.nms import nms_sorted
 
 F32 = np.float32
 HALF_PI = np.pi / 2
+
+__all__ = ["HALF_PI", "Detections", "det3d_to_fpeval", "fpeval_to_det3d", "postprocess", "wrap_angle"]
 
 
 @dataclass
@@ -195,33 +198,4 @@ def postprocess(heads: list[dict[str, np.ndarray]], cfg: ModelConfig) -> tuple[D
     return Detections(np.concatenate(boxes), np.concatenate(scores), np.concatenate(labels)), per_task
 
 
-# ---- det3d <-> fpeval boxes -----------------------------------------------------------------
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles to [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
-
-
-def det3d_to_fpeval(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """det3d boxes (K, 7|9) ``[x, y, z, w, l, h, (vx, vy,) rot]`` -> fpeval columns, float64.
-
-    Returns ``center`` (K, 3), ``size`` (K, 3) = (length, width, height) = (l, w, h),
-    ``yaw`` (K,) = ``-rot - pi/2`` wrapped to [-pi, pi) (angle of the length axis, CCW: the
-    inverse of det3d's ``rot = -yaw - pi/2`` for nuScenes GT), ``velocity`` (K, 2) (NaN without
-    a vel branch). Same frame as the input (the lidar frame for model output).
-    """
-    b = np.asarray(boxes, dtype=np.float64)
-    center = b[:, :3].copy()
-    size = b[:, [4, 3, 5]].copy()
-    yaw = wrap_angle(-b[:, -1] - HALF_PI)
-    velocity = b[:, 6:8].copy() if b.shape[1] == 9 else np.full((len(b), 2), np.nan)
-    return center, size, yaw, velocity
-
-
-def fpeval_to_det3d(center: np.ndarray, size: np.ndarray, yaw: np.ndarray, velocity: np.ndarray | None = None) -> np.ndarray:
-    """Inverse of :func:`det3d_to_fpeval`: (K, 9) (or (K, 7) without velocity) float64."""
-    rot = -np.asarray(yaw, dtype=np.float64) - HALF_PI
-    parts = [center, np.asarray(size)[:, [1, 0, 2]]]
-    if velocity is not None:
-        parts.append(velocity)
-    parts.append(rot[:, None])
-    return np.concatenate(parts, axis=1)
+# ---- det3d <-> fpeval boxes: written once in the leaf fpeval.det3d_boxes (re-exported here) ----

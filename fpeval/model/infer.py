@@ -9,12 +9,13 @@ truth's ``box_frame`` as the official nuScenes writer does (``_lidar_nusc_box_to
 rotate + translate by ``lidar_to_ego``, then by ``ego_pose``; the velocity is rotated with the
 box, the orientation is the composed rotation (kept as the ``rotation`` quaternion, yaw from it).
 Labels map to the ground truth's ``class_names`` by name. nuScenes predictions get the official
-writer's attributes (``configs/nuscenes_attributes.json``).
+writer's attributes (``configs/nuscenes_attributes.json``). The box mapping, label map and
+attribute rule live in the leaf :mod:`fpeval.det3d_boxes` (the framework-pickle converters use
+them too).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,11 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.det3d_boxes import boxes_to_frame, label_map, lidar_to_box_frame, nuscenes_attributes
 from fpeval.errors import InputError
 from fpeval.model.backends.base import Backend
-from fpeval.model.config import CONFIG_DIR, ModelConfig
-from fpeval.model.decode import Detections, det3d_to_fpeval, postprocess
+from fpeval.model.config import ModelConfig
+from fpeval.model.decode import Detections, postprocess
 from fpeval.model.inputs import PointCloud, multi_sweep_cloud, read_point_file, single_frame_cloud
+
+__all__ = ["FrameResult", "RunStats", "boxes_to_frame", "infer_clouds", "infer_dataset", "infer_point_files",
+           "label_map", "lidar_to_box_frame", "nuscenes_attributes", "parse_shard", "run_frame", "select_frames"]
 
 NUSCENES_NSWEEPS = 10
 RAW_TAPS = ("canvas", "x_conv4", "x_conv5", "neck")
@@ -116,89 +121,6 @@ def parse_shard(text: str) -> tuple[int, int]:
     if not 1 <= k <= n:
         raise InputError(None, f"--shard K/N needs 1 <= K <= N, got '{text}'", field="--shard")
     return k, n
-
-
-def _rotation_to_quaternion(m: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) rotation matrices -> (K, 4) unit quaternions [w, x, y, z] (w >= 0)."""
-    k = len(m)
-    q = np.empty((k, 4))
-    tr = np.trace(m, axis1=1, axis2=2)
-    for i in range(k):
-        r = m[i]
-        if tr[i] > 0:
-            s = 2.0 * np.sqrt(tr[i] + 1.0)
-            q[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-            q[i] = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-            q[i] = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-            q[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1
-    return q
-
-
-def boxes_to_frame(det3d: np.ndarray, lidar_to_frame: np.ndarray) -> dict[str, np.ndarray]:
-    """det3d boxes (K, 7|9) in the lidar frame -> fpeval box columns in the target frame.
-
-    lidar_to_frame: (4, 4) float64. Returns ``center`` (K, 3), ``size`` (K, 3) [l, w, h],
-    ``yaw`` (K,), ``velocity`` (K, 2) (NaN without a vel branch), ``rotation`` (K, 4) [w, x, y, z]
-    of the composed orientation; yaw = atan2(R[1, 0], R[0, 0]) of it (the devkit's quaternion_yaw).
-    """
-    center, size, yaw_lidar, vel = det3d_to_fpeval(det3d)
-    t = np.asarray(lidar_to_frame, dtype=np.float64)
-    rot, trans = t[:3, :3], t[:3, 3]
-    c, s = np.cos(yaw_lidar), np.sin(yaw_lidar)
-    rz = np.zeros((len(yaw_lidar), 3, 3))
-    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
-    orient = rot[None] @ rz
-    vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], axis=1)
-    return {
-        "center": center @ rot.T + trans,
-        "size": size,
-        "yaw": np.arctan2(orient[:, 1, 0], orient[:, 0, 0]),
-        "velocity": (vel3 @ rot.T)[:, :2],
-        "rotation": _rotation_to_quaternion(orient) if len(orient) else np.zeros((0, 4)),
-    }
-
-
-def lidar_to_box_frame(ds: Dataset, row: int) -> np.ndarray:
-    """(4, 4) transform from frame ``row``'s lidar frame to ``ds.meta.box_frame``."""
-    frame = ds.meta.box_frame
-    if frame == "lidar":
-        return np.eye(4)
-    lidar_to_ego = ds.frames["lidar_to_ego"][row]
-    if frame == "ego":
-        return lidar_to_ego
-    return ds.frames["ego_pose"][row] @ lidar_to_ego
-
-
-def label_map(model_classes: Sequence[str], target_classes: Sequence[str], source: str) -> np.ndarray:
-    """(n_model,) int16: model label -> index into the target's class_names, by name."""
-    out = []
-    for name in model_classes:
-        if name not in target_classes:
-            raise InputError(source, f"model class '{name}' is not among its class_names ({', '.join(target_classes)})", field="meta.class_names")
-        out.append(target_classes.index(name))
-    return np.asarray(out, dtype=np.int16)
-
-
-def nuscenes_attributes(class_names: Sequence[str], labels: np.ndarray, velocity: np.ndarray,
-                        attribute_names: Sequence[str]) -> np.ndarray:
-    """(K,) int16 attribute index per box by the official writer's rule (-1 where not defined)."""
-    rule = json.loads((CONFIG_DIR / "nuscenes_attributes.json").read_text())
-    speed = np.hypot(velocity[:, 0], velocity[:, 1])
-    out = np.full(len(labels), -1, dtype=np.int16)
-    for i, (lab, v) in enumerate(zip(labels.tolist(), speed.tolist(), strict=True)):
-        name = class_names[lab]
-        attr = (rule["moving"] if v > rule["speed_threshold"] else rule["still"]).get(name) or rule["default"].get(name)
-        if attr in attribute_names:
-            out[i] = attribute_names.index(attr)
-    return out
 
 
 # ---- runs -----------------------------------------------------------------------------------
