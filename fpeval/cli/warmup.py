@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from fpeval.cli import app
+from fpeval.cli.app import app
 from fpeval.cli.common import Output, stderr
 
 
