@@ -37,6 +37,8 @@ def read(
     version: str = "v1.0-trainval",
     split: str = "val",
     allow_missing_samples: bool = False,
+    classes: Sequence[str] | None = None,
+    framework: str | None = None,
     warnings: list[str] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Dataset:
@@ -46,7 +48,10 @@ def read(
     * Waymo: Objects ``.bin`` file(s), v1 ``.tfrecord`` segment(s) or folders of them, a v2
       parquet folder (``kind`` settles an ambiguous Objects file: ``"gt"`` or ``"pred"``);
     * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples);
-    * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth).
+    * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth);
+    * a Det3D / official FastPillars ``prediction.pkl`` or an OpenPCDet ``result.pkl`` (needs
+      ``gt``; read without torch; ``framework`` ``"det3d"`` / ``"openpcdet"`` or by content;
+      ``classes``: the model's class order, default the shipped model config's).
 
     ``warnings`` collects notes (e.g. dropped TYPE_UNKNOWN objects); ``progress(n)`` is called as
     units (files, records or MiB) are read.
@@ -71,6 +76,13 @@ def read(
         gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
         return read_results(first, gt_ds, allow_missing_samples=allow_missing_samples,
                             gt_path=None if isinstance(gt, Dataset) else str(gt))
+    if len(paths) == 1 and first.is_file() and first.suffix.lower() in (".pkl", ".pickle"):
+        from fpeval.converters import prediction_pickles
+
+        if gt is None:
+            raise InputError(str(first), "a framework prediction pickle is read against its ground truth: pass gt=")
+        gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
+        return prediction_pickles.read(first, gt_ds, classes, None if isinstance(gt, Dataset) else str(gt), framework)
     if len(paths) == 1 and _is_nuscenes_dataroot(first):
         from fpeval.converters import nuscenes_tables
 

@@ -213,7 +213,9 @@ class _LoadFromBytes:
         if not isinstance(blob, bytes):
             raise pickle.UnpicklingError("_load_from_bytes without bytes")
         stream = io.BytesIO(blob)
-        obj, read = read_legacy(self.source, stream, len(blob), self.error, self.storage_dtypes)
+        obj, read = read_legacy(self.source, stream, len(blob), self.error, self.storage_dtypes,
+                                what="tensor storage (torch.storage._load_from_bytes)",
+                                why="a pickled storage never needs (a results file must not run code)")
         if not isinstance(obj, Storage):
             raise pickle.UnpicklingError("_load_from_bytes did not hold a storage")
         obj.data = read(obj)
@@ -333,7 +335,7 @@ def read_zip(path: str, zf: zipfile.ZipFile, names: list[str], error: ErrorFacto
     """The object of a ``torch.save`` zip and a reader of its storages."""
     pkl = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
     if len(pkl) != 1:
-        raise error(path, "not a torch checkpoint: no '<archive>/data.pkl' in the zip")
+        raise error(path, f"not a {unpickle_kw.get('what', 'torch checkpoint')}: no '<archive>/data.pkl' in the zip")
     root = pkl[0][: -len("data.pkl")]
     byteorder = "little"
     if f"{root}byteorder" in names:
@@ -368,10 +370,11 @@ def read_legacy(path: str, f: io.IOBase, size: int, error: ErrorFactory,
     The header pickles and the key list resolve only the storage types; the object pickle uses
     ``allowed`` (default: the storage types alone, which is all a pickled storage needs)."""
     header = _globals(storage_dtypes)
+    what = unpickle_kw.get("what", "torch checkpoint")
     empty: dict[str, Storage] = {}
     magic = unpickle(path, f, empty, True, error, header, **unpickle_kw)
     if magic != LEGACY_MAGIC_NUMBER:
-        raise error(path, "not a torch checkpoint (no legacy magic number)")
+        raise error(path, f"not a {what} (no legacy magic number)")
     version = unpickle(path, f, empty, True, error, header, **unpickle_kw)
     if version != LEGACY_PROTOCOL_VERSION:
         raise error(path, f"unsupported legacy torch protocol version {version!r}")
@@ -381,7 +384,7 @@ def read_legacy(path: str, f: io.IOBase, size: int, error: ErrorFactory,
     obj = unpickle(path, f, storages, True, error, header if allowed is None else allowed, **unpickle_kw)
     keys = unpickle(path, f, empty, True, error, header, **unpickle_kw)
     if not isinstance(keys, list) or any(str(k) not in storages for k in keys):
-        raise error(path, "legacy checkpoint: storage key list does not match the pickle")
+        raise error(path, f"legacy {what}: storage key list does not match the pickle")
     order = "<" if little else ">"
     # Each storage: int64 element count, then the raw bytes. Record offsets; read on demand.
     offsets: dict[str, tuple[int, int]] = {}
@@ -391,11 +394,11 @@ def read_legacy(path: str, f: io.IOBase, size: int, error: ErrorFactory,
         f.seek(pos)
         head = f.read(8)
         if len(head) != 8:
-            raise error(path, f"legacy checkpoint is truncated (storage {k})")
+            raise error(path, f"legacy {what} is truncated (storage {k})")
         (numel,) = struct.unpack(order + "q", head)
         nbytes = numel * np.dtype(st.dtype).itemsize
         if numel < st.numel or pos + 8 + nbytes > size:
-            raise error(path, f"legacy checkpoint is truncated (storage {k})")
+            raise error(path, f"legacy {what} is truncated (storage {k})")
         offsets[st.key] = (pos + 8, numel)
         pos += 8 + nbytes
 

@@ -50,6 +50,7 @@ COMMAND_MODULES = (
     "model_infer",
     "model_weights",
     "nuscenes_convert",
+    "pkl_convert",
     "score",
     "warmup",
     "waymo_convert",

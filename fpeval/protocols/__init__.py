@@ -97,9 +97,10 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
-        for name in names():
-            if get(name).claims(Path(source), role):
-                return get(name)
+        claimants = [get(name) for name in names() if get(name).claims(Path(source), role)]
+        if len(claimants) == 1:
+            return claimants[0]
+        # several (a framework's prediction pickle): the ground truth's protocol decides
     return None
 
 
@@ -124,7 +125,9 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
     if pred_proto is None:
         if isinstance(preds, Mapping):
             return gt_proto  # per-box predictions are scored by the GT's protocol
-        raise InputError(_label(preds, "pred"), "cannot tell the dataset: expected .npz, Waymo .bin or nuScenes results .json")
+        if isinstance(preds, (str, Path)) and gt_proto.claims(Path(preds), "pred"):
+            return gt_proto  # a format several protocols read (Det3D / OpenPCDet pickles)
+        raise InputError(_label(preds, "pred"), "cannot tell the dataset: expected .npz, Waymo .bin, nuScenes results .json or a Det3D / OpenPCDet .pkl")
     if gt_proto is not pred_proto:
         raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")
     return gt_proto

@@ -194,6 +194,22 @@ class ScoringProtocol:
         return {name: spec.coerce(given.get(name, spec.default), cls.name) for name, spec in specs.items()}
 
 
+#: Suffixes of the framework prediction pickles (Det3D ``prediction.pkl``, OpenPCDet ``result.pkl``)
+#: that every protocol reads against its ground truth.
+PICKLE_SUFFIXES = (".pkl", ".pickle")
+
+
+def is_framework_pickle(source: Source) -> bool:
+    return isinstance(source, (str, Path)) and Path(source).suffix.lower() in PICKLE_SUFFIXES
+
+
+def read_framework_pickle(path: str | Path, gt: Dataset) -> Dataset:
+    """A Det3D / OpenPCDet prediction pickle read against ``gt`` (boxes to its frame and classes)."""
+    from fpeval.converters.prediction_pickles import read
+
+    return read(path, gt)
+
+
 def per_frame_counts(gt: Dataset, pred: Dataset) -> dict[str, np.ndarray]:
     """Box counts per frame over the union of both sides' frames (GT frames first)."""
     gt_ids = gt.frame_id

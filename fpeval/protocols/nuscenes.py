@@ -22,7 +22,9 @@ from fpeval.protocols.base import (
     ScoringProtocol,
     Source,
     advance_of,
+    is_framework_pickle,
     per_frame_counts,
+    read_framework_pickle,
 )
 from fpeval.protocols.sources import dataset_from_source
 
@@ -47,7 +49,8 @@ class NuScenesProtocol(ScoringProtocol):
         return ["nuscenes"]
 
     def claims(self, path: Path, role: str) -> bool:
-        return role == "pred" and path.suffix.lower() == ".json"  # a results JSON; GT is always an npz
+        # a results JSON or a framework pickle; GT is always an npz
+        return role == "pred" and (path.suffix.lower() == ".json" or is_framework_pickle(path))
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read
@@ -79,6 +82,8 @@ class NuScenesProtocol(ScoringProtocol):
             from fpeval.converters.nuscenes_results import read_results
 
             return read_results(path, gt, options["allow_missing_samples"])
+        if is_framework_pickle(path):
+            return read_framework_pickle(path, gt)
         # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
         # the quaternions are not needed, so their decompression is skipped.
         return dataset.load(path, skip_optional=("rotation",))

@@ -20,7 +20,9 @@ from fpeval.protocols.base import (
     ScoringProtocol,
     Source,
     advance_of,
+    is_framework_pickle,
     per_frame_counts,
+    read_framework_pickle,
 )
 from fpeval.protocols.sources import dataset_from_source
 
@@ -82,6 +84,8 @@ class WaymoProtocol(ScoringProtocol):
         return ["waymo", "waymo_read"] if bins else ["waymo"]
 
     def claims(self, path: Path, role: str) -> bool:
+        if role == "pred" and is_framework_pickle(path):
+            return True  # a Det3D / OpenPCDet pickle, read against the GT
         return path.suffix.lower() == ".bin"  # Objects files hold either side
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
@@ -90,7 +94,7 @@ class WaymoProtocol(ScoringProtocol):
 
         from fpeval.metrics.waymo import slim, warm_up
 
-        if not isinstance(preds, (str, Path)):  # in-memory predictions may need the GT
+        if not isinstance(preds, (str, Path)) or is_framework_pickle(preds):  # these predictions need the GT
             gt_ds = self.load_gt(gt, options)
             return slim(self.load_pred(preds, gt_ds, options)), slim(gt_ds)
         with ThreadPoolExecutor(max_workers=2) as pool:
@@ -108,6 +112,8 @@ class WaymoProtocol(ScoringProtocol):
         return _check_side(ds, name, "gt")
 
     def load_pred(self, source: Source, gt: Dataset | None, options: Mapping[str, Any]) -> Dataset:
+        if is_framework_pickle(source) and gt is not None:
+            return _check_side(read_framework_pickle(source, gt), str(source), "pred")
         if isinstance(source, (str, Path)):
             return read_side(Path(source), "pred")
         ds, name = dataset_from_source(source, gt, "<predictions>")
