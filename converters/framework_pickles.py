@@ -186,7 +186,7 @@ def build_predictions(path: str, gt: Dataset, frames: list[FrameBoxes], conventi
     nuscenes = gt.meta.dataset == "nuscenes"
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("center", "size", "yaw", "velocity", "rotation", "label", "score")}
     for fb in frames:
-        center, size, yaw, vel = to_fpeval(fb.boxes.reshape(len(fb.boxes), -1))
+        center, size, yaw, vel = to_fpeval(fb.boxes)
         t = to_frame(gt, fb.row)
         if not nuscenes and np.array_equal(t, np.eye(4)):
             b = {"center": center, "size": size, "yaw": yaw, "velocity": vel}

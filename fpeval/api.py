@@ -50,7 +50,8 @@ def read(
     * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples);
     * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth);
     * a Det3D / official FastPillars ``prediction.pkl`` or an OpenPCDet ``result.pkl`` (needs
-      ``gt``; read without torch; ``framework`` ``"det3d"`` / ``"openpcdet"`` or by content;
+      ``gt``; read without torch, plain pickle or ``torch.save``; ``framework`` ``"det3d"`` /
+      ``"openpcdet"`` (any file name), else a ``.pkl`` / ``.pickle`` told apart by content;
       ``classes``: the model's class order, default the shipped model config's).
 
     ``warnings`` collects notes (e.g. dropped TYPE_UNKNOWN objects); ``progress(n)`` is called as
@@ -76,7 +77,7 @@ def read(
         gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
         return read_results(first, gt_ds, allow_missing_samples=allow_missing_samples,
                             gt_path=None if isinstance(gt, Dataset) else str(gt))
-    if len(paths) == 1 and first.is_file() and first.suffix.lower() in (".pkl", ".pickle"):
+    if len(paths) == 1 and first.is_file() and (framework is not None or first.suffix.lower() in (".pkl", ".pickle")):
         from fpeval.converters import prediction_pickles
 
         if gt is None:

@@ -142,6 +142,13 @@ def _codecs_encode(text: Any, encoding: Any = "utf-8") -> bytes:
     return text.encode("latin1")
 
 
+def _empty_bytes(*args: Any) -> bytes:
+    """Stand-in for ``bytes``: protocol-2 pickles write ``b''`` as ``__builtin__.bytes()``."""
+    if args:
+        raise pickle.UnpicklingError("bytes() with arguments")
+    return b""
+
+
 class _NdarrayType:
     """Marker for ``numpy.ndarray`` (only ever the first argument of ``_reconstruct``)."""
 
@@ -253,6 +260,7 @@ PREDICTION_GLOBALS: dict[tuple[str, str], Any] = {
     ("numpy", "ndarray"): _NDARRAY,
     ("numpy", "dtype"): _ArrayDtype,
     ("_codecs", "encode"): _codecs_encode,
+    **{(mod, "bytes"): _empty_bytes for mod in ("builtins", "__builtin__")},
     **{(mod, cls): _path for mod in ("pathlib", "pathlib._local") for cls in ("PosixPath", "WindowsPath", "PurePosixPath", "PureWindowsPath", "Path")},
 }
 LOAD_FROM_BYTES = ("torch.storage", "_load_from_bytes")
