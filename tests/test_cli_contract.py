@@ -78,6 +78,15 @@ def files(tmp_path_factory) -> dict[str, Path]:
     from fpeval.converters.nuscenes_results import read_results
 
     dataset.save(read_results(f["nus_results"], ngt), f["nus_pred"])
+    import pickle
+
+    f["det3d_pkl"], f["pcdet_pkl"] = d / "prediction.pkl", d / "result.pkl"
+    f["det3d_pkl"].write_bytes(pickle.dumps({str(t): {"box3d_lidar": np.zeros((0, 9), np.float32), "scores": np.zeros(0, np.float32),
+                                                     "label_preds": np.zeros(0, np.int64)} for t in ngt.frame_id}))
+    f["pcdet_pkl"].write_bytes(pickle.dumps([{"name": np.array(["Vehicle"]), "score": np.array([0.5], np.float32),
+                                              "boxes_lidar": np.array([[1, 2, 0, 4, 2, 1.5, 0.1]], np.float32),
+                                              "frame_id": "x", "metadata": {"context_name": str(gt.frames["context_name"][0]),
+                                                                            "timestamp_micros": int(gt.frames["timestamp_us"][0])}}]))
 
     cfg = load_config("tiny")
     f["model"] = d / "model.npz"
@@ -149,6 +158,12 @@ CASES: dict[tuple[str, ...], Case] = {
     ("convert", "nuscenes-results"): Case(ok=["convert", "nuscenes-results", "{nus_results}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
                                           slots=[(["convert", "nuscenes-results", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
                                                  (["convert", "nuscenes-results", "{nus_results}", "--gt", "{bad}", "-o", "{out}"], ())]),
+    ("convert", "det3d"): Case(ok=["convert", "det3d", "{det3d_pkl}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
+                               slots=[(["convert", "det3d", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
+                                      (["convert", "det3d", "{det3d_pkl}", "--gt", "{bad}", "-o", "{out}"], ())]),
+    ("convert", "openpcdet"): Case(ok=["convert", "openpcdet", "{pcdet_pkl}", "--gt", "{gt}", "-o", "{out}", "--json"],
+                                   slots=[(["convert", "openpcdet", "{bad}", "--gt", "{gt}", "-o", "{out}"], ()),
+                                          (["convert", "openpcdet", "{pcdet_pkl}", "--gt", "{bad}", "-o", "{out}"], ())]),
     ("export", "waymo"): Case(ok=["export", "waymo", "{pred}", "-o", "{out}", "--json"], out_suffix=".bin",
                               slots=[(["export", "waymo", "{bad}", "-o", "{out}"], ()),
                                      (["export", "waymo", "{nus_pred}", "-o", "{out}"], ())],
