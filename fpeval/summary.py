@@ -74,6 +74,7 @@ FILE_TYPES = {
     "model": "fused model.npz (fpeval export-weights)",
     "npz": "npz archive of arrays (e.g. infer --dump-raw)",
     "checkpoint": "torch checkpoint (.pth, zip or legacy pickle)",
+    "prediction_pickle": "framework predictions (Det3D prediction.pkl / OpenPCDet result.pkl)",
     "waymo_objects": "Waymo Objects .bin (protobuf)",
     "tfrecord": "Waymo v1 .tfrecord segment",
     "waymo_v2": "Waymo v2 parquet folder (lidar_box/)",
@@ -163,6 +164,40 @@ def _nuscenes_versions(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.is_dir() and (p / "sample.json").is_file())
 
 
+def _load_framework_pickle(p: Path) -> tuple[str | None, object]:
+    """``(framework, object)`` of a pickle through the restricted unpickler; framework None
+    when it is not a prediction pickle (a checkpoint, or a pickle it refuses)."""
+    from fpeval.converters import det3d_predictions, openpcdet_results
+    from fpeval.converters.framework_pickles import load_pickle
+
+    try:
+        obj = load_pickle(str(p), "pickle")
+    except InputError:
+        return None, None
+    if isinstance(obj, dict) and obj and det3d_predictions.is_prediction_pkl(obj):
+        return "det3d", obj
+    if isinstance(obj, list) and obj and openpcdet_results.is_result_pkl(obj):
+        return "openpcdet", obj
+    return None, obj
+
+
+def _pickle_kind(p: Path) -> str:
+    return "prediction_pickle" if _load_framework_pickle(p)[0] is not None else "checkpoint"
+
+
+def _prediction_pickle_summary(p: Path) -> dict[str, Any]:
+    framework, obj = _load_framework_pickle(p)
+    frames = list(obj.values()) if isinstance(obj, dict) else list(obj)
+    box_key = "box3d_lidar" if framework == "det3d" else "boxes_lidar"
+    score_key = "scores" if framework == "det3d" else "score"
+    boxes = [np.asarray(f[box_key]) for f in frames]
+    scores = np.concatenate([np.asarray(f.get(score_key, np.zeros(0)), dtype=np.float64).reshape(-1) for f in frames])
+    widths = sorted({int(b.shape[1]) for b in boxes if b.ndim == 2})
+    return {"framework": framework, "frames": len(frames), "boxes": int(sum(len(b) for b in boxes)),
+            "box_columns": widths, "score_range": [float(scores.min()), float(scores.max())] if scores.size else None,
+            "frame_keys": sorted(frames[0]) if frames else []}
+
+
 def detect(path: str | Path) -> str:
     """The :data:`FILE_TYPES` key of ``path``, by content (the suffix is not trusted).
 
@@ -195,12 +230,12 @@ def detect(path: str | Path) -> str:
         if "__fpeval_meta__.npy" in names:
             return "model"
         if any(n.endswith("data.pkl") for n in names):
-            return "checkpoint"
+            return _pickle_kind(p)
         if names and all(n.endswith(".npy") for n in names):
             return "npz"
         raise InputError(str(p), "a zip archive fpeval does not read (no .npy members, no torch data.pkl)")
     if kind == "pickle":
-        return "checkpoint"
+        return _pickle_kind(p)
     if kind in ("json", "text"):
         if kind == "json":
             return "nuscenes_results"
@@ -317,6 +352,8 @@ def summarize_file(path: str | Path) -> dict[str, Any]:
         fused, cfg = load_fused_npz(p)
         return head | {"config": cfg.name, "classes": list(cfg.class_names), "layers": len(fused) // 2,
                        "parameters": int(sum(a.size for a in fused.values()))}
+    if kind == "prediction_pickle":
+        return head | _prediction_pickle_summary(p)
     if kind == "checkpoint":
         from fpeval.model.checkpoint import read_state_dict
 

@@ -458,3 +458,21 @@ def test_files_written_by_real_torch(nus, tmp_path):
             np.testing.assert_array_equal(got.boxes[k], want.boxes[k], err_msg=f"{name} {k}")
     raw = (tmp_path / "plain.pkl").read_bytes()
     assert b"_load_from_bytes" in raw and b"_rebuild_tensor_v2" in raw  # the inline-storage path
+
+
+def test_inspect_tells_prediction_pickles_from_checkpoints(nus, waymo, tmp_path):
+    from fpeval.summary import detect, summarize_file
+
+    gt, _ = nus
+    dump_det3d(tmp_path / "prediction.pkl", _nus_frames(gt))
+    doc = summarize_file(tmp_path / "prediction.pkl")
+    assert detect(tmp_path / "prediction.pkl") == "prediction_pickle"
+    assert doc["framework"] == "det3d" and doc["frames"] == gt.num_frames and doc["boxes"] == gt.num_boxes
+    assert doc["box_columns"] == [9]
+    wgt, _, preds = waymo
+    entries = _pcdet_waymo(wgt, preds, with_metadata=True)
+    with open(tmp_path / "result.pkl", "wb") as fh:
+        pickle.dump(entries, fh)
+    doc = summarize_file(tmp_path / "result.pkl")
+    assert doc["framework"] == "openpcdet" and doc["frames"] == len(entries) > 0
+    assert doc["boxes"] == sum(len(e["boxes_lidar"]) for e in entries) > 0 and doc["box_columns"] == [7]
