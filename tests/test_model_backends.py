@@ -108,9 +108,10 @@ def test_cli_backend_numpy_and_the_numpy_alias_give_identical_output(tmp_path, t
     (["--backend", "onnx"], "unknown model backend 'onnx' (known backends: numpy)"),
     (["--numpy", "--backend", "onnx"], "conflicts with --numpy"),
 ])
-def test_cli_bad_backend_is_one_line_exit_1(tmp_path, tiny_npz, flags, needle):
+def test_cli_bad_backend_is_a_usage_error(tmp_path, tiny_npz, flags, needle):
+    # A backend name that does not exist, or one that contradicts --numpy, is a usage error (exit 2).
     np.save(tmp_path / "a.npy", random_cloud(100))
     r = run_cli("infer", *flags, "--weights", tiny_npz, "--points", tmp_path / "a.npy", "-o", tmp_path / "o.npz")
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("fpeval: error:") and needle in lines[0], r.stderr
+    assert r.returncode == 2 and "Usage:" in r.stderr and needle in " ".join(r.stderr.split()), r.stderr
+    assert "Traceback" not in r.stderr
     assert not (tmp_path / "o.npz").exists()

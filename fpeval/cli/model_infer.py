@@ -46,9 +46,10 @@ def infer(
     # Usage errors (exit 2, with the usage line): what was asked cannot be run whatever the files hold.
     if numpy_backend and backend not in (None, "numpy"):
         raise typer.BadParameter(f"'{backend}' conflicts with --numpy (an alias of --backend numpy)", param_hint="'--backend'")
-    if (backend or backends.DEFAULT_BACKEND) not in backends.known_backends():
-        raise typer.BadParameter(f"unknown backend '{backend}' (known: {', '.join(backends.known_backends())})", param_hint="'--backend'")
-    backend_factory = backends.get_backend(backend or backends.DEFAULT_BACKEND)
+    try:
+        backend_factory = backends.get_backend(backend or backends.DEFAULT_BACKEND)
+    except backends.UnknownBackendError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--backend'") from None
     if (points is None) == (dataset_path is None):
         raise typer.BadParameter("give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", param_hint="'--points' / '--dataset'")
     if dataset_path is not None and dataroot is None:
