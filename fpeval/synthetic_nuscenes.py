@@ -230,7 +230,29 @@ class _Writer:
 
     # ---- one scene -----------------------------------------------------------------------
     def scene(self, name: str, scene_index: int) -> None:
+        """Write every record of one scene: log, calibrations, samples, LIDAR_TOP (and other
+        sensors') sample_data with their ego poses, then the annotations."""
         spec, rng = self.spec, self.rng
+        log_tok, logfile = self._log(scene_index)
+        calib = self._calibrations()
+        n = spec.samples_per_scene
+        t0, stamps = self._timestamps(n, scene_index)
+        origin = np.array([rng.uniform(300, 2000), rng.uniform(300, 2000), 0.0])
+        ego = _Ego(rng, origin)
+        flip_ego = bool(rng.random() < 0.5)
+
+        def sec(ts: int) -> float:
+            return (ts - t0) * 1e-6
+
+        sample_toks = self._samples(name, scene_index, log_tok, n, stamps)
+        chain = self._lidar_chain(n, stamps)
+        key_pose = self._lidar_sample_data(chain, n, sample_toks, calib["LIDAR_TOP"], logfile, ego, flip_ego, sec)
+        if spec.other_sensors:
+            self._other_sensor_data(n, stamps, sample_toks, calib, logfile, ego, flip_ego, sec)
+        self._annotations(sample_toks, stamps, key_pose, ego, sec)
+
+    def _log(self, scene_index: int) -> tuple[str, str]:
+        """Add the scene's log record, linked from its location's map; return (log token, logfile)."""
         loc = _LOCATIONS[scene_index % len(_LOCATIONS)]
         date = f"2018-{1 + scene_index % 12:02d}-{1 + scene_index % 28:02d}-{10 + scene_index % 12:02d}-{scene_index % 60:02d}-00+0800"
         logfile = f"n{15 + scene_index % 3:03d}-{date}"
@@ -238,8 +260,11 @@ class _Writer:
         self.tables["log"].append({"token": log_tok, "logfile": logfile, "vehicle": f"n{15 + scene_index % 3:03d}",
                                    "date_captured": date[:10], "location": loc})
         self.map_records[loc]["log_tokens"].append(log_tok)
+        return log_tok, logfile
 
-        # Calibration: one calibrated_sensor per sensor and scene, as in the real tables.
+    def _calibrations(self) -> dict[str, str]:
+        """One calibrated_sensor per sensor and scene, as in the real tables: channel -> token."""
+        spec, rng = self.spec, self.rng
         calib: dict[str, str] = {}
         lt, lq = _lidar_calibration(rng)
         calib["LIDAR_TOP"] = self.token()
@@ -254,22 +279,24 @@ class _Writer:
                     "token": calib[channel], "sensor_token": self.sensor_token[channel],
                     "translation": [1.5 * math.cos(ang), 0.8 * math.sin(ang), 1.5],
                     "rotation": _quat_from_ypr(ang, 0.0, 0.0), "camera_intrinsic": intr})
+        return calib
 
-        # Timestamps (us): key frames every ~0.5 s; some intervals exactly 500000 us so that
-        # velocity time differences land exactly on the 1.5 s / 3 s limits.
-        n = spec.samples_per_scene
+    def _timestamps(self, n: int, scene_index: int) -> tuple[int, list[int]]:
+        """``(t0, stamps)``: the scene's start and its ``n`` key-frame timestamps (us, ints).
+
+        Key frames every ~0.5 s; some intervals exactly 500000 us so that velocity time
+        differences land exactly on the 1.5 s / 3 s limits; sometimes a dropped key frame.
+        """
+        rng = self.rng
         t0 = 1_530_000_000_000_000 + scene_index * 60_000_000 + int(rng.integers(0, 1_000_000))
         steps = np.where(rng.random(n) < 0.3, 500_000, rng.integers(480_000, 560_000, size=n))
         if n > 3 and rng.random() < 0.2:
             steps[rng.integers(1, n)] += 1_600_000  # a dropped key frame: a 2 s hole in the scene
         stamps = (t0 + np.concatenate([[0], np.cumsum(steps[1:])])).astype(np.int64).tolist()
-        origin = np.array([rng.uniform(300, 2000), rng.uniform(300, 2000), 0.0])
-        ego = _Ego(rng, origin)
-        flip_ego = bool(rng.random() < 0.5)
+        return t0, stamps
 
-        def sec(ts: int) -> float:
-            return (ts - t0) * 1e-6
-
+    def _samples(self, name: str, scene_index: int, log_tok: str, n: int, stamps: list[int]) -> list[str]:
+        """Add the scene record and its ``n`` linked sample records; return the sample tokens."""
         scene_tok = self.token()
         sample_toks = [self.token() for _ in range(n)]
         for i, tok in enumerate(sample_toks):
@@ -279,10 +306,14 @@ class _Writer:
         self.tables["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n,
                                      "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1],
                                      "name": name, "description": f"synthetic scene {scene_index}"})
+        return sample_toks
 
-        # LIDAR_TOP chain: [lead-in sweeps] key0 sweeps key1 sweeps key2 ...
+    def _lidar_chain(self, n: int, stamps: list[int]) -> list[tuple[int, int, bool]]:
+        """The LIDAR_TOP chain [lead-in sweeps] key0 sweeps key1 sweeps key2 ... as
+        ``(timestamp, sample index, is_key_frame)``, sweeps evenly spaced between key frames."""
+        spec, rng = self.spec, self.rng
         lead = int(rng.integers(0, 11)) if rng.random() < 0.6 else 0
-        chain: list[tuple[int, int, bool]] = []  # (timestamp, sample index, is_key_frame)
+        chain: list[tuple[int, int, bool]] = []
         for j in range(lead, 0, -1):
             chain.append((stamps[0] - 50_000 * j, 0, False))
         for i in range(n):
@@ -292,6 +323,14 @@ class _Writer:
                 for j in range(1, between + 1):
                     chain.append((stamps[i - 1] + gap * j // (between + 1), i, False))
             chain.append((stamps[i], i, True))
+        return chain
+
+    def _lidar_sample_data(self, chain: list[tuple[int, int, bool]], n: int, sample_toks: list[str], calib_tok: str,
+                           logfile: str, ego: _Ego, flip_ego: bool,
+                           sec: Callable[[int], float]) -> list[tuple[list[float], list[float]]]:
+        """Add the chain's LIDAR_TOP sample_data (and point files if asked), each with its own ego
+        pose; return the key-frame ego pose ``(translation [x, y, z], rotation [w, x, y, z])`` of
+        each of the ``n`` samples."""
         key_pose: list[tuple[list[float], list[float]]] = [None] * n  # type: ignore[list-item]
         sd_toks = [self.token() for _ in chain]
         for k, (ts, si, key) in enumerate(chain):
@@ -304,31 +343,36 @@ class _Writer:
             filename = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
             self.tables["sample_data"].append({
                 "token": sd_toks[k], "sample_token": sample_toks[si], "ego_pose_token": pose_tok,
-                "calibrated_sensor_token": calib["LIDAR_TOP"], "timestamp": ts, "fileformat": "pcd",
+                "calibrated_sensor_token": calib_tok, "timestamp": ts, "fileformat": "pcd",
                 "is_key_frame": key, "height": 0, "width": 0, "filename": filename,
                 "prev": sd_toks[k - 1] if k else "", "next": sd_toks[k + 1] if k + 1 < len(chain) else ""})
-            if spec.write_points:
+            if self.spec.write_points:
                 self._points(filename)
-        if spec.other_sensors:
-            for channel, modality in _OTHER_SENSORS:
-                toks = [self.token() for _ in range(n)]
-                for i in range(n):
-                    ts = stamps[i] + int(rng.integers(-40_000, 40_000))
-                    pose_tok = self.token()
-                    trans, rot = ego.pose(sec(ts), flip_ego)
-                    self.tables["ego_pose"].append({"token": pose_tok, "timestamp": ts, "rotation": rot, "translation": trans})
-                    ext = "jpg" if modality == "camera" else "pcd"
-                    self.tables["sample_data"].append({
-                        "token": toks[i], "sample_token": sample_toks[i], "ego_pose_token": pose_tok,
-                        "calibrated_sensor_token": calib[channel], "timestamp": ts, "fileformat": ext,
-                        "is_key_frame": True, "height": 900 if modality == "camera" else 0,
-                        "width": 1600 if modality == "camera" else 0,
-                        "filename": f"samples/{channel}/{logfile}__{channel}__{ts}.{ext}",
-                        "prev": toks[i - 1] if i else "", "next": toks[i + 1] if i + 1 < n else ""})
+        return key_pose
 
-        self._annotations(sample_toks, stamps, key_pose, ego, sec)
+    def _other_sensor_data(self, n: int, stamps: list[int], sample_toks: list[str], calib: dict[str, str], logfile: str,
+                           ego: _Ego, flip_ego: bool, sec: Callable[[int], float]) -> None:
+        """Add the key frames of the 6 cameras and 5 radars (each with its own ego pose, within
+        40 ms of the sample's timestamp), channel by channel."""
+        rng = self.rng
+        for channel, modality in _OTHER_SENSORS:
+            toks = [self.token() for _ in range(n)]
+            for i in range(n):
+                ts = stamps[i] + int(rng.integers(-40_000, 40_000))
+                pose_tok = self.token()
+                trans, rot = ego.pose(sec(ts), flip_ego)
+                self.tables["ego_pose"].append({"token": pose_tok, "timestamp": ts, "rotation": rot, "translation": trans})
+                ext = "jpg" if modality == "camera" else "pcd"
+                self.tables["sample_data"].append({
+                    "token": toks[i], "sample_token": sample_toks[i], "ego_pose_token": pose_tok,
+                    "calibrated_sensor_token": calib[channel], "timestamp": ts, "fileformat": ext,
+                    "is_key_frame": True, "height": 900 if modality == "camera" else 0,
+                    "width": 1600 if modality == "camera" else 0,
+                    "filename": f"samples/{channel}/{logfile}__{channel}__{ts}.{ext}",
+                    "prev": toks[i - 1] if i else "", "next": toks[i + 1] if i + 1 < n else ""})
 
     def _points(self, filename: str) -> None:
+        """Write a small LIDAR_TOP point file: (points_per_cloud, 5) float32 [x, y, z, intensity, ring]."""
         path = self.root / filename
         path.parent.mkdir(parents=True, exist_ok=True)
         m = self.spec.points_per_cloud
@@ -341,129 +385,16 @@ class _Writer:
         self.counts["points_files"] += 1
 
     # ---- annotations ---------------------------------------------------------------------
-    def _annotations(self, sample_toks, stamps, key_pose, ego: _Ego, sec) -> None:
-        spec, rng = self.spec, self.rng
-        n = len(sample_toks)
-        names = [c for c in _CATEGORIES if _CATEGORIES[c][0] > 0]
-        weights = np.array([_CATEGORIES[c][0] for c in names])
-        weights /= weights.sum()
-        records: list[dict] = []  # in generation order; grouped by sample later if asked
-
-        def add_instance(cat: str, presence: list[int], place: Callable[[int], tuple[list[float], list[float]]],
-                         attr: Callable[[int], list[str]], points: Callable[[int, list[float]], tuple[int, int]],
-                         size: list[float]) -> None:
-            inst_tok = self.token()
-            toks = [self.token() for _ in presence]
-            for k, si in enumerate(presence):
-                trans, rot = place(si)
-                lid, rad = points(si, trans)
-                records.append({
-                    "token": toks[k], "sample_token": sample_toks[si], "instance_token": inst_tok,
-                    "visibility_token": self.visibility_tokens[int(rng.integers(0, 4))],
-                    "attribute_tokens": [self.attribute_token[a] for a in attr(si)],
-                    "translation": trans, "size": size, "rotation": rot,
-                    "prev": toks[k - 1] if k else "", "next": toks[k + 1] if k + 1 < len(presence) else "",
-                    "num_lidar_pts": lid, "num_radar_pts": rad, "_sample": si})
-            self.tables["instance"].append({"token": inst_tok, "category_token": self.category_token[cat],
-                                            "nbr_annotations": len(presence), "first_annotation_token": toks[0],
-                                            "last_annotation_token": toks[-1]})
-
-        def yaw_quat(yaw: float) -> list[float]:
-            if rng.random() < spec.tilted_rotations:  # a few annotations with roll / pitch
-                q = _quat_from_ypr(yaw, rng.normal(0, 0.05), rng.normal(0, 0.05))
-            else:
-                q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-            return _signed([float(v) for v in q], bool(rng.random() < 0.5))
-
-        def default_points(cat: str):
-            def pts(si: int, trans: list[float]) -> tuple[int, int]:
-                ego_t = key_pose[si][0]
-                d = math.hypot(trans[0] - ego_t[0], trans[1] - ego_t[1])
-                u = rng.random()
-                if u < 0.06:
-                    return 0, 0
-                if u < 0.09:
-                    return 0, int(rng.integers(1, 6))
-                lid = int(rng.poisson(max(0.5, 3000.0 / (1.0 + d) ** 1.3)))
-                rad = int(rng.integers(0, 8)) if cat.startswith("vehicle") and rng.random() < 0.5 else 0
-                return lid, rad
-            return pts
-
-        # Tracked instances: mean track length ~ n/2 samples, some with gaps in their chain.
-        target = spec.annotations_per_sample * n
-        made = 0
-        while made < target:
-            cat = names[int(rng.choice(len(names), p=weights))]
-            _, mean_size, vmax, attrs = _CATEGORIES[cat]
-            start = int(rng.integers(0, n))
-            length = int(rng.integers(1, max(2, n - start) + 1)) if rng.random() > 0.05 else 1
-            presence = list(range(start, min(n, start + length)))
-            if len(presence) > 4 and rng.random() < 0.15:  # an occlusion gap linked over prev / next
-                cut = int(rng.integers(1, len(presence) - 2))
-                hole = int(rng.choice([2, 3, 4, 7]))
-                presence = presence[:cut] + [p + hole for p in presence[cut:] if p + hole < n]
-            moving = vmax > 0 and rng.random() < 0.5
-            speed = rng.uniform(0.3, vmax) if moving else 0.0
-            ts0 = sec(stamps[presence[0]])
-            base = ego.position(ts0)
-            r, phi = rng.uniform(2.0, 75.0), rng.uniform(-math.pi, math.pi)
-            p0 = base + np.array([r * math.cos(phi), r * math.sin(phi), rng.uniform(-0.5, 1.5)])
-            heading = rng.uniform(-math.pi, math.pi)
-            turn = rng.normal(0, 0.05) if moving else 0.0
-            size = [float(max(0.1, s * rng.uniform(0.85, 1.15))) for s in mean_size]
-            fixed_attr = list(rng.choice(attrs, size=1)) if attrs and rng.random() > 0.05 else []
-
-            def place(si: int, p0=p0, heading=heading, speed=speed, turn=turn, ts0=ts0):
-                dt = sec(stamps[si]) - ts0
-                h = heading + turn * dt
-                p = p0 + speed * dt * np.array([math.cos(heading), math.sin(heading), 0.0])
-                return [float(v) for v in p], yaw_quat(h)
-
-            def attr(si: int, attrs=attrs, fixed=fixed_attr, moving=moving):
-                if not attrs or not fixed:
-                    return []
-                if moving and attrs[0].endswith("moving"):
-                    return [attrs[0]]
-                return [str(fixed[0])]
-
-            add_instance(cat, presence, place, attr, default_points(cat), size)
-            made += len(presence)
-
-        # Per sample: boxes at the class-range borders of the LIDAR_TOP key-frame ego pose.
-        for si in range(n):
-            ego_t = key_pose[si][0]
-            for cat in rng.choice(list(_CLASS_RANGE), size=2, replace=False):
-                rng_m = _CLASS_RANGE[str(cat)]
-                phi = float(rng.choice([0.0, math.pi / 2, rng.uniform(-math.pi, math.pi)]))
-                rr = rng_m + float(rng.choice([0.0, -1e-9, 1e-9, -1e-4, 1e-4]))
-                trans = [ego_t[0] + rr * math.cos(phi), ego_t[1] + rr * math.sin(phi), 1.0]
-                size = list(_CATEGORIES[str(cat)][1])
-                attrs = _CATEGORIES[str(cat)][3]
-                add_instance(str(cat), [si], lambda s, trans=trans: (trans, yaw_quat(rng.uniform(-3, 3))),
-                             lambda s, attrs=attrs: [attrs[-1]] if attrs else [],
-                             lambda s, t: (int(rng.integers(1, 50)), 0), size)
-
-        # Bike racks with bicycles / motorcycles inside and one just outside.
-        if n and rng.random() < 0.7:
-            first = int(rng.integers(0, n))
-            presence = list(range(first, n))
-            c = ego.position(sec(stamps[first])) + np.array([rng.uniform(-25, 25), rng.uniform(-25, 25), 0.6])
-            rack_yaw = rng.uniform(-math.pi, math.pi)
-            w, length, h = 2.5, 8.0, 1.3
-            rack_q = [float(math.cos(rack_yaw / 2)), 0.0, 0.0, float(math.sin(rack_yaw / 2))]
-            add_instance("static_object.bicycle_rack", presence, lambda s: ([float(v) for v in c], rack_q),
-                         lambda s: [], lambda s, t: (int(rng.integers(0, 200)), 0), [w, length, h])
-            ax = np.array([math.cos(rack_yaw), math.sin(rack_yaw), 0.0])
-            ay = np.array([-math.sin(rack_yaw), math.cos(rack_yaw), 0.0])
-            offsets = [(-3.0, 0.3, 0.0), (0.0, -0.5, 0.2), (3.5, 0.0, 0.0), (length / 2 + 0.05, 0.0, 0.0),
-                       (0.0, 0.0, h / 2 + 0.02)]
-            for k, (ox, oy, oz) in enumerate(offsets):
-                cat = "vehicle.bicycle" if k % 2 == 0 else "vehicle.motorcycle"
-                bc = c + ox * ax + oy * ay + np.array([0.0, 0.0, oz])
-                add_instance(cat, presence, lambda s, bc=bc: ([float(v) for v in bc], yaw_quat(rack_yaw + math.pi / 2)),
-                             lambda s: ["cycle.without_rider"], lambda s, t: (int(rng.integers(1, 30)), 0),
-                             list(_CATEGORIES[cat][1]))
-
+    def _annotations(self, sample_toks: list[str], stamps: list[int], key_pose: list[tuple[list[float], list[float]]],
+                     ego: _Ego, sec: Callable[[int], float]) -> None:
+        """Annotate one scene (tracked instances, boxes at the class-range borders, a bike rack),
+        give one annotation two attributes if asked, and add them, grouped by sample if asked."""
+        spec = self.spec
+        scene = _SceneAnnotations(self, sample_toks, stamps, key_pose, ego, sec)
+        scene.tracked_instances()
+        scene.range_border_boxes()
+        scene.bike_rack()
+        records = scene.records
         if spec.two_attributes and not self.two_attribute_done and records:
             rec = next(r for r in records if r["attribute_tokens"])
             rec["attribute_tokens"] = [self.attribute_token["vehicle.moving"], self.attribute_token["vehicle.parked"]]
@@ -488,6 +419,174 @@ class _Writer:
             text = json.dumps(self.tables[name], indent=self.spec.indent)
             with atomic_output(out / f"{name}.json", "w") as fh:
                 fh.write(text)
+
+
+class _SceneAnnotations:
+    """The instances and sample_annotations of one scene, drawn from the writer's generator.
+
+    ``records`` collects the annotations in generation order, each with its sample index as
+    ``_sample``; the instance records go straight into the writer's ``instance`` table.
+    ``key_pose[si]`` is the LIDAR_TOP key-frame ego pose of sample ``si``: (translation
+    [x, y, z], rotation [w, x, y, z]); ``sec(ts)`` is the time (s) of timestamp ``ts`` (us) in
+    the scene.
+    """
+
+    def __init__(self, writer: _Writer, sample_toks: list[str], stamps: list[int],
+                 key_pose: list[tuple[list[float], list[float]]], ego: _Ego, sec: Callable[[int], float]) -> None:
+        self.writer = writer
+        self.spec, self.rng = writer.spec, writer.rng
+        self.sample_toks, self.stamps, self.key_pose, self.ego, self.sec = sample_toks, stamps, key_pose, ego, sec
+        self.n = len(sample_toks)
+        self.records: list[dict] = []
+
+    def add_instance(self, cat: str, presence: list[int], place: Callable[[int], tuple[list[float], list[float]]],
+                     attr: Callable[[int], list[str]], points: Callable[[int, list[float]], tuple[int, int]],
+                     size: list[float]) -> None:
+        """One instance of ``cat`` annotated in the samples ``presence`` (indices), chained over
+        prev / next: ``place(si)`` -> (translation, rotation), ``attr(si)`` -> attribute names,
+        ``points(si, translation)`` -> (lidar, radar) point counts; ``size`` [w, l, h]."""
+        w, rng = self.writer, self.rng
+        inst_tok = w.token()
+        toks = [w.token() for _ in presence]
+        for k, si in enumerate(presence):
+            trans, rot = place(si)
+            lid, rad = points(si, trans)
+            self.records.append({
+                "token": toks[k], "sample_token": self.sample_toks[si], "instance_token": inst_tok,
+                "visibility_token": w.visibility_tokens[int(rng.integers(0, 4))],
+                "attribute_tokens": [w.attribute_token[a] for a in attr(si)],
+                "translation": trans, "size": size, "rotation": rot,
+                "prev": toks[k - 1] if k else "", "next": toks[k + 1] if k + 1 < len(presence) else "",
+                "num_lidar_pts": lid, "num_radar_pts": rad, "_sample": si})
+        w.tables["instance"].append({"token": inst_tok, "category_token": w.category_token[cat],
+                                     "nbr_annotations": len(presence), "first_annotation_token": toks[0],
+                                     "last_annotation_token": toks[-1]})
+
+    def yaw_quat(self, yaw: float) -> list[float]:
+        """[w, x, y, z] of heading ``yaw``: a few with roll / pitch, half with the sign flipped."""
+        rng = self.rng
+        if rng.random() < self.spec.tilted_rotations:  # a few annotations with roll / pitch
+            q = _quat_from_ypr(yaw, rng.normal(0, 0.05), rng.normal(0, 0.05))
+        else:
+            q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        return _signed([float(v) for v in q], bool(rng.random() < 0.5))
+
+    def default_points(self, cat: str) -> Callable[[int, list[float]], tuple[int, int]]:
+        """``points(si, translation)`` for ``cat``: lidar points falling with the distance to the
+        key-frame ego, radar points for some vehicles, a few boxes with 0 lidar points."""
+        rng, key_pose = self.rng, self.key_pose
+
+        def pts(si: int, trans: list[float]) -> tuple[int, int]:
+            ego_t = key_pose[si][0]
+            d = math.hypot(trans[0] - ego_t[0], trans[1] - ego_t[1])
+            u = rng.random()
+            if u < 0.06:
+                return 0, 0
+            if u < 0.09:
+                return 0, int(rng.integers(1, 6))
+            lid = int(rng.poisson(max(0.5, 3000.0 / (1.0 + d) ** 1.3)))
+            rad = int(rng.integers(0, 8)) if cat.startswith("vehicle") and rng.random() < 0.5 else 0
+            return lid, rad
+        return pts
+
+    def tracked_instances(self) -> None:
+        """Tracked instances until there are ``annotations_per_sample`` per sample on average."""
+        names = [c for c in _CATEGORIES if _CATEGORIES[c][0] > 0]
+        weights = np.array([_CATEGORIES[c][0] for c in names])
+        weights /= weights.sum()
+        target = self.spec.annotations_per_sample * self.n
+        made = 0
+        while made < target:
+            made += self._tracked_instance(names, weights)
+
+    def _track_presence(self) -> list[int]:
+        """The sample indices of one track: mean length ~ n/2 samples, some with an occlusion gap
+        (linked over prev / next all the same)."""
+        rng, n = self.rng, self.n
+        start = int(rng.integers(0, n))
+        length = int(rng.integers(1, max(2, n - start) + 1)) if rng.random() > 0.05 else 1
+        presence = list(range(start, min(n, start + length)))
+        if len(presence) > 4 and rng.random() < 0.15:  # an occlusion gap linked over prev / next
+            cut = int(rng.integers(1, len(presence) - 2))
+            hole = int(rng.choice([2, 3, 4, 7]))
+            presence = presence[:cut] + [p + hole for p in presence[cut:] if p + hole < n]
+        return presence
+
+    def _tracked_instance(self, names: list[str], weights: np.ndarray) -> int:
+        """One track of a category drawn with ``weights`` ((len(names),) float64, summing to 1):
+        a straight, slowly turning path from near the ego, a fixed size and attribute; returns
+        its number of annotations."""
+        rng, sec, stamps = self.rng, self.sec, self.stamps
+        cat = names[int(rng.choice(len(names), p=weights))]
+        _, mean_size, vmax, attrs = _CATEGORIES[cat]
+        presence = self._track_presence()
+        moving = vmax > 0 and rng.random() < 0.5
+        speed = rng.uniform(0.3, vmax) if moving else 0.0
+        ts0 = sec(stamps[presence[0]])
+        base = self.ego.position(ts0)
+        r, phi = rng.uniform(2.0, 75.0), rng.uniform(-math.pi, math.pi)
+        p0 = base + np.array([r * math.cos(phi), r * math.sin(phi), rng.uniform(-0.5, 1.5)])
+        heading = rng.uniform(-math.pi, math.pi)
+        turn = rng.normal(0, 0.05) if moving else 0.0
+        size = [float(max(0.1, s * rng.uniform(0.85, 1.15))) for s in mean_size]
+        fixed_attr = list(rng.choice(attrs, size=1)) if attrs and rng.random() > 0.05 else []
+
+        def place(si: int) -> tuple[list[float], list[float]]:
+            dt = sec(stamps[si]) - ts0
+            h = heading + turn * dt
+            p = p0 + speed * dt * np.array([math.cos(heading), math.sin(heading), 0.0])
+            return [float(v) for v in p], self.yaw_quat(h)
+
+        def attr(si: int) -> list[str]:
+            if not attrs or not fixed_attr:
+                return []
+            if moving and attrs[0].endswith("moving"):
+                return [attrs[0]]
+            return [str(fixed_attr[0])]
+
+        self.add_instance(cat, presence, place, attr, self.default_points(cat), size)
+        return len(presence)
+
+    def range_border_boxes(self) -> None:
+        """Per sample, two one-annotation boxes at the class-range borders of the LIDAR_TOP
+        key-frame ego pose (exactly on, and 1e-9 / 1e-4 m inside or outside)."""
+        rng, yaw_quat = self.rng, self.yaw_quat
+        for si in range(self.n):
+            ego_t = self.key_pose[si][0]
+            for cat in rng.choice(list(_CLASS_RANGE), size=2, replace=False):
+                rng_m = _CLASS_RANGE[str(cat)]
+                phi = float(rng.choice([0.0, math.pi / 2, rng.uniform(-math.pi, math.pi)]))
+                rr = rng_m + float(rng.choice([0.0, -1e-9, 1e-9, -1e-4, 1e-4]))
+                trans = [ego_t[0] + rr * math.cos(phi), ego_t[1] + rr * math.sin(phi), 1.0]
+                size = list(_CATEGORIES[str(cat)][1])
+                attrs = _CATEGORIES[str(cat)][3]
+                self.add_instance(str(cat), [si], lambda s, trans=trans: (trans, yaw_quat(rng.uniform(-3, 3))),
+                                  lambda s, attrs=attrs: [attrs[-1]] if attrs else [],
+                                  lambda s, t: (int(rng.integers(1, 50)), 0), size)
+
+    def bike_rack(self) -> None:
+        """Sometimes a bike rack from a random sample on, with bicycles / motorcycles inside it
+        and just outside it (past its end, above its top)."""
+        rng, n, yaw_quat, add_instance = self.rng, self.n, self.yaw_quat, self.add_instance
+        if n and rng.random() < 0.7:
+            first = int(rng.integers(0, n))
+            presence = list(range(first, n))
+            c = self.ego.position(self.sec(self.stamps[first])) + np.array([rng.uniform(-25, 25), rng.uniform(-25, 25), 0.6])
+            rack_yaw = rng.uniform(-math.pi, math.pi)
+            w, length, h = 2.5, 8.0, 1.3
+            rack_q = [float(math.cos(rack_yaw / 2)), 0.0, 0.0, float(math.sin(rack_yaw / 2))]
+            add_instance("static_object.bicycle_rack", presence, lambda s: ([float(v) for v in c], rack_q),
+                         lambda s: [], lambda s, t: (int(rng.integers(0, 200)), 0), [w, length, h])
+            ax = np.array([math.cos(rack_yaw), math.sin(rack_yaw), 0.0])
+            ay = np.array([-math.sin(rack_yaw), math.cos(rack_yaw), 0.0])
+            offsets = [(-3.0, 0.3, 0.0), (0.0, -0.5, 0.2), (3.5, 0.0, 0.0), (length / 2 + 0.05, 0.0, 0.0),
+                       (0.0, 0.0, h / 2 + 0.02)]
+            for k, (ox, oy, oz) in enumerate(offsets):
+                cat = "vehicle.bicycle" if k % 2 == 0 else "vehicle.motorcycle"
+                bc = c + ox * ax + oy * ay + np.array([0.0, 0.0, oz])
+                add_instance(cat, presence, lambda s, bc=bc: ([float(v) for v in bc], yaw_quat(rack_yaw + math.pi / 2)),
+                             lambda s: ["cycle.without_rider"], lambda s, t: (int(rng.integers(1, 30)), 0),
+                             list(_CATEGORIES[cat][1]))
 
 
 def scene_names(spec: NuScenesSpec) -> list[str]:
