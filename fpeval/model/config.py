@@ -407,9 +407,21 @@ def config_from_dict(doc: Mapping[str, Any], source: str = "<config>") -> ModelC
     r = _Reader(source)
     top = r.mapping(doc, "", ("name", "input", "mape", "backbone", "neck", "head", "test"))
     name = r.string(top["name"], "name")
+    inp = _input_config(r, top["input"])
+    mape = _mape_config(r, top["mape"])
+    backbone = _backbone_config(r, top["backbone"])
+    neck = _neck_config(r, top["neck"])
+    head = _head_config(r, top["head"])
+    test = _test_config(r, top["test"], sum(len(t.class_names) for t in head.tasks))
+    cfg = ModelConfig(name, inp, mape, backbone, neck, head, test)
+    _check_decode_cells(r, cfg)
+    return cfg
 
-    # input
-    d = r.mapping(top["input"], "input", ("point_features", "pc_range", "pillar_size"))
+
+def _input_config(r: _Reader, value: Any) -> InputConfig:
+    """``input``: point columns (x, y, z first, unique), pc_range (each max above its min) and a
+    pillar size that divides the x / y extents into whole pillars."""
+    d = r.mapping(value, "input", ("point_features", "pc_range", "pillar_size"))
     feats = d["point_features"]
     if not isinstance(feats, (list, tuple)) or len(feats) < 3:
         raise r.fail("input.point_features", "expected a list of at least 3 column names (x, y, z first)")
@@ -425,41 +437,49 @@ def config_from_dict(doc: Mapping[str, Any], source: str = "<config>") -> ModelC
         cells = (pc_range[i + 3] - pc_range[i]) / pillar
         if abs(cells - round(cells)) > 1e-6 * max(1.0, cells):
             raise r.fail("input.pillar_size", f"the {axis} extent of pc_range is not a whole number of pillars ({cells:g})")
-    inp = InputConfig(feats, pc_range, pillar)  # type: ignore[arg-type]
+    return InputConfig(feats, pc_range, pillar)  # type: ignore[arg-type]
 
-    # mape
-    d = r.mapping(top["mape"], "mape", ("channels", "bn_eps"), optional=("bn_eps",))
-    mape = MapeConfig(r.integer(d["channels"], "mape.channels"), r.number(d.get("bn_eps", 1e-3), "mape.bn_eps", positive=True))
 
-    # backbone
-    d = r.mapping(top["backbone"], "backbone", ("stages", "bn_eps"), optional=("bn_eps",))
+def _mape_config(r: _Reader, value: Any) -> MapeConfig:
+    """``mape``: channels, optional bn_eps (default 1e-3)."""
+    d = r.mapping(value, "mape", ("channels", "bn_eps"), optional=("bn_eps",))
+    return MapeConfig(r.integer(d["channels"], "mape.channels"), r.number(d.get("bn_eps", 1e-3), "mape.bn_eps", positive=True))
+
+
+def _backbone_config(r: _Reader, value: Any) -> BackboneConfig:
+    """``backbone``: at least 2 stages with unique names, the last of stride 2; optional bn_eps."""
+    d = r.mapping(value, "backbone", ("stages", "bn_eps"), optional=("bn_eps",))
     if not isinstance(d["stages"], (list, tuple)) or len(d["stages"]) < 2:
         raise r.fail("backbone.stages", "expected a list of at least 2 stages")
-    stages = []
-    for i, s in enumerate(d["stages"]):
-        k = f"backbone.stages[{i}]"
-        s = r.mapping(s, k, ("name", "channels", "blocks", "stride"))
-        st = StageConfig(
-            r.string(s["name"], f"{k}.name"),
-            r.integer(s["channels"], f"{k}.channels"),
-            r.integer(s["blocks"], f"{k}.blocks", minimum=0),
-            r.integer(s["stride"], f"{k}.stride"),
-        )
-        if st.stride not in (1, 2):
-            raise r.fail(f"{k}.stride", f"must be 1 or 2, got {st.stride}")
-        if not st.name.isidentifier():
-            raise r.fail(f"{k}.name", f"must be an identifier, got {st.name!r}")
-        stages.append(st)
+    stages = [_stage_config(r, s, f"backbone.stages[{i}]") for i, s in enumerate(d["stages"])]
     if len({s.name for s in stages}) != len(stages):
         raise r.fail("backbone.stages", "stage names must be unique")
     if stages[-1].stride != 2:
         raise r.fail(f"backbone.stages[{len(stages) - 1}].stride", "the last stage must have stride 2 (the neck upsamples it 2x)")
-    backbone = BackboneConfig(tuple(stages), r.number(d.get("bn_eps", 1e-3), "backbone.bn_eps", positive=True))
+    return BackboneConfig(tuple(stages), r.number(d.get("bn_eps", 1e-3), "backbone.bn_eps", positive=True))
 
-    # neck
+
+def _stage_config(r: _Reader, value: Any, k: str) -> StageConfig:
+    """One backbone stage at key ``k``: an identifier name, channels, blocks >= 0, stride 1 or 2."""
+    s = r.mapping(value, k, ("name", "channels", "blocks", "stride"))
+    st = StageConfig(
+        r.string(s["name"], f"{k}.name"),
+        r.integer(s["channels"], f"{k}.channels"),
+        r.integer(s["blocks"], f"{k}.blocks", minimum=0),
+        r.integer(s["stride"], f"{k}.stride"),
+    )
+    if st.stride not in (1, 2):
+        raise r.fail(f"{k}.stride", f"must be 1 or 2, got {st.stride}")
+    if not st.name.isidentifier():
+        raise r.fail(f"{k}.name", f"must be an identifier, got {st.name!r}")
+    return st
+
+
+def _neck_config(r: _Reader, value: Any) -> NeckConfig:
+    """``neck``: the RPNV2 widths and depths, optional bn_eps (default 1e-3)."""
     keys = ("block5_channels", "block5_layers", "block4_layers", "deblock4_channels", "deblock5_channels", "bn_eps")
-    d = r.mapping(top["neck"], "neck", keys, optional=("bn_eps",))
-    neck = NeckConfig(
+    d = r.mapping(value, "neck", keys, optional=("bn_eps",))
+    return NeckConfig(
         r.integer(d["block5_channels"], "neck.block5_channels"),
         r.integer(d["block5_layers"], "neck.block5_layers", minimum=0),
         r.integer(d["block4_layers"], "neck.block4_layers", minimum=0),
@@ -468,10 +488,27 @@ def config_from_dict(doc: Mapping[str, Any], source: str = "<config>") -> ModelC
         r.number(d.get("bn_eps", 1e-3), "neck.bn_eps", positive=True),
     )
 
-    # head
+
+def _head_config(r: _Reader, value: Any) -> HeadConfig:
+    """``head``: widths, branches, tasks, optional shared_bn_eps / bn_eps (default 1e-5)."""
     keys = ("shared_channels", "head_channels", "branches", "tasks", "shared_bn_eps", "bn_eps")
-    d = r.mapping(top["head"], "head", keys, optional=("shared_bn_eps", "bn_eps"))
-    br = r.mapping(d["branches"], "head.branches", tuple(BRANCH_CHANNELS), optional=tuple(BRANCH_CHANNELS))
+    d = r.mapping(value, "head", keys, optional=("shared_bn_eps", "bn_eps"))
+    branches = _head_branches(r, d["branches"])
+    tasks = _head_tasks(r, d["tasks"])
+    return HeadConfig(
+        r.integer(d["shared_channels"], "head.shared_channels"),
+        r.integer(d["head_channels"], "head.head_channels"),
+        branches,
+        tasks,
+        r.number(d.get("shared_bn_eps", 1e-5), "head.shared_bn_eps", positive=True),
+        r.number(d.get("bn_eps", 1e-5), "head.bn_eps", positive=True),
+    )
+
+
+def _head_branches(r: _Reader, value: Any) -> tuple[tuple[str, int], ...]:
+    """``head.branches``: (name, channels) in the order written; each known branch has its fixed
+    channel count and reg, height, dim, rot are required."""
+    br = r.mapping(value, "head.branches", tuple(BRANCH_CHANNELS), optional=tuple(BRANCH_CHANNELS))
     branches = []
     for bname, ch in br.items():
         ch = r.integer(ch, f"head.branches.{bname}")
@@ -481,10 +518,15 @@ def config_from_dict(doc: Mapping[str, Any], source: str = "<config>") -> ModelC
     for req in REQUIRED_BRANCHES:
         if req not in br:
             raise r.fail(f"head.branches.{req}", "missing branch (reg, height, dim and rot are required)")
-    if not isinstance(d["tasks"], (list, tuple)) or not d["tasks"]:
+    return tuple(branches)
+
+
+def _head_tasks(r: _Reader, value: Any) -> tuple[TaskConfig, ...]:
+    """``head.tasks``: a non-empty list of (class_names, stride), class names unique across tasks."""
+    if not isinstance(value, (list, tuple)) or not value:
         raise r.fail("head.tasks", "expected a non-empty list of tasks")
     tasks = []
-    for i, t in enumerate(d["tasks"]):
+    for i, t in enumerate(value):
         k = f"head.tasks[{i}]"
         t = r.mapping(t, k, ("class_names", "stride"))
         cn = t["class_names"]
@@ -495,33 +537,22 @@ def config_from_dict(doc: Mapping[str, Any], source: str = "<config>") -> ModelC
     all_names = [c for t in tasks for c in t.class_names]
     if len(set(all_names)) != len(all_names):
         raise r.fail("head.tasks", "class names must be unique across tasks")
-    head = HeadConfig(
-        r.integer(d["shared_channels"], "head.shared_channels"),
-        r.integer(d["head_channels"], "head.head_channels"),
-        tuple(branches),
-        tuple(tasks),
-        r.number(d.get("shared_bn_eps", 1e-5), "head.shared_bn_eps", positive=True),
-        r.number(d.get("bn_eps", 1e-5), "head.bn_eps", positive=True),
-    )
+    return tuple(tasks)
 
-    # test
+
+def _test_config(r: _Reader, value: Any, n_cls: int) -> TestConfig:
+    """``test``: thresholds, ranges, decode grid, rectifier and NMS (``n_cls`` classes in all
+    tasks: the length of a per-class list)."""
     keys = ("score_threshold", "post_center_range", "voxel_size", "decode_origin", "rectifier", "nms")
-    d = r.mapping(top["test"], "test", keys)
-    n_cls = len(all_names)
-    nd = r.mapping(d["nms"], "test.nms", ("class_specific", "pre_max_size", "post_max_size", "iou_threshold"))
-    nms = NmsConfig(
-        r.boolean(nd["class_specific"], "test.nms.class_specific"),
-        r.scalar_or_per_class(nd["pre_max_size"], "test.nms.pre_max_size", n_cls, "int"),
-        r.scalar_or_per_class(nd["post_max_size"], "test.nms.post_max_size", n_cls, "int"),
-        r.scalar_or_per_class(nd["iou_threshold"], "test.nms.iou_threshold", n_cls, "unit"),
-    )
+    d = r.mapping(value, "test", keys)
+    nms = _nms_config(r, d["nms"], n_cls)
     rectifier = r.scalar_or_per_class(d["rectifier"], "test.rectifier", n_cls, "unit")
     if not nms.class_specific:
         for k, v in (("test.nms.pre_max_size", nms.pre_max_size), ("test.nms.post_max_size", nms.post_max_size),
                      ("test.nms.iou_threshold", nms.iou_threshold), ("test.rectifier", rectifier)):
             if isinstance(v, tuple):
                 raise r.fail(k, "per-class lists need test.nms.class_specific: true (class-agnostic NMS takes one value per task)")
-    test = TestConfig(
+    return TestConfig(
         r.number(d["score_threshold"], "test.score_threshold"),
         r.numbers(d["post_center_range"], "test.post_center_range", 6),  # type: ignore[arg-type]
         r.numbers(d["voxel_size"], "test.voxel_size", 2),  # type: ignore[arg-type]
@@ -529,20 +560,33 @@ def config_from_dict(doc: Mapping[str, Any], source: str = "<config>") -> ModelC
         rectifier,
         nms,
     )
-    cfg = ModelConfig(name, inp, mape, backbone, neck, head, test)
 
-    # Cross-checks: the decoder's metres-per-cell must equal the head map's cell size, or boxes
-    # land in the wrong place (spec section 10: head map at x_conv4 resolution).
-    h, w = inp.grid_shape
+
+def _nms_config(r: _Reader, value: Any, n_cls: int) -> NmsConfig:
+    """``test.nms``: class_specific, and sizes / IoU threshold each a scalar or one per class."""
+    nd = r.mapping(value, "test.nms", ("class_specific", "pre_max_size", "post_max_size", "iou_threshold"))
+    return NmsConfig(
+        r.boolean(nd["class_specific"], "test.nms.class_specific"),
+        r.scalar_or_per_class(nd["pre_max_size"], "test.nms.pre_max_size", n_cls, "int"),
+        r.scalar_or_per_class(nd["post_max_size"], "test.nms.post_max_size", n_cls, "int"),
+        r.scalar_or_per_class(nd["iou_threshold"], "test.nms.iou_threshold", n_cls, "unit"),
+    )
+
+
+def _check_decode_cells(r: _Reader, cfg: ModelConfig) -> None:
+    """The decoder's metres-per-cell (task stride x test.voxel_size) must equal the head map's
+    cell size, or boxes land in the wrong place (spec section 10: head map at x_conv4
+    resolution)."""
+    h, w = cfg.input.grid_shape
     hh, hw = cfg.head_shape
-    for i, t in enumerate(tasks):
-        for axis, cells, head_cells, vs in (("x", w, hw, test.voxel_size[0]), ("y", h, hh, test.voxel_size[1])):
+    voxel_size = cfg.test.voxel_size
+    for i, t in enumerate(cfg.head.tasks):
+        for axis, cells, head_cells, vs in (("x", w, hw, voxel_size[0]), ("y", h, hh, voxel_size[1])):
             decode_cell = t.stride * vs
-            head_cell = pillar * cells / head_cells
+            head_cell = cfg.input.pillar_size * cells / head_cells
             if abs(decode_cell - head_cell) > 1e-6 * head_cell:
                 raise r.fail(f"head.tasks[{i}].stride",
                              f"stride x test.voxel_size ({decode_cell:g} m) differs from the head map's {axis} cell ({head_cell:g} m)")
-    return cfg
 
 
 def shipped_configs() -> dict[str, Path]:
