@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -168,6 +169,29 @@ def empty_rows() -> dict[str, np.ndarray]:
     return arr
 
 
+@dataclass
+class _Labels:
+    """The typed label columns of N rows (from :data:`_ROW_FIELDS`).
+
+    center: (N, 3) float64 [x, y, z]; size: (N, 3) float64 [length, width, height];
+    yaw: (N,) float64 heading; typ: (N,) int64 Label.Type; score: (N,) float64;
+    has_score: (N,) bool; difficulty: (N,) int64 raw detection_difficulty_level;
+    has_points: (N,) bool; num_points: (N,) int64, -1 where absent; has_gt: (N,) bool (a
+    ground-truth field present: num_lidar_points_in_box or detection_difficulty_level).
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+    typ: np.ndarray
+    score: np.ndarray
+    has_score: np.ndarray
+    difficulty: np.ndarray
+    has_points: np.ndarray
+    num_points: np.ndarray
+    has_gt: np.ndarray
+
+
 def labels_to_dataset(
     arr: dict[str, np.ndarray] | None,
     frames: dict[str, np.ndarray],
@@ -190,8 +214,30 @@ def labels_to_dataset(
         arr = empty_rows()
     n = len(arr["frame"])
     src = source
-    # Columns are popped from ``arr`` once copied, so large inputs are not held twice;
-    # ``where`` only needs file / record / item.
+    lab = _typed_labels(arr)
+    _check_labels(where, arr, lab)
+    kind = _label_kind(kind, where, lab, src)
+    boxes = _box_columns(arr, lab, kind, n)
+    boxes.update(extra_boxes or {})
+    notes = list(notes or [])
+    if dropped_unknown:
+        notes.insert(0, f"dropped {dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
+    if warnings is not None:
+        warnings.extend(notes)
+    meta = Meta(
+        kind=kind, dataset="waymo", box_frame="ego", class_names=WAYMO_CLASS_NAMES, source=src,
+        allow_zero_size=bool((lab.size == 0).any()),
+        extra={"source_format": source_format, "dropped_unknown_type": dropped_unknown, **(extra or {})},
+    )
+    return _grouped_dataset(meta, frames, boxes, arr.pop("frame").astype(np.int64, copy=False), n)
+
+
+def _typed_labels(arr: dict[str, np.ndarray]) -> _Labels:
+    """The box, type, score and ground-truth columns of ``arr``, typed.
+
+    The box columns are popped from ``arr`` once copied, so large inputs are not held twice
+    (``where`` only needs file / record / item).
+    """
     center = np.stack([arr.pop("center_x"), arr.pop("center_y"), arr.pop("center_z")], axis=1).astype(np.float64, copy=False)
     size = np.stack([arr.pop("length"), arr.pop("width"), arr.pop("height")], axis=1).astype(np.float64, copy=False)
     yaw = arr.pop("heading").astype(np.float64, copy=False)
@@ -202,7 +248,15 @@ def labels_to_dataset(
     has_points = arr["has_num_points"].astype(bool, copy=False)
     num_points = np.where(has_points, arr["num_points"], -1).astype(np.int64, copy=False)
     has_gt = has_points | arr["has_difficulty"].astype(bool)
+    return _Labels(center, size, yaw, typ, score, has_score, difficulty, has_points, num_points, has_gt)
 
+
+def _check_labels(where: Where, arr: dict[str, np.ndarray], lab: _Labels) -> None:
+    """The first bad value, in this order: a missing box, an unknown type, a non-finite centre,
+    a non-finite or negative size, a non-finite heading, a difficulty outside 0..2, a negative
+    point count."""
+    center, size, yaw, typ = lab.center, lab.size, lab.yaw, lab.typ
+    difficulty, has_points, num_points = lab.difficulty, lab.has_points, lab.num_points
     _check(where, ~arr["has_box"].astype(bool), "box", lambda i: "missing (every object needs a box)")
     _check(where, (typ < TYPE_UNKNOWN) | (typ > TYPE_CYCLIST), "type",
            lambda i: f"unknown class id {typ[i]} (Label.Type is 0..{TYPE_CYCLIST}: {', '.join(waymo_type_names())})")
@@ -215,36 +269,44 @@ def labels_to_dataset(
     _check(where, (difficulty < 0) | (difficulty > 2), "detection_difficulty_level",
            lambda i: f"{difficulty[i]} is not 0 (UNKNOWN), 1 (LEVEL_1) or 2 (LEVEL_2)")
     _check(where, has_points & (num_points < 0), "num_lidar_points_in_box", lambda i: f"negative ({num_points[i]})")
+
+
+def _label_kind(kind: str | None, where: Where, lab: _Labels, src: str) -> str:
+    """``kind`` checked against the fields present (decided from them when None); prediction
+    scores must lie in [0, 1]."""
+    score = lab.score
     if kind is None:
-        kind = decide_kind(has_score, has_gt, score, src)
+        kind = decide_kind(lab.has_score, lab.has_gt, score, src)
     else:
-        check_kind(kind, has_score, has_gt, src)
+        check_kind(kind, lab.has_score, lab.has_gt, src)
     if kind == "pred":
         _check(where, ~np.isfinite(score) | (score < 0) | (score > 1), "score",
                lambda i: f"prediction score {score[i]} is outside [0, 1]")
+    return kind
+
+
+def _box_columns(arr: dict[str, np.ndarray], lab: _Labels, kind: str, n: int) -> dict[str, object]:
+    """The Dataset box columns of the ``n`` rows: ``label = type - 1``, the score of predictions
+    only (NaN for ground truth), raw difficulty, velocity (N, 2) float64 [speed_x, speed_y],
+    overlap_nlz for predictions."""
     boxes: dict[str, object] = {
-        "center": center, "size": size, "yaw": yaw,
-        "label": (typ - 1).astype(np.int16),
-        "score": score if kind == "pred" else np.full(n, np.nan),
-        "num_points": num_points.astype(np.int32),
-        "difficulty": difficulty.astype(np.int8),
+        "center": lab.center, "size": lab.size, "yaw": lab.yaw,
+        "label": (lab.typ - 1).astype(np.int16),
+        "score": lab.score if kind == "pred" else np.full(n, np.nan),
+        "num_points": lab.num_points.astype(np.int32),
+        "difficulty": lab.difficulty.astype(np.int8),
         "track_id": arr["id"].astype(str),
         "velocity": np.stack([arr.pop("speed_x"), arr.pop("speed_y")], axis=1).astype(np.float64, copy=False),
     }
     if kind == "pred":
         boxes["overlap_nlz"] = arr["overlap_nlz"].astype(bool)
-    boxes.update(extra_boxes or {})
-    notes = list(notes or [])
-    if dropped_unknown:
-        notes.insert(0, f"dropped {dropped_unknown} TYPE_UNKNOWN object(s) (the metric ignores type 0)")
-    if warnings is not None:
-        warnings.extend(notes)
-    meta = Meta(
-        kind=kind, dataset="waymo", box_frame="ego", class_names=WAYMO_CLASS_NAMES, source=src,
-        allow_zero_size=bool((size == 0).any()),
-        extra={"source_format": source_format, "dropped_unknown_type": dropped_unknown, **(extra or {})},
-    )
-    frame = arr.pop("frame").astype(np.int64, copy=False)
+    return boxes
+
+
+def _grouped_dataset(meta: Meta, frames: dict[str, np.ndarray], boxes: dict[str, object], frame: np.ndarray,
+                     n: int) -> Dataset:
+    """The Dataset of boxes whose frames are ``frame`` ((N,) int64): rows already grouped by
+    frame take offsets without a reorder copy."""
     if n == 0 or bool((frame[1:] >= frame[:-1]).all()):  # already grouped by frame: no reorder copy
         offsets = np.searchsorted(frame, np.arange(len(frames["frame_id"]) + 1), side="left").astype(np.int64)
         return make_dataset(meta, frames=frames, boxes=boxes, frame_offsets=offsets)
