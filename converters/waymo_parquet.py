@@ -101,6 +101,26 @@ def _column(table, name: str, dtype, fill, path: Path, required: bool) -> np.nda
     return np.asarray(values).astype(dtype)
 
 
+class _V2Frames:
+    """The frames of a v2 folder in the order met: segment name, timestamp (us) and ego pose
+    ((4, 4) float64 world_from_vehicle) each; ``no_pose`` counts the identity poses given to
+    frames without a vehicle_pose/ component."""
+
+    def __init__(self) -> None:
+        self.contexts: list[str] = []
+        self.stamps: list[int] = []
+        self.poses: list[np.ndarray] = []
+        self.no_pose = 0
+
+    def add(self, key: tuple[str, int], pose: np.ndarray) -> int:
+        """Append frame ``key`` = (segment, timestamp) with ``pose``; return its index."""
+        f = len(self.contexts)
+        self.contexts.append(key[0])
+        self.stamps.append(key[1])
+        self.poses.append(pose)
+        return f
+
+
 def read_v2(
     root: str | os.PathLike[str], progress: Progress | None = None, warnings: list[str] | None = None,
 ) -> Dataset:
@@ -110,109 +130,145 @@ def read_v2(
     the column and the row on bad input.
     """
     pq = _pyarrow()
-    base = find_v2_root(root)
-    if base is None:
-        raise InputError(str(root), "not a Waymo v2 folder: no lidar_box/ folder inside")
-    box_files = sorted((base / "lidar_box").glob("*.parquet"))
-    if not box_files:
-        raise InputError(str(base / "lidar_box"), "folder holds no .parquet files")
+    base, box_files = _v2_box_files(root)
     pose_dir = base / "vehicle_pose"
-    contexts: list[str] = []
-    stamps: list[int] = []
-    poses: list[np.ndarray] = []
+    frames = _V2Frames()
     chunks: list[dict[str, np.ndarray]] = []
     files: list[Path] = []
     dropped = 0
-    no_pose = 0
     for file_index, path in enumerate(box_files):
         files.append(path)
-        wanted = [KEY_SEGMENT, KEY_TIMESTAMP, KEY_OBJECT_ID, *LIDAR_BOX_COLUMNS.values()]
-        required = [KEY_SEGMENT, KEY_TIMESTAMP, *(LIDAR_BOX_COLUMNS[k] for k in REQUIRED_BOX_COLUMNS)]
-        table = _read_columns(pq, path, wanted, required)
-        n = table.num_rows
-        seg = _column(table, KEY_SEGMENT, object, "", path, True).astype(str)
-        ts = _column(table, KEY_TIMESTAMP, np.int64, 0, path, True)
-        frame_of: dict[tuple[str, int], int] = {}
-        pose_path = pose_dir / path.name
-        if pose_dir.is_dir():
-            if not pose_path.exists():
-                raise InputError(str(pose_path), "no such file (vehicle_pose/ lacks this segment of lidar_box/)")
-            ptable = _read_columns(pq, pose_path, [KEY_SEGMENT, KEY_TIMESTAMP, POSE_COLUMN], [KEY_SEGMENT, KEY_TIMESTAMP, POSE_COLUMN])
-            pseg = _column(ptable, KEY_SEGMENT, object, "", pose_path, True).astype(str)
-            pts = _column(ptable, KEY_TIMESTAMP, np.int64, 0, pose_path, True)
-            col = ptable.column(POSE_COLUMN)
-            nulls = col.is_null().to_numpy(zero_copy_only=False)
-            if nulls.any():
-                raise InputError(str(pose_path), "null pose", field=POSE_COLUMN, row=int(np.flatnonzero(nulls)[0]))
-            flat = np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
-            if flat.size != 16 * ptable.num_rows:
-                raise InputError(str(pose_path), f"expected 16 values per row, got {flat.size} for {ptable.num_rows} rows", field=POSE_COLUMN)
-            mats = flat.reshape(-1, 4, 4)
-            bad = ~np.isfinite(mats).reshape(-1, 16).all(axis=1)
-            if bad.any():
-                raise InputError(str(pose_path), "not finite", field=POSE_COLUMN, row=int(np.flatnonzero(bad)[0]))
-            for r, key in enumerate(zip(pseg.tolist(), pts.tolist(), strict=True)):
-                if key in frame_of:
-                    raise InputError(str(pose_path), f"duplicate frame {key[0]}_{key[1]}", field=KEY_TIMESTAMP, row=r)
-                frame_of[key] = len(contexts)
-                contexts.append(key[0])
-                stamps.append(key[1])
-                poses.append(mats[r])
-        frame = np.empty(n, dtype=np.int64)
-        for r, key in enumerate(zip(seg.tolist(), ts.tolist(), strict=True)):
-            f = frame_of.get(key)
-            if f is None:
-                if pose_dir.is_dir():
-                    raise InputError(str(path), f"frame {key[0]}_{key[1]} has no row in {pose_path}", field=KEY_TIMESTAMP, row=r)
-                f = frame_of[key] = len(contexts)
-                contexts.append(key[0])
-                stamps.append(key[1])
-                poses.append(np.eye(4))
-                no_pose += 1
-            frame[r] = f
-        typ = _column(table, LIDAR_BOX_COLUMNS["type"], np.int64, 0, path, True)
-        cols: dict[str, np.ndarray] = {name: np.zeros(n) for name in _ROW_FIELDS}
-        cols["frame"] = frame
-        for key in ("center_x", "center_y", "center_z", "length", "width", "height", "heading"):
-            cols[key] = _column(table, LIDAR_BOX_COLUMNS[key], np.float64, np.nan, path, True)
-        cols["type"] = typ
-        cols["speed_x"] = _column(table, LIDAR_BOX_COLUMNS["speed_x"], np.float64, np.nan, path, False)
-        cols["speed_y"] = _column(table, LIDAR_BOX_COLUMNS["speed_y"], np.float64, np.nan, path, False)
-        points_name = LIDAR_BOX_COLUMNS["num_points"]
-        if points_name in table.column_names:
-            has_points = ~table.column(points_name).is_null().to_numpy(zero_copy_only=False)
-        else:
-            has_points = np.zeros(n, dtype=bool)
-        cols["num_points"] = _column(table, points_name, np.int64, -1, path, False)
-        cols["has_num_points"] = has_points
-        cols["difficulty"] = _column(table, LIDAR_BOX_COLUMNS["difficulty"], np.int64, 0, path, False)
-        diff_name = LIDAR_BOX_COLUMNS["difficulty"]
-        cols["has_difficulty"] = (~table.column(diff_name).is_null().to_numpy(zero_copy_only=False)
-                                  if diff_name in table.column_names else np.zeros(n, dtype=bool))
-        cols["id"] = _column(table, KEY_OBJECT_ID, object, "", path, False).astype(str) if n else np.zeros(0, dtype="<U1")
-        cols["score"] = np.full(n, np.nan)
-        cols["has_score"] = np.zeros(n, dtype=bool)
-        cols["overlap_nlz"] = np.zeros(n, dtype=bool)
-        cols["has_box"] = np.ones(n, dtype=bool)
-        cols["file"] = np.full(n, file_index, dtype=np.int64)
-        cols["record"] = np.arange(n, dtype=np.int64)
-        cols["item"] = np.full(n, -1, dtype=np.int64)
-        keep = typ != TYPE_UNKNOWN
-        dropped += int((~keep).sum())
-        chunks.append({k: v[keep] for k, v in cols.items()})
+        chunk, unknown = _read_box_file(pq, path, file_index, pose_dir, frames)
+        dropped += unknown
+        chunks.append(chunk)
         if progress is not None:
             progress(1)
-    if not contexts:
+    if not frames.contexts:
         raise InputError(str(base), "no frames in the input (empty lidar_box / vehicle_pose components)")
     arr = {k: np.concatenate([c[k] for c in chunks]) for k in _ROW_FIELDS}
 
     def where(i: int, label_field: str) -> tuple[str, str, int]:
         return str(files[int(arr["file"][i])]), _MESSAGE_FIELD.get(label_field, label_field), int(arr["record"][i])
 
-    frames = frame_columns(contexts, stamps)
-    frames["ego_pose"] = np.stack(poses) if poses else np.zeros((0, 4, 4))
-    notes = [f"{no_pose} frame(s) have no vehicle_pose/ component: identity ego_pose"] if no_pose else []
+    frame_cols = frame_columns(frames.contexts, frames.stamps)
+    frame_cols["ego_pose"] = np.stack(frames.poses) if frames.poses else np.zeros((0, 4, 4))
+    notes = [f"{frames.no_pose} frame(s) have no vehicle_pose/ component: identity ego_pose"] if frames.no_pose else []
     return labels_to_dataset(
-        arr, frames, "gt", where, source=str(base), source_format="waymo_v2_parquet",
+        arr, frame_cols, "gt", where, source=str(base), source_format="waymo_v2_parquet",
         dropped_unknown=dropped, warnings=warnings, notes=notes,
     )
+
+
+def _v2_box_files(root: str | os.PathLike[str]) -> tuple[Path, list[Path]]:
+    """The v2 folder and its ``lidar_box/*.parquet`` files, sorted by name (at least one)."""
+    base = find_v2_root(root)
+    if base is None:
+        raise InputError(str(root), "not a Waymo v2 folder: no lidar_box/ folder inside")
+    box_files = sorted((base / "lidar_box").glob("*.parquet"))
+    if not box_files:
+        raise InputError(str(base / "lidar_box"), "folder holds no .parquet files")
+    return base, box_files
+
+
+def _read_box_file(pq, path: Path, file_index: int, pose_dir: Path, frames: _V2Frames) -> tuple[dict[str, np.ndarray], int]:
+    """The label rows (:data:`_ROW_FIELDS`) of one lidar_box file, TYPE_UNKNOWN dropped, and how
+    many were dropped. Its frames (with the poses of the matching vehicle_pose file, if that
+    folder exists) are added to ``frames``."""
+    wanted = [KEY_SEGMENT, KEY_TIMESTAMP, KEY_OBJECT_ID, *LIDAR_BOX_COLUMNS.values()]
+    required = [KEY_SEGMENT, KEY_TIMESTAMP, *(LIDAR_BOX_COLUMNS[k] for k in REQUIRED_BOX_COLUMNS)]
+    table = _read_columns(pq, path, wanted, required)
+    seg = _column(table, KEY_SEGMENT, object, "", path, True).astype(str)
+    ts = _column(table, KEY_TIMESTAMP, np.int64, 0, path, True)
+    frame_of: dict[tuple[str, int], int] = {}
+    pose_path = pose_dir / path.name
+    if pose_dir.is_dir():
+        if not pose_path.exists():
+            raise InputError(str(pose_path), "no such file (vehicle_pose/ lacks this segment of lidar_box/)")
+        pseg, pts, mats = _read_poses(pq, pose_path)
+        _add_pose_frames(pose_path, pseg, pts, mats, frames, frame_of)
+    frame = _box_frames(path, seg, ts, pose_dir, pose_path, frames, frame_of)
+    cols = _box_rows(table, path, frame, file_index)
+    keep = cols["type"] != TYPE_UNKNOWN
+    return {k: v[keep] for k, v in cols.items()}, int((~keep).sum())
+
+
+def _read_poses(pq, pose_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One vehicle_pose file: segment names (M,) str, timestamps (M,) int64 and the poses
+    (M, 4, 4) float64 world_from_vehicle (no nulls, 16 finite values a row)."""
+    ptable = _read_columns(pq, pose_path, [KEY_SEGMENT, KEY_TIMESTAMP, POSE_COLUMN], [KEY_SEGMENT, KEY_TIMESTAMP, POSE_COLUMN])
+    pseg = _column(ptable, KEY_SEGMENT, object, "", pose_path, True).astype(str)
+    pts = _column(ptable, KEY_TIMESTAMP, np.int64, 0, pose_path, True)
+    col = ptable.column(POSE_COLUMN)
+    nulls = col.is_null().to_numpy(zero_copy_only=False)
+    if nulls.any():
+        raise InputError(str(pose_path), "null pose", field=POSE_COLUMN, row=int(np.flatnonzero(nulls)[0]))
+    flat = np.asarray(col.combine_chunks().flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
+    if flat.size != 16 * ptable.num_rows:
+        raise InputError(str(pose_path), f"expected 16 values per row, got {flat.size} for {ptable.num_rows} rows", field=POSE_COLUMN)
+    mats = flat.reshape(-1, 4, 4)
+    bad = ~np.isfinite(mats).reshape(-1, 16).all(axis=1)
+    if bad.any():
+        raise InputError(str(pose_path), "not finite", field=POSE_COLUMN, row=int(np.flatnonzero(bad)[0]))
+    return pseg, pts, mats
+
+
+def _add_pose_frames(pose_path: Path, pseg: np.ndarray, pts: np.ndarray, mats: np.ndarray, frames: _V2Frames,
+                     frame_of: dict[tuple[str, int], int]) -> None:
+    """Add the vehicle_pose rows as frames, in file order (so frames without boxes are kept);
+    ``frame_of`` maps (segment, timestamp) -> frame; a frame twice is an error."""
+    for r, key in enumerate(zip(pseg.tolist(), pts.tolist(), strict=True)):
+        if key in frame_of:
+            raise InputError(str(pose_path), f"duplicate frame {key[0]}_{key[1]}", field=KEY_TIMESTAMP, row=r)
+        frame_of[key] = frames.add(key, mats[r])
+
+
+def _box_frames(path: Path, seg: np.ndarray, ts: np.ndarray, pose_dir: Path, pose_path: Path, frames: _V2Frames,
+                frame_of: dict[tuple[str, int], int]) -> np.ndarray:
+    """The frame of each lidar_box row ((N,) int64) from its segment (N,) str and timestamp (N,)
+    int64: with vehicle_pose/, one of its frames (else an error); without, frames in order of
+    first appearance with identity poses."""
+    frame = np.empty(len(seg), dtype=np.int64)
+    for r, key in enumerate(zip(seg.tolist(), ts.tolist(), strict=True)):
+        f = frame_of.get(key)
+        if f is None:
+            if pose_dir.is_dir():
+                raise InputError(str(path), f"frame {key[0]}_{key[1]} has no row in {pose_path}", field=KEY_TIMESTAMP, row=r)
+            f = frame_of[key] = frames.add(key, np.eye(4))
+            frames.no_pose += 1
+        frame[r] = f
+    return frame
+
+
+def _box_rows(table, path: Path, frame: np.ndarray, file_index: int) -> dict[str, np.ndarray]:
+    """The :data:`_ROW_FIELDS` columns of a lidar_box table of N rows with frames ``frame``
+    ((N,) int64): the required box columns null-checked (type first), the optional ones filled
+    and flagged (``has_num_points``, ``has_difficulty``)."""
+    n = table.num_rows
+    typ = _column(table, LIDAR_BOX_COLUMNS["type"], np.int64, 0, path, True)
+    cols: dict[str, np.ndarray] = {name: np.zeros(n) for name in _ROW_FIELDS}
+    cols["frame"] = frame
+    for key in ("center_x", "center_y", "center_z", "length", "width", "height", "heading"):
+        cols[key] = _column(table, LIDAR_BOX_COLUMNS[key], np.float64, np.nan, path, True)
+    cols["type"] = typ
+    cols["speed_x"] = _column(table, LIDAR_BOX_COLUMNS["speed_x"], np.float64, np.nan, path, False)
+    cols["speed_y"] = _column(table, LIDAR_BOX_COLUMNS["speed_y"], np.float64, np.nan, path, False)
+    points_name = LIDAR_BOX_COLUMNS["num_points"]
+    if points_name in table.column_names:
+        has_points = ~table.column(points_name).is_null().to_numpy(zero_copy_only=False)
+    else:
+        has_points = np.zeros(n, dtype=bool)
+    cols["num_points"] = _column(table, points_name, np.int64, -1, path, False)
+    cols["has_num_points"] = has_points
+    cols["difficulty"] = _column(table, LIDAR_BOX_COLUMNS["difficulty"], np.int64, 0, path, False)
+    diff_name = LIDAR_BOX_COLUMNS["difficulty"]
+    cols["has_difficulty"] = (~table.column(diff_name).is_null().to_numpy(zero_copy_only=False)
+                              if diff_name in table.column_names else np.zeros(n, dtype=bool))
+    cols["id"] = _column(table, KEY_OBJECT_ID, object, "", path, False).astype(str) if n else np.zeros(0, dtype="<U1")
+    cols["score"] = np.full(n, np.nan)
+    cols["has_score"] = np.zeros(n, dtype=bool)
+    cols["overlap_nlz"] = np.zeros(n, dtype=bool)
+    cols["has_box"] = np.ones(n, dtype=bool)
+    cols["file"] = np.full(n, file_index, dtype=np.int64)
+    cols["record"] = np.arange(n, dtype=np.int64)
+    cols["item"] = np.full(n, -1, dtype=np.int64)
+    return cols
