@@ -26,6 +26,7 @@ import json
 import os
 import re
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from operator import itemgetter
 from pathlib import Path
 
@@ -460,6 +461,50 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
     det = detection_data()
     root = Path(dataroot)
     table_dir = root / version
+    _check_dataroot(root, table_dir, version)
+    scenes_wanted, predefined = split_scene_names(root, version, split)
+    advance = progress or (lambda n: None)
+
+    tables = _SmallTables.read(table_dir)
+    class_index = {name: i for i, name in enumerate(det["class_names"])}
+    inst_label = _instance_labels(det, class_index, tables.category, tables.instance)
+    attr_of_token = _attribute_indices(det, tables.attribute)
+    samples = _split_samples(tables.scene, tables.sample, scenes_wanted)
+    n_frames = len(samples.frame_tokens)
+
+    # LIDAR_TOP sample_data: key frames and the sweep chains, in a forked worker when possible.
+    lidar_channel = det["lidar_channel"]
+    lidar_calib = _lidar_calibrations(tables.sensor, tables.calib, lidar_channel)
+    lidar_args = (table_dir / "sample_data.json", table_dir / "ego_pose.json", block_bytes, samples.frame_tokens,
+                  set(samples.sample_ts), lidar_calib, set(tables.calib.index), int(det["max_sweeps"]), lidar_channel)
+    worker = _start_worker(_read_lidar, lidar_args) if parallel else None
+    try:
+        anns, attribute_col, velocity, racks = _annotation_pass(
+            table_dir / "sample_annotation.json", block_bytes, advance, split, det, class_index, tables.attribute,
+            samples, inst_label, attr_of_token)
+    except BaseException:
+        # Let the forked reader finish before the error propagates: a process pool torn down at
+        # interpreter exit while its worker still writes prints a traceback after our one line.
+        if worker is not None:
+            with contextlib.suppress(Exception):
+                worker.result()
+        raise
+
+    lidar_job = worker.result() if worker is not None else _read_lidar(*lidar_args)
+    if lidar_job[0] == "error":
+        raise InputError(*lidar_job[1:])
+    _, sd, key_tokens, sweep_tokens, poses = lidar_job
+    lidar = _lidar_frames(table_dir / "ego_pose.json", tables.calib, lidar_calib, sd, key_tokens, sweep_tokens, poses,
+                          n_frames)
+    meta = Meta(kind="gt", dataset="nuscenes", box_frame="global", class_names=tuple(det["class_names"]),
+                attribute_names=tuple(det["attribute_names"]), source=str(root),
+                extra={"version": version, "split": split, "predefined_split": predefined,
+                       "samples": n_frames, "annotations_read": anns.total_read})
+    return _gt_dataset(meta, samples, anns, attribute_col, velocity, racks, lidar)
+
+
+def _check_dataroot(root: Path, table_dir: Path, version: str) -> None:
+    """The dataroot is a folder holding ``<version>/`` with every table of :data:`TABLES`."""
     if not root.exists():
         raise InputError(str(root), "no such folder (the nuScenes dataroot)")
     if not root.is_dir():
@@ -469,20 +514,32 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
     for name in TABLES:
         if not (table_dir / f"{name}.json").exists():
             raise InputError(str(table_dir / f"{name}.json"), "missing table file")
-    scenes_wanted, predefined = split_scene_names(root, version, split)
-    advance = progress or (lambda n: None)
 
-    # Small tables.
-    category = _Table(table_dir / "category.json")
-    attribute = _Table(table_dir / "attribute.json")
-    instance = _Table(table_dir / "instance.json")
-    sensor = _Table(table_dir / "sensor.json")
-    calib = _Table(table_dir / "calibrated_sensor.json")
-    scene = _Table(table_dir / "scene.json")
-    sample = _Table(table_dir / "sample.json")
 
-    class_index = {name: i for i, name in enumerate(det["class_names"])}
-    attr_index = {name: i for i, name in enumerate(det["attribute_names"])}
+@dataclass
+class _SmallTables:
+    """The small tables, each read whole."""
+
+    category: _Table
+    attribute: _Table
+    instance: _Table
+    sensor: _Table
+    calib: _Table
+    scene: _Table
+    sample: _Table
+
+    @classmethod
+    def read(cls, table_dir: Path) -> _SmallTables:
+        """Read the small tables of ``table_dir``, in this order (the first bad one is reported)."""
+        return cls(_Table(table_dir / "category.json"), _Table(table_dir / "attribute.json"),
+                   _Table(table_dir / "instance.json"), _Table(table_dir / "sensor.json"),
+                   _Table(table_dir / "calibrated_sensor.json"), _Table(table_dir / "scene.json"),
+                   _Table(table_dir / "sample.json"))
+
+
+def _instance_labels(det: dict, class_index: dict[str, int], category: _Table, instance: _Table) -> dict[str, int]:
+    """Instance token -> detection label through its category: a class index, -1 for the
+    categories the detection task ignores, -2 for bike racks."""
     cat_label: dict[str, int] = {}  # category token -> label, -1 ignored, -2 bike rack
     for rec in category.records:
         name = category.value(rec, "name")
@@ -494,147 +551,256 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
         if ctok not in cat_label:
             raise InputError(str(instance.path), f"instance {rec['token']} has unknown category_token '{ctok}'", row=row)
         inst_label[rec["token"]] = cat_label[ctok]
+    return inst_label
+
+
+def _attribute_indices(det: dict, attribute: _Table) -> dict[str, int]:
+    """Attribute token -> detection attribute index, -99 for an attribute the task does not know."""
+    attr_index = {name: i for i, name in enumerate(det["attribute_names"])}
     attr_of_token: dict[str, int] = {}
     for rec in attribute.records:
         name = attribute.value(rec, "name")
         attr_of_token[rec["token"]] = attr_index.get(name, -99)
+    return attr_of_token
 
-    # Samples of the split, in sample table order.
+
+@dataclass
+class _SplitSamples:
+    """The samples of the split (its frames), in sample table order.
+
+    ``sample_ts``: every sample's token -> timestamp (us), split or not; ``frame_of``: split
+    sample token -> frame; ``frame_tokens`` / ``frame_scene`` / ``frame_ts``: per frame its
+    sample token, scene name and timestamp (us).
+    """
+
+    sample_ts: dict[str, int]
+    frame_of: dict[str, int]
+    frame_tokens: list[str]
+    frame_scene: list[str]
+    frame_ts: list[int]
+
+
+def _split_samples(scene: _Table, sample: _Table, scenes_wanted: list[str]) -> _SplitSamples:
+    """The samples whose scene is one of ``scenes_wanted`` (names), with every timestamp checked."""
     wanted = set(scenes_wanted)
     scene_name_of: dict[str, str] = {}
     for row, rec in enumerate(scene.records):
         scene_name_of[rec["token"]] = str(scene.value(rec, "name", row))
     if not sample.records:
         raise InputError(str(sample.path), "the database has no samples (the devkit asserts this)")
-    sample_ts: dict[str, int] = {}
-    frame_of: dict[str, int] = {}
-    frame_tokens: list[str] = []
-    frame_scene: list[str] = []
-    frame_ts: list[int] = []
+    out = _SplitSamples({}, {}, [], [], [])
     for row, rec in enumerate(sample.records):
         ts = sample.value(rec, "timestamp", row)
         if not isinstance(ts, int) or isinstance(ts, bool):
             raise InputError(str(sample.path), f"sample {rec['token']} needs an integer timestamp", field="timestamp", row=row)
-        sample_ts[rec["token"]] = ts
+        out.sample_ts[rec["token"]] = ts
         stok = sample.value(rec, "scene_token", row)
         if stok not in scene_name_of:
             raise InputError(str(sample.path), f"sample {rec['token']} has unknown scene_token '{stok}'", row=row)
         name = scene_name_of[stok]
         if name in wanted:
-            frame_of[rec["token"]] = len(frame_tokens)
-            frame_tokens.append(rec["token"])
-            frame_scene.append(name)
-            frame_ts.append(ts)
-    n_frames = len(frame_tokens)
+            out.frame_of[rec["token"]] = len(out.frame_tokens)
+            out.frame_tokens.append(rec["token"])
+            out.frame_scene.append(name)
+            out.frame_ts.append(ts)
+    return out
 
-    # LIDAR_TOP sample_data: key frames and the sweep chains.
-    lidar_channel = det["lidar_channel"]
+
+def _lidar_calibrations(sensor: _Table, calib: _Table, lidar_channel: str) -> dict[str, int]:
+    """calibrated_sensor token -> row, for the calibrations of the ``lidar_channel`` sensor(s)."""
     lidar_sensor = {rec["token"] for rec in sensor.records if sensor.value(rec, "channel") == lidar_channel}
     lidar_calib = {}
     for row, rec in enumerate(calib.records):
         if calib.value(rec, "sensor_token", row) in lidar_sensor:
             lidar_calib[rec["token"]] = row
-    lidar_args = (table_dir / "sample_data.json", table_dir / "ego_pose.json", block_bytes, frame_tokens, set(sample_ts),
-                  lidar_calib, set(calib.index), int(det["max_sweeps"]), lidar_channel)
-    worker = _start_worker(_read_lidar, lidar_args) if parallel else None
-    try:
+    return lidar_calib
 
-        # sample_annotation: keep the split's records, in table order.
-        ann_path = table_dir / "sample_annotation.json"
-        ann_fields = ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size", "rotation",
-                      "prev", "next", "num_lidar_pts", "num_radar_pts")
-        cols: list[list] = [[] for _ in ann_fields]
-        ann_filter = FieldFilter(ann_path, {"sample_token": set(frame_of)}, known={"sample_token": (set(sample_ts), "sample")},
-                                 what="annotation")
-        for block in iter_record_blocks(ann_path, block_bytes, advance, select=ann_filter):
-            if block:
-                for c, values in zip(cols, zip(*_fields(ann_path, block, ann_fields, 0), strict=True), strict=True):
-                    c.extend(values)
-        total_anns = ann_filter.records_seen
-        if split == "test" and total_anns == 0:
-            raise InputError(str(ann_path), "split 'test' has no annotations (the devkit refuses to evaluate it)")
-        (a_tok, a_sample, a_inst, a_attr, a_trans, a_size, a_rot, a_prev, a_next, a_lidar, a_radar) = cols
-        n_ann = len(a_tok)
-        translation = _numbers(ann_path, a_trans, 3, "translation", a_tok) if n_ann else np.zeros((0, 3))
-        size_wlh = _numbers(ann_path, a_size, 3, "size", a_tok) if n_ann else np.zeros((0, 3))
-        rotation = _numbers(ann_path, a_rot, 4, "rotation", a_tok) if n_ann else np.zeros((0, 4))
-        num_lidar = _ints(ann_path, a_lidar, "num_lidar_pts", a_tok)
-        num_radar = _ints(ann_path, a_radar, "num_radar_pts", a_tok)
-        ann_frame = np.fromiter((frame_of[s] for s in a_sample), dtype=np.int64, count=n_ann)
-        label = np.array([inst_label.get(t, -9) if type(t) is str else -9 for t in a_inst], dtype=np.int64)
-        if (label == -9).any():
-            i = int(np.flatnonzero(label == -9)[0])
-            raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown instance_token '{a_inst[i]}'", field="instance_token")
-        is_box = label >= 0
-        attribute_col = np.full(n_ann, -1, dtype=np.int64)
-        n_attr = np.array([len(t) if type(t) is list else -1 for t in a_attr], dtype=np.int64)
-        for i in np.flatnonzero(is_box & (n_attr != 0)).tolist():
-            toks = a_attr[i]
-            if n_attr[i] < 0:
-                raise InputError(str(ann_path), f"annotation {a_tok[i]}: attribute_tokens must be a list", field="attribute_tokens")
-            if n_attr[i] > 1:
-                raise InputError(str(ann_path), f"annotation {a_tok[i]} has {len(toks)} attributes; GT annotations must not have more than one (devkit load_gt)",
-                                 field="attribute_tokens")
-            a = attr_of_token.get(toks[0])
-            if a is None:
-                raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown attribute token '{toks[0]}'", field="attribute_tokens")
-            if a == -99:
-                raise InputError(str(attribute.path), f"attribute '{attribute.get(toks[0], 'token', a_tok[i])['name']}' of annotation {a_tok[i]} is not a detection attribute",
-                                 field="name")
-            attribute_col[i] = a
 
-        # Velocity exactly as NuScenes.box_velocity: centred difference over prev / next.
-        velocity = _box_velocity(ann_path, is_box, a_tok, a_prev, a_next, a_sample, translation, sample_ts, block_bytes)
+_ANN_FIELDS = ("token", "sample_token", "instance_token", "attribute_tokens", "translation", "size", "rotation",
+               "prev", "next", "num_lidar_pts", "num_radar_pts")
 
-        # Racks per sample and the in-rack flags of bicycles / motorcycles.
-        is_rack = label == -2
-        rack_rows = np.flatnonzero(is_rack)
-        rack_frame = ann_frame[rack_rows]
-        rack_order = np.argsort(rack_frame, kind="stable")
-        rack_rows, rack_frame = rack_rows[rack_order], rack_frame[rack_order]
-        cycle_labels = [class_index[c] for c in det["bike_rack_filtered_classes"]]
-        in_rack = np.zeros(n_ann, dtype=bool)
-        if len(rack_rows):
-            cyc = np.flatnonzero(is_box & np.isin(label, cycle_labels))
-            cyc = cyc[np.argsort(ann_frame[cyc], kind="stable")]
-            rack_start = offsets_from_counts(np.bincount(rack_frame, minlength=n_frames))
-            cyc_start = offsets_from_counts(np.bincount(ann_frame[cyc], minlength=n_frames))
-            for f in np.flatnonzero((np.diff(rack_start) > 0) & (np.diff(cyc_start) > 0)).tolist():
-                rs = rack_rows[rack_start[f]: rack_start[f + 1]]
-                bikes = cyc[cyc_start[f]: cyc_start[f + 1]]
-                inside = centres_in_boxes(translation[bikes], translation[rs], size_wlh[rs], rotation[rs])
-                in_rack[bikes] = inside.any(axis=1)
 
-    except BaseException:
-        # Let the forked reader finish before the error propagates: a process pool torn down at
-        # interpreter exit while its worker still writes prints a traceback after our one line.
-        if worker is not None:
-            with contextlib.suppress(Exception):
-                worker.result()
-        raise
+@dataclass
+class _AnnotationRows:
+    """The split's N sample_annotation records, in table order, as columns.
 
-    pose_path = table_dir / "ego_pose.json"
-    lidar_job = worker.result() if worker is not None else _read_lidar(*lidar_args)
-    if lidar_job[0] == "error":
-        raise InputError(*lidar_job[1:])
-    _, sd, key_tokens, sweep_tokens, poses = lidar_job
+    tokens, sample, instance, prev, next: N tokens each (str; prev / next "" at a chain end);
+    attribute_tokens: N raw ``attribute_tokens`` values; translation: (N, 3) float64 [x, y, z]
+    global; size_wlh: (N, 3) float64 [w, l, h] (the devkit's order); rotation: (N, 4) float64
+    [w, x, y, z]; num_lidar, num_radar: (N,) int64; frame: (N,) int64; label: (N,) int64
+    class index, -1 ignored category, -2 bike rack; is_box: (N,) bool (``label >= 0``);
+    total_read: records read from the table (every split).
+    """
 
-    def pose_arrays(sd_tokens: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        ptoks = [sd[t][2] for t in sd_tokens]
-        pt = _numbers(pose_path, [poses[p][0] for p in ptoks], 3, "translation", ptoks) if ptoks else np.zeros((0, 3))
-        pr = _numbers(pose_path, [poses[p][1] for p in ptoks], 4, "rotation", ptoks) if ptoks else np.zeros((0, 4))
-        ctoks = [sd[t][3] for t in sd_tokens]
-        crec = [calib.records[lidar_calib[c]] for c in ctoks]
-        ct = _numbers(calib.path, [calib.value(r, "translation") for r in crec], 3, "translation", ctoks) if ctoks else np.zeros((0, 3))
-        cr = _numbers(calib.path, [calib.value(r, "rotation") for r in crec], 4, "rotation", ctoks) if ctoks else np.zeros((0, 4))
-        return pt, pr, ct, cr
+    tokens: list[str]
+    sample: list[str]
+    instance: list[str]
+    attribute_tokens: list
+    prev: list[str]
+    next: list[str]
+    translation: np.ndarray
+    size_wlh: np.ndarray
+    rotation: np.ndarray
+    num_lidar: np.ndarray
+    num_radar: np.ndarray
+    frame: np.ndarray
+    label: np.ndarray
+    is_box: np.ndarray
+    total_read: int
 
-    kpt, kpr, kct, kcr = pose_arrays(key_tokens)
+
+@dataclass
+class _Racks:
+    """Bike racks: ``rows`` (R,) int64 annotation rows sorted by frame (stable), ``frame`` (R,)
+    int64 their frames; ``in_rack`` (N,) bool per annotation: a bicycle / motorcycle inside a
+    rack of its sample."""
+
+    rows: np.ndarray
+    frame: np.ndarray
+    in_rack: np.ndarray
+
+
+def _annotation_pass(ann_path: Path, block_bytes: int, advance: ProgressFn, split: str, det: dict,
+                     class_index: dict[str, int], attribute: _Table, samples: _SplitSamples, inst_label: dict[str, int],
+                     attr_of_token: dict[str, int]) -> tuple[_AnnotationRows, np.ndarray, np.ndarray, _Racks]:
+    """Everything from sample_annotation.json (while the worker reads sample_data / ego_pose):
+    the split's rows, their attribute column ((N,) int64, -1 none), velocity ((N, 2) float64
+    [vx, vy], NaN where the devkit's is) and the bike racks."""
+    cols, total_anns = _annotation_columns(ann_path, block_bytes, advance, samples)
+    if split == "test" and total_anns == 0:
+        raise InputError(str(ann_path), "split 'test' has no annotations (the devkit refuses to evaluate it)")
+    anns = _annotation_rows(ann_path, cols, total_anns, samples.frame_of, inst_label)
+    attribute_col = _attribute_column(ann_path, attribute, attr_of_token, anns)
+    # Velocity exactly as NuScenes.box_velocity: centred difference over prev / next.
+    velocity = _box_velocity(ann_path, anns.is_box, anns.tokens, anns.prev, anns.next, anns.sample, anns.translation,
+                             samples.sample_ts, block_bytes)
+    cycle_labels = [class_index[c] for c in det["bike_rack_filtered_classes"]]
+    racks = _bike_racks(anns, cycle_labels, len(samples.frame_tokens))
+    return anns, attribute_col, velocity, racks
+
+
+def _annotation_columns(ann_path: Path, block_bytes: int, advance: ProgressFn, samples: _SplitSamples) -> tuple[list[list], int]:
+    """The split's sample_annotation records, in table order, as one list per field of
+    :data:`_ANN_FIELDS`, and the number of records read (one pass, in blocks)."""
+    cols: list[list] = [[] for _ in _ANN_FIELDS]
+    ann_filter = FieldFilter(ann_path, {"sample_token": set(samples.frame_of)},
+                             known={"sample_token": (set(samples.sample_ts), "sample")}, what="annotation")
+    for block in iter_record_blocks(ann_path, block_bytes, advance, select=ann_filter):
+        if block:
+            for c, values in zip(cols, zip(*_fields(ann_path, block, _ANN_FIELDS, 0), strict=True), strict=True):
+                c.extend(values)
+    return cols, ann_filter.records_seen
+
+
+def _annotation_rows(ann_path: Path, cols: list[list], total_anns: int, frame_of: dict[str, int],
+                     inst_label: dict[str, int]) -> _AnnotationRows:
+    """The annotation columns typed and checked: numbers, point counts, known instances."""
+    (a_tok, a_sample, a_inst, a_attr, a_trans, a_size, a_rot, a_prev, a_next, a_lidar, a_radar) = cols
+    n_ann = len(a_tok)
+    translation = _numbers(ann_path, a_trans, 3, "translation", a_tok) if n_ann else np.zeros((0, 3))
+    size_wlh = _numbers(ann_path, a_size, 3, "size", a_tok) if n_ann else np.zeros((0, 3))
+    rotation = _numbers(ann_path, a_rot, 4, "rotation", a_tok) if n_ann else np.zeros((0, 4))
+    num_lidar = _ints(ann_path, a_lidar, "num_lidar_pts", a_tok)
+    num_radar = _ints(ann_path, a_radar, "num_radar_pts", a_tok)
+    ann_frame = np.fromiter((frame_of[s] for s in a_sample), dtype=np.int64, count=n_ann)
+    label = np.array([inst_label.get(t, -9) if type(t) is str else -9 for t in a_inst], dtype=np.int64)
+    if (label == -9).any():
+        i = int(np.flatnonzero(label == -9)[0])
+        raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown instance_token '{a_inst[i]}'", field="instance_token")
+    return _AnnotationRows(a_tok, a_sample, a_inst, a_attr, a_prev, a_next, translation, size_wlh, rotation, num_lidar,
+                           num_radar, ann_frame, label, label >= 0, total_anns)
+
+
+def _attribute_column(ann_path: Path, attribute: _Table, attr_of_token: dict[str, int], anns: _AnnotationRows) -> np.ndarray:
+    """(N,) int64 attribute index of each detection box (-1 without one, and for non-boxes);
+    more than one attribute, an unknown token or a non-detection attribute is an error."""
+    a_tok, a_attr, is_box = anns.tokens, anns.attribute_tokens, anns.is_box
+    attribute_col = np.full(len(a_tok), -1, dtype=np.int64)
+    n_attr = np.array([len(t) if type(t) is list else -1 for t in a_attr], dtype=np.int64)
+    for i in np.flatnonzero(is_box & (n_attr != 0)).tolist():
+        toks = a_attr[i]
+        if n_attr[i] < 0:
+            raise InputError(str(ann_path), f"annotation {a_tok[i]}: attribute_tokens must be a list", field="attribute_tokens")
+        if n_attr[i] > 1:
+            raise InputError(str(ann_path), f"annotation {a_tok[i]} has {len(toks)} attributes; GT annotations must not have more than one (devkit load_gt)",
+                             field="attribute_tokens")
+        a = attr_of_token.get(toks[0])
+        if a is None:
+            raise InputError(str(ann_path), f"annotation {a_tok[i]} has unknown attribute token '{toks[0]}'", field="attribute_tokens")
+        if a == -99:
+            raise InputError(str(attribute.path), f"attribute '{attribute.get(toks[0], 'token', a_tok[i])['name']}' of annotation {a_tok[i]} is not a detection attribute",
+                             field="name")
+        attribute_col[i] = a
+    return attribute_col
+
+
+def _bike_racks(anns: _AnnotationRows, cycle_labels: list[int], n_frames: int) -> _Racks:
+    """The racks per sample and the in-rack flags of the boxes labelled ``cycle_labels``
+    (bicycles / motorcycles): centre inside a rack of the same sample (devkit points_in_box)."""
+    label, ann_frame, is_box = anns.label, anns.frame, anns.is_box
+    translation, size_wlh, rotation = anns.translation, anns.size_wlh, anns.rotation
+    is_rack = label == -2
+    rack_rows = np.flatnonzero(is_rack)
+    rack_frame = ann_frame[rack_rows]
+    rack_order = np.argsort(rack_frame, kind="stable")
+    rack_rows, rack_frame = rack_rows[rack_order], rack_frame[rack_order]
+    in_rack = np.zeros(len(label), dtype=bool)
+    if len(rack_rows):
+        cyc = np.flatnonzero(is_box & np.isin(label, cycle_labels))
+        cyc = cyc[np.argsort(ann_frame[cyc], kind="stable")]
+        rack_start = offsets_from_counts(np.bincount(rack_frame, minlength=n_frames))
+        cyc_start = offsets_from_counts(np.bincount(ann_frame[cyc], minlength=n_frames))
+        for f in np.flatnonzero((np.diff(rack_start) > 0) & (np.diff(cyc_start) > 0)).tolist():
+            rs = rack_rows[rack_start[f]: rack_start[f + 1]]
+            bikes = cyc[cyc_start[f]: cyc_start[f + 1]]
+            inside = centres_in_boxes(translation[bikes], translation[rs], size_wlh[rs], rotation[rs])
+            in_rack[bikes] = inside.any(axis=1)
+    return _Racks(rack_rows, rack_frame, in_rack)
+
+
+@dataclass
+class _LidarFrames:
+    """LIDAR_TOP geometry of F frames with S sweeps in all (frame by frame, newest first).
+
+    global_from_car, car_from_lidar: (F, 4, 4) float64 key-frame ego pose and lidar
+    calibration; lidar_paths: F key-frame file names; sweep_counts: F sweep counts;
+    sweep_paths: S file names; sweep_to_lidar: (S, 4, 4) float64 sweep lidar -> key-frame
+    lidar; sweep_lag: (S,) float64 seconds from each sweep to its key frame.
+    """
+
+    global_from_car: np.ndarray
+    car_from_lidar: np.ndarray
+    lidar_paths: list
+    sweep_counts: list[int]
+    sweep_paths: list
+    sweep_to_lidar: np.ndarray
+    sweep_lag: np.ndarray
+
+
+def _pose_arrays(pose_path: Path, calib: _Table, lidar_calib: dict[str, int], sd: dict[str, tuple], poses: dict[str, tuple],
+                 sd_tokens: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Ego pose and lidar calibration of each of M sample_data: translations (M, 3) and
+    rotations (M, 4) float64 [w, x, y, z], pose then calibration."""
+    ptoks = [sd[t][2] for t in sd_tokens]
+    pt = _numbers(pose_path, [poses[p][0] for p in ptoks], 3, "translation", ptoks) if ptoks else np.zeros((0, 3))
+    pr = _numbers(pose_path, [poses[p][1] for p in ptoks], 4, "rotation", ptoks) if ptoks else np.zeros((0, 4))
+    ctoks = [sd[t][3] for t in sd_tokens]
+    crec = [calib.records[lidar_calib[c]] for c in ctoks]
+    ct = _numbers(calib.path, [calib.value(r, "translation") for r in crec], 3, "translation", ctoks) if ctoks else np.zeros((0, 3))
+    cr = _numbers(calib.path, [calib.value(r, "rotation") for r in crec], 4, "rotation", ctoks) if ctoks else np.zeros((0, 4))
+    return pt, pr, ct, cr
+
+
+def _lidar_frames(pose_path: Path, calib: _Table, lidar_calib: dict[str, int], sd: dict[str, tuple], key_tokens: list[str],
+                  sweep_tokens: list[list[str]], poses: dict[str, tuple], n_frames: int) -> _LidarFrames:
+    """Key-frame poses and the sweeps' transforms to their key frame's lidar (det3d's
+    ``ref_from_car . car_from_global . global_from_car . car_from_lidar``) and time lags."""
+    kpt, kpr, kct, kcr = _pose_arrays(pose_path, calib, lidar_calib, sd, poses, key_tokens)
     global_from_car = transform_matrices(kpt, kpr)
     car_from_lidar = transform_matrices(kct, kcr)
     counts = [len(c) for c in sweep_tokens]
     flat_sweeps = [t for c in sweep_tokens for t in c]
-    spt, spr, sct, scr = pose_arrays(flat_sweeps)
+    spt, spr, sct, scr = _pose_arrays(pose_path, calib, lidar_calib, sd, poses, flat_sweeps)
     sweep_frame = np.repeat(np.arange(n_frames), counts)
     ref_from_car = transform_matrices(kct, kcr, inverse=True)[sweep_frame]
     car_from_global = transform_matrices(kpt, kpr, inverse=True)[sweep_frame]
@@ -644,31 +810,36 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
     sweep_ts = np.array([sd[t][4] for t in flat_sweeps], dtype=np.int64)
     sweep_lag = 1e-6 * key_ts[sweep_frame].astype(np.float64) - 1e-6 * sweep_ts.astype(np.float64) \
         if len(flat_sweeps) else np.zeros(0)
+    return _LidarFrames(global_from_car, car_from_lidar, [sd[t][6] for t in key_tokens], counts,
+                        [sd[t][6] for t in flat_sweeps], sweep_to_lidar, sweep_lag)
 
-    # Assemble.
-    boxes = np.flatnonzero(is_box)
+
+def _gt_dataset(meta: Meta, samples: _SplitSamples, anns: _AnnotationRows, attribute_col: np.ndarray, velocity: np.ndarray,
+                racks: _Racks, lidar: _LidarFrames) -> Dataset:
+    """The ground truth: frames, the detection boxes (size as [l, w, h], yaw from the
+    quaternion), the LIDAR_TOP sweeps and the racks of each frame."""
+    n_frames = len(samples.frame_tokens)
+    translation, size_wlh, rotation = anns.translation, anns.size_wlh, anns.rotation
+    rack_rows, flat_sweeps = racks.rows, lidar.sweep_paths
+    boxes = np.flatnonzero(anns.is_box)
     wlh = size_wlh[boxes]
-    meta = Meta(kind="gt", dataset="nuscenes", box_frame="global", class_names=tuple(det["class_names"]),
-                attribute_names=tuple(det["attribute_names"]), source=str(root),
-                extra={"version": version, "split": split, "predefined_split": predefined,
-                       "samples": n_frames, "annotations_read": total_anns})
     return make_dataset(
         meta,
-        frames={"frame_id": np.array(frame_tokens, dtype=str), "timestamp_us": np.array(frame_ts, dtype=np.int64),
-                "scene_name": np.array(frame_scene, dtype=str), "ego_pose": global_from_car,
-                "lidar_to_ego": car_from_lidar, "lidar_path": np.array([sd[t][6] for t in key_tokens], dtype=str)},
+        frames={"frame_id": np.array(samples.frame_tokens, dtype=str), "timestamp_us": np.array(samples.frame_ts, dtype=np.int64),
+                "scene_name": np.array(samples.frame_scene, dtype=str), "ego_pose": lidar.global_from_car,
+                "lidar_to_ego": lidar.car_from_lidar, "lidar_path": np.array(lidar.lidar_paths, dtype=str)},
         boxes={"center": translation[boxes], "size": wlh[:, [1, 0, 2]], "yaw": quaternion_yaw(rotation[boxes]),
-               "rotation": rotation[boxes], "velocity": velocity[boxes], "label": label[boxes],
-               "attribute": attribute_col[boxes], "num_points": num_lidar[boxes], "num_radar_points": num_radar[boxes],
-               "track_id": np.array([a_inst[i] for i in boxes.tolist()], dtype=str) if len(boxes) else np.zeros(0, dtype="<U1"),
-               "in_bike_rack": in_rack[boxes], "score": np.full(len(boxes), np.nan)},
-        box_frame=ann_frame[boxes],
-        sweeps={"sweep_path": np.array([sd[t][6] for t in flat_sweeps], dtype=str) if flat_sweeps else np.zeros(0, dtype="<U1"),
-                "sweep_to_lidar": sweep_to_lidar.reshape(-1, 4, 4), "sweep_time_lag": sweep_lag},
-        sweep_offsets=offsets_from_counts(counts),
+               "rotation": rotation[boxes], "velocity": velocity[boxes], "label": anns.label[boxes],
+               "attribute": attribute_col[boxes], "num_points": anns.num_lidar[boxes], "num_radar_points": anns.num_radar[boxes],
+               "track_id": np.array([anns.instance[i] for i in boxes.tolist()], dtype=str) if len(boxes) else np.zeros(0, dtype="<U1"),
+               "in_bike_rack": racks.in_rack[boxes], "score": np.full(len(boxes), np.nan)},
+        box_frame=anns.frame[boxes],
+        sweeps={"sweep_path": np.array(flat_sweeps, dtype=str) if flat_sweeps else np.zeros(0, dtype="<U1"),
+                "sweep_to_lidar": lidar.sweep_to_lidar.reshape(-1, 4, 4), "sweep_time_lag": lidar.sweep_lag},
+        sweep_offsets=offsets_from_counts(lidar.sweep_counts),
         racks={"rack_center": translation[rack_rows], "rack_size": size_wlh[rack_rows][:, [1, 0, 2]],
                "rack_rotation": rotation[rack_rows]},
-        rack_offsets=offsets_from_counts(np.bincount(rack_frame, minlength=n_frames)[:n_frames]),
+        rack_offsets=offsets_from_counts(np.bincount(racks.frame, minlength=n_frames)[:n_frames]),
     )
 
 
