@@ -14,19 +14,18 @@ from fpeval.demo.section import DemoSection, command_line
 
 
 def step_nuscenes(workdir: Path) -> DemoSection:
-    from fpeval.converters.nuscenes_results import read_results
+    from fpeval import api
     from fpeval.demo.nuscenes_convert import step_nuscenes_convert
-    from fpeval.metrics.nuscenes import evaluate
     from fpeval.metrics.nuscenes.config import TP_METRICS
 
     gt_path, results_path, pred_path = workdir / "nuscenes_gt.npz", workdir / "nuscenes_results.json", workdir / "nuscenes_score_pred.npz"
     if not (gt_path.exists() and results_path.exists()):
         step_nuscenes_convert(workdir)
     gt = dataset.load(gt_path)
-    pred = read_results(results_path, gt)
+    pred = api.read(results_path, gt=gt)
     dataset.save(pred, pred_path)
-    result = evaluate(gt, dataset.load(pred_path))
-    from_json = evaluate(gt, pred)
+    result = api.score(pred_path, gt_path).raw  # what `fpeval score` and fpeval.score run
+    from_json = api.score(results_path, gt_path).raw
     same = from_json.label_aps == result.label_aps and from_json.nd_score == result.nd_score
     aps = result.mean_dist_aps
     rows = [[name, f"{aps[name]:.3f}", *(f"{result.label_tp_errors[name][m]:.3f}" for m in TP_METRICS)] for name in result.cfg.class_names]

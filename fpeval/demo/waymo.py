@@ -11,14 +11,15 @@ from fpeval.demo.section import DemoSection, command_line
 
 def step_waymo(workdir: Path) -> DemoSection:
     """Score synthetic_pred.npz against synthetic_gt.npz: AP / APH at LEVEL_1 / LEVEL_2 (percent)."""
-    from fpeval.metrics.waymo import evaluate
+    from fpeval import api
 
     gt_path, pred_path = workdir / "synthetic_gt.npz", workdir / "synthetic_pred.npz"
     gt = dataset.load(gt_path)
     pred = dataset.load(pred_path)
     t0 = time.perf_counter()
-    result = evaluate(gt, pred, breakdown="range")
+    scored = api.score(pred, gt, breakdown="range")  # what `fpeval score` and fpeval.score run
     seconds = time.perf_counter() - t0
+    result = scored.raw
     table = result.table()
     rows = [
         [cls] + [f"{100 * levels[lv][key]:.2f}" for lv in ("LEVEL_1", "LEVEL_2") for key in ("AP", "APH")]
