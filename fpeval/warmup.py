@@ -279,13 +279,13 @@ def _warm_waymo_pairs() -> None:
     """Candidate pairs, aligned 3D IoU, quantised weights, heading accuracy, the ordered sum."""
     import numpy as np
 
-    from fpeval.metrics.waymo import _can_pairs
+    from fpeval.metrics.waymo.algo import can_match_pairs
     from fpeval.metrics.waymo.config import load_config
     from fpeval.metrics.waymo.measurements import ordered_sum_ha
 
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
     cls, typ, off = np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, 1])
-    _can_pairs(box, cls, typ, off, box.copy(), cls, off, load_config(), 1)
+    can_match_pairs(box, cls, typ, off, box.copy(), cls, off, load_config(), 1)
     ordered_sum_ha(np.zeros((1, 2), np.float32), np.zeros((1, 1, 2), np.float32))
 
 

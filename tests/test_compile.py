@@ -8,6 +8,7 @@ import pty
 import select
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,3 +172,23 @@ def test_single_specialisation_helpers_match_numpy():
                 assert _first_ge_float(s, lo, hi, v) == lo + np.searchsorted(s[lo:hi], v)
         for v in (-9, 0, 3, 50):
             assert _first_ge_int(si, np.int64(v)) == np.searchsorted(si, v)
+
+
+def test_every_name_the_warm_functions_import_exists():
+    # The warm functions import kernels inside their bodies; a renamed kernel must fail here,
+    # not only when `fpeval warmup` runs (the first-run notice path skips failures).
+    import ast
+    import importlib
+
+    import fpeval.warmup as w
+
+    tree = ast.parse(Path(w.__file__).read_text())
+    checked = 0
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("fpeval"):
+            module = importlib.import_module(node.module)
+            for alias in node.names:
+                assert hasattr(module, alias.name) or importlib.util.find_spec(f"{node.module}.{alias.name}"), \
+                    f"fpeval/warmup.py imports {alias.name} from {node.module}, which has no such name"
+                checked += 1
+    assert checked > 10
