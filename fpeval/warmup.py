@@ -334,14 +334,14 @@ def _warm_tfrecord() -> None:
 def _warm_model() -> None:
     import numpy as np
 
-    from fpeval.demo_model import DEMO_CONFIG, demo_scene, seeded_weights
+    from fpeval.demo.model import DEMO_CONFIG, demo_scene, seeded_weights
+    from fpeval.model.backends.numpy import NumpyBackend
     from fpeval.model.config import load_config
     from fpeval.model.infer import infer_point_files
-    from fpeval.model.network import FastPillarsNet
 
     cfg = load_config(DEMO_CONFIG)
     points, _, _ = demo_scene(cfg)
     with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
         cloud = os.path.join(tmp, "scene.npy")
         np.save(cloud, points)
-        infer_point_files(FastPillarsNet(cfg, seeded_weights(cfg)), [Path(cloud)])
+        infer_point_files(NumpyBackend(cfg, seeded_weights(cfg)), [Path(cloud)])
