@@ -1,11 +1,18 @@
 """nuScenes detection results JSON <-> fpeval predictions.
 
 :func:`read_results` validates a results file the way the devkit's ``load_prediction`` /
-``DetectionBox`` do (and ``DetectionEval``'s sample-set check) and returns an fpeval
+``DetectionBox`` do (and ``DetectionEval``'s sample-set check), more strictly where the devkit
+coerces or silently drops (numbers must be JSON numbers, sample tokens unique, each box's
+``sample_token`` its key, ``meta`` an object), and returns an fpeval
 :class:`~fpeval.dataset.Dataset` of kind ``pred`` in the global frame. Order is kept: frames
 in results key order (for a predefined split; custom splits take the split's sample order, as
 the devkit's ``load_prediction_of_sample_tokens`` rebuilds the dict), boxes in list order, so
 (frame order, box order) is the devkit's ``pred_boxes.all`` order that decides score ties.
+
+Two decoders give the same Dataset: the fast one (msgspec Structs, typed, one decode per batch
+of samples) and the checking one (the stdlib parser, then Python checks that name the box). A
+batch the fast decoder refuses for any reason is read again by the checking one, which either
+accepts it (e.g. an ``Infinity``-free file layout msgspec does not handle) or gives the error.
 
 :func:`results_document` / :func:`write_results` go back to the official submission format;
 ``read_results`` then ``write_results`` reproduces the sample key order and every value
@@ -17,9 +24,12 @@ from __future__ import annotations
 
 import json
 import math
+import mmap
+import os
 import re
 from collections.abc import Callable
-from operator import itemgetter
+from itertools import chain, repeat
+from operator import attrgetter, itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +42,27 @@ from fpeval.errors import InputError
 
 REQUIRED = ("sample_token", "translation", "size", "rotation", "velocity", "detection_name", "attribute_name")
 DEFAULT_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+NUMBER_TYPES = frozenset((int, float))  # what the stdlib parser makes of JSON numbers (bool is not one)
+
+
+class _Duplicates(dict):
+    """A JSON object that had a repeated key (the first repeated key in ``duplicate``)."""
+
+    duplicate: str = ""
+
+
+def _pairs(pairs: list[tuple[str, object]]) -> dict:
+    d = dict(pairs)
+    if len(d) == len(pairs):
+        return d
+    seen: set[str] = set()
+    out = _Duplicates(d)
+    out.duplicate = next(k for k, _ in pairs if k in seen or seen.add(k))
+    return out
 
 
 def _load(path: Path) -> object:
+    """The whole file, stdlib parser (NaN tokens allowed), repeated keys remembered."""
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -45,16 +73,7 @@ def _load(path: Path) -> object:
     if kind not in ("json", "text"):
         raise InputError(str(path), f"not a results JSON ({filetype.DESCRIPTIONS[kind]})")
     try:
-        import orjson  # optional speed-up; it refuses the NaN token, then the stdlib parser is used
-
-        try:
-            return orjson.loads(raw)
-        except orjson.JSONDecodeError:
-            pass
-    except ImportError:
-        pass
-    try:
-        return json.loads(raw)
+        return json.loads(raw, object_pairs_hook=_pairs)
     except json.JSONDecodeError as exc:
         raise InputError(str(path), f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     except UnicodeDecodeError as exc:
@@ -65,30 +84,37 @@ def _box_error(path: Path, token: str, index: int, problem: str) -> InputError:
     return InputError(str(path), problem, field=f"results[{token}]", row=f"box {index}")
 
 
+def _duplicate_error(path: Path, token: str) -> InputError:
+    return InputError(str(path), f"sample {token} appears more than once (sample tokens must be unique; "
+                      "a repeated key would replace the earlier boxes)", field="results")
+
+
 def _locate(path: Path, tokens: list[str], starts: list[int], flat: int) -> tuple[str, int]:
     """flat box number -> (sample token, index within the sample)."""
     s = int(np.searchsorted(np.asarray(starts), flat, side="right")) - 1
     return tokens[s], flat - starts[s]
 
 
+def _show(v: object, n: int = 80) -> str:
+    try:
+        return json.dumps(v)[:n]
+    except (TypeError, ValueError):
+        return repr(v)[:n]
+
+
 def _vectors(path: Path, values: list, width: int, field: str, nan_ok: bool, where: Callable[[int], tuple[str, int]]) -> np.ndarray:
-    """list of length-``width`` lists of numbers -> (N, width) float64, or an error naming the box."""
+    """list of length-``width`` lists of JSON numbers -> (N, width) float64, or an error naming the box."""
     arr = None
     try:
         arr = np.array(values, dtype=np.float64)
     except (TypeError, ValueError):
         pass
-    if arr is None or arr.shape != (len(values), width):
+    ok_types = arr is not None and arr.shape == (len(values), width) and set(map(type, chain.from_iterable(values))) <= NUMBER_TYPES
+    if not ok_types:
         for i, v in enumerate(values):
-            ok = isinstance(v, (list, tuple)) and len(v) == width
-            if ok:
-                try:
-                    np.array(v, dtype=np.float64)
-                except (TypeError, ValueError):
-                    ok = False
-            if not ok:
+            if not (isinstance(v, list) and len(v) == width and all(type(x) in NUMBER_TYPES for x in v)):
                 tok, k = where(i)
-                raise _box_error(path, tok, k, f"'{field}' must be {width} numbers, got {json.dumps(v)[:80]}")
+                raise _box_error(path, tok, k, f"'{field}' must be {width} numbers, got {_show(v)}")
         raise AssertionError("unreachable")
     bad = np.isinf(arr) | (np.isnan(arr) if not nan_ok else False)
     if bad.any():
@@ -103,7 +129,15 @@ _STRING = re.compile(rb'"([^"\\]*)"')
 _LIST_END = re.compile(rb"\}\s*\]")
 _EMPTY_LIST = re.compile(rb"\[\s*\]")
 _WS = frozenset(b" \t\r\n")
-BATCH_BOXES = 100_000
+BATCH_BOXES = 100_000  # checking decoder: boxes turned into columns at once
+BATCH_BYTES = 16 << 20  # fast decoder: bytes of sample lists decoded at once (~40 k boxes)
+DROP_BYTES = 64 << 20  # mapped file pages given back after this many bytes are scanned
+
+
+def _drop_pages(raw: bytes | mmap.mmap) -> None:
+    """Give the mapped file's pages back (they are re-read from the page cache if touched again)."""
+    if isinstance(raw, mmap.mmap) and hasattr(mmap, "MADV_DONTNEED"):
+        raw.madvise(mmap.MADV_DONTNEED)
 
 
 def _skip_ws(raw: bytes, i: int) -> int:
@@ -152,12 +186,13 @@ def _skip_value(raw: bytes, i: int) -> int | None:
     return j if j > i else None
 
 
-def _scan(raw: bytes) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
+def _scan(raw: bytes, path: Path | None = None) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
     """Structure of a results file without parsing the boxes: (meta text, [(token, start, end)]).
 
     Every sample's list is cut out between its ``[`` and the first ``}`` + ``]`` (boxes hold no
-    nested objects); anything unusual (escapes in keys, duplicate keys, a list of non-objects,
-    other layouts) returns None and the caller parses the whole file instead.
+    nested objects); anything unusual (escapes in keys, a list of non-objects, other layouts)
+    returns None and the caller parses the whole file instead. A repeated sample token or a
+    repeated ``meta`` / ``results`` key is an error.
     """
     i = _skip_ws(raw, 0)
     if i >= len(raw) or raw[i] != 0x7B:
@@ -178,9 +213,11 @@ def _scan(raw: bytes) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
             return None
         i = _skip_ws(raw, i + 1)
         if key == b"results":
-            if spans is not None or i >= len(raw) or raw[i] != 0x7B:
+            if spans is not None:
+                raise InputError(str(path), "the key 'results' appears more than once", field="results")
+            if i >= len(raw) or raw[i] != 0x7B:
                 return None
-            spans, seen = [], set()
+            spans, seen, dropped = [], set(), i
             i = _skip_ws(raw, i + 1)
             while i < len(raw) and raw[i] != 0x7D:
                 k = _STRING.match(raw, i)
@@ -204,12 +241,15 @@ def _scan(raw: bytes) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
                     end = e.end()
                 token = k.group(1).decode()
                 if token in seen:
-                    return None
+                    raise _duplicate_error(path, token)
                 seen.add(token)
                 spans.append((token, j, end))
                 i = _skip_ws(raw, end)
                 if i < len(raw) and raw[i] == 0x2C:
                     i = _skip_ws(raw, i + 1)
+                if i - dropped > DROP_BYTES:
+                    _drop_pages(raw)
+                    dropped = i
             i += 1
         else:
             end = _skip_value(raw, i)
@@ -217,7 +257,7 @@ def _scan(raw: bytes) -> tuple[bytes | None, list[tuple[str, int, int]]] | None:
                 return None
             if key == b"meta":
                 if meta is not None:
-                    return None
+                    raise InputError(str(path), "the key 'meta' appears more than once", field="meta")
                 meta = raw[i:end]
             i = end
         i = _skip_ws(raw, i)
@@ -236,15 +276,18 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
                  gt_path: str | None = None) -> Dataset:
     """Read and validate a nuScenes results JSON against converted ground truth ``gt``.
 
-    Errors (one line, naming the sample token and box index): no ``meta`` / ``results``; a
-    sample that is not a list; more than ``max_boxes_per_sample`` boxes; a missing field;
-    translation / size / rotation not 3 / 3 / 4 numbers or NaN; velocity not 2 numbers (NaN
-    allowed); unknown detection or attribute name; a score that ``float()`` rejects or NaN;
-    samples of the split missing (unless ``allow_missing_samples``); samples not in the split
-    (predefined splits; a custom split ignores them, as the devkit does).
+    Errors (one line, naming the sample token and box index): no ``meta`` / ``results``;
+    ``meta`` not an object; a sample token twice; a sample that is not a list; more than
+    ``max_boxes_per_sample`` boxes; a missing field; a box whose ``sample_token`` is not its
+    key; translation / size / rotation not 3 / 3 / 4 JSON numbers or NaN; velocity not 2 JSON
+    numbers (the NaN token allowed); unknown detection or attribute name; a score that is not
+    a finite number; ``num_pts`` not a number; samples of the split missing (unless
+    ``allow_missing_samples``); samples not in the split (predefined splits; a custom split
+    ignores them, as the devkit does).
 
-    Memory: the file is scanned for its structure and each sample's box list is parsed on its
-    own and turned into arrays in batches, so the boxes never all exist as Python objects.
+    Memory: the file is mapped and scanned for its structure, and batches of samples are
+    decoded and turned into arrays in turn (the mapped pages given back after each), so the
+    boxes never all exist as Python objects.
     """
     if gt.meta.dataset != "nuscenes" or gt.meta.kind != "gt":
         raise InputError(gt_path, f"the ground truth must be a nuScenes GT file (fpeval convert nuscenes), got {gt.meta.dataset} {gt.meta.kind}",
@@ -253,40 +296,75 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
         return _read_results(path, gt, allow_missing_samples)
 
 
-def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False) -> Dataset:
-    """:func:`read_results` with the GT already checked (garbage collection paused by the caller)."""
-    path = Path(path)
-    det = detection_data()
+def _map(path: Path) -> bytes | mmap.mmap:
+    """The file's bytes, memory-mapped (read-only) unless empty."""
     try:
-        raw = path.read_bytes()
+        fh = open(path, "rb")
     except FileNotFoundError:
         raise InputError(str(path), "no such file") from None
     except IsADirectoryError:
         raise InputError(str(path), "is a folder, expected a results JSON file") from None
+    with fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            return b""
+        return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+
+
+def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = False) -> Dataset:
+    """:func:`read_results` with the GT already checked (garbage collection paused by the caller)."""
+    path = Path(path)
+    raw = _map(path)
+    try:
+        return _read_mapped(path, raw, gt, allow_missing_samples)
+    finally:
+        if isinstance(raw, mmap.mmap):
+            try:
+                raw.close()
+            except BufferError:  # a view still alive (only on an error path): the GC closes it
+                pass
+
+
+def _meta_object(path: Path, meta_doc: object) -> dict:
+    if not isinstance(meta_doc, dict):
+        raise InputError(str(path), f"must be a JSON object, got {_json_type(meta_doc)}", field="meta")
+    return meta_doc
+
+
+def _json_type(v: object) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(type(v), "a number")
+
+
+def _read_mapped(path: Path, raw: bytes | mmap.mmap, gt: Dataset, allow_missing_samples: bool) -> Dataset:
+    det = detection_data()
     kind = filetype.guess(raw[:64])
     if kind not in ("json", "text"):
         raise InputError(str(path), f"not a results JSON ({filetype.DESCRIPTIONS[kind]})")
-    scanned = None if _FORCE_WHOLE else _scan(raw)
-    loads = _loads_function()
+    scanned = None if _FORCE_WHOLE else _scan(raw, path)
+    meta_doc: object = None
     if scanned is not None and scanned[0] is not None:
         try:
-            meta_doc = loads(scanned[0])
+            meta_doc = json.loads(scanned[0], object_pairs_hook=_pairs)
         except (json.JSONDecodeError, UnicodeDecodeError):
             scanned = None
+    fast = None
     if scanned is not None and scanned[0] is not None:
         spans = {t: (a, b) for t, a, b in scanned[1]}
         keys = [t for t, _, _ in scanned[1]]
+        fast = _fast_decoder()
 
         def sample_list(tok: str) -> object:
             a, b = spans[tok]
             try:
-                return loads(raw[a:b])
+                return json.loads(raw[a:b])
             except (json.JSONDecodeError, UnicodeDecodeError):
                 raise _Fallback from None
     else:
+        _drop_pages(raw)
         doc = _load(path)
         if not isinstance(doc, dict):
             raise InputError(str(path), "a results file must be a JSON object with 'meta' and 'results'")
+        if isinstance(doc, _Duplicates) and doc.duplicate in ("meta", "results"):
+            raise InputError(str(path), f"the key '{doc.duplicate}' appears more than once", field=doc.duplicate)
         if "results" not in doc:
             raise InputError(str(path), "no field 'results' (the results format changed in 2019: {'meta': ..., 'results': ...})", field="results")
         if "meta" not in doc:
@@ -294,11 +372,16 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
         results = doc["results"]
         if not isinstance(results, dict):
             raise InputError(str(path), "must map sample tokens to lists of boxes", field="results")
+        if isinstance(results, _Duplicates):
+            raise _duplicate_error(path, results.duplicate)
         meta_doc = doc["meta"]
         keys = list(results)
 
         def sample_list(tok: str) -> object:
             return results[tok]
+    if isinstance(meta_doc, _Duplicates):
+        raise InputError(str(path), f"the key '{meta_doc.duplicate}' appears more than once", field="meta")
+    meta_doc = _meta_object(path, meta_doc)
     del scanned
     predefined = bool(gt.meta.extra.get("predefined_split", True))
     gt_index = gt.frame_index()
@@ -316,19 +399,21 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
     max_boxes = int(det["max_boxes_per_sample"])
     parts: list[dict[str, np.ndarray]] = []
     counts: list[int] = []
-    batch: list[dict] = []
-    batch_tokens: list[str] = []
-    batch_starts: list[int] = []
 
-    def flush() -> None:
-        if batch_tokens:
-            parts.append(_box_columns(path, det, batch, batch_tokens, batch_starts))
-        batch.clear()
-        batch_tokens.clear()
-        batch_starts.clear()
+    def checked(group: list[str]) -> None:
+        """The checking decoder for the samples ``group`` (exact errors)."""
+        batch: list[dict] = []
+        batch_tokens: list[str] = []
+        batch_starts: list[int] = []
 
-    try:
-        for tok in tokens:
+        def flush() -> None:
+            if batch_tokens:
+                parts.append(_box_columns(path, det, batch, batch_tokens, batch_starts))
+            batch.clear()
+            batch_tokens.clear()
+            batch_starts.clear()
+
+        for tok in group:
             lst = sample_list(tok)
             if not isinstance(lst, list):
                 raise InputError(str(path), f"must be a list of boxes, got {type(lst).__name__}", field=f"results[{tok}]")
@@ -341,9 +426,24 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
             if len(batch) >= BATCH_BOXES:
                 flush()
         flush()
+
+    try:
+        if fast is None:
+            checked(tokens)
+        else:
+            for group in _groups(tokens, spans, BATCH_BYTES):
+                got = fast(raw, [spans[t] for t in group], group, det)
+                if got is None:
+                    checked(group)
+                else:
+                    parts.append(got[0])
+                    counts.extend(got[1])
+                _drop_pages(raw)
     except _Fallback:  # a box list the structural scan cut wrongly: parse the whole file
         return _read_results_whole(path, gt, allow_missing_samples)
-    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else _box_columns(path, det, [], [], [])
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if len(parts) > 1 else \
+        parts[0] if parts else _box_columns(path, det, [], [], [])
+    parts.clear()
     wlh = cols["wlh"]
     frame_rows = np.array([gt_index[t] for t in tokens], dtype=np.int64)
     frames = {name: col[frame_rows] for name, col in gt.frames.items()}
@@ -352,7 +452,7 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
                 extra={"version": gt.meta.extra.get("version"), "split": gt.meta.extra.get("split"),
                        "predefined_split": predefined, "results_meta": meta_doc,
                        # meta.json is written with sorted keys: remember the file's own key order
-                       "results_meta_keys": list(meta_doc) if isinstance(meta_doc, dict) else None,
+                       "results_meta_keys": list(meta_doc),
                        "missing_samples": len(missing)})
     return make_dataset(
         meta, frames=frames,
@@ -362,6 +462,23 @@ def _read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = F
                "attribute": cols["attribute"], "num_points": cols["num_points"], "num_points_given": cols["given"]},
         frame_offsets=np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))]).astype(np.int64),
     )
+
+
+def _groups(tokens: list[str], spans: dict[str, tuple[int, int]], max_bytes: int) -> list[list[str]]:
+    """Consecutive runs of ``tokens`` whose box lists add up to about ``max_bytes``."""
+    out: list[list[str]] = []
+    cur: list[str] = []
+    size = 0
+    for t in tokens:
+        a, b = spans[t]
+        cur.append(t)
+        size += b - a
+        if size >= max_bytes:
+            out.append(cur)
+            cur, size = [], 0
+    if cur:
+        out.append(cur)
+    return out
 
 
 class _Fallback(Exception):
@@ -378,20 +495,127 @@ def _read_results_whole(path: Path, gt: Dataset, allow_missing_samples: bool) ->
 
 
 _FORCE_WHOLE = False
+_FAST: list = []  # the fast decoder, built once (empty: not built yet)
 
 
-def _loads_function() -> Callable[[bytes], object]:
-    try:
-        import orjson
+def _fast_decoder() -> Callable | None:
+    """The msgspec decoder of batches, or None (msgspec missing, or ``FPEVAL_JSON=stdlib``)."""
+    if os.environ.get("FPEVAL_JSON", "") == "stdlib":
+        return None
+    if not _FAST:
+        try:
+            import msgspec  # noqa: F401
+        except ImportError:
+            _FAST.append(None)
+        else:
+            _FAST.append(_make_fast())
+    return _FAST[0]
 
-        def loads(b: bytes) -> object:
+
+def _make_fast() -> Callable:
+    """Build the msgspec batch decoder (see :func:`_fast_batch`)."""
+    import msgspec
+
+    UNSET = msgspec.UNSET
+    Unset = msgspec.UnsetType
+
+    # JSON numbers only (msgspec refuses strings, booleans, null and out-of-range numbers here);
+    # velocity's None is a NaN token rewritten (see fast below)
+    vec3 = tuple[float, float, float]
+    Box = msgspec.defstruct("Box", [
+        ("sample_token", str), ("translation", vec3), ("size", vec3), ("rotation", tuple[float, float, float, float]),
+        ("velocity", tuple[float | None, float | None]), ("detection_name", str), ("attribute_name", str),
+        ("detection_score", float | Unset, UNSET), ("num_pts", int | Unset, UNSET), ("ego_translation", vec3 | Unset, UNSET),
+    ], gc=False)
+    decoder = msgspec.json.Decoder(list[list[Box]])
+    errors = (msgspec.DecodeError, msgspec.ValidationError)
+    fields = attrgetter("translation", "size", "rotation", "velocity", "detection_name", "attribute_name",
+                        "detection_score", "num_pts", "ego_translation")
+    token_of = attrgetter("sample_token")
+
+    def fast(raw: bytes | mmap.mmap, spans: list[tuple[int, int]], tokens: list[str], det: dict):
+        """(columns, box counts) of the samples ``tokens``, or None when anything is unusual."""
+        blob = b"".join([b"[", b",".join([raw[a:b] for a, b in spans]), b"]"])
+        nans = 0
+        if b"NaN" in blob:
+            # the devkit's json.dump writes NaN velocity as the token NaN, which msgspec refuses:
+            # with no null in the batch, every null after this is one of them (checked below:
+            # as many NaN velocities as rewritten tokens, and null fits nowhere else in a Box)
+            if b"null" in blob:
+                return None
+            size = len(blob)
+            blob = blob.replace(b"NaN", b"null")
+            nans = len(blob) - size  # each rewrite adds one byte
+        try:
+            lists = decoder.decode(blob)
+        except errors:
+            return None
+        del blob
+        max_boxes = int(det["max_boxes_per_sample"])
+        counts = [len(lst) for lst in lists]
+        if len(lists) != len(tokens) or (counts and max(counts) > max_boxes):
+            return None
+        for tok, lst in zip(tokens, lists, strict=True):
+            if lst and set(map(token_of, lst)) != {tok}:
+                return None
+        boxes = list(chain.from_iterable(lists))
+        del lists
+        n = len(boxes)
+        if n == 0:
+            return None
+        trans, size, rot, vel, names, attrs, scores, pts, ego = zip(*map(fields, boxes), strict=True)
+        del boxes
+        center = np.fromiter(chain.from_iterable(trans), np.float64, 3 * n).reshape(n, 3)
+        wlh = np.fromiter(chain.from_iterable(size), np.float64, 3 * n).reshape(n, 3)
+        rotation = np.fromiter(chain.from_iterable(rot), np.float64, 4 * n).reshape(n, 4)
+        if nans:
+            velocity = np.array(vel, dtype=np.float64)  # None -> NaN
+            if int(np.isnan(velocity).sum()) != nans:
+                return None
+        else:
+            velocity = np.fromiter(chain.from_iterable(vel), np.float64, 2 * n).reshape(n, 2)
+        if not (np.isfinite(center).all() and np.isfinite(wlh).all() and np.isfinite(rotation).all()
+                and not np.isinf(velocity).any() and (wlh >= 0).all() and (rotation != 0).any(axis=1).all()):
+            return None
+        class_index, attr_index = _name_tables(det)
+        label = np.fromiter(map(class_index.get, names, repeat(-1, n)), np.int64, n)
+        attribute = np.fromiter(map(attr_index.get, attrs, repeat(-2, n)), np.int64, n)
+        if (label < 0).any() or (attribute < -1).any():
+            return None
+        if scores.count(UNSET):
+            score = np.fromiter((s if s is not UNSET else -1.0 for s in scores), np.float64, n)
+        else:
+            score = np.fromiter(scores, np.float64, n)
+        if not np.isfinite(score).all():  # msgspec refuses out-of-range numbers: never taken
+            return None
+        num_points = np.full(n, -1, dtype=np.int64)
+        if pts.count(UNSET) == n:
+            given = np.zeros(n, dtype=bool)
+        else:
+            given = np.fromiter((p is not UNSET for p in pts), bool, n)
             try:
-                return orjson.loads(b)
-            except orjson.JSONDecodeError:
-                return json.loads(b)  # NaN / Infinity tokens, which orjson refuses
-        return loads
-    except ImportError:
-        return json.loads
+                num_points[given] = np.array([p for p in pts if p is not UNSET], dtype=np.int64)
+            except OverflowError:
+                return None
+        if ego.count(UNSET) != n:
+            e = np.array([x for x in ego if x is not UNSET], dtype=np.float64)
+            if not np.isfinite(e).all():
+                return None
+        return ({"center": center, "wlh": wlh, "rotation": rotation, "velocity": velocity, "label": label,
+                 "attribute": attribute, "score": score, "num_points": num_points, "given": given}, counts)
+
+    return fast
+
+
+def _name_tables(det: dict) -> tuple[dict, dict]:
+    class_index = {c: i for i, c in enumerate(det["class_names"])}
+    attr_index = {a: i for i, a in enumerate(det["attribute_names"])}
+    attr_index[""] = -1
+    return class_index, attr_index
+
+
+def _number(v: object) -> bool:
+    return type(v) in NUMBER_TYPES
 
 
 def _box_columns(path: Path, det: dict, boxes: list, tokens: list[str], starts: list[int]) -> dict[str, np.ndarray]:
@@ -415,10 +639,16 @@ def _box_columns(path: Path, det: dict, boxes: list, tokens: list[str], starts: 
         raise
     cols = list(zip(*fields, strict=True)) if n else [[] for _ in REQUIRED]
     s_tok, trans, size, rot, vel, names, attrs = cols
-    for i, t in enumerate(s_tok):
-        if type(t) is not str:
-            tok, k = where(i)
-            raise _box_error(path, tok, k, f"'sample_token' must be a string, got {json.dumps(t)[:40]}")
+    if n:
+        bounds = [*starts, n]
+        expected = list(chain.from_iterable(repeat(t, bounds[k + 1] - bounds[k]) for k, t in enumerate(tokens)))
+        for i in [] if list(s_tok) == expected else range(n):
+            t = s_tok[i]
+            if t != expected[i]:
+                tok, k = where(i)
+                if type(t) is not str:
+                    raise _box_error(path, tok, k, f"'sample_token' must be a string, got {_show(t, 40)}")
+                raise _box_error(path, tok, k, f"'sample_token' is {_show(t, 40)}, not its results key")
     center = _vectors(path, list(trans), 3, "translation", False, where) if n else np.zeros((0, 3))
     wlh = _vectors(path, list(size), 3, "size", False, where) if n else np.zeros((0, 3))
     rotation = _vectors(path, list(rot), 4, "rotation", False, where) if n else np.zeros((0, 4))
@@ -429,57 +659,42 @@ def _box_columns(path: Path, det: dict, boxes: list, tokens: list[str], starts: 
     zero_q = (rotation == 0).all(axis=1)
     if zero_q.any():
         raise _box_error(path, *where(int(np.flatnonzero(zero_q)[0])), "'rotation' is the zero quaternion")
-    class_index = {c: i for i, c in enumerate(det["class_names"])}
-    attr_index = {a: i for i, a in enumerate(det["attribute_names"])}
-    attr_index[""] = -1
-    try:
-        label = np.fromiter((class_index.get(c, -1) for c in names), dtype=np.int64, count=n)
-        attribute = np.fromiter((attr_index.get(a, -2) for a in attrs), dtype=np.int64, count=n)
-    except TypeError:  # unhashable name
-        label = np.array([class_index.get(c, -1) if isinstance(c, str) else -1 for c in names], dtype=np.int64)
-        attribute = np.array([attr_index.get(a, -2) if isinstance(a, str) else -2 for a in attrs], dtype=np.int64)
+    class_index, attr_index = _name_tables(det)
+    label = np.array([class_index.get(c, -1) if isinstance(c, str) else -1 for c in names], dtype=np.int64)
+    attribute = np.array([attr_index.get(a, -2) if isinstance(a, str) else -2 for a in attrs], dtype=np.int64)
     if (label < 0).any():
         i = int(np.flatnonzero(label < 0)[0])
-        raise _box_error(path, *where(i), f"unknown detection_name {json.dumps(names[i])[:60]} (one of {', '.join(det['class_names'])})")
+        raise _box_error(path, *where(i), f"unknown detection_name {_show(names[i], 60)} (one of {', '.join(det['class_names'])})")
     if (attribute < -1).any():
         i = int(np.flatnonzero(attribute < -1)[0])
-        raise _box_error(path, *where(i), f"unknown attribute_name {json.dumps(attrs[i])[:60]} (one of {', '.join(det['attribute_names'])} or '')")
+        raise _box_error(path, *where(i), f"unknown attribute_name {_show(attrs[i], 60)} (one of {', '.join(det['attribute_names'])} or '')")
 
     raw_scores = [b.get("detection_score", -1.0) for b in boxes]
-    score = None
-    try:
-        score = np.array(raw_scores, dtype=np.float64)
-        if score.shape != (n,):
-            score = None
-    except (TypeError, ValueError):
-        pass
-    if score is None:
-        for i, s in enumerate(raw_scores):
-            try:
-                float(s)
-            except (TypeError, ValueError):
-                raise _box_error(path, *where(i), f"'detection_score' is not a number: {json.dumps(s)[:40]}") from None
-        raise AssertionError("unreachable")
-    if not np.isfinite(score).all():
-        i = int(np.flatnonzero(~np.isfinite(score))[0])
-        raise _box_error(path, *where(i), f"'detection_score' must be a finite number, got {raw_scores[i]}")
+    given_score = np.fromiter(("detection_score" in b for b in boxes), bool, n)
+    for i, s in enumerate(raw_scores):
+        if not _number(s):
+            raise _box_error(path, *where(i), f"'detection_score' must be a finite number, got {_show(s, 40)}")
+    score = np.array(raw_scores, dtype=np.float64).reshape(n)
+    # scores outside [0, 1] are kept: the devkit scores them (the parity suite has such cases)
+    bad = given_score & ~np.isfinite(score)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise _box_error(path, *where(i), f"'detection_score' must be a finite number, got {_show(raw_scores[i], 40)}")
 
-    raw_pts = [b.get("num_pts") for b in boxes]
-    given = np.fromiter((p is not None for p in raw_pts), dtype=bool, count=n)
+    given = np.fromiter(("num_pts" in b for b in boxes), dtype=bool, count=n)
     num_points = np.full(n, -1, dtype=np.int64)
     for i in np.flatnonzero(given).tolist():
-        p = raw_pts[i]
+        p = boxes[i]["num_pts"]
         try:
+            if not _number(p):
+                raise TypeError
             num_points[i] = int(p)  # the devkit's int(content['num_pts'])
         except (TypeError, ValueError, OverflowError):
-            raise _box_error(path, *where(i), f"'num_pts' is not an integer: {json.dumps(p)[:40]}") from None
+            raise _box_error(path, *where(i), f"'num_pts' is not an integer: {_show(p, 40)}") from None
     for i, b in enumerate(boxes):
         if "ego_translation" in b:
             e = b["ego_translation"]
-            try:
-                ok = len(e) == 3 and not any(math.isnan(float(x)) for x in e)
-            except (TypeError, ValueError):
-                ok = False
+            ok = isinstance(e, list) and len(e) == 3 and all(_number(x) and math.isfinite(x) for x in e)
             if not ok:
                 raise _box_error(path, *where(i), "'ego_translation' must be 3 numbers without NaN")
 

@@ -341,7 +341,7 @@ def test_results_defaults_and_lenient_devkit_rules(val_gt, tmp_path):
     tok = next(t for t, boxes in doc["results"].items() if len(boxes) >= 3)
     boxes = doc["results"][tok]
     del boxes[0]["detection_score"]  # -> -1.0
-    boxes[1]["detection_score"] = "0.25"  # float()-able
+    boxes[1]["detection_score"] = 0.25
     boxes[2]["velocity"] = [float("nan"), float("nan")]
     boxes[2]["ego_translation"] = [1.0, 2.0, 3.0]  # checked, then ignored
     doc["results"][tok] = boxes
@@ -478,7 +478,7 @@ def test_results_reader_layouts(val_gt, tmp_path):
     ref = nuscenes_results.read_results(_write(tmp_path, doc), val_gt)
     tok = next(t for t, boxes in doc["results"].items() if boxes)
     weird = json.loads(json.dumps(doc))
-    weird["results"][tok][0]["sample_token"] = 'a}] "tricky" {['  # only checked to be a string
+    weird["results"][tok][0]["note"] = 'a}] "tricky" {['  # an extra field: ignored, but it fools the scan
     variants = {
         "meta_last": {"results": doc["results"], "meta": doc["meta"]},
         "indented": doc,
@@ -506,3 +506,103 @@ def test_results_against_non_nuscenes_gt_names_the_gt_file(tmp_path):
     proc = run_cli("convert", "nuscenes-results", results, "--gt", waymo_gt, "-o", tmp_path / "p.npz")
     assert_one_line_error(proc, f"{waymo_gt}: meta: ", "nuScenes GT file", "got waymo gt")
     assert not (tmp_path / "p.npz").exists()
+
+
+# ---- strict reading (issue 12): what the devkit coerces or drops silently is an error here ----
+STRICT = {
+    "string_translation": (lambda doc, tok, box: box.update(translation=["1", "2", "3"]), ("box 2", "'translation' must be 3 numbers", '"1"')),
+    "bool_size": (lambda doc, tok, box: box.update(size=[True, 1.0, 1.0]), ("box 2", "'size' must be 3 numbers")),
+    "string_score": (lambda doc, tok, box: box.update(detection_score="0.25"), ("box 2", "'detection_score' must be a finite number", '"0.25"')),
+    "string_nan_velocity": (lambda doc, tok, box: box.update(velocity=["NaN", 0]), ("box 2", "'velocity' must be 2 numbers", '"NaN"')),
+    "null_num_pts": (lambda doc, tok, box: box.update(num_pts=None), ("box 2", "'num_pts' is not an integer")),
+    "foreign_sample_token": (lambda doc, tok, box: box.update(sample_token="f" * 32), ("box 2", "'sample_token' is", "not its results key")),
+    "meta_list": (lambda doc, tok, box: doc.update(meta=[]), ("meta: ", "must be a JSON object, got a list")),
+    "duplicate_token": (None, ("results: ", "appears more than once")),
+}
+
+
+def _strict_file(val_gt, tmp_path, problem) -> tuple[Path, tuple[str, ...], str]:
+    doc = _results(val_gt, seed=4, false_positives=2)
+    tok = next(t for t, boxes in doc["results"].items() if len(boxes) >= 3)
+    damage, frags = STRICT[problem]
+    if damage is not None:
+        damage(doc, tok, doc["results"][tok][2])
+    text = json.dumps(doc)
+    if problem == "duplicate_token":  # an earlier copy of a later sample: json.loads would keep the last silently
+        last = list(doc["results"])[-1]
+        text = text.replace('"results": {', f'"results": {{"{last}": {json.dumps(doc["results"][last][:1])}, ', 1)
+        frags = (*frags, last)
+    elif damage is not None and problem != "meta_list":
+        frags = (tok, *frags)
+    path = tmp_path / "r.json"
+    path.write_text(text)
+    return path, frags, tok
+
+
+@pytest.mark.parametrize("verb", ["convert", "score"])
+@pytest.mark.parametrize("problem", list(STRICT))
+def test_results_are_read_strictly(problem, verb, val_gt, tmp_path):
+    dataset.save(val_gt, tmp_path / "gt.npz")
+    path, frags, _ = _strict_file(val_gt, tmp_path, problem)
+    if verb == "convert":
+        proc = run_cli("convert", "nuscenes-results", path, "--gt", tmp_path / "gt.npz", "-o", tmp_path / "p.npz")
+    else:
+        proc = run_cli("score", path, tmp_path / "gt.npz", "--json")
+    assert_one_line_error(proc, "r.json", *frags)
+    assert "np.float64" not in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "p.npz").exists() and not (tmp_path / "p.json").exists()
+
+
+@pytest.mark.parametrize("problem", list(STRICT))
+def test_strict_rules_hold_on_every_decoder(problem, val_gt, tmp_path, monkeypatch):
+    """The checking decoder, the whole-file parse and (if installed) the fast one refuse alike."""
+    path, frags, _ = _strict_file(val_gt, tmp_path, problem)
+    messages = []
+    for mode in ("default", "stdlib", "whole"):
+        monkeypatch.setenv("FPEVAL_JSON", "stdlib" if mode == "stdlib" else "")
+        with pytest.raises(InputError) as err:
+            if mode == "whole":
+                nuscenes_results._read_results_whole(path, val_gt, False)
+            else:
+                nuscenes_results.read_results(path, val_gt)
+        messages.append(str(err.value))
+    for m in messages:
+        assert all(f in m for f in frags if f != "r.json"), (m, frags)
+    assert messages[0] == messages[1]
+
+
+def _same_dataset(a: dataset.Dataset, b: dataset.Dataset) -> None:
+    assert a.frame_id.tolist() == b.frame_id.tolist()
+    np.testing.assert_array_equal(a.frame_offsets, b.frame_offsets)
+    assert set(a.boxes) == set(b.boxes) and set(a.frames) == set(b.frames)
+    for k, v in a.boxes.items():
+        assert v.dtype == b.boxes[k].dtype, k
+        np.testing.assert_array_equal(v, b.boxes[k], err_msg=k)
+    for k, v in a.frames.items():
+        np.testing.assert_array_equal(v, b.frames[k], err_msg=k)
+    assert a.meta == b.meta
+
+
+def test_fast_decoder_and_fallback_give_identical_datasets(val_gt, tmp_path, monkeypatch):
+    pytest.importorskip("msgspec")
+    doc = _results(val_gt, seed=11, num_pts="some", nan_velocity=0.3, false_positives=5)
+    tok = next(t for t, boxes in doc["results"].items() if len(boxes) >= 3)
+    del doc["results"][tok][0]["detection_score"]  # -> -1.0
+    doc["results"][tok][1]["ego_translation"] = [1.0, 2.0, 3.0]
+    doc["results"][tok][2]["detection_score"] = 1  # an integer is a number
+    path = _write(tmp_path, doc)  # json.dumps: the NaN token for NaN velocity, as the devkit writes
+    assert b"NaN" in path.read_bytes()
+    calls = []
+    real = nuscenes_results._box_columns
+    monkeypatch.setattr(nuscenes_results, "_box_columns", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(nuscenes_results, "BATCH_BYTES", 20_000)  # many batches
+    fast = nuscenes_results.read_results(path, val_gt)
+    assert not calls, "the fast decoder fell back on a valid file"
+    monkeypatch.setenv("FPEVAL_JSON", "stdlib")
+    checked = nuscenes_results.read_results(path, val_gt)
+    assert calls
+    whole = nuscenes_results._read_results_whole(path, val_gt, False)
+    _same_dataset(fast, checked)
+    _same_dataset(fast, whole)
+    assert np.isnan(fast.boxes["velocity"]).any() and fast.boxes["num_points_given"].any()
+    assert fast.score[fast.frame_boxes(fast.frame_index()[tok])][:3].tolist() == [-1.0, doc["results"][tok][1]["detection_score"], 1.0]
