@@ -178,9 +178,13 @@ def read_tfrecords(
     lidar_to_ego: list[np.ndarray] = []
     seen: dict[tuple[str, int], tuple[int, int]] = {}
     eye = np.eye(4)
+    record_files: list[str] = []
+    record_offsets: list[int] = []
     for file_index, path in enumerate(files):
         name = str(path)
+        next_offset = 0
         for index, data in iter_records(path, verify_crc, progress):
+            record_offset, next_offset = next_offset, next_offset + 16 + len(data)
             try:
                 frame = m.Frame.FromString(reduced_frame_bytes(data, name, index))
             except m.DecodeError as exc:
@@ -201,6 +205,8 @@ def read_tfrecords(
             if not np.isfinite(pose).all():
                 raise InputError(name, "pose.transform is not finite", field="pose", row=index)
             poses.append(pose)
+            record_files.append(path.name)
+            record_offsets.append(record_offset)
             calib = eye
             for laser in frame.context.laser_calibrations:
                 ext = list(laser.extrinsic.transform)
@@ -219,6 +225,8 @@ def read_tfrecords(
     frames = frame_columns(cols.contexts, cols.timestamps)
     frames["ego_pose"] = np.stack(poses)
     frames["lidar_to_ego"] = np.stack(lidar_to_ego)
+    frames["source_file"] = np.array(record_files)  # where each frame's record is: points are read from there
+    frames["record_offset"] = np.array(record_offsets, dtype=np.int64)
     return labels_to_dataset(
         arr, frames, "gt", where, source=", ".join(map(str, files)), source_format="waymo_v1_tfrecord",
         dropped_unknown=cols.dropped_unknown, warnings=warnings,

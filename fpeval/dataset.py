@@ -65,6 +65,8 @@ FRAME_COLUMNS: dict[str, Column] = {
     "lidar_path": Column("U", (), "", "path of the key-frame point cloud, relative to a dataroot"),
     "context_name": Column("U", (), "", "Waymo segment context name", required=False),
     "scene_name": Column("U", (), "", "nuScenes scene name", required=False),
+    "source_file": Column("U", (), "", "Waymo .tfrecord: file name of the segment holding the frame's record (relative to --dataroot)", required=False),
+    "record_offset": Column("int64", (), -1, "Waymo .tfrecord: byte offset of the frame's record (its TFRecord header) in source_file; -1 = unknown", required=False),
 }
 
 SWEEP_COLUMNS: dict[str, Column] = {

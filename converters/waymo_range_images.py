@@ -1,0 +1,566 @@
+"""Waymo v1 range images -> LiDAR points, without TensorFlow (and without protobuf).
+
+What the official pipeline does (``waymo_open_dataset.utils.frame_utils`` /
+``range_image_utils.extract_point_cloud_from_range_image``, and Det3D / CenterPoint's
+``det3d/datasets/waymo/waymo_decoder.py`` ``extract_points``, which FastPillars uses), and what
+is done here:
+
+* every laser of the frame, sorted by name, paired with its calibration (sorted by name);
+* both returns (``ri_return1``, ``ri_return2``); each range image is a zlib-compressed
+  serialized ``MatrixFloat`` of shape [H, W, 4]: range, intensity, elongation, is-in-NLZ;
+* points are the pixels with range > 0, in row-major order (``tf.where``);
+* beam inclinations: the calibration's ``beam_inclinations``, or, when absent, ``height``
+  values spread uniformly over [min, max] (``(0.5 + i) / H * (max - min) + min``); then reversed
+  (row 0 is the highest beam);
+* azimuth of column ``w``: ``((W - w - 0.5) / W * 2 - 1) * pi - atan2(E[1, 0], E[0, 0])``;
+* ``p = E @ [r cos(az) cos(inc), r sin(az) cos(inc), r sin(inc), 1]`` (E: the extrinsic, laser
+  -> vehicle);
+* TOP laser only: each pixel's own pose (``range_image_top_pose``: a MatrixFloat [H, W, 6] of
+  roll, pitch, yaw, x, y, z; R = Rz(yaw) Ry(pitch) Rx(roll)) moves the point to the world, and
+  the inverse of the frame pose brings it back to the vehicle frame of the frame's timestamp;
+* features: intensity and elongation (channels 1, 2); the NLZ channel is dropped.
+
+The official code computes in float32 (TensorFlow's default ``dtype``); this module computes in
+float64 and returns float32 (as Det3D's ``points_xyz`` / ``points_feature`` are). Differences to
+the float32 official output are the official rounding: below 1e-4 m for vehicle-scale poses, and
+up to ~1e-3 m when the pose translations are kilometres (float32 spacing at 4 km is 5e-4 m);
+against the official code run with ``dtype=tf.float64`` they stay below 1e-5 m.
+
+The frame is read with a small protobuf wire walker: only ``context.name``,
+``context.laser_calibrations``, ``timestamp_micros``, ``pose`` and ``lasers`` are looked at;
+camera images, labels and the rest are stepped over by their length.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from fpeval.errors import InputError
+
+LASER_NAMES = {0: "UNKNOWN", 1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
+LASER_TOP = 1
+RANGE_IMAGE_CHANNELS = 4  # range, intensity, elongation, is_in_nlz
+TOP_POSE_CHANNELS = 6  # roll, pitch, yaw, x, y, z
+
+# dataset.proto field numbers (official; see the module docstring of waymo_protos)
+_FRAME_CONTEXT, _FRAME_TIMESTAMP, _FRAME_POSE, _FRAME_LASERS = 1, 2, 3, 5
+_CONTEXT_NAME, _CONTEXT_LASER_CALIBRATIONS = 1, 3
+_CALIB_NAME, _CALIB_INCLINATIONS, _CALIB_INCL_MIN, _CALIB_INCL_MAX, _CALIB_EXTRINSIC = 1, 2, 3, 4, 5
+_LASER_NAME, _LASER_RETURN1, _LASER_RETURN2 = 1, 2, 3
+_RI_RANGE_IMAGE_COMPRESSED, _RI_POSE_COMPRESSED = 2, 4
+_MATRIX_DATA, _MATRIX_SHAPE = 1, 2
+_SHAPE_DIMS = 1
+_TRANSFORM = 1
+
+
+class WireError(ValueError):
+    """Malformed protobuf bytes."""
+
+
+# ---- protobuf wire walking -------------------------------------------------------------------
+def _varint(buf: memoryview, pos: int, end: int) -> tuple[int, int]:
+    result = 0
+    shift = 0
+    while True:
+        if pos >= end:
+            raise WireError("truncated varint")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+        if shift >= 70:
+            raise WireError("varint longer than 10 bytes")
+
+
+def _fields(buf: memoryview, pos: int = 0, end: int | None = None):
+    """Yield ``(field, wire, value)``: value is an int (varint), a memoryview (length-delimited,
+    fixed64, fixed32)."""
+    end = len(buf) if end is None else end
+    while pos < end:
+        tag, pos = _varint(buf, pos, end)
+        number, wire = tag >> 3, tag & 7
+        if number == 0:
+            raise WireError("field number 0")
+        if wire == 0:
+            value, pos = _varint(buf, pos, end)
+            yield number, wire, value
+            continue
+        if wire == 2:
+            length, pos = _varint(buf, pos, end)
+            stop = pos + length
+        elif wire == 1:
+            stop = pos + 8
+        elif wire == 5:
+            stop = pos + 4
+        else:
+            raise WireError(f"invalid wire type {wire} (field {number})")
+        if stop > end:
+            raise WireError(f"field {number} runs past the end of its message")
+        yield number, wire, buf[pos:stop]
+        pos = stop
+
+
+def _doubles(chunks: list[tuple[int, memoryview]]) -> np.ndarray:
+    """A repeated double from its occurrences (packed or not)."""
+    parts = [np.frombuffer(v, dtype="<f8") if w in (1, 2) else None for w, v in chunks]
+    if any(p is None for p in parts) or any(w == 2 and len(v) % 8 for w, v in chunks):
+        raise WireError("a repeated double has the wrong wire type or length")
+    return np.concatenate(parts).astype(np.float64) if parts else np.zeros(0)
+
+
+def _int32s(chunks: list[tuple[int, object]]) -> list[int]:
+    out: list[int] = []
+    for w, v in chunks:
+        if w == 0:
+            values = [int(v)]  # type: ignore[call-overload]
+        elif w == 2:
+            mv = v if isinstance(v, memoryview) else memoryview(bytes(v))  # type: ignore[arg-type]
+            values = []
+            pos = 0
+            while pos < len(mv):
+                x, pos = _varint(mv, pos, len(mv))
+                values.append(x)
+        else:
+            raise WireError("a repeated int32 has the wrong wire type")
+        out.extend(x - (1 << 64) if x >= 1 << 63 else x for x in values)
+    return out
+
+
+def parse_matrix(raw: bytes | memoryview, dtype: str = "<f4") -> np.ndarray:
+    """A serialized ``MatrixFloat`` (``dtype="<f4"``) or ``MatrixInt32`` (``"<i4"``) -> array of
+    its ``shape.dims``. Raises WireError if the data does not fill the shape."""
+    buf = memoryview(raw)
+    chunks: list[np.ndarray] = []
+    dims: list[int] = []
+    size = 4
+    for number, wire, value in _fields(buf):
+        if number == _MATRIX_DATA:
+            if dtype == "<f4":
+                if wire == 2:
+                    if len(value) % size:  # type: ignore[arg-type]
+                        raise WireError("packed float data is not a whole number of floats")
+                    chunks.append(np.frombuffer(value, dtype="<f4"))  # type: ignore[arg-type]
+                elif wire == 5:
+                    chunks.append(np.frombuffer(value, dtype="<f4"))  # type: ignore[arg-type]
+                else:
+                    raise WireError(f"MatrixFloat.data has wire type {wire}")
+            else:
+                ints = _int32s([(wire, value)])
+                chunks.append(np.array(ints, dtype=np.int64).astype(np.int32))
+        elif number == _MATRIX_SHAPE:
+            if wire != 2:
+                raise WireError("MatrixFloat.shape is not a message")
+            dim_chunks = [(w, v) for n, w, v in _fields(value) if n == _SHAPE_DIMS]  # type: ignore[arg-type]
+            dims.extend(_int32s(dim_chunks))  # a repeated message field: merged
+    data = np.concatenate(chunks) if len(chunks) != 1 else chunks[0]
+    if not dims or any(d < 0 for d in dims):
+        raise WireError(f"matrix shape {dims} is not a valid shape")
+    expected = int(np.prod(dims))
+    if data.size != expected:
+        raise WireError(f"matrix holds {data.size} values but its shape {dims} needs {expected}")
+    return data.reshape(dims)
+
+
+# ---- frame -------------------------------------------------------------------------------------
+@dataclass
+class Calibration:
+    """A ``LaserCalibration``: beam inclinations (as given, may be empty), min / max, extrinsic."""
+
+    name: int
+    beam_inclinations: np.ndarray
+    inclination_min: float = 0.0
+    inclination_max: float = 0.0
+    extrinsic: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
+
+
+@dataclass
+class LaserData:
+    """A ``Laser``: per return (1, 2), the compressed range image and (TOP) the compressed pose."""
+
+    name: int
+    range_image: list[bytes | None] = field(default_factory=lambda: [None, None])
+    pose: list[bytes | None] = field(default_factory=lambda: [None, None])
+
+
+@dataclass
+class FrameLidar:
+    """The lidar part of a ``Frame``."""
+
+    context_name: str
+    timestamp_micros: int
+    pose: np.ndarray
+    calibrations: list[Calibration]
+    lasers: list[LaserData]
+
+    @property
+    def frame_id(self) -> str:
+        return f"{self.context_name}_{self.timestamp_micros}"
+
+
+def _transform(value: memoryview) -> np.ndarray:
+    vals = _doubles([(w, v) for n, w, v in _fields(value) if n == _TRANSFORM])  # type: ignore[misc]
+    if vals.size == 0:
+        return np.zeros((4, 4))  # unset: the official reshape would fail; caught by the caller
+    if vals.size != 16:
+        raise WireError(f"a Transform has {vals.size} values, expected 16")
+    return vals.reshape(4, 4)
+
+
+def _calibration(value: memoryview) -> Calibration:
+    name = 0
+    incl: list[tuple[int, memoryview]] = []
+    cal = Calibration(0, np.zeros(0))
+    ext = None
+    for n, w, v in _fields(value):
+        if n == _CALIB_NAME and w == 0:
+            name = int(v)  # type: ignore[call-overload]
+        elif n == _CALIB_INCLINATIONS:
+            incl.append((w, v))  # type: ignore[arg-type]
+        elif n in (_CALIB_INCL_MIN, _CALIB_INCL_MAX) and w == 1:
+            x = struct.unpack("<d", v)[0]  # type: ignore[arg-type]
+            if n == _CALIB_INCL_MIN:
+                cal.inclination_min = x
+            else:
+                cal.inclination_max = x
+        elif n == _CALIB_EXTRINSIC and w == 2:
+            ext = _transform(v)  # type: ignore[arg-type]
+    cal.name = name
+    cal.beam_inclinations = _doubles(incl)
+    if ext is not None:
+        cal.extrinsic = ext
+    return cal
+
+
+def _range_image(value: memoryview) -> tuple[bytes | None, bytes | None]:
+    ri = pose = None
+    for n, w, v in _fields(value):
+        if w != 2:
+            continue
+        if n == _RI_RANGE_IMAGE_COMPRESSED:
+            ri = bytes(v)  # type: ignore[arg-type]
+        elif n == _RI_POSE_COMPRESSED:
+            pose = bytes(v)  # type: ignore[arg-type]
+    return ri, pose
+
+
+def _laser(value: memoryview) -> LaserData:
+    laser = LaserData(0)
+    for n, w, v in _fields(value):
+        if n == _LASER_NAME and w == 0:
+            laser.name = int(v)  # type: ignore[call-overload]
+        elif n in (_LASER_RETURN1, _LASER_RETURN2) and w == 2:
+            k = n - _LASER_RETURN1
+            laser.range_image[k], laser.pose[k] = _range_image(v)  # type: ignore[arg-type]
+    return laser
+
+
+def parse_frame_lidar(data: bytes | memoryview) -> FrameLidar:
+    """The lidar fields of a serialized ``Frame`` (WireError on malformed bytes)."""
+    buf = memoryview(data)
+    name = ""
+    ts = 0
+    pose = np.zeros((4, 4))
+    calibs: list[Calibration] = []
+    lasers: list[LaserData] = []
+    for n, w, v in _fields(buf):
+        if n == _FRAME_CONTEXT and w == 2:
+            for cn, cw, cv in _fields(v):  # type: ignore[arg-type]
+                if cn == _CONTEXT_NAME and cw == 2:
+                    try:
+                        name = bytes(cv).decode("utf-8")  # type: ignore[arg-type]
+                    except UnicodeDecodeError:
+                        raise WireError("context.name is not valid UTF-8") from None
+                elif cn == _CONTEXT_LASER_CALIBRATIONS and cw == 2:
+                    calibs.append(_calibration(cv))  # type: ignore[arg-type]
+        elif n == _FRAME_TIMESTAMP and w == 0:
+            ts = int(v)  # type: ignore[call-overload]
+            ts = ts - (1 << 64) if ts >= 1 << 63 else ts
+        elif n == _FRAME_POSE and w == 2:
+            pose = _transform(v)  # type: ignore[arg-type]
+        elif n == _FRAME_LASERS and w == 2:
+            lasers.append(_laser(v))  # type: ignore[arg-type]
+    return FrameLidar(name, ts, pose, calibs, lasers)
+
+
+# ---- geometry ------------------------------------------------------------------------------------
+def beam_inclinations(calib: Calibration, height: int) -> np.ndarray:
+    """(H,) float64 inclination of each range-image ROW (row 0 = the highest beam): the
+    calibration's values, or uniform over [min, max] when it has none; then reversed."""
+    if calib.beam_inclinations.size:
+        incl = calib.beam_inclinations
+    else:
+        lo, hi = calib.inclination_min, calib.inclination_max
+        incl = (0.5 + np.arange(height, dtype=np.float64)) / height * (hi - lo) + lo
+    return np.ascontiguousarray(incl[::-1], dtype=np.float64)
+
+
+def azimuths(extrinsic: np.ndarray, width: int) -> np.ndarray:
+    """(W,) float64 azimuth of each range-image column, in the laser frame."""
+    correction = math.atan2(extrinsic[1, 0], extrinsic[0, 0])
+    ratios = (np.arange(width, 0, -1, dtype=np.float64) - 0.5) / width
+    return (ratios * 2.0 - 1.0) * np.pi - correction
+
+
+@njit(cache=True)
+def _points_kernel(image, incl, az, ext, pixel_pose, world_to_vehicle, use_pose, features, xyz, feat):  # pragma: no cover - numba
+    """Pixels with range > 0 -> ``xyz[k]`` (vehicle frame, computed in float64) and
+    ``feat[k] = image[h, w, features]``; returns the count k.
+
+    image (H, W, C) float32; incl (H,), az (W,) float64; ext (4, 4) float64; pixel_pose
+    (H, W, 6) float32 (roll, pitch, yaw, x, y, z; read when use_pose); world_to_vehicle (4, 4).
+    """
+    h_n, w_n, _ = image.shape
+    cos_az = np.cos(az)
+    sin_az = np.sin(az)
+    k = 0
+    for h in range(h_n):
+        ci = math.cos(incl[h])
+        si = math.sin(incl[h])
+        for w in range(w_n):
+            r = np.float64(image[h, w, 0])
+            if not r > 0.0:
+                continue
+            px = cos_az[w] * ci * r
+            py = sin_az[w] * ci * r
+            pz = si * r
+            x = ext[0, 0] * px + ext[0, 1] * py + ext[0, 2] * pz + ext[0, 3]
+            y = ext[1, 0] * px + ext[1, 1] * py + ext[1, 2] * pz + ext[1, 3]
+            z = ext[2, 0] * px + ext[2, 1] * py + ext[2, 2] * pz + ext[2, 3]
+            if use_pose:
+                cr = math.cos(np.float64(pixel_pose[h, w, 0]))
+                sr = math.sin(np.float64(pixel_pose[h, w, 0]))
+                cp = math.cos(np.float64(pixel_pose[h, w, 1]))
+                sp = math.sin(np.float64(pixel_pose[h, w, 1]))
+                cy = math.cos(np.float64(pixel_pose[h, w, 2]))
+                sy = math.sin(np.float64(pixel_pose[h, w, 2]))
+                # R = Rz(yaw) Ry(pitch) Rx(roll)
+                gx = cy * cp * x + (cy * sp * sr - sy * cr) * y + (cy * sp * cr + sy * sr) * z + np.float64(pixel_pose[h, w, 3])
+                gy = sy * cp * x + (sy * sp * sr + cy * cr) * y + (sy * sp * cr - cy * sr) * z + np.float64(pixel_pose[h, w, 4])
+                gz = -sp * x + cp * sr * y + cp * cr * z + np.float64(pixel_pose[h, w, 5])
+                m = world_to_vehicle
+                x = m[0, 0] * gx + m[0, 1] * gy + m[0, 2] * gz + m[0, 3]
+                y = m[1, 0] * gx + m[1, 1] * gy + m[1, 2] * gz + m[1, 3]
+                z = m[2, 0] * gx + m[2, 1] * gy + m[2, 2] * gz + m[2, 3]
+            xyz[k, 0] = x
+            xyz[k, 1] = y
+            xyz[k, 2] = z
+            for j in range(features.shape[0]):
+                feat[k, j] = image[h, w, features[j]]
+            k += 1
+    return k
+
+
+def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np.ndarray,
+                       pixel_pose: np.ndarray | None = None, frame_pose: np.ndarray | None = None,
+                       features: tuple[int, ...] = (1, 2)) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels with range > 0: ``xyz`` (N, 3) in the vehicle frame and their channels
+    ``features`` (N, F), both float32 (computed in float64), in row-major pixel order.
+
+    ``image`` (H, W, C); ``inclination`` (H,) per row (already reversed, see
+    :func:`beam_inclinations`); ``pixel_pose`` (H, W, 6) with ``frame_pose`` (4, 4): the TOP
+    laser's per-pixel pose (vehicle -> world at the pixel's time) and the frame's pose.
+    """
+    image = np.ascontiguousarray(image, dtype=np.float32)
+    h, w, c = image.shape
+    feats = np.asarray(features, dtype=np.int64)
+    if feats.size and (feats.min() < 0 or feats.max() >= c):
+        raise ValueError(f"feature channels {features} outside the image's {c} channels")
+    ext = np.ascontiguousarray(extrinsic, dtype=np.float64)
+    use_pose = pixel_pose is not None
+    if use_pose:
+        if frame_pose is None:
+            raise ValueError("frame_pose must be given with pixel_pose")
+        pose6 = np.ascontiguousarray(pixel_pose, dtype=np.float32)
+        w2v = np.linalg.inv(np.asarray(frame_pose, dtype=np.float64))
+    else:
+        pose6 = np.zeros((1, 1, TOP_POSE_CHANNELS), np.float32)
+        w2v = np.eye(4)
+    xyz = np.empty((h * w, 3), dtype=np.float32)
+    feat = np.empty((h * w, feats.size), dtype=np.float32)
+    n = _points_kernel(image, np.ascontiguousarray(inclination, dtype=np.float64), azimuths(ext, w), ext, pose6,
+                       np.ascontiguousarray(w2v), use_pose, feats, xyz, feat)
+    return xyz[:n], feat[:n]
+
+
+# ---- a frame's points ----------------------------------------------------------------------------
+@dataclass
+class FramePoints:
+    """Det3D's ``lidars``: ``points_xyz`` (N, 3) and ``points_feature`` (N, 2: intensity,
+    elongation) float32 in the vehicle frame, lasers sorted by name, return 1 then 2 per laser;
+    ``counts``: points per (laser name, return)."""
+
+    points_xyz: np.ndarray
+    points_feature: np.ndarray
+    counts: dict[tuple[int, int], int] = field(default_factory=dict)
+
+    def model_input(self) -> np.ndarray:
+        """(N, 5) float32 ``x, y, z, tanh(intensity), elongation`` (Det3D ``read_single_waymo``)."""
+        return det3d_points(self.points_xyz, self.points_feature)
+
+
+def det3d_points(points_xyz: np.ndarray, points_feature: np.ndarray) -> np.ndarray:
+    """Det3D ``read_single_waymo``: ``[xyz, tanh(intensity), elongation]`` as float32."""
+    feat = np.array(points_feature, dtype=np.float32, copy=True)
+    feat[:, 0] = np.tanh(feat[:, 0])
+    return np.ascontiguousarray(np.concatenate([np.asarray(points_xyz, dtype=np.float32), feat], axis=1))
+
+
+class FrameError(Exception):
+    """A problem with one laser of one frame (turned into an InputError by the caller)."""
+
+    def __init__(self, laser: str | None, problem: str) -> None:
+        super().__init__(problem)
+        self.laser = laser
+        self.problem = problem
+
+
+def _decompress(blob: bytes | None, laser: str, what: str) -> bytes:
+    if not blob:
+        raise FrameError(laser, f"{what} is empty (a frame without range images)")
+    try:
+        return zlib.decompress(blob)
+    except zlib.error as exc:
+        raise FrameError(laser, f"corrupt zlib stream in {what} ({exc})") from None
+
+
+def _matrix(blob: bytes | None, laser: str, what: str, channels: int) -> np.ndarray:
+    raw = _decompress(blob, laser, what)
+    try:
+        m = parse_matrix(raw)
+    except WireError as exc:
+        raise FrameError(laser, f"{what} is not a valid MatrixFloat ({exc})") from None
+    if m.ndim != 3 or m.shape[2] < channels:
+        raise FrameError(laser, f"{what} has shape {list(m.shape)}, expected [H, W, {channels}]")
+    return m
+
+
+def frame_points(frame: FrameLidar) -> FramePoints:
+    """Both returns of every laser of ``frame`` as Det3D's ``extract_points`` gives them.
+
+    Raises FrameError naming the laser: no lasers / empty range image, corrupt zlib, a laser
+    without calibration (or a calibration without laser), a bad matrix or transform.
+    """
+    if not frame.lasers:
+        raise FrameError(None, "the frame has no lasers (no range images; was it written without lidar data?)")
+    calibs: dict[int, Calibration] = {}
+    for c in frame.calibrations:
+        calibs[c.name] = c
+    lasers = sorted(frame.lasers, key=lambda laser: laser.name)
+    names = [laser.name for laser in lasers]
+    for laser in lasers:
+        if laser.name not in calibs:
+            raise FrameError(LASER_NAMES.get(laser.name, str(laser.name)), "no laser calibration in context.laser_calibrations for this laser")
+    for c in frame.calibrations:
+        if c.name not in names:
+            raise FrameError(LASER_NAMES.get(c.name, str(c.name)), "a laser calibration without range images for this laser")
+    if len(set(names)) != len(names):
+        raise FrameError(None, f"a laser appears twice in the frame (names {names})")
+    if not np.isfinite(frame.pose).all() or frame.pose[3, 3] == 0:
+        raise FrameError(None, "the frame pose is missing or not finite")
+    xyz_parts, feat_parts = [], []
+    counts: dict[tuple[int, int], int] = {}
+    for laser in lasers:
+        lname = LASER_NAMES.get(laser.name, str(laser.name))
+        calib = calibs[laser.name]
+        if not np.isfinite(calib.extrinsic).all() or calib.extrinsic[3, 3] == 0:
+            raise FrameError(lname, "the calibration extrinsic is missing or not finite")
+        pixel_pose = None
+        if laser.name == LASER_TOP:
+            pixel_pose = _matrix(laser.pose[0], lname, "ri_return1.range_image_pose_compressed", TOP_POSE_CHANNELS)
+        for k in range(2):
+            what = f"ri_return{k + 1}.range_image_compressed"
+            image = _matrix(laser.range_image[k], lname, what, 3)
+            if pixel_pose is not None and pixel_pose.shape[:2] != image.shape[:2]:
+                raise FrameError(lname, f"range image pose shape {list(pixel_pose.shape)} does not match {what} {list(image.shape)}")
+            height = image.shape[0]
+            incl = beam_inclinations(calib, height)
+            if incl.shape[0] != height:
+                raise FrameError(lname, f"{incl.shape[0]} beam inclinations for a range image of {height} rows")
+            xyz, feat = range_image_points(image, calib.extrinsic, incl, pixel_pose, frame.pose if pixel_pose is not None else None)
+            xyz_parts.append(xyz)
+            feat_parts.append(feat)
+            counts[(laser.name, k + 1)] = len(xyz)
+    return FramePoints(np.concatenate(xyz_parts), np.concatenate(feat_parts), counts)
+
+
+# ---- segments ---------------------------------------------------------------------------------
+def read_record_at(path: str | os.PathLike[str], offset: int, verify_crc: bool = True) -> bytes:
+    """The data of the TFRecord record whose header starts at byte ``offset`` of ``path``."""
+    from fpeval.converters.waymo_tfrecord import masked_crc32c
+
+    name = str(path)
+    try:
+        handle = open(path, "rb")
+    except FileNotFoundError:
+        raise InputError(name, "no such segment file") from None
+    with handle:
+        handle.seek(offset)
+        header = handle.read(12)
+        if len(header) < 12:
+            raise InputError(name, f"no TFRecord record at byte {offset} (the file is {os.fstat(handle.fileno()).st_size} bytes)", field="record_offset")
+        if verify_crc and masked_crc32c(header[:8]) != struct.unpack("<I", header[8:])[0]:
+            raise InputError(name, f"no TFRecord record at byte {offset} (length CRC mismatch: wrong offset or another file)", field="record_offset")
+        length = struct.unpack("<Q", header[:8])[0]
+        data = handle.read(length)
+        footer = handle.read(4)
+        if len(data) < length or len(footer) < 4:
+            raise InputError(name, f"truncated: the record at byte {offset} ends past the end of the file", field="record_offset")
+        if verify_crc and masked_crc32c(data) != struct.unpack("<I", footer)[0]:
+            raise InputError(name, f"corrupt: data CRC mismatch in the record at byte {offset}", field="record_offset")
+    return data
+
+
+def segment_frame_points(path: str | os.PathLike[str], offset: int, frame_id: str | None = None,
+                         verify_crc: bool = True) -> FramePoints:
+    """Seek to the record at ``offset`` of segment ``path`` and decode its lasers.
+
+    Errors are one-line InputErrors naming the segment, the frame and the laser.
+    """
+    data = read_record_at(path, offset, verify_crc)
+    try:
+        frame = parse_frame_lidar(data)
+    except WireError as exc:
+        raise InputError(str(path), f"the record at byte {offset} is not a valid Waymo Frame ({exc})", field=f"frame {frame_id}" if frame_id else None) from None
+    fid = frame.frame_id
+    if frame_id is not None and fid != frame_id:
+        raise InputError(str(path), f"the record at byte {offset} holds frame {fid}, not {frame_id} (was the segment rewritten after conversion?)", field=f"frame {frame_id}")
+    try:
+        return frame_points(frame)
+    except FrameError as exc:
+        where = f"frame {fid}" + (f" laser {exc.laser}" if exc.laser else "")
+        raise InputError(str(path), f"{exc.problem} (record at byte {offset})", field=where) from None
+
+
+def write_point_files(frames: dict[str, np.ndarray], files: list[Path], outdir: Path, verify_crc: bool = True,
+                      progress=None) -> np.ndarray:
+    """Decode every frame (``frames``: a converted segment's frame table with ``source_file`` and
+    ``record_offset``; ``files``: the segments read) into ``outdir/<frame_id>.npy`` ((N, 5)
+    float32 model input, see :meth:`FramePoints.model_input`); returns the file names."""
+    by_name: dict[str, Path] = {}
+    for f in files:
+        if f.name in by_name and by_name[f.name] != f:
+            raise InputError(str(f), f"two segments share the file name {f.name} ({by_name[f.name]}); points are written per file name")
+        by_name[f.name] = f
+    outdir.mkdir(parents=True, exist_ok=True)
+    names = []
+    from fpeval.atomic import atomic_output
+
+    for fid, src, off in zip(frames["frame_id"], frames["source_file"], frames["record_offset"], strict=True):
+        pts = segment_frame_points(by_name[str(src)], int(off), str(fid), verify_crc).model_input()
+        name = f"{fid}.npy"
+        with atomic_output(outdir / name) as handle:
+            np.save(handle, pts)
+        names.append(name)
+        if progress is not None:
+            progress(1)
+    return np.array(names)
