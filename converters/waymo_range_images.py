@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from fpeval.det3d_boxes import det3d_waymo_points
 from fpeval.errors import InputError
 
 LASER_NAMES = {0: "UNKNOWN", 1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
@@ -405,14 +406,7 @@ class FramePoints:
 
     def model_input(self) -> np.ndarray:
         """(N, 5) float32 ``x, y, z, tanh(intensity), elongation`` (Det3D ``read_single_waymo``)."""
-        return det3d_points(self.points_xyz, self.points_feature)
-
-
-def det3d_points(points_xyz: np.ndarray, points_feature: np.ndarray) -> np.ndarray:
-    """Det3D ``read_single_waymo``: ``[xyz, tanh(intensity), elongation]`` as float32."""
-    feat = np.array(points_feature, dtype=np.float32, copy=True)
-    feat[:, 0] = np.tanh(feat[:, 0])
-    return np.ascontiguousarray(np.concatenate([np.asarray(points_xyz, dtype=np.float32), feat], axis=1))
+        return det3d_waymo_points(self.points_xyz, self.points_feature)
 
 
 class FrameError(Exception):

@@ -184,8 +184,38 @@ def infer(
     gt = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
     rows = select_frames(gt.num_frames, limit, shard)
     gt_name = gt.meta.source if isinstance(dataset_gt, Dataset) else str(dataset_gt)
-    preds, _, _ = infer_dataset(net, gt, Path(dataroot), rows, nsweeps, on_frame, False, source, gt_name)
+    clouds = dataset_clouds(gt, Path(dataroot), net.cfg, nsweeps)
+    preds, _, _ = infer_dataset(net, gt, Path(dataroot), rows, nsweeps, on_frame, False, source, gt_name, clouds)
     return preds
+
+
+def dataset_clouds(gt: Dataset, dataroot: Path, cfg: Any, nsweeps: int = 10, verify_crc: bool = True):
+    """The model inputs of a Waymo split converted from ``.tfrecord`` segments, or None.
+
+    Frames with ``source_file`` / ``record_offset`` whose segment is under ``dataroot`` are read
+    straight from it (seek to the record, decode only the lasers:
+    :mod:`fpeval.converters.waymo_range_images`); otherwise the frame's ``lidar_path`` file
+    under ``dataroot`` is read (e.g. the ``.npy`` files of ``fpeval convert waymo --points``).
+    Points are in the vehicle frame. None for other splits (the model's own file loader).
+    """
+    if gt.meta.dataset != "waymo" or "record_offset" not in gt.frames:
+        return None
+    from fpeval.converters.waymo_range_images import segment_frame_points
+    from fpeval.model.infer import CloudSource, dataset_cloud
+    from fpeval.model.inputs import fit_columns
+
+    def load(row: int):
+        src, offset, fid = str(gt.frames["source_file"][row]), int(gt.frames["record_offset"][row]), str(gt.frame_id[row])
+        segment = dataroot / src
+        if src and offset >= 0 and segment.is_file():
+            pts = segment_frame_points(segment, offset, fid, verify_crc).model_input()
+            return fit_columns(pts, cfg.input.point_features, f"{segment}: frame {fid}")
+        if str(gt.frames["lidar_path"][row]):
+            return dataset_cloud(gt, row, dataroot, cfg, nsweeps)
+        raise InputError(str(segment), f"frame {fid}: no such segment under the dataroot, and the frame has no lidar_path",
+                         field="source_file", row=row)
+
+    return CloudSource(load, "ego")
 
 
 def _load_model(weights: Path, config: str | None, backend: str):

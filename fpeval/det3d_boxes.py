@@ -12,6 +12,8 @@ model configs' class order).
 * To the box frame as the official nuScenes writer (``_lidar_nusc_box_to_global``): rotate +
   translate by ``lidar_to_ego``, then by ``ego_pose``; the velocity (vx, vy, 0) is rotated with
   the box; the orientation is the composed rotation (``rotation`` quaternion, yaw from it).
+* Waymo points as Det3D's loader builds them (:func:`det3d_waymo_points`), shared by the
+  range-image converter and the model's point-file reader.
 """
 
 from __future__ import annotations
@@ -183,3 +185,14 @@ def shipped_model_classes(name: str) -> tuple[str, ...]:
     path = MODEL_CONFIG_DIR / f"{name}.yaml"
     doc = yaml.safe_load(path.read_text())
     return tuple(c for task in doc["head"]["tasks"] for c in task["class_names"])
+
+
+def det3d_waymo_points(points_xyz: np.ndarray, points_feature: np.ndarray) -> np.ndarray:
+    """Det3D ``read_single_waymo``: ``[x, y, z, tanh(intensity), elongation]`` (N, 5) float32.
+
+    ``points_xyz`` (N, 3) in the vehicle frame, ``points_feature`` (N, 2) intensity and
+    elongation (``lidars.points_xyz`` / ``lidars.points_feature`` of Det3D's frame pickles).
+    """
+    feat = np.array(points_feature, dtype=np.float32, copy=True)
+    feat[:, 0] = np.tanh(feat[:, 0])
+    return np.ascontiguousarray(np.concatenate([np.asarray(points_xyz, dtype=np.float32), feat], axis=1))

@@ -131,3 +131,141 @@ def test_decoder_matches_the_official_tensorflow_code(oracle_segments, far):
     assert list(ds.frames["source_file"]) == [seg.name] * 2 and ds.frames["record_offset"][0] == 0
     fp1 = wr.segment_frame_points(seg, int(ds.frames["record_offset"][1]), str(ds.frame_id[1]))
     assert np.abs(fp1.points_xyz - ref["f1_f64_xyz"]).max() < 1e-5
+
+
+# ---- segments -> infer --dataset -> score ---------------------------------------------------
+def _segments(root, rng):
+    segs = root / "segs"
+    segs.mkdir()
+    write_segment(segs / "segment-a.tfrecord", [make_frame(rng, "ctx_a", i) for i in range(2)])
+    write_segment(segs / "segment-b.tfrecord", [make_frame(rng, "ctx_b", 0, top_inclinations=False)])
+    return segs
+
+
+@pytest.fixture(scope="module")
+def waymo_run(tmp_path_factory):
+    from fpeval.model.config import load_config
+    from fpeval.model.weights_npz import export_fused
+    from tests.test_model_forward import random_fused, run_cli
+
+    root = tmp_path_factory.mktemp("waymo_infer")
+    segs = _segments(root, np.random.default_rng(11))
+    cfg = load_config("tiny_waymo")
+    model = root / "tiny_waymo.npz"
+    export_fused(model, random_fused(cfg, seed=3), cfg)
+    r = run_cli("convert", "waymo", segs, "-o", root / "gt.npz", "-q")
+    assert r.returncode == 0, r.stderr
+    r = run_cli("infer", "--numpy", "--weights", model, "--dataset", root / "gt.npz", "--dataroot", segs, "-o", root / "preds.npz", "-q")
+    assert r.returncode == 0, r.stderr
+    return root, segs, model, cfg, run_cli
+
+
+def test_infer_dataset_reads_points_from_segments_and_scores(waymo_run):
+    import json
+
+    from fpeval import dataset as fds
+    from fpeval.api import dataset_clouds
+
+    root, segs, model, cfg, run_cli = waymo_run
+    gt, preds = fds.load(root / "gt.npz"), fds.load(root / "preds.npz")
+    assert list(gt.frames["source_file"]) == ["segment-a.tfrecord", "segment-a.tfrecord", "segment-b.tfrecord"]
+    assert gt.frames["record_offset"][0] == 0 and gt.frames["record_offset"][1] > 0
+    assert preds.meta.kind == "pred" and preds.meta.dataset == "waymo" and preds.meta.box_frame == "ego"
+    np.testing.assert_array_equal(preds.frame_id, gt.frame_id)
+    assert preds.num_boxes > 0
+    # the model input of a frame is the decoder's Det3D points of its record
+    cloud = dataset_clouds(gt, segs, cfg).load(1)
+    data = [d for _, d in wt.iter_records(segs / "segment-a.tfrecord")][1]
+    np.testing.assert_array_equal(cloud.points, wr.frame_points(wr.parse_frame_lidar(data)).model_input())
+    r = run_cli("score", root / "preds.npz", root / "gt.npz", "--json")
+    assert r.returncode == 0, r.stderr
+    assert "VEHICLE" in json.dumps(json.loads(r.stdout))
+
+
+def test_convert_points_then_infer_from_the_files_gives_the_same_boxes(waymo_run):
+    from fpeval import dataset as fds
+
+    root, segs, model, cfg, run_cli = waymo_run
+    r = run_cli("convert", "waymo", segs, "-o", root / "gt_pts.npz", "--points", root / "pts", "-q")
+    assert r.returncode == 0, r.stderr
+    gt = fds.load(root / "gt_pts.npz")
+    assert [str(p) for p in gt.frames["lidar_path"]] == [f"{f}.npy" for f in gt.frame_id]
+    assert all((root / "pts" / p).is_file() for p in gt.frames["lidar_path"])
+    r = run_cli("infer", "--numpy", "--weights", model, "--dataset", root / "gt_pts.npz", "--dataroot", root / "pts", "-o", root / "p2.npz", "-q")
+    assert r.returncode == 0, r.stderr
+    a, b = fds.load(root / "preds.npz"), fds.load(root / "p2.npz")
+    for k in ("center", "size", "yaw", "score", "label"):
+        np.testing.assert_array_equal(a.boxes[k], b.boxes[k])
+    r = run_cli("convert", "waymo", root / "gt.npz", "-o", root / "x.npz", "--points", root / "pts2")
+    assert r.returncode == 2 and "--points" in r.stderr
+
+
+def test_det3d_point_pickles_as_input(waymo_run, tmp_path):
+    import pickle
+
+    from fpeval import dataset as fds
+
+    root, segs, model, cfg, run_cli = waymo_run
+    lidar = tmp_path / "lidar"
+    lidar.mkdir()
+    fps = [wr.frame_points(wr.parse_frame_lidar(d)) for _, d in wt.iter_records(segs / "segment-a.tfrecord")]
+    for j, fp in enumerate(fps):
+        obj = {"scene_name": "ctx_a", "frame_name": f"ctx_a_{j}", "lidars": {"points_xyz": fp.points_xyz, "points_feature": fp.points_feature},
+               "objects": [{"id": 0, "name": "obj0", "label": 1, "box": np.zeros(7, np.float32)}]}
+        (lidar / f"seq_0_frame_{j}.pkl").write_bytes(pickle.dumps(obj))
+    r = run_cli("infer", "--numpy", "--weights", model, "--points", lidar, "-o", tmp_path / "p.npz", "-q")
+    assert r.returncode == 0, r.stderr
+    p, a = fds.load(tmp_path / "p.npz"), fds.load(root / "preds.npz")
+    assert list(p.frame_id) == ["seq_0_frame_0", "seq_0_frame_1"]
+    for row in (0, 1):  # vehicle frame both ways: the same boxes as from the segment
+        np.testing.assert_array_equal(p.center[p.frame_boxes(row)], a.center[a.frame_boxes(row)])
+    from fpeval.model.inputs import read_point_file
+
+    pts = read_point_file(lidar / "seq_0_frame_0.pkl")
+    np.testing.assert_array_equal(pts[:, 3], np.tanh(fps[0].points_feature[:, 0]))
+
+    class Evil:
+        def __reduce__(self):
+            import os
+            return (os.system, ("echo pwned",))
+
+    (tmp_path / "evil").mkdir()
+    (tmp_path / "evil" / "x.pkl").write_bytes(pickle.dumps({"lidars": Evil()}))
+    r = run_cli("infer", "--numpy", "--weights", model, "--points", tmp_path / "evil", "-o", tmp_path / "e.npz", "-q")
+    assert r.returncode == 1 and "pwned" not in r.stdout and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.parametrize("case", ["no_range_images", "corrupt_zlib", "missing_calibration", "no_lasers"])
+def test_bad_lidar_input_is_one_line_naming_segment_frame_and_laser(waymo_run, tmp_path, case):
+    root, segs, model, cfg, run_cli = waymo_run
+    rng = np.random.default_rng(4)
+    good = make_frame(rng, "ctx_bad", 0)
+    bad = make_frame(rng, "ctx_bad", 1)
+    laser = next(x for x in bad.lasers if x.name == 3)
+    needles = ["seg-bad.tfrecord", "frame ctx_bad_1550000000100000"]
+    if case == "no_range_images":
+        laser.compressed = [None, None]
+        needles += ["laser SIDE_LEFT", "a frame without range images"]
+    elif case == "corrupt_zlib":
+        laser.compressed = [b"x\x9cnot zlib at all", b"x\x9c"]
+        needles += ["laser SIDE_LEFT", "corrupt zlib stream in ri_return1.range_image_compressed"]
+    elif case == "missing_calibration":
+        bad.calibrations = [1, 2, 4, 5]
+        needles += ["laser SIDE_LEFT", "no laser calibration"]
+    else:
+        bad.lasers = []
+        bad.calibrations = []
+        needles += ["no lasers"]
+    d = tmp_path / "segs"
+    d.mkdir()
+    write_segment(d / "seg-bad.tfrecord", [good, bad])
+    r = run_cli("convert", "waymo", d, "-o", tmp_path / "gt.npz", "-q")
+    assert r.returncode == 0, r.stderr  # labels and poses convert; the lidar is read on use
+    r = run_cli("infer", "--numpy", "--weights", model, "--dataset", tmp_path / "gt.npz", "--dataroot", d, "-o", tmp_path / "p.npz", "-q")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    assert not (tmp_path / "p.npz").exists()
+    r = run_cli("convert", "waymo", d, "-o", tmp_path / "gt2.npz", "--points", tmp_path / "pts", "-q")
+    assert r.returncode == 1 and all(n in r.stderr for n in needles) and not (tmp_path / "gt2.npz").exists(), r.stderr

@@ -19,9 +19,9 @@ def infer(
     backend: str | None = typer.Option(None, "--backend", metavar="NAME", help="Model backend: numpy (the default: the NumPy + numba reference forward)."),
     numpy_backend: bool = typer.Option(False, "--numpy", help="Alias of --backend numpy."),
     config: str | None = typer.Option(None, "--config", metavar="NAME|PATH", help="Model YAML or shipped config name (default: the model.npz's own config, else nuscenes_fastpillars_6631)."),
-    points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, or .npy N x C) or folder of them; one frame each. Repeatable."),
+    points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, .npy N x C, or a Det3D Waymo lidar/seq_i_frame_j.pkl) or folder of them; one frame each. Repeatable."),
     dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz: run its frames as the official loader does."),
-    dataroot: Path | None = typer.Option(None, "--dataroot", help="Folder the dataset's lidar_path / sweep_path are relative to."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="Folder the dataset's lidar_path / sweep_path are relative to (Waymo from .tfrecord: the segments folder; points are decoded from it)."),
     nsweeps: int = typer.Option(10, "--nsweeps", min=1, help="nuScenes: key frame + previous sweeps per input (official: 10)."),
     limit: int | None = typer.Option(None, "--limit", min=0, help="Only the first N frames."),
     shard: str | None = typer.Option(None, "--shard", metavar="K/N", help="K/N: run the K-th of N contiguous blocks of frames (1-based), merge with 'fpeval merge'."),
@@ -35,6 +35,8 @@ def infer(
       fpeval infer --numpy --weights model.npz --points scan.bin -o preds.npz
       fpeval infer --numpy --weights latest.pth --dataset nusc_val.npz \\
         --dataroot /data/nuscenes -o preds.npz
+      fpeval infer --numpy --weights waymo.npz --dataset waymo_gt.npz \\
+        --dataroot /data/waymo/validation -o preds.npz
     """
     from fpeval import dataset as fds
     from fpeval.atomic import atomic_output
@@ -73,10 +75,14 @@ def infer(
         with out.progress("infer", len(files)) as advance:
             preds, results, stats = infer_point_files(net, files, advance, dump_raw is not None, source)
     else:
+        from fpeval.api import dataset_clouds
+
         gt = fds.load(dataset_path)
         rows = select_frames(gt.num_frames, limit, shard_kn)
+        clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
         with out.progress("infer", len(rows)) as advance:
-            preds, results, stats = infer_dataset(net, gt, dataroot, rows, nsweeps, advance, dump_raw is not None, source, str(dataset_path))
+            preds, results, stats = infer_dataset(net, gt, dataroot, rows, nsweeps, advance, dump_raw is not None, source,
+                                                  str(dataset_path), clouds)
     if stats.dropped_points:
         stderr.print(f"fpeval: warning: dropped {stats.dropped_points} non-finite points (NaN / inf) in {stats.frames_with_dropped} frame(s)")
     fds.save(preds, output)

@@ -24,6 +24,7 @@ def convert_waymo(
     out_alias: Path | None = typer.Option(None, "--out", hidden=True),
     kind: Kind | None = typer.Option(None, "--kind", help="Objects .bin only: ground truth or predictions (default: decided from the fields present)."),
     no_verify_crc: bool = typer.Option(False, "--no-verify-crc", help=".tfrecord: skip the CRC32C checks."),
+    points_dir: Path | None = typer.Option(None, "--points", metavar="OUTDIR", help=".tfrecord: also decode every frame's LiDAR points into OUTDIR/<frame_id>.npy (N x 5 float32 x, y, z, tanh(intensity), elongation, vehicle frame) and set lidar_path."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr."),
 ) -> None:
@@ -33,6 +34,7 @@ def convert_waymo(
       fpeval convert waymo preds.bin -o preds.npz
       fpeval convert waymo validation/ -o gt.npz          (.tfrecord segments)
       fpeval convert waymo waymo_v2/validation -o gt.npz  (v2: lidar_box/)
+      fpeval convert waymo validation/ -o gt.npz --points pts/  (+ points)
     """
     from fpeval.converters.waymo_sources import classify, read_sources
 
@@ -40,8 +42,15 @@ def convert_waymo(
     out = Output(json_out, quiet)
     sources = classify(src)
     warnings: list[str] = []
+    if points_dir is not None and sources.type != "tfrecord":
+        raise typer.BadParameter(f"points are read from .tfrecord segments only (got {sources.type} sources)", param_hint="'--points'")
     with out.progress(f"reading {sources.type}", sources.total, unit=sources.unit) as advance:
         ds = read_sources(sources, kind=kind.value if kind else None, progress=advance, warnings=warnings, verify_crc=not no_verify_crc)
+    if points_dir is not None:
+        from fpeval.converters.waymo_range_images import write_point_files
+
+        with out.progress("decoding points", ds.num_frames, unit="frames") as advance:
+            ds.frames["lidar_path"] = write_point_files(ds.frames, sources.paths, points_dir, not no_verify_crc, advance)
     dataset.save(ds, out_path)
     for w in warnings:
         out.info(f"note: {w}")

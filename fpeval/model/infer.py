@@ -24,14 +24,26 @@ from pathlib import Path
 import numpy as np
 
 from fpeval.dataset import Dataset, Meta, make_dataset
-from fpeval.det3d_boxes import boxes_to_frame, label_map, lidar_to_box_frame, nuscenes_attributes
+from fpeval.det3d_boxes import (
+    boxes_to_frame,
+    ego_to_box_frame,
+    label_map,
+    lidar_to_box_frame,
+    nuscenes_attributes,
+)
 from fpeval.errors import InputError
 from fpeval.model.backends.base import Backend
 from fpeval.model.config import ModelConfig
 from fpeval.model.decode import Detections, postprocess
-from fpeval.model.inputs import PointCloud, multi_sweep_cloud, read_point_file, single_frame_cloud
+from fpeval.model.inputs import (
+    PointCloud,
+    fit_columns,
+    multi_sweep_cloud,
+    read_point_file,
+    single_frame_cloud,
+)
 
-__all__ = ["FrameResult", "RunStats", "boxes_to_frame", "infer_clouds", "infer_dataset", "infer_point_files",
+__all__ = ["CloudSource", "FrameResult", "RunStats", "boxes_to_frame", "infer_clouds", "infer_dataset", "infer_point_files",
            "label_map", "lidar_to_box_frame", "nuscenes_attributes", "parse_shard", "run_frame", "select_frames"]
 
 NUSCENES_NSWEEPS = 10
@@ -94,6 +106,29 @@ def run_frame(backend: Backend, cloud: PointCloud, dump_raw: bool = False) -> Fr
         raw["scores"] = det.scores
         raw["labels"] = det.labels
     return FrameResult(det, raw, times, fwd.num_points_used, cloud.dropped)
+
+
+@dataclass(frozen=True)
+class CloudSource:
+    """Where the model inputs of a converted split come from.
+
+    ``load(row)``: the cloud of frame ``row``; ``frame``: the frame its points are in, ``"lidar"``
+    (nuScenes key-frame files) or ``"ego"`` (Waymo: Det3D's points are in the vehicle frame).
+    The API / CLI build one from a converter (e.g. points decoded from Waymo segments), so the
+    model never imports converters.
+    """
+
+    load: Callable[[int], PointCloud]
+    frame: str = "lidar"
+
+    def to_box_frame(self, gt: Dataset, row: int) -> np.ndarray:
+        """(4, 4) from the points' frame to the ground truth's ``box_frame``."""
+        return ego_to_box_frame(gt, row) if self.frame == "ego" else lidar_to_box_frame(gt, row)
+
+
+def points_frame(gt: Dataset) -> str:
+    """The frame a split's point files are in: Waymo's are in the vehicle frame (Det3D)."""
+    return "ego" if gt.meta.dataset == "waymo" else "lidar"
 
 
 # ---- frames and boxes -----------------------------------------------------------------------
@@ -203,21 +238,23 @@ def dataset_cloud(gt: Dataset, row: int, dataroot: Path, cfg: ModelConfig, nswee
         sweeps = [(dataroot / str(gt.sweeps["sweep_path"][j]), gt.sweeps["sweep_to_lidar"][j], float(gt.sweeps["sweep_time_lag"][j]))
                   for j in range(lo, hi)]
         return multi_sweep_cloud(key, sweeps, nsweeps)
-    pts = read_point_file(key)
-    if pts.shape[1] != n:
-        raise InputError(str(key), f"points have {pts.shape[1]} columns, the model takes {n}")
-    from fpeval.model.inputs import drop_non_finite
-
-    return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
+    return fit_columns(read_point_file(key), cfg.input.point_features, str(key))
 
 
 def infer_dataset(backend: Backend, gt: Dataset, dataroot: Path, rows: np.ndarray, nsweeps: int = NUSCENES_NSWEEPS,
                   on_frame: ProgressFn | None = None, dump_raw: bool = False, source: str = "fpeval infer",
-                  gt_path: str = "<ground truth>") -> tuple[Dataset, list[FrameResult], RunStats]:
-    """Run frames ``rows`` of a converted split; predictions in the split's box frame and classes."""
+                  gt_path: str = "<ground truth>", clouds: CloudSource | None = None) -> tuple[Dataset, list[FrameResult], RunStats]:
+    """Run frames ``rows`` of a converted split; predictions in the split's box frame and classes.
+
+    ``clouds``: where the inputs come from (default: the split's ``lidar_path`` files under
+    ``dataroot``, see :func:`dataset_cloud`, in :func:`points_frame`).
+    """
     cfg = backend.cfg
     lab_map = label_map(cfg.class_names, gt.meta.class_names, gt_path)
-    loaders = [lambda r=int(r): dataset_cloud(gt, r, dataroot, cfg, nsweeps) for r in rows]
+    if clouds is None:
+        clouds = CloudSource(lambda r: dataset_cloud(gt, r, dataroot, cfg, nsweeps), points_frame(gt))
+    src = clouds
+    loaders = [lambda r=int(r): src.load(r) for r in rows]
     results, stats = infer_clouds(backend, loaders, on_frame, dump_raw)
     extra: dict[str, object] = {"model": cfg.name}
     if gt.meta.dataset == "nuscenes":
@@ -227,6 +264,6 @@ def infer_dataset(backend: Backend, gt: Dataset, dataroot: Path, rows: np.ndarra
             extra[k] = gt.meta.extra[k]
     meta = Meta(kind="pred", dataset=gt.meta.dataset, box_frame=gt.meta.box_frame, class_names=gt.meta.class_names,
                 attribute_names=gt.meta.attribute_names, source=source, extra=extra)
-    boxes, offsets = _box_table(results, [lidar_to_box_frame(gt, int(r)) for r in rows], lab_map, meta)
+    boxes, offsets = _box_table(results, [src.to_box_frame(gt, int(r)) for r in rows], lab_map, meta)
     frames = {k: v[rows] for k, v in gt.frames.items()}
     return make_dataset(meta, frames=frames, boxes=boxes, frame_offsets=offsets), results, stats

@@ -3,6 +3,10 @@
 * nuScenes ``.bin``: float32, 5 values per point (x, y, z, intensity 0-255, ring index); the
   official ``read_file`` keeps the first 4.
 * ``.npy``: an (N, C) array, taken as is (cast to float32).
+* ``.pkl``: a Det3D Waymo frame pickle (``waymo_converter.py``'s ``lidar/seq_i_frame_j.pkl``),
+  read with the restricted unpickler (:mod:`fpeval.torchpickle`: NumPy arrays and dicts, no
+  code); ``lidars.points_xyz`` (N, 3) and ``lidars.points_feature`` (N, 2) become ``x, y, z,
+  tanh(intensity), elongation`` as Det3D's ``read_single_waymo`` builds them (vehicle frame).
 * multi-sweep (``det3d/datasets/pipelines/loading.py``): the key frame with time lag 0, then each
   previous sweep with points of |x| < 1 m **and** |y| < 1 m removed (in the sweep's own frame,
   before the move: ``remove_close``), moved into the key frame's lidar frame with
@@ -26,7 +30,7 @@ from fpeval import filetype
 from fpeval.errors import InputError
 
 NUSCENES_BIN_COLUMNS = 5
-POINT_SUFFIXES = (".bin", ".npy")
+POINT_SUFFIXES = (".bin", ".npy", ".pkl")
 
 
 @dataclass
@@ -41,7 +45,7 @@ def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
     """Raw points of one file, float32.
 
     ``.bin``: nuScenes layout, (N, 5) float32 -> first ``columns`` columns (x, y, z, intensity).
-    ``.npy``: (N, C) array, returned whole.
+    ``.npy``: (N, C) array, returned whole. ``.pkl``: a Det3D Waymo frame pickle -> (N, 5).
     """
     p = Path(path)
     suffix = p.suffix.lower()
@@ -56,8 +60,10 @@ def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
             if kind != "npy":
                 raise InputError(str(p), f"not a .npy array ({filetype.DESCRIPTIONS[kind]})")
             arr = np.load(p, allow_pickle=False)
+        elif suffix == ".pkl":
+            return read_det3d_waymo_pickle(p)
         else:
-            raise InputError(str(p), f"unsupported point file type '{suffix}' (use .bin or .npy)")
+            raise InputError(str(p), f"unsupported point file type '{suffix}' (use .bin, .npy or a Det3D .pkl)")
     except FileNotFoundError:
         raise InputError(str(p), "no such point file") from None
     except (OSError, ValueError, EOFError) as exc:
@@ -65,6 +71,38 @@ def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
     if arr.ndim != 2 or arr.dtype.kind not in "fiu":
         raise InputError(str(p), f"expected an (N, C) numeric array, got shape {arr.shape} dtype {arr.dtype}")
     return arr.astype(np.float32)
+
+
+def read_det3d_waymo_pickle(path: Path) -> np.ndarray:
+    """A Det3D Waymo frame pickle -> (N, 5) float32 ``x, y, z, tanh(intensity), elongation``."""
+    from fpeval.det3d_boxes import det3d_waymo_points
+    from fpeval.torchpickle import load
+
+    obj = load(str(path), InputError, what="Det3D point pickle")
+    lidars = obj.get("lidars") if isinstance(obj, dict) else None
+    if not isinstance(lidars, dict):
+        raise InputError(str(path), "not a Det3D Waymo frame pickle (no 'lidars' dict)", field="lidars")
+    arrays = {}
+    for key, width in (("points_xyz", 3), ("points_feature", 2)):
+        a = lidars.get(key)
+        if not isinstance(a, np.ndarray) or a.ndim != 2 or a.shape[1] < width or a.dtype.kind not in "fiu":
+            got = f"shape {a.shape} dtype {a.dtype}" if isinstance(a, np.ndarray) else type(a).__name__
+            raise InputError(str(path), f"expected an (N, {width}) numeric array, got {got}", field=f"lidars.{key}")
+        arrays[key] = a[:, :width]
+    if len(arrays["points_xyz"]) != len(arrays["points_feature"]):
+        raise InputError(str(path), f"points_xyz has {len(arrays['points_xyz'])} rows, points_feature {len(arrays['points_feature'])}", field="lidars")
+    return det3d_waymo_points(arrays["points_xyz"], arrays["points_feature"])
+
+
+def fit_columns(pts: np.ndarray, point_features: tuple[str, ...] | list[str], where: str | None) -> PointCloud:
+    """Points as the model's input: a zero ``time_lag`` appended when that is the one column
+    missing (a single key frame has lag 0); otherwise exactly the model's columns."""
+    num_features = len(point_features)
+    if pts.shape[1] == num_features - 1 and point_features[-1] == "time_lag":
+        pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
+    if pts.shape[1] != num_features:
+        raise InputError(where, f"points have {pts.shape[1]} columns, the model takes {num_features}")
+    return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
 
 
 def drop_non_finite(points: np.ndarray) -> PointCloud:
@@ -83,13 +121,7 @@ def single_frame_cloud(path: str | Path, point_features: tuple[str, ...] | list[
     0). Otherwise the file must have exactly the model's columns.
     """
     p = Path(path)
-    pts = read_point_file(p)
-    num_features = len(point_features)
-    if pts.shape[1] == num_features - 1 and point_features[-1] == "time_lag":
-        pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
-    if pts.shape[1] != num_features:
-        raise InputError(str(p), f"points have {pts.shape[1]} columns, the model takes {num_features}")
-    return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
+    return fit_columns(read_point_file(p), point_features, str(p))
 
 
 def remove_close(points: np.ndarray, radius: float = 1.0) -> np.ndarray:
@@ -150,7 +182,7 @@ def list_point_files(paths: list[Path]) -> list[Path]:
         if p.is_dir():
             found = sorted(q for q in p.iterdir() if q.suffix.lower() in POINT_SUFFIXES and q.is_file())
             if not found:
-                raise InputError(str(p), "folder holds no .bin or .npy point files")
+                raise InputError(str(p), "folder holds no .bin, .npy or .pkl point files")
             out.extend(found)
         elif p.exists():
             out.append(p)
