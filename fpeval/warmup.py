@@ -59,6 +59,8 @@ GROUPS: dict[str, KernelGroup] = {g.name: g for g in (
                 (_W + "_warm_waymo_write",), 4.0),
     KernelGroup("iou", "sparse / matrix 3D and BEV IoU (API)", ("fpeval.metrics.iou",), (_W + "_warm_iou",), 5.0),
     KernelGroup("tfrecord", "TFRecord CRC32C", ("fpeval.converters.waymo_tfrecord",), (_W + "_warm_tfrecord",), 1.0),
+    KernelGroup("waymo_points", "Waymo range images -> points", ("fpeval.converters.waymo_range_images",),
+                (_W + "_warm_waymo_points",), 3.0),
     KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
                 ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0),
     KernelGroup("model", "NumPy FastPillars (pillars, convolutions, NMS)",
@@ -329,6 +331,17 @@ def _warm_tfrecord() -> None:
     from fpeval.converters.waymo_tfrecord import crc32c
 
     crc32c(b"fpeval")
+
+
+def _warm_waymo_points() -> None:
+    import numpy as np
+
+    from fpeval.converters.waymo_range_images import range_image_points
+
+    image = np.ones((2, 3, 4), dtype=np.float32)
+    pose = np.zeros((2, 3, 6))
+    for pixel_pose in (None, pose):  # side lasers, and the TOP laser with its per-pixel pose
+        range_image_points(image, np.eye(4), np.array([0.1, -0.1]), pixel_pose, None if pixel_pose is None else np.eye(4))
 
 
 def _warm_model() -> None:

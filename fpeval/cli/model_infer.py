@@ -65,7 +65,9 @@ def infer(
 
     from fpeval.cli.warmup import compile_notice
 
-    compile_notice(["model"], quiet)
+    # Waymo splits decode their range images with a kernel of their own.
+    waymo = dataset_path is not None and dataset_path.is_file() and dataset_path.suffix == ".npz" and _holds_waymo(dataset_path)
+    compile_notice(["model", "waymo_points"] if waymo else ["model"], quiet)
     net = backend_factory(weights, config)
     source = f"fpeval infer --backend {net.name} --weights {weights.name} (model {net.cfg.name})"
     if points is not None:
@@ -122,3 +124,14 @@ def merge(
     if json_out:
         out.json({"output": str(output), "parts": [str(p) for p in parts], "frames": merged.num_frames,
                   "boxes": merged.num_boxes})
+
+
+def _holds_waymo(path: Path) -> bool:
+    """Whether an fpeval .npz holds a Waymo split (its meta alone is read)."""
+    from fpeval import dataset as fds
+
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return fds.Meta.from_json(str(npz["meta"]), str(path)).dataset == "waymo"
+    except Exception:
+        return False  # the real load reports what is wrong with the file

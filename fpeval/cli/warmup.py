@@ -33,7 +33,7 @@ def compile_notice(groups: list[str], quiet: bool = False) -> None:
 
 @app.command()
 def warmup(
-    group: list[str] | None = typer.Option(None, "--group", "-g", help="Only these kernel groups (repeatable): waymo, waymo_read, waymo_write, iou, tfrecord, nuscenes, model."),
+    group: list[str] | None = typer.Option(None, "--group", "-g", help="Only these kernel groups (repeatable): waymo, waymo_read, waymo_write, iou, tfrecord, waymo_points, nuscenes, model."),
     jobs: int = typer.Option(0, "--jobs", "-j", help="Processes compiling at once (0 = one per core)."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout (groups, kernels, seconds, cache folder)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or table on stderr."),
