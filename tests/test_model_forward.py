@@ -464,17 +464,17 @@ def test_cli_dataset_shards_merge_to_the_whole_run(tmp_path, tiny_model):
     assert dup.returncode == 1 and "duplicate frame id" in dup.stderr and not (tmp_path / "dup.npz").exists()
 
 
-def test_cli_points_empty_nan_and_dump_raw(tmp_path, tiny_model):
+def test_cli_points_nan_and_dump_raw(tmp_path, tiny_model):
     pts = random_cloud(4000)
     pts[:3, 0] = [np.nan, np.inf, -np.inf]
     np.save(tmp_path / "a.npy", pts)
-    np.zeros((0, 5), np.float32).tofile(tmp_path / "empty.bin")
-    r = run_cli("infer", "--numpy", "--weights", tiny_model, "--points", tmp_path / "a.npy", "--points", tmp_path / "empty.bin",
+    np.save(tmp_path / "b.npy", random_cloud(500))
+    r = run_cli("infer", "--numpy", "--weights", tiny_model, "--points", tmp_path / "a.npy", "--points", tmp_path / "b.npy",
                 "-o", tmp_path / "p.npz", "--dump-raw", tmp_path / "raw.npz")
     assert r.returncode == 0, r.stderr
     assert "dropped 3 non-finite points" in r.stderr
     p = fds.load(tmp_path / "p.npz")
-    assert list(p.frame_id) == ["a", "empty"] and p.meta.box_frame == "lidar"
+    assert list(p.frame_id) == ["a", "b"] and p.meta.box_frame == "lidar"
     raw = np.load(tmp_path / "raw.npz")
     for k in ("canvas", "x_conv4", "x_conv5", "neck", "task0_hm", "task1_vel", "boxes", "scores", "labels"):
         assert k in raw.files
@@ -485,10 +485,16 @@ def test_cli_points_empty_nan_and_dump_raw(tmp_path, tiny_model):
 @pytest.mark.parametrize("args,needle", [
     (["--points", "nope.bin"], "no such point file"),
     (["--points", "bad.bin"], "not a whole number"),
+    (["--points", "odd.bin"], "203 bytes is not a whole number"),
+    (["--points", "empty.bin"], "empty point file (0 bytes"),
+    (["--points", "int.npy"], "float array"),
     (["--points", "wide.npy"], "columns, the model takes 5"),
 ])
 def test_cli_bad_input_is_one_line_exit_1(tmp_path, tiny_model, args, needle):
     np.zeros(7, np.float32).tofile(tmp_path / "bad.bin")
+    (tmp_path / "odd.bin").write_bytes(bytes(203))  # 10 points and 3 bytes: not read as 10 points
+    (tmp_path / "empty.bin").write_bytes(b"")
+    np.save(tmp_path / "int.npy", np.zeros((10, 5), np.int32))  # never cast silently
     np.save(tmp_path / "wide.npy", np.zeros((10, 7), np.float32))
     np.save(tmp_path / "a.npy", random_cloud(100))
     r = run_cli("infer", "--numpy", "--weights", tiny_model, *args, "-o", tmp_path / "out.npz", cwd=tmp_path)

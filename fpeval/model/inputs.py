@@ -2,7 +2,9 @@
 
 * nuScenes ``.bin``: float32, 5 values per point (x, y, z, intensity 0-255, ring index); the
   official ``read_file`` keeps the first 4.
-* ``.npy``: an (N, C) array, taken as is (cast to float32).
+* ``.npy``: an (N, C) float array (float16 / 32 / 64), cast to float32; integer, bool or
+  object arrays and empty files are refused (no silent cast).
+* an empty file, or a ``.bin`` whose byte size is not a whole number of points, is refused.
 * multi-sweep (``det3d/datasets/pipelines/loading.py``): the key frame with time lag 0, then each
   previous sweep with points of |x| < 1 m **and** |y| < 1 m removed (in the sweep's own frame,
   before the move: ``remove_close``), moved into the key frame's lidar frame with
@@ -47,10 +49,15 @@ def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
     suffix = p.suffix.lower()
     try:
         if suffix == ".bin":
-            raw = np.fromfile(p, dtype=np.float32)
-            if raw.size % NUSCENES_BIN_COLUMNS:
-                raise InputError(str(p), f"{raw.size * 4} bytes is not a whole number of {NUSCENES_BIN_COLUMNS}-float32 points (nuScenes .bin layout)")
-            return raw.reshape(-1, NUSCENES_BIN_COLUMNS)[:, :columns].copy()
+            point_bytes = NUSCENES_BIN_COLUMNS * 4
+            size = p.stat().st_size
+            if size == 0:
+                raise InputError(str(p), f"empty point file (0 bytes; a nuScenes .bin holds {NUSCENES_BIN_COLUMNS} float32 = {point_bytes} bytes per point)")
+            if size % point_bytes:
+                raise InputError(str(p), f"{size} bytes is not a whole number of {NUSCENES_BIN_COLUMNS}-float32 points "
+                                         f"({point_bytes} bytes each; nuScenes .bin layout)")
+            raw = np.fromfile(p, dtype="<f4")
+            return raw.reshape(-1, NUSCENES_BIN_COLUMNS)[:, :columns].astype(np.float32)
         if suffix == ".npy":
             kind = filetype.guess(filetype.read_head(p, what="point file"))
             if kind != "npy":
@@ -62,8 +69,10 @@ def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
         raise InputError(str(p), "no such point file") from None
     except (OSError, ValueError, EOFError) as exc:
         raise InputError(str(p), f"cannot read points ({type(exc).__name__}: {exc})") from None
-    if arr.ndim != 2 or arr.dtype.kind not in "fiu":
-        raise InputError(str(p), f"expected an (N, C) numeric array, got shape {arr.shape} dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.dtype.kind != "f":
+        raise InputError(str(p), f"expected an (N, C) float array (float32 or float64), got shape {arr.shape} dtype {arr.dtype}")
+    if len(arr) == 0:
+        raise InputError(str(p), f"empty point file (shape {arr.shape}: no points)")
     return arr.astype(np.float32)
 
 
