@@ -415,6 +415,10 @@ def read_objects(
             else:
                 for record, obj in iter_objects(handle, str(path), chunk_bytes, progress, stats):
                     cols.add(file_index, record, obj)
+        if stats.unknown_fields:
+            raise InputError(str(path), f"not a Waymo Objects file: {stats.unknown_fields} top-level field(s) other than objects (1) "
+                                        "and no_label_zone_objects (2) (a submission for another task, or another message?)",
+                             field="objects")
         nlz += stats.no_label_zones
         file_base.append(file_base[-1] + stats.records)
     names = ", ".join(p.name for p in paths)

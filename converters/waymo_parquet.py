@@ -74,6 +74,26 @@ def find_v2_root(path: str | os.PathLike[str]) -> Path | None:
     return None
 
 
+def v2_components(path: str | os.PathLike[str]) -> list[str]:
+    """Names of the sub-folders of ``path`` holding ``*.parquet`` files (v2 component tables)."""
+    p = Path(path)
+    try:
+        subs = sorted(q for q in p.iterdir() if q.is_dir())
+    except OSError:
+        return []
+    return [q.name for q in subs if any(q.glob("*.parquet"))]
+
+
+def missing_table_error(path: str | os.PathLike[str]) -> InputError | None:
+    """The error for a v2-looking folder (component sub-folders of parquet files) that lacks
+    the ``lidar_box`` table, naming it and the tables it has; None if it does not look like v2."""
+    found = v2_components(path)
+    if not found:
+        return None
+    return InputError(str(path), f"Waymo v2 folder without the lidar_box table (lidar_box/*.parquet, needed for boxes); "
+                                 f"it has: {', '.join(found)}", field="lidar_box")
+
+
 def _read_columns(pq, path: Path, wanted: list[str], required: Iterable[str]):
     try:
         schema = pq.read_schema(path)
@@ -163,7 +183,7 @@ def _v2_box_files(root: str | os.PathLike[str]) -> tuple[Path, list[Path]]:
     """The v2 folder and its ``lidar_box/*.parquet`` files, sorted by name (at least one)."""
     base = find_v2_root(root)
     if base is None:
-        raise InputError(str(root), "not a Waymo v2 folder: no lidar_box/ folder inside")
+        raise missing_table_error(root) or InputError(str(root), "not a Waymo v2 folder: no lidar_box/ folder inside")
     box_files = sorted((base / "lidar_box").glob("*.parquet"))
     if not box_files:
         raise InputError(str(base / "lidar_box"), "folder holds no .parquet files")

@@ -110,6 +110,13 @@ FRAME_FIELD_TIMESTAMP = 2
 FRAME_FIELD_POSE = 3
 FRAME_FIELD_LASER_LABELS = 6
 FRAME_FIELDS_READ = frozenset({FRAME_FIELD_CONTEXT, FRAME_FIELD_TIMESTAMP, FRAME_FIELD_POSE, FRAME_FIELD_LASER_LABELS})
+#: wire types of the read Frame fields (0 varint, 2 length-delimited); another wire type there
+#: means the record is not a Frame (e.g. a motion Scenario: 1 = repeated double, 2 = tracks)
+FRAME_FIELD_WIRE = {FRAME_FIELD_CONTEXT: 2, FRAME_FIELD_TIMESTAMP: 0, FRAME_FIELD_POSE: 2, FRAME_FIELD_LASER_LABELS: 2}
+FRAME_FIELD_NAMES = {FRAME_FIELD_CONTEXT: "context", FRAME_FIELD_TIMESTAMP: "timestamp_micros", FRAME_FIELD_POSE: "pose",
+                     FRAME_FIELD_LASER_LABELS: "laser_labels"}
+#: every real Frame has these
+FRAME_FIELDS_REQUIRED = (FRAME_FIELD_CONTEXT, FRAME_FIELD_TIMESTAMP, FRAME_FIELD_POSE)
 
 # label.proto enums (values, not declared as enums: see the module docstring)
 TYPE_UNKNOWN, TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_CYCLIST = 0, 1, 2, 3, 4

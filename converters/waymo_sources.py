@@ -47,6 +47,9 @@ def _classify_one(p: Path) -> tuple[str, list[Path]]:
         bins = sorted(q for q in p.iterdir() if q.is_file() and q.suffix == ".bin")
         if bins:
             return "objects", bins
+        missing = waymo_parquet.missing_table_error(p)
+        if missing is not None:
+            raise missing
         raise InputError(str(p), "folder holds no Waymo data (no lidar_box/, *.tfrecord or *.bin)")
     if p.suffix == ".parquet" and p.parent.name == "lidar_box":
         return "v2", [p.parent.parent]

@@ -5,7 +5,10 @@ bytes)``, ``data``, ``uint32 masked_crc32c(data)``. Both CRCs are verified (a nu
 slicing-by-8); a truncated or corrupt record is an :class:`~fpeval.errors.InputError` naming
 the file and the record index.
 
-Each record is a ``dataset_pb2.Frame``. Only its top-level fields ``context`` (1),
+Each record is a ``dataset_pb2.Frame``: a record without ``context`` (1, length-delimited),
+``timestamp_micros`` (2, varint) and ``pose`` (3, length-delimited), or with one of the read
+fields on another wire type, is refused naming the record (a motion-dataset ``Scenario`` has
+field 1 as repeated doubles and 2 as tracks, so it fails at once). Only its top-level fields ``context`` (1),
 ``timestamp_micros`` (2), ``pose`` (3) and ``laser_labels`` (6) are handed to the protobuf
 runtime (the reduced ``Frame`` of :mod:`fpeval.converters.waymo_protos`); camera images (4), lasers /
 range images (5) and the rest are stepped over by their length, never parsed or copied.
@@ -28,7 +31,14 @@ from numba import njit
 
 from fpeval.converters.waymo_labels import Progress, _Columns, frame_columns, labels_to_dataset
 from fpeval.converters.waymo_objects import scan_fields
-from fpeval.converters.waymo_protos import FRAME_FIELDS_READ, LASER_NAME_TOP, messages
+from fpeval.converters.waymo_protos import (
+    FRAME_FIELD_NAMES,
+    FRAME_FIELD_WIRE,
+    FRAME_FIELDS_READ,
+    FRAME_FIELDS_REQUIRED,
+    LASER_NAME_TOP,
+    messages,
+)
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 
@@ -132,15 +142,25 @@ def reduced_frame_bytes(data: bytes, path: str, index: int) -> bytes:
     view = memoryview(data)
     parts = []
     end = 0
+    seen: set[int] = set()
     try:
-        for field, _wire, start, stop in scan_fields(view, 0):
+        for field, wire, start, stop in scan_fields(view, 0):
             end = stop
             if field in FRAME_FIELDS_READ:
+                if wire != FRAME_FIELD_WIRE[field]:
+                    raise InputError(path, f"not a Waymo Frame: field {field} ({FRAME_FIELD_NAMES[field]}) has wire type {wire}, "
+                                           f"a Frame's has {FRAME_FIELD_WIRE[field]} (a Scenario or another message?)",
+                                     field="record", row=index)
+                seen.add(field)
                 parts.append(view[start:stop])
     except ValueError as exc:
         raise InputError(path, f"not a Waymo Frame: {exc}", field="record", row=index) from None
     if end != len(data):
         raise InputError(path, f"not a Waymo Frame: a field runs past the end of the record (byte {end} of {len(data)})", field="record", row=index)
+    missing = [FRAME_FIELD_NAMES[f] for f in FRAME_FIELDS_REQUIRED if f not in seen]
+    if missing:
+        raise InputError(path, f"not a Waymo Frame: no {', '.join(missing)} field (a Scenario or another message?)",
+                         field="record", row=index)
     return b"".join(parts)
 
 
@@ -191,13 +211,12 @@ def read_tfrecords(
                 raise InputError(name, f"frame {key[0]}_{key[1]} appears twice (first in {files[f0]} record {r0})", field="record", row=index)
             seen[key] = (file_index, index)
             row = cols.frame(*key, file_index, index, "context.name")
+            if not frame.context.name:
+                raise InputError(name, "not a Waymo Frame: empty context.name", field="record", row=index)
             values = list(frame.pose.transform)
-            if len(values) == 16:
-                pose = np.array(values, dtype=np.float64).reshape(4, 4)
-            elif not values:
-                pose = eye
-            else:
+            if len(values) != 16:
                 raise InputError(name, f"pose.transform has {len(values)} values, expected 16", field="pose", row=index)
+            pose = np.array(values, dtype=np.float64).reshape(4, 4)
             if not np.isfinite(pose).all():
                 raise InputError(name, "pose.transform is not finite", field="pose", row=index)
             poses.append(pose)
