@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fpeval.dataset import Dataset, Meta, make_dataset, offsets_from_counts
-from fpeval.errors import InputError
+from fpeval.dataset import Dataset, Meta, make_dataset, offsets_from_counts, validate
+from fpeval.errors import FormatError, InputError
 from fpeval.quaternion import normalised_quaternions, quaternion_yaw, rotation_matrices  # noqa: F401  (re-exported)
 
 _HERE = Path(__file__).resolve().parent
@@ -116,7 +116,34 @@ def _load_table(path: Path) -> list[dict]:
     for i, rec in enumerate(doc):
         if not isinstance(rec, dict):
             raise InputError(str(path), "record is not a JSON object", row=i)
+        _check_tokens(path, rec, i)
     return doc
+
+
+def _is_token_field(name: str) -> bool:
+    return name == "token" or name.endswith("_token") or name in ("prev", "next")
+
+
+def _check_tokens(path: Path, rec: dict, row: int | None) -> None:
+    """Token fields (``token``, ``*_token``, ``prev``, ``next``) are strings; ``*_tokens`` lists
+    of strings: a number, null or list there is refused naming the record."""
+    for name, value in rec.items():
+        if _is_token_field(name):
+            if type(value) is not str:
+                raise InputError(str(path), f"record (token {_tok(rec)}) has a {_json_type(value)} {name}, expected a string token",
+                                 field=name, row=row)
+        elif name.endswith("_tokens") and not (type(value) is list and all(type(v) is str for v in value)):
+            raise InputError(str(path), f"record (token {_tok(rec)}) needs a list of string tokens in {name}, got {json.dumps(value)[:60]}",
+                             field=name, row=row)
+
+
+def _tok(rec: dict) -> str:
+    tok = rec.get("token", "?")
+    return tok if type(tok) is str else json.dumps(tok)[:40]
+
+
+def _json_type(value: object) -> str:
+    return {bool: "boolean", int: "number", float: "number", list: "list", dict: "object", type(None): "null"}.get(type(value), "string")
 
 
 class FieldFilter:
@@ -181,6 +208,10 @@ class FieldFilter:
             return [r for r in records if self.keep(r)]
 
     def keep(self, rec: dict) -> bool:
+        for name in {c[0] for c in self.conditions} | {k[0] for k in self.known}:
+            if name in rec and type(rec[name]) is not str:
+                raise InputError(str(self.path), f"{self.what} {_tok(rec)} has a {_json_type(rec[name])} {name}, expected a string token",
+                                 field=name)
         for name, _, _, values, label in self.known:
             value = rec.get(name)
             if value not in values:
@@ -414,6 +445,15 @@ def _numbers(path: Path, values: list, width: int, field: str, tokens: list[str]
     raise InputError(str(path), "could not read numbers", field=field)
 
 
+def _string_column(path: Path, name: str, values: list, tokens: list, what: str) -> None:
+    """Every value of a token column is a string (a number, null or list is refused)."""
+    if all(type(v) is str for v in values):
+        return
+    i = next(i for i, v in enumerate(values) if type(v) is not str)
+    tok = tokens[i] if type(tokens[i]) is str else json.dumps(tokens[i])[:40]
+    raise InputError(str(path), f"{what} {tok} has a {_json_type(values[i])} {name}, expected a string token", field=name)
+
+
 def _ints(path: Path, values: list, field: str, tokens: list[str]) -> np.ndarray:
     for i, v in enumerate(values):
         if not isinstance(v, int) or isinstance(v, bool):
@@ -500,7 +540,25 @@ def _convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split:
                 attribute_names=tuple(det["attribute_names"]), source=str(root),
                 extra={"version": version, "split": split, "predefined_split": predefined,
                        "samples": n_frames, "annotations_read": anns.total_read})
-    return _gt_dataset(meta, samples, anns, attribute_col, velocity, racks, lidar)
+    return _validated(table_dir, _gt_dataset(meta, samples, anns, attribute_col, velocity, racks, lidar))
+
+
+#: the table each column of the GT is made from (where a value rule's error points)
+_COLUMN_TABLE = {"frame_id": "sample", "timestamp_us": "sample", "scene_name": "scene", "ego_pose": "ego_pose",
+                 "lidar_to_ego": "calibrated_sensor", "lidar_path": "sample_data", "sweep_path": "sample_data",
+                 "sweep_to_lidar": "ego_pose", "sweep_time_lag": "sample_data"}
+
+
+def _validated(table_dir: Path, ds: Dataset) -> Dataset:
+    """The format's value rules (poses, quaternions, sizes, distances, ids), the error naming
+    the table the bad column comes from (box and rack columns: sample_annotation)."""
+    try:
+        validate(ds)
+    except FormatError as exc:
+        table = _COLUMN_TABLE.get(exc.field or "", "sample_annotation")
+        raise InputError(str(table_dir / f"{table}.json"), f"{exc.problem} (in the converted ground truth)",
+                         field=exc.field, row=exc.row) from None
+    return ds
 
 
 def _check_dataroot(root: Path, table_dir: Path, version: str) -> None:
@@ -697,6 +755,8 @@ def _annotation_rows(ann_path: Path, cols: list[list], total_anns: int, frame_of
     """The annotation columns typed and checked: numbers, point counts, known instances."""
     (a_tok, a_sample, a_inst, a_attr, a_trans, a_size, a_rot, a_prev, a_next, a_lidar, a_radar) = cols
     n_ann = len(a_tok)
+    for name, values in (("token", a_tok), ("prev", a_prev), ("next", a_next)):
+        _string_column(ann_path, name, values, a_tok, "annotation")
     translation = _numbers(ann_path, a_trans, 3, "translation", a_tok) if n_ann else np.zeros((0, 3))
     size_wlh = _numbers(ann_path, a_size, 3, "size", a_tok) if n_ann else np.zeros((0, 3))
     rotation = _numbers(ann_path, a_rot, 4, "rotation", a_tok) if n_ann else np.zeros((0, 4))
@@ -859,6 +919,15 @@ def _read_lidar(sd_path: Path, pose_path: Path, block_bytes: int, frame_tokens: 
         return ("error", exc.path, exc.problem, exc.field, exc.row)
 
 
+def _sample_data_strings(sd_path: Path, rows: list[tuple]) -> None:
+    """token, ego_pose_token, calibrated_sensor_token, filename and prev are strings."""
+    if not rows:
+        return
+    cols = list(zip(*rows, strict=True))
+    for k, name in ((0, "token"), (2, "ego_pose_token"), (3, "calibrated_sensor_token"), (6, "filename"), (7, "prev")):
+        _string_column(sd_path, name, list(cols[k]), list(cols[0]), "sample_data")
+
+
 def _read_lidar_tables(sd_path: Path, pose_path: Path, block_bytes: int, frame_tokens: list[str], all_samples: set[str],
                        lidar_calib: dict[str, int], calib_tokens: set[str], max_sweeps: int, lidar_channel: str) -> tuple:
     sd_fields = ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "is_key_frame",
@@ -869,7 +938,9 @@ def _read_lidar_tables(sd_path: Path, pose_path: Path, block_bytes: int, frame_t
                             known={"calibrated_sensor_token": (calib_tokens, "calibrated_sensor"),
                                    "sample_token": (all_samples, "sample")}, what="sample_data")
     for block in iter_record_blocks(sd_path, block_bytes, select=sd_filter):
-        for r in _fields(sd_path, block, sd_fields, 0):
+        rows = _fields(sd_path, block, sd_fields, 0)
+        _sample_data_strings(sd_path, rows)
+        for r in rows:
             sd[r[0]] = r
             if r[5]:
                 key_frame[r[1]] = r[0]  # last key frame wins, as in the devkit's reverse index
@@ -878,7 +949,9 @@ def _read_lidar_tables(sd_path: Path, pose_path: Path, block_bytes: int, frame_t
         """Chains that leave the split's samples (rare): read those records in another pass."""
         flt = FieldFilter(sd_path, {"token": tokens}, what="sample_data")
         for block in iter_record_blocks(sd_path, block_bytes, select=flt):
-            for r in _fields(sd_path, block, sd_fields, 0):
+            rows = _fields(sd_path, block, sd_fields, 0)
+            _sample_data_strings(sd_path, rows)
+            for r in rows:
                 if r[3] not in lidar_calib:
                     raise InputError(str(sd_path), f"sample_data {r[0]} is the prev of a {lidar_channel} sample_data but is not {lidar_channel}",
                                      field="prev")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from fpeval.converters import det3d_predictions, openpcdet_results
 from fpeval.converters.framework_pickles import check_gt, load_pickle
-from fpeval.dataset import Dataset
+from fpeval.dataset import Dataset, validate
 from fpeval.errors import InputError
 
 FRAMEWORKS = ("det3d", "openpcdet")
@@ -33,4 +33,6 @@ def read(path: str | Path, gt: Dataset, class_names: Sequence[str] | None = None
             raise InputError(p, f"neither a Det3D prediction.pkl (dict of token -> {{'box3d_lidar', 'scores', 'label_preds'}}) "
                                 f"nor an OpenPCDet result.pkl (list of {{'name', 'score', 'boxes_lidar', 'frame_id'}}), got a {type(obj).__name__}")
     reader = det3d_predictions.read_prediction_pkl if framework == "det3d" else openpcdet_results.read_result_pkl
-    return reader(p, gt, class_names, gt_path, obj=obj)
+    ds = reader(p, gt, class_names, gt_path, obj=obj)
+    validate(ds, p)  # the format's value rules, naming the pickle
+    return ds

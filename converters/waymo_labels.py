@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fpeval.converters.waymo_protos import TYPE_CYCLIST, TYPE_UNKNOWN
-from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.dataset import Dataset, Meta, make_dataset, validate
 from fpeval.errors import InputError
 from fpeval.protocol_data import waymo_class_names, waymo_type_names
 
@@ -229,7 +229,9 @@ def labels_to_dataset(
         allow_zero_size=bool((lab.size == 0).any()),
         extra={"source_format": source_format, "dropped_unknown_type": dropped_unknown, **(extra or {})},
     )
-    return _grouped_dataset(meta, frames, boxes, arr.pop("frame").astype(np.int64, copy=False), n)
+    ds = _grouped_dataset(meta, frames, boxes, arr.pop("frame").astype(np.int64, copy=False), n)
+    validate(ds, src)  # the format's value rules (poses, ids, bounds), naming the source
+    return ds
 
 
 def _typed_labels(arr: dict[str, np.ndarray]) -> _Labels:

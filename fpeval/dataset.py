@@ -98,6 +98,30 @@ RACK_COLUMNS: dict[str, Column] = {
     "rack_rotation": Column("float64", (4,), None, "bike-rack quaternion w, x, y, z"),
 }
 
+# ---- value bounds (docs/format.md "Value rules"): what no real file holds ---------------------
+#: a rotation block R of a pose is orthonormal when max |R^T R - I| <= this (and det R > 0)
+POSE_ORTHONORMAL_TOL = 1e-3
+#: the bottom row of a pose is [0, 0, 0, 1] within this
+POSE_BOTTOM_TOL = 1e-6
+#: a quaternion (rotation, rack_rotation) is of unit norm when |norm - 1| <= this; float32-rounded
+#: quaternions of real files are within 1e-7, the devkit's own files within 1e-15
+QUATERNION_NORM_TOL = 1e-3
+#: box sizes (length, width, height) lie in (0, MAX_SIZE_M] metres ([0, ...] with allow_zero_size)
+MAX_SIZE_M = 100.0
+#: box and rack centres lie within this many metres of the ego position (global box frame: the
+#: frame's ego_pose translation; ego / lidar box frames: the origin)
+MAX_CENTER_DISTANCE_M = 1000.0
+#: |yaw| <= this (radians): any angle fits in a few turns; 1e3 leaves room for unwrapped sums
+MAX_ABS_YAW = 1e3
+#: timestamp_us lies in [0, MAX_TIMESTAMP_US]: 2100-01-01T00:00:00Z in microseconds since the epoch
+MAX_TIMESTAMP_US = 4_102_444_800_000_000
+#: datasets whose scores lie in [0, 1] (Waymo: metrics.proto scores are probabilities; the
+#: nuScenes devkit takes any finite score and fpeval keeps its documented choice: a missing
+#: detection_score reads as -1.0, see docs/nuscenes_metrics.md)
+SCORE_IN_UNIT_INTERVAL = ("waymo",)
+#: string columns in which control characters (U+0000-U+001F, U+007F-U+009F) are refused
+ID_COLUMNS = ("frame_id", "context_name", "scene_name", "track_id", "lidar_path", "sweep_path")
+
 OFFSET_NAMES = {"box": "frame_offsets", "sweep": "sweep_offsets", "rack": "rack_offsets"}
 TABLE_COLUMNS = {"frame": FRAME_COLUMNS, "sweep": SWEEP_COLUMNS, "box": BOX_COLUMNS, "rack": RACK_COLUMNS}
 
@@ -143,9 +167,23 @@ class Meta:
         unknown = sorted(set(doc) - known)
         if unknown:
             raise FormatError(path, f"unknown key '{unknown[0]}'", field="meta")
+        for key, types, what in _META_TYPES:
+            if key in doc and not isinstance(doc[key], types):
+                raise FormatError(path, f"'{key}' must be {what}, got {json.dumps(doc[key])[:40]}", field="meta")
+        for key in ("class_names", "attribute_names"):
+            if not all(isinstance(v, str) for v in doc.get(key, ())):
+                raise FormatError(path, f"'{key}' must be a list of strings", field="meta")
         doc["class_names"] = tuple(doc["class_names"])
         doc["attribute_names"] = tuple(doc.get("attribute_names", ()))
         return cls(**doc)
+
+
+_META_TYPES = (
+    ("kind", str, "a string"), ("dataset", str, "a string"), ("box_frame", str, "a string"),
+    ("class_names", list, "a list of strings"), ("attribute_names", list, "a list of strings"),
+    ("source", str, "a string"), ("allow_zero_size", bool, "true or false"), ("extra", dict, "an object"),
+    ("format_version", int, "an integer"), ("fpeval_version", str, "a string"),
+)
 
 
 @dataclass
@@ -368,6 +406,11 @@ def _check_table(path: str | None, table: str, cols: Mapping[str, np.ndarray], n
         if col.dtype == "U":
             if arr.dtype.kind != "U":
                 raise FormatError(path, f"must be a unicode string array, got {arr.dtype}", field=name)
+            if arr.size and arr.dtype.itemsize:
+                points = np.ascontiguousarray(arr).view(arr.dtype.byteorder.replace("|", "=") + "u4")
+                bad = points.reshape(len(arr), -1).max(axis=1) > 0x10FFFF
+                if bad.any():
+                    raise FormatError(path, "string with code points beyond U+10FFFF (not Unicode)", field=name, row=_first_bad(bad))
         elif arr.dtype != np.dtype(col.dtype):
             raise FormatError(path, f"has dtype {arr.dtype}, expected {col.dtype}", field=name)
     unknown = sorted(set(cols) - set(schema))
@@ -390,6 +433,8 @@ def validate(ds: Dataset, path: str | None = None) -> None:
     _check_table(path, "frame", ds.frames, n_frames)
     for table, offsets, cols in (("box", ds.frame_offsets, ds.boxes), ("sweep", ds.sweep_offsets, ds.sweeps), ("rack", ds.rack_offsets, ds.racks)):
         first = next(iter(TABLE_COLUMNS[table]))
+        if first not in cols and (n_frames or cols):
+            raise FormatError(path, "missing array", field=first)
         n_rows = len(cols[first]) if first in cols else 0
         _check_offsets(path, OFFSET_NAMES[table], np.asarray(offsets), n_frames, n_rows)
         _check_table(path, table, cols, n_rows)
@@ -404,20 +449,36 @@ def validate(ds: Dataset, path: str | None = None) -> None:
         if (ids == "").any():
             raise FormatError(path, "empty frame id", field="frame_id", row=_first_bad(ids == ""))
     for name in ("ego_pose", "lidar_to_ego"):
-        bad = ~np.isfinite(ds.frames[name])
-        if bad.any():
-            raise FormatError(path, "not finite", field=name, row=_first_bad(bad))
+        _check_poses(path, name, ds.frames[name])
+    _check_poses(path, "sweep_to_lidar", ds.sweeps["sweep_to_lidar"])
+    ts = ds.frames["timestamp_us"]
+    bad = (ts < 0) | (ts > MAX_TIMESTAMP_US)
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"timestamp {int(ts[row])} is outside 0..{MAX_TIMESTAMP_US} (microseconds; "
+                                "the upper bound is the year 2100)", field="timestamp_us", row=row)
+    for table in (ds.frames, ds.boxes, ds.sweeps):
+        for name in ID_COLUMNS:
+            if name in table:
+                _check_no_control(path, name, table[name])
 
     b = ds.boxes
     for name in ("center", "yaw"):
         bad = ~np.isfinite(b[name])
         if bad.any():
             raise FormatError(path, "not finite", field=name, row=_first_bad(bad))
-    size = b["size"]
-    bad = ~np.isfinite(size) | (size < 0) | ((size == 0) & (not m.allow_zero_size))
+    bad = np.abs(b["yaw"]) > MAX_ABS_YAW
     if bad.any():
         row = _first_bad(bad)
-        raise FormatError(path, f"must be finite and > 0, got {size[row].tolist()}", field="size", row=row)
+        raise FormatError(path, f"|yaw| = {abs(float(b['yaw'][row])):.6g} rad exceeds {MAX_ABS_YAW:g}", field="yaw", row=row)
+    size = b["size"]
+    bad = ~np.isfinite(size) | (size < 0) | ((size == 0) & (not m.allow_zero_size)) | (size > MAX_SIZE_M)
+    if bad.any():
+        row = _first_bad(bad)
+        low = ">= 0" if m.allow_zero_size else "> 0"
+        raise FormatError(path, f"must be finite, {low} and <= {MAX_SIZE_M:g} m, got {size[row].tolist()}", field="size", row=row)
+    ego_of_box = _ego_positions(ds, ds.frame_offsets)
+    _check_centres(path, "center", b["center"], ego_of_box)
     bad = np.isinf(b["velocity"])
     if bad.any():
         raise FormatError(path, "infinite (use NaN for unknown)", field="velocity", row=_first_bad(bad))
@@ -431,10 +492,18 @@ def validate(ds: Dataset, path: str | None = None) -> None:
     if bad.any():
         row = _first_bad(bad)
         raise FormatError(path, f"attribute {attr[row]} is outside -1..{len(m.attribute_names) - 1} (attribute_names)", field="attribute", row=row)
+    score = b["score"]
     if m.kind == "pred":
-        bad = ~np.isfinite(b["score"])
+        bad = ~np.isfinite(score)
         if bad.any():
             raise FormatError(path, "prediction score is not finite", field="score", row=_first_bad(bad))
+    bad = np.isinf(score)
+    if m.dataset in SCORE_IN_UNIT_INTERVAL:
+        bad |= (score < 0) | (score > 1)
+    if bad.any():
+        row = _first_bad(bad)
+        bound = "outside [0, 1]" if m.dataset in SCORE_IN_UNIT_INTERVAL else "infinite"
+        raise FormatError(path, f"score {float(score[row])!r} is {bound}", field="score", row=row)
     for name in ("num_points", "num_radar_points"):
         bad = b[name] < -1
         if bad.any():
@@ -445,13 +514,94 @@ def validate(ds: Dataset, path: str | None = None) -> None:
     if "rotation" in b:
         q = b["rotation"]
         given = ~np.isnan(q).all(axis=1)
-        bad = given & (~np.isfinite(q).all(axis=1) | (np.abs(q).sum(axis=1) == 0))
+        bad = given & ~np.isfinite(q).all(axis=1)
         if bad.any():
-            raise FormatError(path, "quaternion must be finite and non-zero (or all NaN)", field="rotation", row=_first_bad(bad))
+            raise FormatError(path, "quaternion must be finite (or all NaN)", field="rotation", row=_first_bad(bad))
+        _check_unit_quaternions(path, "rotation", q, given)
+    r = ds.racks
+    for name in ("rack_center", "rack_size", "rack_rotation"):
+        bad = ~np.isfinite(r[name])
+        if bad.any():
+            raise FormatError(path, "not finite (NaN is not allowed here)", field=name, row=_first_bad(bad))
+    rsize = r["rack_size"]
+    bad = (rsize <= 0) | (rsize > MAX_SIZE_M)
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"must be > 0 and <= {MAX_SIZE_M:g} m, got {rsize[row].tolist()}", field="rack_size", row=row)
+    _check_unit_quaternions(path, "rack_rotation", r["rack_rotation"], np.ones(len(rsize), dtype=bool))
+    # racks are global (nuScenes): measured from the ego position whatever box_frame says
+    _check_centres(path, "rack_center", r["rack_center"], _ego_positions(ds, ds.rack_offsets, force_global=True))
     lag = ds.sweeps["sweep_time_lag"]
     bad = ~np.isfinite(lag)
     if bad.any():
         raise FormatError(path, "not finite", field="sweep_time_lag", row=_first_bad(bad))
+
+
+def _check_poses(path: str | None, name: str, poses: np.ndarray) -> None:
+    """(K, 4, 4) rigid transforms: finite, bottom row [0, 0, 0, 1], rotation orthonormal, det > 0."""
+    bad = ~np.isfinite(poses)
+    if bad.any():
+        raise FormatError(path, "not finite", field=name, row=_first_bad(bad))
+    if not len(poses):
+        return
+    bad = np.abs(poses[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1) > POSE_BOTTOM_TOL
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"not a rigid transform: bottom row is {poses[row, 3].tolist()}, expected [0, 0, 0, 1]",
+                          field=name, row=row)
+    rot = poses[:, :3, :3]
+    err = np.abs(np.einsum("kji,kjl->kil", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    bad = (err > POSE_ORTHONORMAL_TOL) | (np.linalg.det(rot) <= 0)
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"not a rigid transform: the rotation block is not a rotation (max |R^T R - I| = {err[row]:.3g}, "
+                                f"det = {np.linalg.det(rot[row]):.6g}; tolerance {POSE_ORTHONORMAL_TOL:g})", field=name, row=row)
+
+
+def _check_unit_quaternions(path: str | None, name: str, q: np.ndarray, given: np.ndarray) -> None:
+    norm = np.sqrt((np.where(given[:, None], q, 0.0) ** 2).sum(axis=1))
+    bad = given & ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOL)
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"quaternion norm {norm[row]:.6g} is not 1 (tolerance {QUATERNION_NORM_TOL:g})", field=name, row=row)
+
+
+def _ego_positions(ds: Dataset, offsets: np.ndarray, force_global: bool = False) -> np.ndarray | None:
+    """(K, 3) the ego position of each row of a CSR table (global box frame), or None (origin).
+
+    A global-frame frame whose ego_pose is the identity has no known pose (e.g. a prediction
+    for a frame the ground truth lacks): its rows are given NaN, which skips the check."""
+    if ds.meta.box_frame != "global" and not force_global:
+        return None
+    poses = ds.frames["ego_pose"]
+    pos = poses[:, :3, 3].copy()
+    unknown = (poses == np.eye(4)).all(axis=(1, 2))
+    pos[unknown] = np.nan
+    return np.repeat(pos, np.diff(np.asarray(offsets, dtype=np.int64)), axis=0)
+
+
+def _check_centres(path: str | None, name: str, centre: np.ndarray, ego: np.ndarray | None) -> None:
+    rel = centre if ego is None else centre - ego
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e200 m is far, not a warning
+        dist = np.sqrt((rel ** 2).sum(axis=1))
+    bad = dist > MAX_CENTER_DISTANCE_M
+    if bad.any():
+        row = _first_bad(bad)
+        origin = "the origin" if ego is None else "the frame's ego position"
+        raise FormatError(path, f"{dist[row]:.6g} m from {origin} (more than {MAX_CENTER_DISTANCE_M:g} m)", field=name, row=row)
+
+
+def _check_no_control(path: str | None, name: str, arr: np.ndarray) -> None:
+    """No control characters (C0, DEL, C1) in a unicode column; NUL padding is not content."""
+    if not arr.size or arr.dtype.itemsize == 0:
+        return
+    cp = np.ascontiguousarray(arr).view(np.uint32).reshape(len(arr), -1)
+    ctrl = ((cp >= 1) & (cp < 0x20)) | ((cp >= 0x7F) & (cp < 0xA0))
+    ctrl[:, :-1] |= (cp[:, :-1] == 0) & (cp[:, 1:] != 0)  # a NUL inside the string
+    bad = ctrl.any(axis=1)
+    if bad.any():
+        row = _first_bad(bad)
+        raise FormatError(path, f"control character in {arr[row]!r}", field=name, row=row)
 
 
 # ---- files ----------------------------------------------------------------------------------
@@ -539,7 +689,7 @@ def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
             raise FormatError(p, f"not an fpeval .npz: no 'meta' array{hint}", field="meta")
         try:
             arrays = _read_members(p, npz, names)
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
             raise FormatError(p, f"truncated or corrupt .npz ({type(exc).__name__}: {exc})") from None
     meta_arr = arrays.pop("meta")
     if meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import pickletools
 import re
 import struct
 import zipfile
@@ -185,6 +186,8 @@ def _array_from_bytes(raw: Any, dtype: np.dtype, shape: Any, order: str) -> np.n
     if len(raw) != n * dtype.itemsize:
         raise pickle.UnpicklingError(f"numpy array data of {len(raw)} bytes for shape {shape} of {dtype}")
     flat = np.frombuffer(bytes(raw), dtype=dtype, count=n)
+    if dtype.kind == "U" and flat.size and flat.view(dtype.byteorder + "u4" if dtype.byteorder in "<>" else "u4").max() > 0x10FFFF:
+        raise pickle.UnpicklingError("numpy string array with code points beyond U+10FFFF")
     return np.array(flat.reshape(shape, order=order), dtype=dtype.newbyteorder("="), order="C")
 
 
@@ -312,6 +315,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         return st
 
 
+_PRESCAN_BYTES = 64 << 20  # pickles up to this size have their opcodes walked before loading
 _READ_ERRORS = (pickle.UnpicklingError, EOFError, TypeError, ValueError, AttributeError, IndexError,
                 KeyError, struct.error, RecursionError, UnicodeDecodeError, OverflowError, MemoryError)
 
@@ -321,6 +325,20 @@ def unpickle(path: str, data: bytes | io.IOBase, storages: dict[str, Storage], l
              why: str = "a state dict never needs (a checkpoint must not run code)") -> Any:
     """One pickle from ``data``; refused globals and unreadable bytes become ``error(path, ...)``."""
     stream = io.BytesIO(data) if isinstance(data, bytes) else data
+    raw = data if isinstance(data, bytes) else None
+    if isinstance(data, io.BytesIO):
+        with data.getbuffer() as view:
+            if view.nbytes - data.tell() <= _PRESCAN_BYTES:
+                raw = bytes(view[data.tell():])
+    if raw is not None and len(raw) <= _PRESCAN_BYTES:
+        # A length field larger than the file (e.g. a damaged BYTEARRAY8) makes the C unpickler
+        # allocate it and, on MemoryError, print a SystemError line of its own: walk the opcodes
+        # first (pickletools only slices, never allocates) and refuse such a file.
+        try:
+            for _ in pickletools.genops(raw):
+                pass
+        except (ValueError, EOFError) as exc:
+            raise error(path, f"not a readable {what} (truncated or corrupt: {str(exc)[:80]})") from None
     try:
         return RestrictedUnpickler(stream, storages, legacy, allowed).load()
     except UnsafePickleError as exc:

@@ -611,7 +611,10 @@ def test_export_rejects_non_waymo_or_bad_scores(tmp_path, capsys):
     boxes = dict(pred.boxes)
     boxes["score"] = boxes["score"].copy()
     boxes["score"][5] = 3.0
-    dataset.save(dataset.make_dataset(pred.meta, pred.frames, boxes, frame_offsets=pred.frame_offsets), tmp_path / "s.npz")
+    # written past the format's checks (save refuses it): export reads it and must refuse it
+    members = {"meta": np.array(pred.meta.to_json()), **pred.frames, "frame_offsets": pred.frame_offsets, **boxes,
+               "sweep_offsets": pred.sweep_offsets, **pred.sweeps, "rack_offsets": pred.rack_offsets, **pred.racks}
+    np.savez(tmp_path / "s.npz", **members)
     code, _, err = run_cli(capsys, "export", "waymo", tmp_path / "s.npz", "-o", tmp_path / "s.bin")
     assert_one_line_error(code, err, "score row 5", "outside [0, 1]")
     assert not list(tmp_path.glob("*.bin")) and not list(tmp_path.glob(".*tmp"))
@@ -742,5 +745,8 @@ def test_fast_writer_equals_protobuf_runtime_writer(tmp_path):
             assert [p.name for p in fast] == [p.name for p in slow]
             for a, b in zip(fast, slow, strict=True):
                 assert a.read_bytes() == b.read_bytes(), (i, max_bytes, a)
-            if ds.num_boxes:
+            if ds is rich:  # the writers agree on it, but no real file has a negative timestamp
+                with pytest.raises(InputError, match="timestamp_us row 0: timestamp -5 is outside"):
+                    wo.read_objects(fast, kind=ds.meta.kind)
+            elif ds.num_boxes:
                 assert_same_dataset(wo.read_objects(fast, kind=ds.meta.kind), ds)

@@ -7,6 +7,16 @@ from pathlib import Path
 import numpy as np
 
 
+def rigid_from(v: np.ndarray) -> np.ndarray:
+    """A rigid 4x4 transform (row major, 16 values) made from 16 random numbers ``v``: a
+    rotation about z by ``v[0]`` rad and the translation ``100 * v[[3, 7, 11]]`` m (a real pose;
+    the random draws are the same as before, so the other values written do not change)."""
+    c, s = np.cos(v[0]), np.sin(v[0])
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:3, 3] = 100 * np.asarray(v)[[3, 7, 11]]
+    return m.ravel()
+
 def write_v2_folder(root: Path, seed: int = 0, segments: int = 2, frames: int = 3, with_pose: bool = True) -> dict[str, np.ndarray]:
     """Write ``root/lidar_box/*.parquet`` (+ ``vehicle_pose``); return the values written, in order."""
     import pyarrow as pa
@@ -47,7 +57,7 @@ def write_v2_folder(root: Path, seed: int = 0, segments: int = 2, frames: int = 
             f"{b}.difficulty_level.tracking": pa.array(diff, pa.int8()),
         })
         pq.write_table(table, root / "lidar_box" / f"{name}.parquet")
-        poses = rng.normal(size=(frames, 16))
+        poses = np.array([rigid_from(v) for v in rng.normal(size=(frames, 16))])
         if with_pose:
             ptable = pa.table({
                 "key.segment_context_name": pa.array([name] * frames, pa.string()),

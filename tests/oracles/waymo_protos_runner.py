@@ -43,6 +43,17 @@ TYPE_NAMES = {1: "double", 2: "float", 3: "int64", 5: "int32", 8: "bool", 9: "st
 LABEL_NAMES = {1: "optional", 2: "required", 3: "repeated"}
 
 
+
+def rigid_from(v: np.ndarray) -> np.ndarray:
+    """A rigid 4x4 transform (row major, 16 values) made from 16 random numbers ``v``: a
+    rotation about z by ``v[0]`` rad and the translation ``100 * v[[3, 7, 11]]`` m (a real pose;
+    the random draws are the same as before, so the other values written do not change)."""
+    c, s = np.cos(v[0]), np.sin(v[0])
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:3, 3] = 100 * np.asarray(v)[[3, 7, 11]]
+    return m.ravel()
+
 def descriptors(out: str) -> None:
     doc = {
         name: {f.name: [f.number, TYPE_NAMES.get(f.type, str(f.type)), LABEL_NAMES[f.label]] for f in d.fields}
@@ -136,13 +147,13 @@ def write(out_dir: str, seed: str) -> None:
                 cam.intrinsic.extend(rng.random(9).tolist())
                 top = f.context.laser_calibrations.add()
                 top.name = dataset_pb2.LaserName.TOP
-                ext = rng.normal(size=16)
+                ext = rigid_from(rng.normal(size=16))
                 top.extrinsic.transform.extend(ext.tolist())
                 side = f.context.laser_calibrations.add()
                 side.name = dataset_pb2.LaserName.FRONT
                 side.extrinsic.transform.extend(rng.normal(size=16).tolist())
                 f.timestamp_micros = 1_560_000_000_000_000 + seg * 10_000_000 + k * 100_000
-                pose = rng.normal(size=16)
+                pose = rigid_from(rng.normal(size=16))
                 f.pose.transform.extend(pose.tolist())
                 img = f.images.add()
                 img.name = dataset_pb2.CameraName.FRONT
