@@ -20,11 +20,13 @@ is done here:
   the inverse of the frame pose brings it back to the vehicle frame of the frame's timestamp;
 * features: intensity and elongation (channels 1, 2); the NLZ channel is dropped.
 
-The official code computes in float32 (TensorFlow's default ``dtype``); this module computes in
-float64 and returns float32 (as Det3D's ``points_xyz`` / ``points_feature`` are). Differences to
-the float32 official output are the official rounding: below 1e-4 m for vehicle-scale poses, and
-up to ~1e-3 m when the pose translations are kilometres (float32 spacing at 4 km is 5e-4 m);
-against the official code run with ``dtype=tf.float64`` they stay below 1e-5 m.
+The official code computes in float32 (TensorFlow's default ``dtype``), and so does this module,
+rounding as TensorFlow 2.13's CPU kernels do (Eigen's float32 sin / cos, the same product and
+sum order, ``tf.linalg.inv`` as Eigen's LU; see "geometry" below), and returns float32 (as
+Det3D's ``points_xyz`` / ``points_feature`` are). The oracle test measures 0 m (bit for bit) to
+the official float32 output at vehicle-scale and km-scale poses; the official float32 output is
+itself ~4e-5 m (vehicle scale) to ~1e-3 m (km-scale translations: float32 spacing at 4 km is
+5e-4 m) from the official code run with ``dtype=tf.float64``.
 
 The frame is read with a small protobuf wire walker: only ``context.name``,
 ``context.laser_calibrations``, ``timestamp_micros``, ``pose`` and ``lasers`` are looked at;
@@ -33,7 +35,6 @@ camera images, labels and the rest are stepped over by their length.
 
 from __future__ import annotations
 
-import math
 import os
 import struct
 import zlib
@@ -294,64 +295,153 @@ def parse_frame_lidar(data: bytes | memoryview) -> FrameLidar:
 
 
 # ---- geometry ------------------------------------------------------------------------------------
+# The official code computes in float32 (TensorFlow's default ``dtype``); so does this module, step
+# by step in the order TensorFlow 2.13's CPU kernels round (see tests/waymo_range_twin.py, which
+# spells the steps out and is checked against it bit for bit). With km-scale pose translations
+# the world coordinates of the TOP laser's per-pixel-pose path are float32 (spacing 5e-4 m at
+# 4 km): matching the official output to 1e-4 m needs the same roundings, not a closer value.
+_F = np.float32
+_SIN_COS_COEFFS = (-1.5703125, -0.000483989715576171875, 1.62865035235881805419921875e-07,
+                   5.5644315544167710640977020375430583953857421875e-11)
+
+
+def sincos_f32(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sin, cos) of float32 ``x`` as ``tf.sin`` / ``tf.cos`` give them on CPU: Eigen's vectorized
+    ``psincos_float`` (without FMA); valid for |x| < 18838 (angles here are within a few pi)."""
+    x_in = np.asarray(x, dtype=_F)
+    ax = np.abs(x_in)
+    y_round = ax * _F(0.636619746685028076171875) + _F(12582912)
+    y_int = y_round.view(np.int32)
+    y = y_round - _F(12582912)
+    for c in _SIN_COS_COEFFS:
+        ax = y * _F(c) + ax
+    x2 = ax * ax
+    p_cos = np.full_like(x2, _F(2.4372266125283204019069671630859375e-05))
+    for c in (-0.00138865201734006404876708984375, 0.041666619479656219482421875, -0.5, 1.0):
+        p_cos = p_cos * x2 + _F(c)
+    p_sin = np.full_like(x2, _F(-0.0001959234114083702898469196984621021329076029360294342041015625))
+    for c in (0.0083326873655616851693794799871284340042620897293090820312500000,
+              -0.1666666203982298255503735617821803316473960876464843750000000000):
+        p_sin = p_sin * x2 + _F(c)
+    p_sin = (p_sin * x2) * ax + ax
+    first = (y_int & 1) == 0
+    sign_s = (x_in.view(np.int32) ^ (y_int << 30)) & np.int32(-0x80000000)
+    sign_c = ((y_int + 1) << 30) & np.int32(-0x80000000)
+    sin = (np.where(first, p_sin, p_cos).view(np.int32) ^ sign_s).view(_F)
+    cos = (np.where(first, p_cos, p_sin).view(np.int32) ^ sign_c).view(_F)
+    return sin, cos
+
+
+def inverse_f32(m: np.ndarray) -> np.ndarray:
+    """``tf.linalg.inv`` of a float32 4x4: Eigen's PartialPivLU, then the unit-lower and upper
+    solves of the permuted identity (scaling by the pivot's reciprocal)."""
+    lu = np.array(m, dtype=_F)
+    n = lu.shape[0]
+    perm = list(range(n))
+    for k in range(n):
+        piv = k + int(np.argmax(np.abs(lu[k:, k])))
+        if lu[piv, k] != 0:
+            if piv != k:
+                lu[[k, piv]] = lu[[piv, k]]
+                perm[k], perm[piv] = perm[piv], perm[k]
+            lu[k + 1:, k] = lu[k + 1:, k] / lu[k, k]
+        lu[k + 1:, k + 1:] = lu[k + 1:, k + 1:] - lu[k + 1:, k:k + 1] * lu[k:k + 1, k + 1:]
+    x = np.eye(n, dtype=_F)[perm]
+    for j in range(n):
+        for i in range(j):
+            x[j] = x[j] - x[i] * lu[j, i]
+    for j in range(n - 1, -1, -1):
+        for i in range(j + 1, n):
+            x[j] = x[j] - x[i] * lu[j, i]
+        x[j] = x[j] * (_F(1) / lu[j, j])
+    return x
+
+
 def beam_inclinations(calib: Calibration, height: int) -> np.ndarray:
-    """(H,) float64 inclination of each range-image ROW (row 0 = the highest beam): the
-    calibration's values, or uniform over [min, max] when it has none; then reversed."""
+    """(H,) float32 inclination of each range-image ROW (row 0 = the highest beam), as the
+    official code builds it: the calibration's values as float32 (``tf.constant``), or
+    ``compute_inclination`` in float32 over [min, max] when it has none; then reversed."""
     if calib.beam_inclinations.size:
-        incl = calib.beam_inclinations
+        incl = calib.beam_inclinations.astype(_F)
     else:
-        lo, hi = calib.inclination_min, calib.inclination_max
-        incl = (0.5 + np.arange(height, dtype=np.float64)) / height * (hi - lo) + lo
-    return np.ascontiguousarray(incl[::-1], dtype=np.float64)
+        lo, hi = _F(calib.inclination_min), _F(calib.inclination_max)
+        incl = (_F(0.5) + np.arange(height).astype(_F)) / _F(height) * (hi - lo) + lo
+    return np.ascontiguousarray(incl[::-1], dtype=_F)
 
 
 def azimuths(extrinsic: np.ndarray, width: int) -> np.ndarray:
-    """(W,) float64 azimuth of each range-image column, in the laser frame."""
-    correction = math.atan2(extrinsic[1, 0], extrinsic[0, 0])
-    ratios = (np.arange(width, 0, -1, dtype=np.float64) - 0.5) / width
-    return (ratios * 2.0 - 1.0) * np.pi - correction
+    """(W,) float32 azimuth of each range-image column, in the laser frame (float32 steps)."""
+    ext = np.asarray(extrinsic, dtype=np.float64).astype(_F)
+    correction = np.arctan2(ext[1, 0], ext[0, 0])  # a scalar tf.atan2: libm atan2f
+    ratios = (np.arange(width, 0, -1).astype(_F) - _F(0.5)) / _F(width)
+    return (ratios * _F(2) - _F(1)) * _F(np.pi) - correction
 
 
 @njit(cache=True)
-def _points_kernel(image, incl, az, ext, pixel_pose, world_to_vehicle, use_pose, features, xyz, feat):  # pragma: no cover - numba
-    """Pixels with range > 0 -> ``xyz[k]`` (vehicle frame, computed in float64) and
-    ``feat[k] = image[h, w, features]``; returns the count k.
+def _fma32(a, b, c):  # pragma: no cover - numba
+    """float32 fused multiply-add (the float64 product of two float32 is exact)."""
+    return np.float32(np.float64(a) * np.float64(b) + np.float64(c))
 
-    image (H, W, C) float32; incl (H,), az (W,) float64; ext (4, 4) float64; pixel_pose
-    (H, W, 6) float32 (roll, pitch, yaw, x, y, z; read when use_pose); world_to_vehicle (4, 4).
+
+@njit(cache=True)
+def _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pixel_pose, w2v, use_pose, features, xyz, feat):  # pragma: no cover - numba
+    """Pixels with range > 0 -> ``xyz[k]`` (vehicle frame) and ``feat[k] = image[h, w, features]``;
+    returns the count k. Everything float32, rounded as the official TensorFlow ops round:
+
+    * polar -> laser frame: ``(cos_az * cos_incl) * r``, ``(sin_az * cos_incl) * r``, ``sin_incl * r``;
+    * a shared 3x3 (``ext``, ``w2v``: (4, 4)) applied to every pixel (``tf.einsum``):
+      ``fma(m2, p2, m0 p0 + m1 p1) + t``;
+    * TOP: ``pose_sc`` (H, W, 6) sin / cos of roll, pitch, yaw; R = Rz(yaw) @ (Ry(pitch) @ Rx(roll))
+      as batched 3x3 matmuls ``(a0 b0 + a1 b1) + a2 b2``; world = ``(R0 p0 + R1 p1) + R2 p2 + t``
+      (t = ``pixel_pose[h, w, 3:]``); then ``w2v`` (the float32 inverse of the frame pose).
     """
     h_n, w_n, _ = image.shape
-    cos_az = np.cos(az)
-    sin_az = np.sin(az)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    a = np.empty((3, 3), dtype=np.float32)
+    b = np.empty((3, 3), dtype=np.float32)
+    c = np.empty((3, 3), dtype=np.float32)
+    rot = np.empty((3, 3), dtype=np.float32)
     k = 0
     for h in range(h_n):
-        ci = math.cos(incl[h])
-        si = math.sin(incl[h])
+        ci = cos_in[h]
+        si = sin_in[h]
         for w in range(w_n):
-            r = np.float64(image[h, w, 0])
-            if not r > 0.0:
+            r = image[h, w, 0]
+            if not r > zero:
                 continue
             px = cos_az[w] * ci * r
             py = sin_az[w] * ci * r
             pz = si * r
-            x = ext[0, 0] * px + ext[0, 1] * py + ext[0, 2] * pz + ext[0, 3]
-            y = ext[1, 0] * px + ext[1, 1] * py + ext[1, 2] * pz + ext[1, 3]
-            z = ext[2, 0] * px + ext[2, 1] * py + ext[2, 2] * pz + ext[2, 3]
+            x = _fma32(ext[0, 2], pz, ext[0, 0] * px + ext[0, 1] * py) + ext[0, 3]
+            y = _fma32(ext[1, 2], pz, ext[1, 0] * px + ext[1, 1] * py) + ext[1, 3]
+            z = _fma32(ext[2, 2], pz, ext[2, 0] * px + ext[2, 1] * py) + ext[2, 3]
             if use_pose:
-                cr = math.cos(np.float64(pixel_pose[h, w, 0]))
-                sr = math.sin(np.float64(pixel_pose[h, w, 0]))
-                cp = math.cos(np.float64(pixel_pose[h, w, 1]))
-                sp = math.sin(np.float64(pixel_pose[h, w, 1]))
-                cy = math.cos(np.float64(pixel_pose[h, w, 2]))
-                sy = math.sin(np.float64(pixel_pose[h, w, 2]))
-                # R = Rz(yaw) Ry(pitch) Rx(roll)
-                gx = cy * cp * x + (cy * sp * sr - sy * cr) * y + (cy * sp * cr + sy * sr) * z + np.float64(pixel_pose[h, w, 3])
-                gy = sy * cp * x + (sy * sp * sr + cy * cr) * y + (sy * sp * cr - cy * sr) * z + np.float64(pixel_pose[h, w, 4])
-                gz = -sp * x + cp * sr * y + cp * cr * z + np.float64(pixel_pose[h, w, 5])
-                m = world_to_vehicle
-                x = m[0, 0] * gx + m[0, 1] * gy + m[0, 2] * gz + m[0, 3]
-                y = m[1, 0] * gx + m[1, 1] * gy + m[1, 2] * gz + m[1, 3]
-                z = m[2, 0] * gx + m[2, 1] * gy + m[2, 2] * gz + m[2, 3]
+                sr, cr = pose_sc[h, w, 0], pose_sc[h, w, 1]
+                sp, cp = pose_sc[h, w, 2], pose_sc[h, w, 3]
+                sy, cy = pose_sc[h, w, 4], pose_sc[h, w, 5]
+                # get_rotation_matrix: r_yaw @ (r_pitch @ r_roll), zeros and ones included
+                a[0, 0], a[0, 1], a[0, 2] = one, zero, zero
+                a[1, 0], a[1, 1], a[1, 2] = zero, cr, -sr
+                a[2, 0], a[2, 1], a[2, 2] = zero, sr, cr
+                b[0, 0], b[0, 1], b[0, 2] = cp, zero, sp
+                b[1, 0], b[1, 1], b[1, 2] = zero, one, zero
+                b[2, 0], b[2, 1], b[2, 2] = -sp, zero, cp
+                for i in range(3):
+                    for j in range(3):
+                        c[i, j] = (b[i, 0] * a[0, j] + b[i, 1] * a[1, j]) + b[i, 2] * a[2, j]
+                b[0, 0], b[0, 1], b[0, 2] = cy, -sy, zero
+                b[1, 0], b[1, 1], b[1, 2] = sy, cy, zero
+                b[2, 0], b[2, 1], b[2, 2] = zero, zero, one
+                for i in range(3):
+                    for j in range(3):
+                        rot[i, j] = (b[i, 0] * c[0, j] + b[i, 1] * c[1, j]) + b[i, 2] * c[2, j]
+                gx = ((rot[0, 0] * x + rot[0, 1] * y) + rot[0, 2] * z) + pixel_pose[h, w, 3]
+                gy = ((rot[1, 0] * x + rot[1, 1] * y) + rot[1, 2] * z) + pixel_pose[h, w, 4]
+                gz = ((rot[2, 0] * x + rot[2, 1] * y) + rot[2, 2] * z) + pixel_pose[h, w, 5]
+                x = _fma32(w2v[0, 2], gz, w2v[0, 0] * gx + w2v[0, 1] * gy) + w2v[0, 3]
+                y = _fma32(w2v[1, 2], gz, w2v[1, 0] * gx + w2v[1, 1] * gy) + w2v[1, 3]
+                z = _fma32(w2v[2, 2], gz, w2v[2, 0] * gx + w2v[2, 1] * gy) + w2v[2, 3]
             xyz[k, 0] = x
             xyz[k, 1] = y
             xyz[k, 2] = z
@@ -365,31 +455,36 @@ def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np
                        pixel_pose: np.ndarray | None = None, frame_pose: np.ndarray | None = None,
                        features: tuple[int, ...] = (1, 2)) -> tuple[np.ndarray, np.ndarray]:
     """Pixels with range > 0: ``xyz`` (N, 3) in the vehicle frame and their channels
-    ``features`` (N, F), both float32 (computed in float64), in row-major pixel order.
+    ``features`` (N, F), both float32 (computed in float32 as the official code), in row-major
+    pixel order.
 
     ``image`` (H, W, C); ``inclination`` (H,) per row (already reversed, see
-    :func:`beam_inclinations`); ``pixel_pose`` (H, W, 6) with ``frame_pose`` (4, 4): the TOP
-    laser's per-pixel pose (vehicle -> world at the pixel's time) and the frame's pose.
+    :func:`beam_inclinations`; cast to float32); ``pixel_pose`` (H, W, 6) with ``frame_pose``
+    (4, 4): the TOP laser's per-pixel pose (vehicle -> world at the pixel's time) and the frame's
+    pose.
     """
     image = np.ascontiguousarray(image, dtype=np.float32)
     h, w, c = image.shape
     feats = np.asarray(features, dtype=np.int64)
     if feats.size and (feats.min() < 0 or feats.max() >= c):
         raise ValueError(f"feature channels {features} outside the image's {c} channels")
-    ext = np.ascontiguousarray(extrinsic, dtype=np.float64)
+    ext = np.ascontiguousarray(np.asarray(extrinsic, dtype=np.float64).astype(_F))
     use_pose = pixel_pose is not None
     if use_pose:
         if frame_pose is None:
             raise ValueError("frame_pose must be given with pixel_pose")
         pose6 = np.ascontiguousarray(pixel_pose, dtype=np.float32)
-        w2v = np.linalg.inv(np.asarray(frame_pose, dtype=np.float64))
+        s, co = sincos_f32(pose6[..., :3])
+        pose_sc = np.ascontiguousarray(np.stack([s[..., 0], co[..., 0], s[..., 1], co[..., 1], s[..., 2], co[..., 2]], -1))
+        w2v = np.ascontiguousarray(inverse_f32(np.asarray(frame_pose, dtype=np.float64).astype(_F)))
     else:
-        pose6 = np.zeros((1, 1, TOP_POSE_CHANNELS), np.float32)
-        w2v = np.eye(4)
+        pose6 = pose_sc = np.zeros((1, 1, TOP_POSE_CHANNELS), np.float32)
+        w2v = np.eye(4, dtype=_F)
+    sin_in, cos_in = sincos_f32(np.asarray(inclination).astype(_F))
+    sin_az, cos_az = sincos_f32(azimuths(extrinsic, w))
     xyz = np.empty((h * w, 3), dtype=np.float32)
     feat = np.empty((h * w, feats.size), dtype=np.float32)
-    n = _points_kernel(image, np.ascontiguousarray(inclination, dtype=np.float64), azimuths(ext, w), ext, pose6,
-                       np.ascontiguousarray(w2v), use_pose, feats, xyz, feat)
+    n = _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pose6, w2v, use_pose, feats, xyz, feat)
     return xyz[:n], feat[:n]
 
 

@@ -10,9 +10,7 @@ from fpeval.converters import waymo_range_images as wr
 from fpeval.converters import waymo_tfrecord as wt
 from tests.oracles import run_oracle
 from tests.waymo_lidar_data import make_frame, write_segment
-from tests.waymo_range_twin import range_image_points_twin
-
-ORACLE_FAR_TOLERANCE = 5e-3  # the official float32 path rounds km-scale world coordinates (see below)
+from tests.waymo_range_twin import inclination_f32, range_image_points_twin
 
 
 # ---- kernel vs twin ---------------------------------------------------------------------------
@@ -26,16 +24,27 @@ def test_kernel_matches_numpy_twin(with_pose):
     xyz, feat = wr.range_image_points(*args)
     t_xyz, t_feat = range_image_points_twin(*args)
     assert len(xyz) == int((top.images[0][..., 0] > 0).sum()) > 0
-    np.testing.assert_allclose(xyz, t_xyz, atol=2e-5, rtol=0)
+    np.testing.assert_array_equal(xyz, t_xyz)  # the same float32 steps: bit for bit
     np.testing.assert_array_equal(feat, t_feat)
+
+
+def test_sincos_and_inverse_helpers_are_close_to_float64():
+    x = np.random.default_rng(2).uniform(-7, 7, 10_000).astype(np.float32)
+    s, c = wr.sincos_f32(x)
+    np.testing.assert_allclose(s, np.sin(x.astype(np.float64)), atol=2.5e-7, rtol=0)
+    np.testing.assert_allclose(c, np.cos(x.astype(np.float64)), atol=2.5e-7, rtol=0)
+    m = np.array([[0.6, -0.8, 0, 4123.4], [0.8, 0.6, 0, -2871.9], [0, 0, 1, 130.2], [0, 0, 0, 1]], np.float32)
+    np.testing.assert_allclose(wr.inverse_f32(m).astype(np.float64), np.linalg.inv(m.astype(np.float64)), atol=2e-3, rtol=0)
 
 
 def test_inclinations_uniform_when_absent_then_reversed():
     c = wr.Calibration(1, np.zeros(0), -0.3, 0.1, np.eye(4))
     incl = wr.beam_inclinations(c, 4)
-    np.testing.assert_allclose(incl, ((0.5 + np.arange(4)) / 4 * 0.4 - 0.3)[::-1])
+    assert incl.dtype == np.float32
+    np.testing.assert_allclose(incl, ((0.5 + np.arange(4)) / 4 * 0.4 - 0.3)[::-1], atol=1e-7, rtol=0)
+    np.testing.assert_array_equal(incl, inclination_f32([], -0.3, 0.1, 4))
     c.beam_inclinations = np.array([0.1, 0.2, 0.3])
-    np.testing.assert_array_equal(wr.beam_inclinations(c, 3), [0.3, 0.2, 0.1])
+    np.testing.assert_array_equal(wr.beam_inclinations(c, 3), np.float32([0.3, 0.2, 0.1]))
 
 
 def test_matrix_parser_packed_and_unpacked():
@@ -60,14 +69,13 @@ def test_generated_frame_decodes_like_the_twin_laser_by_laser(tmp_path):
     parts_xyz, parts_feat = [], []
     for laser in sorted(spec.lasers, key=lambda x: x.name):
         h = laser.images[0].shape[0]
-        incl = laser.inclinations if laser.inclinations is not None else \
-            (0.5 + np.arange(h)) / h * (laser.incl_range[1] - laser.incl_range[0]) + laser.incl_range[0]
+        incl = inclination_f32(laser.inclinations if laser.inclinations is not None else [], *laser.incl_range, h)
         for k in range(2):
-            x, f = range_image_points_twin(laser.images[k], laser.extrinsic, incl[::-1], laser.pixel_pose,
+            x, f = range_image_points_twin(laser.images[k], laser.extrinsic, incl, laser.pixel_pose,
                                            spec.pose if laser.pixel_pose is not None else None)
             parts_xyz.append(x)
             parts_feat.append(f)
-    np.testing.assert_allclose(fp.points_xyz, np.concatenate(parts_xyz), atol=1e-5, rtol=0)
+    np.testing.assert_array_equal(fp.points_xyz, np.concatenate(parts_xyz))
     np.testing.assert_array_equal(fp.points_feature, np.concatenate(parts_feat))
     m = fp.model_input()
     assert m.shape == (len(fp.points_xyz), 5) and m.dtype == np.float32
@@ -95,10 +103,11 @@ def test_decoder_matches_the_official_tensorflow_code(oracle_segments, far):
     on TOP in frame 0 and on the side lasers in frame 1, min / max otherwise), non-identity
     extrinsics and poses, lasers and calibrations stored out of order.
 
-    Against the official code run in float64: < 1e-5 m always (our float32 output rounding).
     Against the official default float32 (``frame_utils`` and the Det3D ``extract_points``
-    steps): < 1e-4 m with vehicle-scale poses; with km-scale pose translations the official
-    float32 arithmetic itself is off by ~1e-3 m, and ours is the closer one to the float64 code.
+    steps): < 1e-4 m at both pose scales (in practice bit for bit: the decoder rounds as
+    TensorFlow's CPU kernels do). Against the official code run with ``dtype=tf.float64`` the
+    gap is the official float32 rounding itself: ~4e-5 m with vehicle-scale poses, ~1e-3 m with
+    km-scale translations (float32 spacing at 4 km is 5e-4 m); printed, bounded loosely.
     """
     seg, ref = oracle_segments[far]
     offsets = []
@@ -109,7 +118,10 @@ def test_decoder_matches_the_official_tensorflow_code(oracle_segments, far):
         assert fp.points_xyz.shape == det3d.shape and len(det3d) > 800_000
         err64 = np.abs(fp.points_xyz - f64).max()
         err32 = np.abs(fp.points_xyz - det3d).max()
-        assert err64 < 1e-5, err64
+        print(f"frame {i} {'km' if far else 'vehicle'}-scale poses: max |ours - official float32| {err32:.3g} m, "
+              f"|ours - official float64| {err64:.3g} m, |official float32 - float64| {np.abs(det3d - f64).max():.3g} m")
+        assert err32 < 1e-4, err32
+        assert err64 < (5e-3 if far else 1e-4), err64  # informational: the float32 rounding's size
         np.testing.assert_array_equal(fp.points_feature, ref[f"f{i}_det3d_feat"])
         start = 0
         for name in (1, 2, 3, 4, 5):
@@ -118,19 +130,16 @@ def test_decoder_matches_the_official_tensorflow_code(oracle_segments, far):
                 official = ref[f"f{i}_official_r{r - 1}_l{name}"]
                 assert official.shape == (n, 3)
                 e = np.abs(fp.points_xyz[start:start + n] - official).max()
-                assert e < (1e-4 if not far else ORACLE_FAR_TOLERANCE), (name, r, e)
+                assert e < 1e-4, (name, r, e)
                 start += n
-        if far:
-            assert np.abs(det3d - f64).max() > err64  # the float32 official is the rounded one
-        else:
-            assert err32 < 1e-4, err32
         offsets.append(i)
     assert offsets == [0, 1]
     # the converter records where each frame is, and seeking there decodes the same points
     ds = wt.read_tfrecords([seg])
     assert list(ds.frames["source_file"]) == [seg.name] * 2 and ds.frames["record_offset"][0] == 0
     fp1 = wr.segment_frame_points(seg, int(ds.frames["record_offset"][1]), str(ds.frame_id[1]))
-    assert np.abs(fp1.points_xyz - ref["f1_f64_xyz"]).max() < 1e-5
+    np.testing.assert_array_equal(fp1.points_xyz, wr.frame_points(wr.parse_frame_lidar(list(wt.iter_records(seg))[1][1])).points_xyz)
+    assert np.abs(fp1.points_xyz - ref["f1_det3d_xyz"]).max() < 1e-4
 
 
 # ---- segments -> infer --dataset -> score ---------------------------------------------------
