@@ -451,9 +451,16 @@ def _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pixel_po
     return k
 
 
+def pose_sincos(pixel_pose: np.ndarray) -> np.ndarray:
+    """(H, W, 6) float32 sin, cos of roll, pitch, yaw of a per-pixel pose (as ``tf.sin`` / ``tf.cos``)."""
+    s, c = sincos_f32(np.asarray(pixel_pose, dtype=_F)[..., :3])
+    return np.ascontiguousarray(np.stack([s, c], -1).reshape(*s.shape[:-1], 6))
+
+
 def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np.ndarray,
                        pixel_pose: np.ndarray | None = None, frame_pose: np.ndarray | None = None,
-                       features: tuple[int, ...] = (1, 2)) -> tuple[np.ndarray, np.ndarray]:
+                       features: tuple[int, ...] = (1, 2), pixel_pose_sincos: np.ndarray | None = None,
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels with range > 0: ``xyz`` (N, 3) in the vehicle frame and their channels
     ``features`` (N, F), both float32 (computed in float32 as the official code), in row-major
     pixel order.
@@ -461,7 +468,8 @@ def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np
     ``image`` (H, W, C); ``inclination`` (H,) per row (already reversed, see
     :func:`beam_inclinations`; cast to float32); ``pixel_pose`` (H, W, 6) with ``frame_pose``
     (4, 4): the TOP laser's per-pixel pose (vehicle -> world at the pixel's time) and the frame's
-    pose.
+    pose; ``pixel_pose_sincos``: :func:`pose_sincos` of it, when already computed (both returns
+    share the pose).
     """
     image = np.ascontiguousarray(image, dtype=np.float32)
     h, w, c = image.shape
@@ -474,8 +482,9 @@ def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np
         if frame_pose is None:
             raise ValueError("frame_pose must be given with pixel_pose")
         pose6 = np.ascontiguousarray(pixel_pose, dtype=np.float32)
-        s, co = sincos_f32(pose6[..., :3])
-        pose_sc = np.ascontiguousarray(np.stack([s[..., 0], co[..., 0], s[..., 1], co[..., 1], s[..., 2], co[..., 2]], -1))
+        pose_sc = pose_sincos(pose6) if pixel_pose_sincos is None else np.ascontiguousarray(pixel_pose_sincos, dtype=_F)
+        if pose_sc.shape != pose6.shape:
+            raise ValueError(f"pixel_pose_sincos has shape {pose_sc.shape}, expected {pose6.shape}")
         w2v = np.ascontiguousarray(inverse_f32(np.asarray(frame_pose, dtype=np.float64).astype(_F)))
     else:
         pose6 = pose_sc = np.zeros((1, 1, TOP_POSE_CHANNELS), np.float32)
@@ -563,7 +572,7 @@ def frame_points(frame: FrameLidar) -> FramePoints:
         calib = calibs[laser.name]
         if not np.isfinite(calib.extrinsic).all() or calib.extrinsic[3, 3] == 0:
             raise FrameError(lname, "the calibration extrinsic is missing or not finite")
-        pixel_pose = None
+        pixel_pose = pose_sc = None
         if laser.name == LASER_TOP:
             pixel_pose = _matrix(laser.pose[0], lname, "ri_return1.range_image_pose_compressed", TOP_POSE_CHANNELS)
         for k in range(2):
@@ -575,7 +584,10 @@ def frame_points(frame: FrameLidar) -> FramePoints:
             incl = beam_inclinations(calib, height)
             if incl.shape[0] != height:
                 raise FrameError(lname, f"{incl.shape[0]} beam inclinations for a range image of {height} rows")
-            xyz, feat = range_image_points(image, calib.extrinsic, incl, pixel_pose, frame.pose if pixel_pose is not None else None)
+            if pixel_pose is not None and pose_sc is None:
+                pose_sc = pose_sincos(pixel_pose)
+            xyz, feat = range_image_points(image, calib.extrinsic, incl, pixel_pose, frame.pose if pixel_pose is not None else None,
+                                           pixel_pose_sincos=pose_sc)
             xyz_parts.append(xyz)
             feat_parts.append(feat)
             counts[(laser.name, k + 1)] = len(xyz)
