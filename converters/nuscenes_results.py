@@ -37,7 +37,7 @@ import numpy as np
 from fpeval import filetype
 from fpeval.atomic import atomic_output
 from fpeval.converters.nuscenes_tables import _gc_paused, detection_data, quaternion_yaw
-from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.dataset import Dataset, Meta, make_dataset, validate
 from fpeval.errors import InputError
 
 REQUIRED = ("sample_token", "translation", "size", "rotation", "velocity", "detection_name", "attribute_name")
@@ -78,6 +78,8 @@ def _load(path: Path) -> object:
         raise InputError(str(path), f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     except UnicodeDecodeError as exc:
         raise InputError(str(path), f"not UTF-8 text ({exc.reason})") from None
+    except RecursionError:
+        raise InputError(str(path), "JSON nested too deeply (a results file is an object of box lists)") from None
 
 
 def _box_error(path: Path, token: str, index: int, problem: str) -> InputError:
@@ -293,7 +295,9 @@ def read_results(path: str | Path, gt: Dataset, allow_missing_samples: bool = Fa
         raise InputError(gt_path, f"the ground truth must be a nuScenes GT file (fpeval convert nuscenes), got {gt.meta.dataset} {gt.meta.kind}",
                          field="meta")
     with _gc_paused():  # millions of short-lived containers, no cycles
-        return _read_results(path, gt, allow_missing_samples)
+        preds = _read_results(path, gt, allow_missing_samples)
+    validate(preds, str(path))  # the format's value rules (every reader's), naming the results file
+    return preds
 
 
 def _map(path: Path) -> bytes | mmap.mmap:

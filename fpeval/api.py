@@ -75,10 +75,8 @@ def read(
         if gt is None:
             raise InputError(str(first), "a nuScenes results JSON is read against its ground truth: pass gt=")
         gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
-        preds = read_results(first, gt_ds, allow_missing_samples=allow_missing_samples,
-                             gt_path=None if isinstance(gt, Dataset) else str(gt))
-        dataset.validate(preds, str(first))  # the format's value rules, naming the results file
-        return preds
+        return read_results(first, gt_ds, allow_missing_samples=allow_missing_samples,
+                            gt_path=None if isinstance(gt, Dataset) else str(gt))
     if len(paths) == 1 and first.is_file() and (framework is not None or first.suffix.lower() in (".pkl", ".pickle")):
         from fpeval.converters import prediction_pickles
 

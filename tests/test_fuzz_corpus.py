@@ -29,8 +29,6 @@ from tests.fuzz_inputs import (
     write_members,
 )
 
-JSON_XFAIL = pytest.mark.xfail(strict=False, reason="results JSON reader being rewritten")
-
 
 @pytest.fixture(scope="module")
 def good(tmp_path_factory) -> dict[str, Path]:
@@ -315,9 +313,9 @@ CASES.update({
     "json-score-string": Case(results(lambda d: _first_box(d).update(detection_score="high")), RESULTS, "score"),
     "json-score-infinite": Case(results(lambda d: _first_box(d).update(detection_score=1e400)), RESULTS, "score"),
     "json-unknown-class": Case(results(lambda d: _first_box(d).update(detection_name="dragon")), RESULTS, "dragon"),
-    "json-duplicate-sample-token": Case(results(_dup_sample, replace=True), RESULTS, marks=(JSON_XFAIL,)),
+    "json-duplicate-sample-token": Case(results(_dup_sample, replace=True), RESULTS, "more than once"),
     "json-deep-nesting": Case(results(lambda d: '{"meta": {}, "results": ' + "[" * 100000 + "]" * 100000 + "}", replace=True),
-                              RESULTS, marks=(JSON_XFAIL,)),
+                              RESULTS, "nested too deeply"),
     "json-truncated": Case(results(lambda d: json.dumps(d)[:-40], replace=True), RESULTS),
 })
 

@@ -63,7 +63,6 @@ def convert_nuscenes_results(
     out = Output(json_out, quiet)
     gt_ds = dataset.load(gt)
     preds = nuscenes_results.read_results(results, gt_ds, allow_missing_samples=allow_missing_samples, gt_path=str(gt))
-    dataset.validate(preds, str(results))  # the format's value rules, naming the results file
     dataset.save(preds, output)
     summary = {"output": str(output), "samples": preds.num_frames, "boxes": preds.num_boxes,
                "missing_samples": preds.meta.extra.get("missing_samples", 0),
