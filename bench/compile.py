@@ -152,7 +152,8 @@ def measure_case(name: str, args: list[str], folder: Path, repeat: int) -> dict:
     if name == "demo":
         try:
             doc = json.loads(out)
-            res["demo_waymo_note"] = next(s["notes"][0] for s in doc if s["name"] == "waymo")
+            sections = doc["sections"] if isinstance(doc, dict) else doc  # demo --json: {workdir, sections}
+            res["demo_waymo_note"] = next(s["notes"][0] for s in sections if s["name"] == "waymo")
         except (ValueError, StopIteration, KeyError):
             pass
     print(f"  {name}: cold {cold:.2f} s, warm min {res['warm_min']:.2f} s / median {res['warm_median']:.2f} s "
