@@ -494,6 +494,20 @@ def _resolve(path: str, obj: Any, read: StorageReader, error: ErrorFactory) -> A
     return walk(obj, "", 0)
 
 
+def open_zip(path: str, f: io.BufferedReader, error: ErrorFactory) -> tuple[zipfile.ZipFile, list[str]] | None:
+    """``(archive, member names)`` when ``f`` (at offset 0) is a ``torch.save`` zip, else None
+    (``f`` is left at offset 0); a zip that does not open is one ``error``."""
+    head = f.read(4)
+    f.seek(0)
+    if head != b"PK\x03\x04":
+        return None
+    try:
+        zf = zipfile.ZipFile(f)
+        return zf, zf.namelist()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise error(path, f"truncated or corrupt zip ({exc})") from None
+
+
 def load(path: str, error: ErrorFactory, what: str = "prediction pickle") -> Any:
     """A prediction file (plain pickle, or a ``torch.save`` zip / legacy file) with tensors and
     NumPy arrays as NumPy arrays; only :data:`PREDICTION_GLOBALS` may be referenced."""
@@ -503,14 +517,9 @@ def load(path: str, error: ErrorFactory, what: str = "prediction pickle") -> Any
     allowed[LOAD_FROM_BYTES] = _LoadFromBytes(path, error, PREDICTION_STORAGE_DTYPES)
     try:
         with open(path, "rb") as f:
-            head = f.read(4)
-            f.seek(0)
-            if head == b"PK\x03\x04":
-                try:
-                    zf = zipfile.ZipFile(f)
-                    names = zf.namelist()
-                except (zipfile.BadZipFile, OSError, EOFError) as exc:
-                    raise error(path, f"truncated or corrupt zip ({exc})") from None
+            archive = open_zip(path, f, error)
+            if archive is not None:
+                zf, names = archive
                 with zf:
                     obj, read = read_zip(path, zf, names, error, allowed, **kw)
                     return _resolve(path, obj, read, error)

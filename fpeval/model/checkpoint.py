@@ -32,6 +32,7 @@ from fpeval.torchpickle import (
     TensorRef,
     UnsafePickleError,
     materialise,
+    open_zip,
     read_legacy,
     read_zip,
 )
@@ -65,18 +66,14 @@ def read_state_dict(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     p = str(path)
     try:
         with open(p, "rb") as f:
-            head = f.read(4)
-            f.seek(0)
-            if head == b"PK\x03\x04":
-                try:
-                    zf = zipfile.ZipFile(f)
-                    names = zf.namelist()
-                except (zipfile.BadZipFile, OSError, EOFError) as exc:
-                    raise CheckpointError(p, f"truncated or corrupt zip ({exc})") from None
+            archive = open_zip(p, f, CheckpointError)
+            if archive is not None:
+                zf, names = archive
                 with zf:
                     obj, read = _read_zip_checkpoint(p, zf, names)
                     return _extract_state_dict(p, obj, read)
-            if head[:1] == b"\x80":
+            if f.read(1) == b"\x80":
+                f.seek(0)
                 obj, read = _read_legacy_checkpoint(p, f)  # type: ignore[arg-type]
                 return _extract_state_dict(p, obj, read)
     except zipfile.BadZipFile as exc:
