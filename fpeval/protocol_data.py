@@ -43,3 +43,14 @@ def waymo_class_names() -> tuple[str, ...]:
 def nuscenes_detection() -> dict:
     """The nuScenes detection data: ``class_names``, ``attribute_names``, category mapping, limits."""
     return load("nuscenes_detection")
+
+
+def nuscenes_tracking() -> dict:
+    """The nuScenes tracking config ``tracking_nips_2019`` (devkit 1.2.0): ``tracking_names``,
+    ``class_range``, ``dist_th_tp``, ``min_recall``, ``num_thresholds``, ``metric_worst``..."""
+    return load("tracking_nips_2019")
+
+
+def nuscenes_tracking_names() -> tuple[str, ...]:
+    """The seven tracking classes in the config's order (also the official tracker's list)."""
+    return tuple(nuscenes_tracking()["tracking_names"])

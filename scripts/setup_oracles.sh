@@ -2,7 +2,7 @@
 # Build the official tools used as test oracles, each in its own venv, outside the clone.
 #
 #   FPEVAL_ORACLE_HOME   cache folder (default: ~/.cache/fpeval-oracles)
-#   args                 which oracles to build: nuscenes waymo torch (default: all)
+#   args                 which oracles to build: nuscenes nuscenes-tracking waymo torch (default: all)
 #
 # Each venv is reused when its marker file exists, so CI on the same machine does not rebuild.
 # The oracles pin old numpy / TensorFlow and must never share the project's environment.
@@ -11,7 +11,7 @@ set -euo pipefail
 home="${FPEVAL_ORACLE_HOME:-$HOME/.cache/fpeval-oracles}"
 mkdir -p "$home"
 which_ones=("$@")
-[ ${#which_ones[@]} -gt 0 ] || which_ones=(nuscenes waymo torch)
+[ ${#which_ones[@]} -gt 0 ] || which_ones=(nuscenes nuscenes-tracking waymo torch)
 
 find_python() {  # find_python 3.10 -> path of a python3.10 interpreter
   local v=$1 p
@@ -45,6 +45,14 @@ for o in "${which_ones[@]}"; do
         "$venv/bin/python" -c "from nuscenes.eval.detection.evaluate import DetectionEval"
         touch "$venv/.fpeval-ready"
       fi ;;
+    nuscenes-tracking)
+      # The devkit's TrackingEval runs on motmetrics (its requirements_tracking.txt pins 1.4.0) and
+      # pandas; motmetrics 1.4.0 predates pandas 2, so pandas stays on 1.5.x (numpy 1.26).
+      if build nuscenes-tracking 3.11; then
+        "$venv/bin/pip" install -q "nuscenes-devkit==1.2.0" "motmetrics==1.4.0" "pandas==1.5.3" "numpy==1.26.4"
+        "$venv/bin/python" -c "from nuscenes.eval.tracking.evaluate import TrackingEval; import motmetrics, pandas"
+        touch "$venv/.fpeval-ready"
+      fi ;;
     waymo)
       # The wheel pins TF 2.13 / numpy 1.23 and ~20 unneeded packages; the metrics op needs
       # only tensorflow and protobuf, so install those pinned and the wheel with --no-deps.
@@ -62,7 +70,7 @@ for o in "${which_ones[@]}"; do
         "$venv/bin/python" -c "import torch; assert not torch.cuda.is_available() or True"
         touch "$venv/.fpeval-ready"
       fi ;;
-    *) echo "unknown oracle: $o (nuscenes, waymo, torch)" >&2; exit 2 ;;
+    *) echo "unknown oracle: $o (nuscenes, nuscenes-tracking, waymo, torch)" >&2; exit 2 ;;
   esac
 done
 echo "oracles in $home"

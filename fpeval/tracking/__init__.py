@@ -1,0 +1,49 @@
+"""Trackers: predictions in, the same predictions with ``track_id`` out.
+
+:data:`TRACKERS` maps a ``meta.dataset`` name to its tracker as ``"module:function"``, imported
+on first use; each is ``function(preds: Dataset, **options) -> Dataset``. ``fpeval track`` and
+:func:`fpeval.track` dispatch through :func:`run`, so a new dataset's tracker is one module and
+one line here. This package is leaf-level: it imports ``fpeval.dataset`` and other leaves only.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from collections.abc import Callable
+from typing import Any
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+
+TRACKERS: dict[str, str] = {
+    "nuscenes": "fpeval.tracking.nuscenes:track",
+}
+
+
+def get(dataset_name: str, source: str | None = None) -> Callable[..., Dataset]:
+    """The tracker of ``dataset_name``; ``InputError`` naming the known ones otherwise."""
+    target = TRACKERS.get(dataset_name)
+    if target is None:
+        raise InputError(source, f"no tracker for dataset '{dataset_name}' (trackers: {', '.join(TRACKERS)})",
+                         field="meta.dataset")
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def options_of(dataset_name: str) -> dict[str, Any]:
+    """The keyword options (name -> default) the dataset's tracker takes."""
+    sig = inspect.signature(get(dataset_name))
+    return {n: p.default for n, p in sig.parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+def run(preds: Dataset, source: str | None = None, **options: Any) -> Dataset:
+    """Track ``preds`` with the tracker of its ``meta.dataset``; an option that tracker does not
+    take is a ``TypeError`` naming it."""
+    fn = get(preds.meta.dataset, source)
+    known = options_of(preds.meta.dataset)
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise TypeError(f"option '{unknown[0]}' does not apply to the {preds.meta.dataset} tracker "
+                        f"(its options: {', '.join(sorted(k for k in known if k not in ('source', 'run')))})")
+    return fn(preds, source=source, **options)
