@@ -104,7 +104,7 @@ def _load(path: Path) -> object:
 
 
 def _box_error(path: Path, token: str, index: int, problem: str) -> InputError:
-    return InputError(str(path), f"sample {token} box {index}: {problem}", field="results", row=f"box {index}")
+    return InputError(str(path), f"sample {token} box {index}: {problem}", field="results")
 
 
 def _show(v: object, n: int = 60) -> str:
@@ -255,8 +255,11 @@ def check_track_ids(track_id: np.ndarray, label: np.ndarray, frame_of_box: np.nd
     """Refuse a track id used twice in one sample or by two classes in one scene (module doc)."""
     if not len(track_id):
         return
-    scene = scene_of_frame[frame_of_box] if len(scene_of_frame) else np.zeros(len(track_id), dtype=str)
-    key_frame = np.char.add(np.char.add(frame_of_box.astype(str), "\x00"), track_id)
+    _, scene = np.unique(scene_of_frame[frame_of_box] if len(scene_of_frame) else np.zeros(len(track_id), dtype=str),
+                         return_inverse=True)
+    _, tid = np.unique(track_id, return_inverse=True)
+    n_ids = int(tid.max()) + 1
+    key_frame = frame_of_box.astype(np.int64) * n_ids + tid.reshape(-1)
     _, first, counts = np.unique(key_frame, return_index=True, return_counts=True)
     if (counts > 1).any():
         dup_key = np.flatnonzero(counts > 1)[0]
@@ -264,8 +267,8 @@ def check_track_ids(track_id: np.ndarray, label: np.ndarray, frame_of_box: np.nd
         f = int(frame_of_box[rows[1]])
         k = int(rows[1] - np.flatnonzero(frame_of_box == f)[0])
         raise InputError(source, f"sample {frame_ids[f]} box {k}: tracking_id '{track_id[rows[1]]}' appears twice in the sample",
-                         field="tracking_id", row=f"box {k}")
-    key_scene = np.char.add(np.char.add(scene.astype(str), "\x00"), track_id)
+                         field="tracking_id")
+    key_scene = scene.reshape(-1).astype(np.int64) * n_ids + tid.reshape(-1)
     uniq, inverse = np.unique(key_scene, return_inverse=True)
     first_label = np.full(len(uniq), -1, dtype=np.int64)
     order = np.arange(len(track_id))[::-1]
@@ -279,7 +282,7 @@ def check_track_ids(track_id: np.ndarray, label: np.ndarray, frame_of_box: np.nd
         raise InputError(source, f"sample {frame_ids[f]} box {k}: tracking_id '{track_id[r]}' is a "
                          f"{class_names[label[r]]} here but a {class_names[label[first_row]]} earlier in the scene "
                          "(the devkit would interpolate and average scores across both classes)",
-                         field="tracking_id", row=f"box {k}")
+                         field="tracking_id")
 
 
 def tracking_document(tracks: Dataset, gt: Dataset | None = None, name: str | None = None) -> dict:

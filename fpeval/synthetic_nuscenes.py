@@ -726,3 +726,111 @@ def write_results(path: str | Path, doc: dict) -> None:
     """Write a results document as the devkit does (``json.dump``: NaN written as ``NaN``)."""
     with atomic_output(path, "w") as fh:
         fh.write(json.dumps(doc))
+
+
+# ---- tracking results ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrackingResultsSpec:
+    """A tracking results JSON made from converted ground truth (kind gt, with instance tokens).
+
+    Per GT track of a tracking class: kept with probability ``track_recall``; each of its boxes
+    detected with ``recall`` (holes make the devkit interpolate, fragmentations, LGD);
+    ``switch_rate``: chance per detected box that the predicted id changes to a fresh one (ID
+    switches); ``swap_rate``: chance per sample that two tracks of one class exchange ids;
+    ``false_tracks``: mean spurious tracks per scene (1..6 samples long, some of classes without
+    GT), ``center_sigma`` (m) noise; scores: a per-track level plus ``score_sigma`` per box,
+    rounded to ``score_decimals`` (ties; None = unrounded); ``int_ids``: tracking ids written as
+    JSON integers; ``shuffle_samples``: random results key order.
+    """
+
+    seed: int = 0
+    track_recall: float = 0.9
+    recall: float = 0.85
+    switch_rate: float = 0.03
+    swap_rate: float = 0.05
+    false_tracks: float = 4.0
+    center_sigma: float = 0.3
+    score_sigma: float = 0.1
+    score_decimals: int | None = None
+    int_ids: bool = False
+    shuffle_samples: bool = True
+    classes_without_gt: bool = True
+
+
+def synthetic_tracking_results(gt, spec: TrackingResultsSpec = TrackingResultsSpec()) -> dict:
+    """``{"meta": ..., "results": {sample_token: [tracking box, ...]}}`` from ``gt``."""
+    from fpeval.protocol_data import nuscenes_tracking_names
+
+    rng = np.random.default_rng(spec.seed)
+    names = set(nuscenes_tracking_names())
+    classes = list(gt.meta.class_names)
+    b = gt.boxes
+    scene = gt.frames["scene_name"]
+    results: dict[str, list[dict]] = {t: [] for t in gt.frame_id.tolist()}
+    next_id = [0]
+
+    def fresh() -> str:
+        next_id[0] += 1
+        return str(next_id[0])
+
+    def write(tok: str, center, wlh, rot, vel, name: str, tid: str, score: float) -> None:
+        s = float(np.round(score, spec.score_decimals)) if spec.score_decimals is not None else float(score)
+        results[tok].append({"sample_token": tok, "translation": [float(x) for x in center],
+                             "size": [float(x) for x in wlh], "rotation": [float(x) for x in rot],
+                             "velocity": [float(x) if x == x else 0.0 for x in vel],
+                             "tracking_id": int(tid) if spec.int_ids else tid, "tracking_name": name,
+                             "tracking_score": s})
+
+    present = {classes[int(c)] for c in b["label"].tolist()}
+    for sc in dict.fromkeys(scene.tolist()):
+        rows = np.flatnonzero(scene == sc)
+        rows = rows[np.argsort(gt.frames["timestamp_us"][rows], kind="stable")]
+        tracks: dict[str, list[tuple[int, int]]] = {}
+        for f in rows.tolist():
+            for i in range(int(gt.frame_offsets[f]), int(gt.frame_offsets[f + 1])):
+                if classes[int(b["label"][i])] in names:
+                    tracks.setdefault(str(b["track_id"][i]), []).append((f, i))
+        pred_id = {inst: fresh() for inst in tracks}
+        level = {inst: rng.uniform(0.2, 0.95) for inst in tracks}
+        kept = {inst for inst in tracks if rng.random() < spec.track_recall}
+        by_frame: dict[int, list[tuple[str, int]]] = {}
+        for inst, seq in tracks.items():
+            for f, i in seq:
+                by_frame.setdefault(f, []).append((inst, i))
+        for f in rows.tolist():
+            tok = str(gt.frame_id[f])
+            here = [(inst, i) for inst, i in by_frame.get(f, []) if inst in kept]
+            if len(here) >= 2 and rng.random() < spec.swap_rate:
+                (a, ia), (c, ic) = here[0], here[1]
+                if b["label"][ia] == b["label"][ic]:
+                    pred_id[a], pred_id[c] = pred_id[c], pred_id[a]
+            for inst, i in here:
+                if rng.random() > spec.recall:
+                    continue
+                if rng.random() < spec.switch_rate:
+                    pred_id[inst] = fresh()
+                s = b["size"][i]
+                rot = b["rotation"][i] if "rotation" in b else [1.0, 0.0, 0.0, 0.0]
+                write(tok, b["center"][i] + np.r_[rng.normal(0, spec.center_sigma, 2), 0.0], [s[1], s[0], s[2]], rot,
+                      b["velocity"][i], classes[int(b["label"][i])], pred_id[inst],
+                      level[inst] + rng.normal(0, spec.score_sigma))
+        # spurious tracks (some of classes absent from the GT)
+        ego = gt.frames["ego_pose"][rows, :3, 3]
+        absent = sorted(names - present) if spec.classes_without_gt else []
+        for _ in range(int(rng.poisson(spec.false_tracks))):
+            start = int(rng.integers(0, len(rows)))
+            length = int(rng.integers(1, 7))
+            pool = absent if absent and rng.random() < 0.4 else sorted(names)
+            name = pool[int(rng.integers(0, len(pool)))]
+            tid = fresh()
+            offset = rng.uniform(-30, 30, 2)
+            score = rng.uniform(0.05, 0.6)
+            for k in range(start, min(start + length, len(rows))):
+                c = np.r_[ego[k, :2] + offset + rng.normal(0, 0.2, 2), 1.0]
+                write(str(gt.frame_id[rows[k]]), c, [1.9, 4.5, 1.6], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0], name, tid,
+                      score + rng.normal(0, spec.score_sigma))
+    keys = list(results)
+    if spec.shuffle_samples:
+        rng.shuffle(keys)
+    meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+    return {"meta": meta, "results": {k: results[k] for k in keys}}
