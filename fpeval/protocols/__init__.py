@@ -36,6 +36,7 @@ __all__ = [
 REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
+    "nuscenes_tracking": "fpeval.protocols.nuscenes_tracking:NuScenesTrackingProtocol",
 }
 
 
@@ -83,6 +84,22 @@ def _dataset_name(source: Source) -> str | None:
         return dataset.load(path).meta.dataset  # raises the precise FormatError
 
 
+def _meta_of(source: Source) -> dataset.Meta | None:
+    """The :class:`~fpeval.dataset.Meta` of a Dataset, an fpeval .npz or a dict with ``meta``."""
+    try:
+        if isinstance(source, Dataset):
+            return source.meta
+        if isinstance(source, Mapping):
+            meta = source.get("meta")
+            if isinstance(meta, Mapping):
+                return dataset.Meta(**{k: v for k, v in meta.items() if k in dataset.Meta.__dataclass_fields__})
+            return dataset.Meta.from_json(str(np.asarray(meta)), "<arrays>") if meta is not None else None
+        with np.load(Path(source), allow_pickle=False) as npz:
+            return dataset.Meta.from_json(str(npz["meta"]), str(source))
+    except Exception:
+        return None
+
+
 def _for_source(source: Source, role: str) -> ScoringProtocol | None:
     label = "predictions" if role == "pred" else "ground truth"
     if isinstance(source, (str, Path)) and not Path(source).exists():
@@ -91,9 +108,11 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
         raise InputError(str(source), f"is a directory, expected a {label} file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
-        for name in names():
-            if ds_name in get(name).datasets:
-                return get(name)
+        owners = [get(name) for name in names() if ds_name in get(name).datasets]
+        if owners:
+            # the dataset's first protocol, unless a task protocol of the same dataset claims the data
+            meta = _meta_of(source)
+            return next((p for p in owners[1:] if p.claims_meta(meta, role)), owners[0])
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
@@ -117,8 +136,12 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
     if protocol is not None:
         forced = get(protocol)
         for side, found, role in ((gt, gt_proto, "gt"), (preds, pred_proto, "pred")):
-            if found is not None and found is not forced:
-                raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
+            if found is None or found is forced:
+                continue
+            if role == "gt" and set(found.datasets) & set(forced.datasets):
+                continue  # a task protocol on the GT's dataset (e.g. tracking on a nuScenes GT)
+            where = found.locate(Path(side)) if isinstance(side, (str, Path)) else None
+            raise InputError(_label(side, role), f"{where + ': ' if where else ''}holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
         raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin")
@@ -128,6 +151,8 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
         if isinstance(preds, (str, Path)) and gt_proto.claims(Path(preds), "pred"):
             return gt_proto  # a format several protocols read (Det3D / OpenPCDet pickles)
         raise InputError(_label(preds, "pred"), "cannot tell the dataset: expected .npz, Waymo .bin, nuScenes results .json or a Det3D / OpenPCDet .pkl")
+    if gt_proto is not pred_proto and set(gt_proto.datasets) & set(pred_proto.datasets):
+        return pred_proto  # a task protocol of the GT's dataset claimed the predictions
     if gt_proto is not pred_proto:
         raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")
     return gt_proto

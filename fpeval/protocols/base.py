@@ -173,6 +173,17 @@ class ScoringProtocol:
         ``role`` (``"gt"`` or ``"pred"``)."""
         return False
 
+    def claims_meta(self, meta: Any, role: str) -> bool:
+        """Whether an fpeval dataset of one of :attr:`datasets` is this protocol's rather than the
+        dataset's first protocol's (a task on the same dataset, e.g. tracks; ``meta``: its
+        :class:`~fpeval.dataset.Meta`, None if unreadable)."""
+        return False
+
+    def locate(self, path: Path) -> str | None:
+        """Where ``path`` shows it is this protocol's (for the one-line message when another
+        protocol is forced on it), e.g. ``"sample X box 0 has tracking_name"``."""
+        return None
+
     def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
         """The :mod:`fpeval.warmup` kernel groups scoring these inputs compiles (for the
         first-run notice)."""

@@ -52,8 +52,21 @@ class NuScenesProtocol(ScoringProtocol):
         return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
     def claims(self, path: Path, role: str) -> bool:
-        # a results JSON or a framework pickle; GT is always an npz
-        return role == "pred" and (path.suffix.lower() == ".json" or is_framework_pickle(path))
+        # a detection results JSON or a framework pickle; GT is always an npz
+        if role != "pred":
+            return False
+        if path.suffix.lower() == ".json":
+            from fpeval.converters.nuscenes_tracking_results import sniff
+
+            return sniff(path) != "tracking"  # tracking results belong to nuscenes_tracking
+        return is_framework_pickle(path)
+
+    def locate(self, path: Path) -> str | None:
+        if path.suffix.lower() == ".json":
+            from fpeval.converters.nuscenes_tracking_results import first_box
+
+            return f"{first_box(path)} has detection_name, no tracking_id (a detection results file; make tracks with fpeval track)"
+        return None
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read

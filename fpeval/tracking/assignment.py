@@ -47,3 +47,9 @@ def greedy_assignment(cost: np.ndarray) -> np.ndarray:
             out[k, 1] = j
             k += 1
     return out[:k]
+
+
+def warm_up() -> None:
+    """Compile / load the kernels (a tiny call of each)."""
+    greedy_assignment(np.zeros((1, 1)))
+    linear_sum_assignment(np.zeros((2, 1)))

@@ -29,7 +29,11 @@ import numpy as np
 
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
-from fpeval.metrics.nuscenes_tracking.algo import class_frames, compute_thresholds, threshold_metrics
+from fpeval.metrics.nuscenes_tracking.algo import (
+    class_frames,
+    compute_thresholds,
+    threshold_metrics,
+)
 from fpeval.metrics.nuscenes_tracking.config import (
     AVG_METRIC_MAP,
     SUMMED_METRICS,
