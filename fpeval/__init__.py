@@ -6,7 +6,7 @@ The Python API (see docs/api.md)::
     result = fpeval.score("preds.bin", "gt.npz", breakdown="range")
     result.metrics["metrics"]["VEHICLE"]["LEVEL_2"]["APH"]
 
-``read``, ``score``, ``convert``, ``export``, ``infer``, ``diff`` and the pictures
+``read``, ``score``, ``convert``, ``export``, ``track``, ``infer``, ``diff`` and the pictures
 (``plot_curves``, ``view``, ``report``) are imported on first use, so
 ``import fpeval`` stays cheap (no numba, no metric code).
 """
@@ -22,7 +22,7 @@ cache.configure_numba_cache()
 # From a checkout, ``fpeval.converters`` / ``fpeval.metrics`` are the sibling folders.
 _layout.install(__path__[0])
 
-_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "ScoreResult")
+_API = ("read", "score", "convert", "export", "track", "infer", "diff", "plot_curves", "view", "report", "ScoreResult")
 __all__ = ["__version__", *_API]
 
 if TYPE_CHECKING:
@@ -36,6 +36,7 @@ if TYPE_CHECKING:
         read,
         report,
         score,
+        track,
         view,
     )
 

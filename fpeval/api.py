@@ -153,6 +153,39 @@ def export(preds: Dataset | PathLike, output: PathLike, *, gt: Dataset | PathLik
     raise InputError(name, f"no official format for dataset '{ds.meta.dataset}'", field="meta.dataset")
 
 
+def track(
+    preds: Dataset | PathLike,
+    *,
+    gt: Dataset | PathLike | None = None,
+    output: PathLike | None = None,
+    notes: list[str] | None = None,
+    **options: Any,
+) -> Dataset:
+    """Give every prediction a ``track_id`` with the official tracker of its dataset.
+
+    ``preds``: a predictions :class:`Dataset` or anything :func:`read` reads (an fpeval .npz, a
+    nuScenes results .json, a Det3D ``prediction.pkl``; the last two need ``gt``). ``gt`` also
+    gives each frame's scene and timestamp when the predictions lack them. ``options`` are the
+    tracker's (nuScenes: ``hungarian=False``, ``max_age=3``); one it does not take is a
+    ``TypeError``. ``output``: also write the tracks .npz (atomically). ``notes`` collects
+    remarks (e.g. frames the official tracker would crash on). Returns the tracks dataset.
+    """
+    from fpeval import tracking
+
+    gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
+    if isinstance(preds, Dataset):
+        ds, name = preds, preds.meta.source or "<predictions>"
+    else:
+        ds, name = read(preds, gt=gt_ds if gt_ds is not None else None), str(preds)
+    run = tracking.TrackingRun()
+    out = tracking.run(ds, source=name, gt=gt_ds, run=run, **options)
+    if notes is not None:
+        notes.extend(run.notes)
+    if output is not None:
+        dataset.save(out, output)
+    return out
+
+
 def infer(
     weights: PathLike,
     *,

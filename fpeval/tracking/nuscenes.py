@@ -35,13 +35,14 @@ track dropped) and says so in :attr:`TrackingRun.notes`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from fpeval.dataset import Dataset, offsets_from_counts
 from fpeval.errors import InputError
 from fpeval.protocol_data import nuscenes_tracking_names
+from fpeval.tracking import TrackingRun
 from fpeval.tracking.assignment import greedy_assignment, linear_sum_assignment
 
 #: pub_tracker.py NUSCENE_CLS_VELOCITY_ERROR: metres a track may move between frames, per class
@@ -50,16 +51,6 @@ VELOCITY_GATES_M: dict[str, float] = {
 }
 #: pub_test.py's --max_age default
 DEFAULT_MAX_AGE = 3
-
-
-@dataclass
-class TrackingRun:
-    """What one run of the tracker did: counts and remarks for people."""
-
-    scenes: int = 0
-    frames: int = 0
-    tracks: int = 0
-    notes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -187,7 +178,12 @@ def track(preds: Dataset, *, gt: Dataset | None = None, hungarian: bool = False,
             f = int(np.searchsorted(preds.frame_offsets, bad[0], side="right") - 1)
             raise InputError(source, f"sample {preds.frame_id[f]} box {int(bad[0] - preds.frame_offsets[f])}: "
                              "velocity is not a number; the Hungarian assignment (SciPy) refuses NaN costs",
-                             field="velocity", row=int(bad[0]))
+                             field="velocity")
+    n_nan = int(((box_cls >= 0) & ~np.isfinite(velocity).all(axis=1)).sum()) if preds.num_boxes else 0
+    if n_nan:
+        run.notes.append(
+            f"{n_nan} box(es) of tracking classes have no velocity (NaN): as in the official tracker, their projected "
+            "centre is NaN, and a NaN track position wins every detection's argmin without matching it")
     out_rows: list[np.ndarray] = []
     out_ids: list[np.ndarray] = []
     counts = np.zeros(preds.num_frames, dtype=np.int64)
