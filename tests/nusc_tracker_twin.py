@@ -6,8 +6,9 @@ one ``step`` per sample. fpeval's tracker (``fpeval.tracking.nuscenes``) works o
 must give the same ids. ``assign`` is the min-cost assignment used under ``hungarian`` (SciPy's
 ``linear_sum_assignment`` where it is installed, e.g. the oracle venv, or :func:`brute_force_lsap`).
 
-Also runnable in an oracle venv: ``python nusc_tracker_twin.py in.json out.json`` with
-``{"frames": [{"token", "timestamp", "first"}], "results": {token: [box]}, "hungarian", "max_age"}``.
+Also runnable in an oracle venv (SciPy): ``python nusc_tracker_twin.py in.json out.json`` with a
+list of ``{"frames": [{"token", "timestamp", "first"}], "results": {token: [box]}, "hungarian",
+"max_age"}``; out.json is the list of their ``{"results": ...}``.
 """
 
 from __future__ import annotations
@@ -156,6 +157,9 @@ def run(frames: list[dict], predictions: dict[str, list[dict]], hungarian=False,
 if __name__ == "__main__":
     from scipy.optimize import linear_sum_assignment
 
-    doc = json.load(open(sys.argv[1]))
-    res = run(doc["frames"], doc["results"], doc["hungarian"], doc["max_age"], assign=linear_sum_assignment)
-    json.dump({"results": res}, open(sys.argv[2], "w"))
+    with open(sys.argv[1]) as fh:
+        docs = json.load(fh)
+    out = [{"results": run(d["frames"], d["results"], d["hungarian"], d["max_age"], assign=linear_sum_assignment)}
+           for d in docs]
+    with open(sys.argv[2], "w") as fh:
+        json.dump(out, fh)
