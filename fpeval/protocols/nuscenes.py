@@ -66,6 +66,17 @@ class NuScenesProtocol(ScoringProtocol):
             from fpeval.converters.nuscenes_tracking_results import first_box
 
             return f"{first_box(path)} has detection_name, no tracking_id (a detection results file; make tracks with fpeval track)"
+        if dataset.is_fpeval_file(path):
+            try:
+                ds = dataset.load(path)
+            except Exception:
+                return None
+            empty = np.flatnonzero(ds.boxes["track_id"] == "")
+            if len(empty):
+                r = int(empty[0])
+                f = int(np.searchsorted(ds.frame_offsets, r, side="right") - 1)
+                return (f"sample {ds.frame_id[f]} box {r - int(ds.frame_offsets[f])} has no track_id "
+                        "(detections; make tracks with fpeval track)")
         return None
 
     def warm_up(self) -> threading.Thread:
