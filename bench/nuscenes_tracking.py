@@ -28,7 +28,6 @@ import os
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +78,12 @@ def run(cmd: list[str], out: Path) -> dict:
 
 def prepare(args) -> dict[str, Path]:
     from fpeval import dataset
-    from fpeval.synthetic_nuscenes import NuScenesSpec, TrackingResultsSpec, synthetic_tracking_results, write_dataroot
+    from fpeval.synthetic_nuscenes import (
+        NuScenesSpec,
+        TrackingResultsSpec,
+        synthetic_tracking_results,
+        write_dataroot,
+    )
 
     base = args.cache / f"v{args.scenes}-s{args.samples}-a{args.annotations}"
     root = base / "dataroot"

@@ -17,7 +17,6 @@ import math
 import numpy as np
 import pytest
 
-from fpeval import dataset
 from fpeval.converters.nuscenes_tables import convert_tables
 from fpeval.converters.nuscenes_tracking_results import read_tracking_results, tracking_document
 from fpeval.metrics.nuscenes_tracking import evaluate
