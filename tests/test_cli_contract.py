@@ -78,6 +78,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
     from fpeval.converters.nuscenes_results import read_results
 
     dataset.save(read_results(f["nus_results"], ngt), f["nus_pred"])
+    from fpeval.tracking import run as run_tracker
+
+    f["nus_tracks"] = d / "nus_tracks.npz"
+    dataset.save(run_tracker(dataset.load(f["nus_pred"]), gt=ngt), f["nus_tracks"])
     import pickle
 
     f["det3d_pkl"], f["pcdet_pkl"] = d / "prediction.pkl", d / "result.pkl"
@@ -188,6 +192,14 @@ CASES: dict[tuple[str, ...], Case] = {
                               slots=[(["export", "waymo", "{bad}", "-o", "{out}"], ()),
                                      (["export", "waymo", "{nus_pred}", "-o", "{out}"], ())],
                               usage=[["export", "waymo", "{pred}"]]),
+    ("track",): Case(ok=["track", "{nus_pred}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
+                     slots=[(["track", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
+                            (["track", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], ())]),
+    ("export", "nuscenes-tracking"): Case(
+        ok=["export", "nuscenes-tracking", "{nus_tracks}", "--gt", "{nus_gt}", "-o", "{out}", "--json"], out_suffix=".json",
+        slots=[(["export", "nuscenes-tracking", "{bad}", "-o", "{out}"], ()),
+               (["export", "nuscenes-tracking", "{nus_tracks}", "--gt", "{bad}", "-o", "{out}"], ()),
+               (["export", "nuscenes-tracking", "{nus_pred}", "-o", "{out}"], ())]),
     ("export", "nuscenes"): Case(ok=["export", "nuscenes", "{nus_pred}", "--gt", "{nus_gt}", "-o", "{out}", "--json"], out_suffix=".json",
                                  slots=[(["export", "nuscenes", "{bad}", "-o", "{out}"], ()),
                                         (["export", "nuscenes", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], ())]),

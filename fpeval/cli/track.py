@@ -25,8 +25,8 @@ prediction.pkl (the last two need --gt).
 
 Examples:
   fpeval track preds.npz --gt gt.npz -o tracks.npz
-  fpeval export nuscenes-tracking tracks.npz --gt gt.npz -o tracking_results.json
-  fpeval score tracking_results.json gt.npz
+  fpeval export nuscenes-tracking tracks.npz --gt gt.npz -o tracking.json
+  fpeval score tracking.json gt.npz
 """
 
 
