@@ -138,3 +138,20 @@ def test_track_needs_the_gt_for_a_results_json(files, capsys):
     code, _, err = run(capsys, "track", files["tmp"] / "det.json", "-o", files["tmp"] / "x.npz")
     assert code == 1 and "gt" in _one_line(err)
     assert not (files["tmp"] / "x.npz").exists()
+
+
+def test_curves_picture_draws_the_details_curves(files, tmp_path):
+    pytest.importorskip("matplotlib")
+    from fpeval.plots.curves import plot_result
+
+    tmp = files["tmp"]
+    result = fpeval.score(tmp / "trk.json", tmp / "gt.npz")
+    (pic,) = plot_result(result, tmp_path)
+    assert pic.path.name == "nuscenes_tracking.png" and pic.path.stat().st_size > 10_000
+    details = result.raw.details()
+    drawn = pic.drawn["car|mota"]
+    conf = np.asarray(details["car"]["confidence"])
+    first = int(np.flatnonzero(~np.isnan(conf))[0])
+    np.testing.assert_array_equal(drawn["x"], np.asarray(details["car"]["recall_hypo"])[first:])
+    np.testing.assert_array_equal(drawn["y"], np.asarray(details["car"]["mota"])[first:])
+    assert "car|motp" in pic.drawn

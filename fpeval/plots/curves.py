@@ -228,12 +228,59 @@ def nuscenes_summary(summary: Mapping[str, Any], path: str | Path) -> PlotFile:
     return save(fig, path, "nuScenes AP and TP errors per class")
 
 
+# ---- nuScenes tracking ---------------------------------------------------------------------------
+TRACKING_CURVES = ("mota", "motp", "motar", "recall", "ids", "frag", "faf", "tid", "lgd")
+_BOUNDED = ("motar", "recall", "mota")
+_COUNTS = ("mt", "ml", "faf", "tp", "fp", "fn", "ids", "frag")
+
+
+def nuscenes_tracking_curves(details: Mapping[str, Mapping[str, list[float]]], summary: Mapping[str, Any],
+                             path: str | Path, metrics: tuple[str, ...] = TRACKING_CURVES) -> PlotFile:
+    """Each metric against the hypothetical recall of the thresholds, every class in one panel
+    (the devkit's ``recall_metric_curve``: unreached recalls left out, counts on a symlog axis,
+    MOTA / MOTAR / recall on [0, 1]; colours from the config). ``details``: ``--details-out``."""
+    cfg = summary["cfg"]
+    rows, cols = _grid(len(metrics))
+    fig = new_figure(4.2 * cols, 3.4 * rows + 0.6)
+    axes = _subplots(fig, rows, cols).ravel()
+    for ax, metric in zip(axes, metrics, strict=False):
+        for name, md in details.items():
+            conf = np.asarray(md["confidence"], dtype=np.float64)
+            valid = np.flatnonzero(~np.isnan(conf))
+            if not len(valid):
+                continue
+            rec = np.asarray(md["recall_hypo"], dtype=np.float64)[valid[0]:]
+            val = np.asarray(md[metric], dtype=np.float64)[valid[0]:]
+            ax.plot(rec, val, lw=1.5, color=cfg["tracking_colors"].get(name), gid=f"{name}|{metric}",
+                    label=cfg["pretty_tracking_names"].get(name, name))
+        if metric in _COUNTS:
+            ax.set_yscale("symlog")
+        if metric in _BOUNDED:
+            ax.set_ylim(0, 1)
+        elif metric != "motp":
+            ax.set_ylim(bottom=0)
+        ax.axvline(cfg["min_recall"], ls="--", color=(0, 0, 0, 0.35), lw=1)
+        ax.set_xlim(0, 1)
+        ax.set_xlabel("recall")
+        ax.set_ylabel(metric.upper())
+        ax.set_title(f"{metric.upper()} (all classes {summary[metric]:.4g})" if summary.get(metric) is not None
+                     and summary[metric] == summary[metric] else metric.upper(), fontsize=11)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="lower left", fontsize=8)
+    for ax in axes[len(metrics):]:
+        ax.set_visible(False)
+    fig.suptitle(f"nuScenes tracking against recall: AMOTA {summary['amota']:.3f}, AMOTP {summary['amotp']:.3f} "
+                 f"(dashed: min recall {cfg['min_recall']:g})", fontsize=13)
+    return save(fig, path, "nuScenes tracking metrics against recall per class")
+
+
 # ---- one call for a result ------------------------------------------------------------------------
 def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
     """Every curve picture of a :class:`~fpeval.protocols.ScoreResult` into ``directory``.
 
     Waymo: ``waymo_pr.png`` (+ ``waymo_pr_range.png`` with the range breakdown); nuScenes:
-    ``nuscenes_pr.png``, ``nuscenes_tp.png``, ``nuscenes_summary.png``.
+    ``nuscenes_pr.png``, ``nuscenes_tp.png``, ``nuscenes_summary.png``; nuScenes tracking:
+    ``nuscenes_tracking.png``.
     """
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
@@ -248,4 +295,6 @@ def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
         return [nuscenes_pr(details, summary, out / "nuscenes_pr.png"),
                 nuscenes_tp(details, summary, out / "nuscenes_tp.png"),
                 nuscenes_summary(summary, out / "nuscenes_summary.png")]
+    if result.protocol == "nuscenes_tracking":
+        return [nuscenes_tracking_curves(result.raw.details(), result.metrics, out / "nuscenes_tracking.png")]
     raise ValueError(f"no curve pictures for the {result.protocol} protocol")
