@@ -155,3 +155,25 @@ def test_curves_picture_draws_the_details_curves(files, tmp_path):
     np.testing.assert_array_equal(drawn["x"], np.asarray(details["car"]["recall_hypo"])[first:])
     np.testing.assert_array_equal(drawn["y"], np.asarray(details["car"]["mota"])[first:])
     assert "car|motp" in pic.drawn
+
+
+def test_view_shows_track_ids_and_trails(files, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from fpeval import protocols
+    from fpeval.plots.bev import frame_scene
+
+    tmp = files["tmp"]
+    gt = files["gt"]
+    proto = protocols.get("nuscenes_tracking")
+    opts = proto.resolve_options({})
+    pred = proto.load_pred(tmp / "trk.json", gt, opts)
+    scene_rows = np.flatnonzero(gt.frames["scene_name"] == gt.frames["scene_name"][0])
+    last = str(gt.frame_id[scene_rows[np.argmax(gt.frames["timestamp_us"][scene_rows])]])
+    (m,) = proto.match_frames(pred, gt, [last], 0.0, opts)
+    sc = frame_scene(gt, pred, m, proto.name)
+    assert sc.pred_track.tolist() == pred.boxes["track_id"][m.pred_rows].tolist()
+    np.testing.assert_allclose([t[-1] for t in sc.pred_trails], sc.pred_boxes[:, :2], atol=1e-9)
+    assert max(len(t) for t in sc.pred_trails) > 2  # tracks seen in earlier samples of the scene
+    code, out, err = run(capsys, "view", tmp / "gt.npz", tmp / "trk.json", "--frame", last, "-o", tmp_path / "v.png", "--json")
+    assert code == 0, err
+    assert json.loads(out)["protocol"] == "nuscenes_tracking" and (tmp_path / "v.png").stat().st_size > 10_000

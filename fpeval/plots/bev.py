@@ -27,6 +27,7 @@ GT_FILL_ALPHA = 0.25
 PRED_FILL_ALPHA = 0.18
 PRED_STYLES = {"tp": "-", "fp": "--", "ignored": ":"}
 SCORE_CMAP = "Blues"
+TRAIL_COLOUR = "#6a3d9a"  # track ids and their trails
 SCORE_CMAP_RANGE = (0.4, 1.0)  # the pale end of Blues vanishes on white
 POINT_CMAP = "Greys"
 MAX_POINTS = 200_000
@@ -53,6 +54,8 @@ class FrameScene:
     pred_status: np.ndarray
     points: np.ndarray | None
     with_predictions: bool = True
+    pred_track: np.ndarray | None = None
+    pred_trails: list[np.ndarray] | None = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -67,6 +70,46 @@ def _to_ego(ds: Dataset, rows: np.ndarray, to_box: np.ndarray) -> np.ndarray:
     center = ds.center[rows] @ rot.T + trans
     yaw = ds.yaw[rows] + np.arctan2(rot[1, 0], rot[0, 0])
     return np.column_stack([center, ds.size[rows], yaw])
+
+
+TRAIL_FRAMES = 5  # earlier samples of the scene a track's trail goes back
+
+
+def _trails(gt: Dataset, pred: Dataset, match: FrameMatch, to_box: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]] | None:
+    """Track ids of the frame's predictions and their trails: per box the (K, 2) ego-frame centres
+    of the same track in up to :data:`TRAIL_FRAMES` earlier samples of the scene, oldest first,
+    ending at the box. None when the predictions carry no track ids or the scenes are unknown."""
+    tid = pred.boxes["track_id"]
+    if not len(match.pred_rows) or (tid[match.pred_rows] == "").any():
+        return None
+    frames = gt if "scene_name" in gt.frames else pred
+    if "scene_name" not in frames.frames:
+        return None
+    index = frames.frame_index()
+    if match.frame_id not in index:
+        return None
+    here = index[match.frame_id]
+    scene = frames.frames["scene_name"][here]
+    ts = frames.frames["timestamp_us"]
+    earlier = np.flatnonzero((frames.frames["scene_name"] == scene) & (ts < ts[here]))
+    earlier = earlier[np.argsort(ts[earlier], kind="stable")][-TRAIL_FRAMES:]
+    pred_index = pred.frame_index()
+    inv = np.linalg.inv(to_box)
+    ids = tid[match.pred_rows]
+    past: dict[str, list[np.ndarray]] = {str(t): [] for t in ids.tolist()}
+    for f in earlier.tolist():
+        row = pred_index.get(str(frames.frame_id[f]))
+        if row is None:
+            continue
+        sl = pred.frame_boxes(row)
+        for t, c in zip(tid[sl].tolist(), pred.center[sl].tolist(), strict=True):
+            if t in past:
+                past[t].append(np.asarray(c))
+    trails = []
+    for t, r in zip(ids.tolist(), match.pred_rows.tolist(), strict=True):
+        pts = np.array(past[t] + [pred.center[r]]).reshape(-1, 3)
+        trails.append((pts @ inv[:3, :3].T + inv[:3, 3])[:, :2])
+    return ids, trails
 
 
 def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: str,
@@ -90,10 +133,13 @@ def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: 
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) > MAX_POINTS:  # a picture shows no more; a fixed seed keeps pictures stable
             pts = pts[np.random.default_rng(0).choice(len(pts), MAX_POINTS, replace=False)]
+    tracks = _trails(gt, pred, match, to_box) if pred is not None else None
     return FrameScene(frame_id=match.frame_id, protocol=protocol, cutoff=match.cutoff, rule=match.rule,
                       gt_boxes=_to_ego(gt, match.gt_rows, to_box), gt_status=match.gt_status,
                       gt_level=match.gt_level, gt_names=names, pred_boxes=pred_boxes, pred_score=pred_score,
-                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None)
+                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None,
+                      pred_track=None if tracks is None else tracks[0],
+                      pred_trails=None if tracks is None else tracks[1])
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -181,6 +227,14 @@ def draw_scene(ax: Any, scene: FrameScene, extent: float | None = None, compact:
                 ax.add_collection(PolyCollection(corners[sel], facecolors="none", edgecolors=colours[sel], linewidths=lw,
                                                  linestyles=style, zorder=5))
         ax.add_collection(LineCollection(_heading_ticks(boxes), colors=colours, linewidths=lw, zorder=5))
+        if scene.pred_track is not None and scene.pred_trails is not None:
+            trails = [t for t, keep in zip(scene.pred_trails, shown, strict=True) if keep]
+            ax.add_collection(LineCollection([t for t in trails if len(t) > 1], colors=TRAIL_COLOUR, linewidths=lw,
+                                             gid="trails", zorder=5))
+            for (x, y), t in zip(boxes[:, :2].tolist(), scene.pred_track[shown].tolist(), strict=True):
+                if abs(x) < extent and abs(y) < extent:
+                    ax.text(x, y, t, fontsize=5 if compact else 6.5, color=TRAIL_COLOUR, ha="center", va="center",
+                            zorder=7, gid=f"track:{t}")
     ax.tick_params(labelsize=7 if compact else 9)
     return extent
 

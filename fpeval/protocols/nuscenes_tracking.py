@@ -166,6 +166,29 @@ class NuScenesTrackingProtocol(ScoringProtocol):
         ]
 
 
+    # ---- per-frame marks (pictures) ----------------------------------------------------------
+    def _detection_marks(self):
+        from fpeval.protocols.nuscenes import NuScenesProtocol
+
+        return NuScenesProtocol(), {"config": None, "details_out": None, "allow_missing_samples": True, "workers": 0}
+
+    def frame_errors(self, pred: Dataset, gt: Dataset, cutoff: float,
+                     options: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """TP / FP / FN per frame as the detection protocol marks them (centre distance < 2 m,
+        greedy by score): the pictures' view of a frame; the metric itself matches with motmetrics'
+        rules over time (ids carried forward), which no single frame shows."""
+        proto, opts = self._detection_marks()
+        return proto.frame_errors(pred, gt, cutoff, opts)
+
+    def match_frames(self, pred: Dataset, gt: Dataset, frame_ids: list[str], cutoff: float,
+                     options: Mapping[str, Any]) -> list:
+        proto, opts = self._detection_marks()
+        marks = proto.match_frames(pred, gt, frame_ids, cutoff, opts)
+        for m in marks:
+            m.rule += "; track ids and trails of the last samples shown"
+        return marks
+
+
 def _npz_meta(path: Path) -> Meta | None:
     try:
         with np.load(path, allow_pickle=False) as npz:
