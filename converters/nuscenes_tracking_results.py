@@ -190,10 +190,12 @@ def read_tracking_results(path: str | Path, gt: Dataset, allow_missing_samples: 
     track_names = tuple(cfg["tracking_names"])
     class_index = {c: class_names.index(c) for c in track_names}
     s_tok = [b["sample_token"] for b in boxes]
-    for i in range(n):
-        if s_tok[i] != tokens[int(np.searchsorted(starts_a, i, side="right")) - 1]:
-            tok, k = where(i)
-            raise _box_error(path, tok, k, f"'sample_token' is {_show(s_tok[i], 40)}, not its results key")
+    counts_a = np.diff(np.append(starts_a, n)) if tokens else np.zeros(0, dtype=np.int64)
+    expected = [t for t, c in zip(tokens, counts_a.tolist(), strict=True) for _ in range(c)]
+    if s_tok != expected:
+        i = next(i for i in range(n) if s_tok[i] != expected[i])
+        tok, k = where(i)
+        raise _box_error(path, tok, k, f"'sample_token' is {_show(s_tok[i], 40)}, not its results key")
     center = _vec(path, [b["translation"] for b in boxes], 3, "translation", False, where) if n else np.zeros((0, 3))
     wlh = _vec(path, [b["size"] for b in boxes], 3, "size", False, where) if n else np.zeros((0, 3))
     rotation = _vec(path, [b["rotation"] for b in boxes], 4, "rotation", False, where) if n else np.zeros((0, 4))

@@ -36,6 +36,150 @@ from fpeval.lsap import lsap_pairs
 
 
 @njit(cache=True)
+def _filled(cost: np.ndarray) -> np.ndarray:
+    """motmetrics' ``add_expensive_edges``: invalid (NaN) entries -> ``2 * min(G, P) * (max|d| + 1) + 1``."""
+    ng, nk = cost.shape
+    cmax = 0.0
+    for i in range(ng):
+        for j in range(nk):
+            v = cost[i, j]
+            if np.isfinite(v) and abs(v) > cmax:
+                cmax = abs(v)
+    large = float(2 * min(ng, nk)) * (cmax + 1.0) + 1.0
+    fin = np.empty((ng, nk))
+    for i in range(ng):
+        for j in range(nk):
+            v = cost[i, j]
+            fin[i, j] = v if np.isfinite(v) else large
+    return fin
+
+
+@njit(cache=True)
+def _valid_part(cost: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[int, float]:
+    """(number of valid pairs, sum of their costs) of an assignment."""
+    k = 0
+    s = 0.0
+    for t in range(len(rows)):
+        v = cost[rows[t], cols[t]]
+        if np.isfinite(v):
+            k += 1
+            s += v
+    return k, s
+
+
+@njit(cache=True)
+def _find(parent: np.ndarray, a: int) -> int:
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True)
+def assign_valid(cost: np.ndarray) -> np.ndarray:
+    """The valid pairs motmetrics' SciPy solver picks on ``cost`` ((G, P), NaN = may not pair).
+
+    SciPy on the filled matrix returns an assignment whose valid pairs are a maximum-cardinality,
+    then minimum-cost matching of the valid edges (the fill is large enough for that). When that
+    matching is unique it is the union of each connected component's, so components are solved
+    alone (a single row or column: its smallest edge). Where a component's optimum might not be
+    unique (an exactly equal edge for a single row / column, or another matching of the same size
+    within 1e-9 of the cost), the whole matrix is solved instead, as motmetrics does, so the
+    equal-cost choice is SciPy's. Returns (K, 2) int64 [row, col] pairs, rows ascending.
+    """
+    ng, nk = cost.shape
+    parent = np.arange(ng + nk)
+    n_valid = 0
+    for i in range(ng):
+        for j in range(nk):
+            if np.isfinite(cost[i, j]):
+                n_valid += 1
+                a = _find(parent, i)
+                b = _find(parent, ng + j)
+                if a != b:
+                    parent[a] = b
+    out = np.empty((min(ng, nk), 2), dtype=np.int64)
+    if n_valid == 0:
+        return out[:0]
+    root_r = np.empty(ng, dtype=np.int64)
+    root_c = np.empty(nk, dtype=np.int64)
+    for i in range(ng):
+        root_r[i] = _find(parent, i)
+    for j in range(nk):
+        root_c[j] = _find(parent, ng + j)
+    n = 0
+    fallback = False
+    done = np.zeros(ng + nk, dtype=np.bool_)
+    for i0 in range(ng):
+        root = root_r[i0]
+        if done[root]:
+            continue
+        done[root] = True
+        rr = np.flatnonzero(root_r == root)
+        cc = np.flatnonzero(root_c == root)
+        if len(cc) == 0:
+            continue  # a row without valid edges
+        if len(rr) == 1 or len(cc) == 1:
+            bi = -1
+            bj = -1
+            best = np.inf
+            tie = False
+            for a in rr:
+                for b in cc:
+                    v = cost[a, b]
+                    if not np.isfinite(v):
+                        continue
+                    if v < best:
+                        best = v
+                        bi = a
+                        bj = b
+                        tie = False
+                    elif v == best:
+                        tie = True
+            if tie:
+                fallback = True
+                break
+            out[n, 0] = bi
+            out[n, 1] = bj
+            n += 1
+            continue
+        sub = np.empty((len(rr), len(cc)))
+        for a in range(len(rr)):
+            for b in range(len(cc)):
+                sub[a, b] = cost[rr[a], cc[b]]
+        r1, c1 = lsap_pairs(_filled(sub))
+        k1, s1 = _valid_part(sub, r1, c1)
+        for t in range(len(r1)):  # another matching of the same size and (about) the same cost?
+            if not np.isfinite(sub[r1[t], c1[t]]):
+                continue
+            alt = sub.copy()
+            alt[r1[t], c1[t]] = np.nan
+            r2, c2 = lsap_pairs(_filled(alt))
+            k2, s2 = _valid_part(alt, r2, c2)
+            if k2 == k1 and abs(s2 - s1) <= 1e-9 * max(1.0, abs(s1)):
+                fallback = True
+                break
+        if fallback:
+            break
+        for t in range(len(r1)):
+            if np.isfinite(sub[r1[t], c1[t]]):
+                out[n, 0] = rr[r1[t]]
+                out[n, 1] = cc[c1[t]]
+                n += 1
+    if fallback:
+        rows, cols = lsap_pairs(_filled(cost))
+        n = 0
+        for t in range(len(rows)):
+            if np.isfinite(cost[rows[t], cols[t]]):
+                out[n, 0] = rows[t]
+                out[n, 1] = cols[t]
+                n += 1
+        return out[:n]
+    res = out[:n]
+    return res[np.argsort(res[:, 0], kind="mergesort")]
+
+
+@njit(cache=True)
 def match_frames(g_off: np.ndarray, g_obj: np.ndarray, p_off: np.ndarray, p_hyp: np.ndarray, p_score: np.ndarray,
                  p_keep: np.ndarray, d_off: np.ndarray, d_flat: np.ndarray, n_obj: int, n_hyp: int,
                  collect: bool):
@@ -109,46 +253,29 @@ def match_frames(g_off: np.ndarray, g_obj: np.ndarray, p_off: np.ndarray, p_hyp:
                         n_scores += 1
             # 2. the rest at minimum total distance (motmetrics' scipy solver)
             cost = dist.copy()
-            n_valid = 0
-            cmax = 0.0
             for i in range(ng):
                 for j in range(nk):
                     if omask[i] or hmask[j]:
                         cost[i, j] = np.nan
-                    v = cost[i, j]
-                    if np.isfinite(v):
-                        n_valid += 1
-                        if abs(v) > cmax:
-                            cmax = abs(v)
-            if n_valid > 0:
-                r = min(ng, nk)
-                large = float(2 * r) * (cmax + 1.0) + 1.0
-                fin = np.empty((ng, nk))
-                for i in range(ng):
-                    for j in range(nk):
-                        v = cost[i, j]
-                        fin[i, j] = v if np.isfinite(v) else large
-                rows, cols = lsap_pairs(fin)
-                for k in range(len(rows)):
-                    i = rows[k]
-                    j = cols[k]
-                    d = cost[i, j]
-                    if not np.isfinite(d):
-                        continue
-                    o = g_obj[g0 + i]
-                    h = p_hyp[p0 + kept[j]]
-                    if last[o] >= 0 and last[o] != h:
-                        counts[2] += 1
-                    else:
-                        counts[1] += 1
-                        if collect:
-                            scores[n_scores] = p_score[p0 + kept[j]]
-                            n_scores += 1
-                    sum_d += d
-                    omask[i] = True
-                    hmask[j] = True
-                    status[i] = 1
-                    last[o] = h
+            pairs = assign_valid(cost)
+            for k in range(len(pairs)):
+                i = pairs[k, 0]
+                j = pairs[k, 1]
+                d = cost[i, j]
+                o = g_obj[g0 + i]
+                h = p_hyp[p0 + kept[j]]
+                if last[o] >= 0 and last[o] != h:
+                    counts[2] += 1
+                else:
+                    counts[1] += 1
+                    if collect:
+                        scores[n_scores] = p_score[p0 + kept[j]]
+                        n_scores += 1
+                sum_d += d
+                omask[i] = True
+                hmask[j] = True
+                status[i] = 1
+                last[o] = h
         # 3. / 4. misses and false positives
         for i in range(ng):
             if not omask[i]:
