@@ -43,8 +43,9 @@ t = time.perf_counter()
 with open(out, "w") as fh:
     p = subprocess.run(sys.argv[2:], stdout=fh, stderr=subprocess.PIPE, text=True)
 dt = time.perf_counter() - t
-rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
-print(json.dumps({"seconds": dt, "peak_rss": rss, "rc": p.returncode, "stderr": p.stderr[-2000:]}))
+ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"seconds": dt, "cpu": ru.ru_utime + ru.ru_stime, "peak_rss": ru.ru_maxrss * 1024,
+                  "rc": p.returncode, "stderr": p.stderr[-2000:]}))
 """
 
 DEVKIT_EVAL = r"""
@@ -128,6 +129,8 @@ def main() -> None:
     ap.add_argument("--false-tracks", type=float, default=740.0, help="mean spurious tracks per scene")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-devkit", action="store_true")
+    ap.add_argument("--skip-fpeval", action="store_true", help="only the devkit (its figures are saved in the cache)")
+    ap.add_argument("--reuse-devkit", action="store_true", help="the devkit's figures of the last run saved in the cache")
     args = ap.parse_args()
     paths = prepare(args)
     from fpeval import dataset
@@ -141,25 +144,36 @@ def main() -> None:
     fpeval = str(Path(sys.executable).with_name("fpeval"))
     out_dir = paths["gt"].parent
     ours = []
-    for _ in range(args.repeat):
+    for _ in range(0 if args.skip_fpeval else args.repeat):
         r = run([fpeval, "score", str(paths["json"]), str(paths["gt"]), "--json", "-q"], out_dir / "out_fpeval.json")
         ours.append(r)
-        print(f"  fpeval score tracking.json  {r['seconds']:7.2f} s  {r['peak_rss'] / 2**30:5.2f} GB  "
-              f"load {r['load_before']:.1f} -> {r['load_after']:.1f}", flush=True)
-    times = sorted(r["seconds"] for r in ours)
-    print(f"fpeval: min {times[0]:.2f} s, median {statistics.median(times):.2f} s, max {times[-1]:.2f} s")
+        print(f"  fpeval score tracking.json  {r['seconds']:7.2f} s wall  {r['cpu']:7.2f} s CPU  "
+              f"{r['peak_rss'] / 2**30:5.2f} GB  load {r['load_before']:.1f} -> {r['load_after']:.1f}", flush=True)
+    if ours:
+        times = sorted(r["seconds"] for r in ours)
+        cpus = sorted(r["cpu"] for r in ours)
+        print(f"fpeval wall: min {times[0]:.2f} s, median {statistics.median(times):.2f} s, max {times[-1]:.2f} s; "
+              f"CPU: min {cpus[0]:.2f} s, median {statistics.median(cpus):.2f} s, max {cpus[-1]:.2f} s")
+    saved = out_dir / "devkit_run.json"
     if args.skip_devkit:
         return
-    if not ORACLE.exists():
-        raise SystemExit(f"oracle venv missing ({ORACLE}): run scripts/setup_oracles.sh nuscenes-tracking")
-    print("devkit TrackingEval running (long) ...", flush=True)
-    dev = run([str(ORACLE), "-c", DEVKIT_EVAL, str(paths["root"]), str(paths["json"])], out_dir / "out_devkit.json")
-    print(f"  devkit TrackingEval         {dev['seconds']:7.2f} s  {dev['peak_rss'] / 2**30:5.2f} GB  "
-          f"load {dev['load_before']:.1f} -> {dev['load_after']:.1f}")
+    if args.reuse_devkit and saved.exists():
+        dev = json.loads(saved.read_text())
+        print("devkit: the saved run")
+    else:
+        if not ORACLE.exists():
+            raise SystemExit(f"oracle venv missing ({ORACLE}): run scripts/setup_oracles.sh nuscenes-tracking")
+        print("devkit TrackingEval running (long) ...", flush=True)
+        dev = run([str(ORACLE), "-c", DEVKIT_EVAL, str(paths["root"]), str(paths["json"])], out_dir / "out_devkit.json")
+        saved.write_text(json.dumps(dev))
+    print(f"  devkit TrackingEval         {dev['seconds']:7.2f} s wall  {dev['cpu']:7.2f} s CPU  "
+          f"{dev['peak_rss'] / 2**30:5.2f} GB  load {dev['load_before']:.1f} -> {dev['load_after']:.1f}")
     print("  devkit stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in dev["summary"]["stages"].items()))
-    med = statistics.median(times)
-    print(f"ratio devkit / fpeval: {dev['seconds'] / med:.1f}x (median), {dev['seconds'] / times[-1]:.1f}x (slowest), "
-          f"{dev['seconds'] / times[0]:.1f}x (fastest)")
+    if not ours:
+        return
+    med, cmed = statistics.median(times), statistics.median(cpus)
+    print(f"ratio devkit / fpeval, wall: {dev['seconds'] / med:.1f}x (median), {dev['seconds'] / times[-1]:.1f}x "
+          f"(slowest), {dev['seconds'] / times[0]:.1f}x (fastest); CPU: {dev['cpu'] / cmed:.1f}x (median)")
     problems = compare(ours[-1]["summary"], dev["summary"])
     print("metrics: identical within 1e-9" if not problems else "METRIC DIFFERENCES:\n" + "\n".join(problems[:20]))
 

@@ -37,6 +37,7 @@ from fpeval.errors import InputError
 from fpeval.protocol_data import nuscenes_tracking
 
 REQUIRED = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name")
+_NEEDED = frozenset((*REQUIRED, "tracking_score"))
 DEFAULT_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
 SNIFF_BYTES = 1 << 16
 
@@ -84,15 +85,11 @@ def _load(path: Path) -> object:
     kind = filetype.guess(raw[:64])
     if kind not in ("json", "text"):
         raise InputError(str(path), f"not a tracking results JSON ({filetype.DESCRIPTIONS[kind]})")
-    try:
-        import orjson
-
+    for fast in _fast_decoders():
         try:
-            return orjson.loads(raw)
-        except orjson.JSONDecodeError:
-            pass  # NaN tokens and the like: the stdlib parser reads them (or names the problem)
-    except ImportError:
-        pass
+            return fast(raw)
+        except Exception:  # noqa: BLE001 - NaN tokens and the like: the stdlib parser reads them or names the problem
+            break
     try:
         return json.loads(raw)
     except json.JSONDecodeError as exc:
@@ -101,6 +98,24 @@ def _load(path: Path) -> object:
         raise InputError(str(path), f"not UTF-8 text ({exc.reason})") from None
     except RecursionError:
         raise InputError(str(path), "JSON nested too deeply (a results file is an object of box lists)") from None
+
+
+def _fast_decoders() -> list:
+    """The faster JSON parsers installed (fpeval[fast]): orjson, else msgspec; both refuse what the
+    stdlib parser would read differently only by failing, never by another value."""
+    out = []
+    try:
+        import orjson
+
+        out.append(orjson.loads)
+    except ImportError:
+        try:
+            import msgspec
+
+            out.append(msgspec.json.decode)
+        except ImportError:
+            pass
+    return out
 
 
 def _box_error(path: Path, token: str, index: int, problem: str) -> InputError:
@@ -174,7 +189,7 @@ def read_tracking_results(path: str | Path, gt: Dataset, allow_missing_samples: 
 
     n = len(boxes)
     for i, b in enumerate(boxes):
-        if type(b) is not dict or not all(k in b for k in REQUIRED) or "tracking_score" not in b:
+        if type(b) is not dict or not _NEEDED <= b.keys():
             if not isinstance(b, dict):
                 raise _box_error(path, *where(i), "a box must be a JSON object")
             if "tracking_name" not in b and "detection_name" in b:
