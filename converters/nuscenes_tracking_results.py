@@ -219,34 +219,38 @@ def read_tracking_results(path: str | Path, gt: Dataset, allow_missing_samples: 
         raise _box_error(path, *where(int(np.flatnonzero((wlh < 0).any(axis=1))[0])), "'size' must not be negative")
     if n and (rotation == 0).all(axis=1).any():
         raise _box_error(path, *where(int(np.flatnonzero((rotation == 0).all(axis=1))[0])), "'rotation' is the zero quaternion")
-    label = np.empty(n, dtype=np.int16)
-    score = np.empty(n, dtype=np.float64)
-    ids: list[str] = []
-    for i, b in enumerate(boxes):
-        name = b["tracking_name"]
-        c = class_index.get(name) if isinstance(name, str) else None
-        if c is None:
-            raise _box_error(path, *where(i), f"unknown tracking_name {_show(name)} (one of {', '.join(track_names)})")
-        label[i] = c
-        s = b["tracking_score"]
-        if type(s) not in (int, float) or not math.isfinite(s):
-            raise _box_error(path, *where(i), f"'tracking_score' must be a finite number, got {_show(s, 40)}")
-        score[i] = float(s)
-        t = b["tracking_id"]
-        if type(t) is int:
-            t = str(t)
-        elif type(t) is not str or t == "":
-            raise _box_error(path, *where(i), f"'tracking_id' must be a non-empty string, got {_show(t, 40)}")
-        ids.append(t)
+    names = [b["tracking_name"] for b in boxes]
+    try:
+        lab = [class_index.get(x, -1) for x in names]
+    except TypeError:  # an unhashable name (a list...)
+        lab = [class_index.get(x, -1) if isinstance(x, str) else -1 for x in names]
+    label = np.array(lab, dtype=np.int16).reshape(n)
+    if n and (label < 0).any():
+        i = int(np.flatnonzero(label < 0)[0])
+        raise _box_error(path, *where(i), f"unknown tracking_name {_show(names[i])} (one of {', '.join(track_names)})")
+    raw_scores = [b["tracking_score"] for b in boxes]
+    if not set(map(type, raw_scores)) <= {int, float}:
+        i = next(i for i, v in enumerate(raw_scores) if type(v) not in (int, float))
+        raise _box_error(path, *where(i), f"'tracking_score' must be a finite number, got {_show(raw_scores[i], 40)}")
+    score = np.array(raw_scores, dtype=np.float64).reshape(n)
+    if n and not np.isfinite(score).all():
+        i = int(np.flatnonzero(~np.isfinite(score))[0])
+        raise _box_error(path, *where(i), f"'tracking_score' must be a finite number, got {_show(raw_scores[i], 40)}")
+    ids = [b["tracking_id"] for b in boxes]
+    id_types = set(map(type, ids))
+    if not id_types <= {str, int} or (str in id_types and "" in ids):
+        i = next(i for i, v in enumerate(ids) if type(v) not in (str, int) or v == "")
+        raise _box_error(path, *where(i), f"'tracking_id' must be a non-empty string, got {_show(ids[i], 40)}")
+    if int in id_types:
+        ids = [str(v) if type(v) is int else v for v in ids]
+    pts = [b.get("num_pts") for b in boxes]
+    given = np.fromiter((p is not None for p in pts), dtype=bool, count=n)
     num_points = np.full(n, -1, dtype=np.int32)
-    given = np.zeros(n, dtype=bool)
-    for i, b in enumerate(boxes):
-        if "num_pts" in b:
-            p = b["num_pts"]
-            if type(p) not in (int, float) or not math.isfinite(p):
-                raise _box_error(path, *where(i), f"'num_pts' is not an integer: {_show(p, 40)}")
-            num_points[i] = int(p)
-            given[i] = True
+    for i in np.flatnonzero(given).tolist():
+        p = pts[i]
+        if type(p) not in (int, float) or not math.isfinite(p):
+            raise _box_error(path, *where(i), f"'num_pts' is not an integer: {_show(p, 40)}")
+        num_points[i] = int(p)
     frame_rows = [gt_index.get(t, -1) for t in tokens]
     scene = np.array([gt.frames["scene_name"][r] if r >= 0 and "scene_name" in gt.frames else "" for r in frame_rows], dtype=str) if tokens else np.zeros(0, dtype="<U1")
     ts = np.array([gt.frames["timestamp_us"][r] if r >= 0 else 0 for r in frame_rows], dtype=np.int64)

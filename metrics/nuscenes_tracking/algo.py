@@ -15,10 +15,11 @@ predictions of the class is skipped and not counted). In each frame, as ``MOTAcc
 (motmetrics' TRANSFER / ASCEND / MIGRATE events change none of the metrics the devkit reports.)
 From the events, per threshold: ``num_matches`` (MATCH), ``num_switches`` (SWITCH), FP, MISS,
 MOTP = sum of MATCH + SWITCH distances / (MATCH + SWITCH), and per object its frames, tracked
-frames (not MISS), fragmentations (tracked -> missed transitions between its first and last
-tracked frame), TID (frames before its first tracked one x 0.5 s) and LGD (its longest run of
-missed frames, leading and trailing runs included, x 0.5 s); MT / ML count objects tracked in
->= 80% / < 20% of their frames.
+frames (not MISS), fragmentations (tracked -> missed transitions among its own events between its
+first and last tracked one), TID (counted frames from its first frame to its first tracked one
+x 0.5 s) and LGD (its longest run of counted frames without a tracked event, leading and trailing
+runs included, x 0.5 s); MT / ML count objects tracked in >= 80% / < 20% of their frames. (With
+interpolated GT an object is in every counted frame of its span, so these are its own misses.)
 
 Distances are sklearn's ``euclidean_distances`` as the devkit calls it (``-2 x.y + |x|^2 + |y|^2``
 with ``x.y`` from a BLAS matrix product, clipped at 0, square-rooted), computed once per frame and
@@ -200,6 +201,8 @@ def match_frames(g_off: np.ndarray, g_obj: np.ndarray, p_off: np.ndarray, p_hyp:
     run = np.zeros(n_obj, dtype=np.int64)
     lgd = np.zeros(n_obj, dtype=np.int64)
     in_gap = np.zeros(n_obj, dtype=np.bool_)
+    first_f = np.full(n_obj, -1, dtype=np.int64)
+    last_f = np.full(n_obj, -1, dtype=np.int64)
     counts = np.zeros(6, dtype=np.int64)
     sum_d = 0.0
     scores = np.empty(len(p_hyp) if collect else 0)
@@ -283,20 +286,29 @@ def match_frames(g_off: np.ndarray, g_obj: np.ndarray, p_off: np.ndarray, p_hyp:
         for j in range(nk):
             if not hmask[j]:
                 counts[3] += 1
-        # per-object event sequences
+        # per-object event sequences (frame ids: the counted frames; the devkit's TID and LGD
+        # count frames between an object's events too, FRAG only its own events)
+        fid = counts[0] - 1
         for i in range(ng):
             o = g_obj[g0 + i]
             freq[o] += 1
+            absent = 0 if first_f[o] < 0 else fid - last_f[o] - 1
+            if first_f[o] < 0:
+                first_f[o] = fid
+            last_f[o] = fid
             if status[i] == 1:
                 if tracked[o] == 0:
-                    tid[o] = freq[o] - 1
+                    tid[o] = fid - first_f[o]
                 if in_gap[o]:
                     frag[o] += 1
                     in_gap[o] = False
                 tracked[o] += 1
+                run[o] += absent
+                if run[o] > lgd[o]:
+                    lgd[o] = run[o]
                 run[o] = 0
             else:
-                run[o] += 1
+                run[o] += absent + 1
                 if run[o] > lgd[o]:
                     lgd[o] = run[o]
                 if tracked[o] > 0:
