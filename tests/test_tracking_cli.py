@@ -177,3 +177,31 @@ def test_view_shows_track_ids_and_trails(files, tmp_path, capsys):
     code, out, err = run(capsys, "view", tmp / "gt.npz", tmp / "trk.json", "--frame", last, "-o", tmp_path / "v.png", "--json")
     assert code == 0, err
     assert json.loads(out)["protocol"] == "nuscenes_tracking" and (tmp_path / "v.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_infer_track_score_end_to_end(tmp_path, capsys):
+    """fpeval infer (NumPy model, tiny config, random weights) on a generated dataroot with points
+    -> fpeval track -> export nuscenes-tracking -> score: every step through the CLI."""
+    from fpeval.demo.model import seeded_weights
+    from fpeval.model.config import load_config
+    from fpeval.model.weights_npz import export_fused
+
+    write_dataroot(tmp_path / "root", NuScenesSpec(version="v1.0-trainval", scenes={"val": 1}, samples_per_scene=4,
+                                                   annotations_per_sample=10, seed=8, write_points=True))
+    dataset.save(convert_tables(tmp_path / "root", "v1.0-trainval", "val"), tmp_path / "gt.npz")
+    cfg = load_config("tiny")
+    export_fused(tmp_path / "model.npz", seeded_weights(cfg), cfg)
+    steps = [
+        ("infer", "--numpy", "--weights", tmp_path / "model.npz", "--dataset", tmp_path / "gt.npz", "--dataroot",
+         tmp_path / "root", "-o", tmp_path / "preds.npz", "-q"),
+        ("track", tmp_path / "preds.npz", "--gt", tmp_path / "gt.npz", "-o", tmp_path / "tracks.npz", "-q"),
+        ("export", "nuscenes-tracking", tmp_path / "tracks.npz", "--gt", tmp_path / "gt.npz", "-o", tmp_path / "t.json", "-q"),
+        ("score", tmp_path / "t.json", tmp_path / "gt.npz", "--json", "-q"),
+    ]
+    for step in steps:
+        code, out, err = run(capsys, *step)
+        assert code == 0, f"{step[0]}: {err}"
+    doc = json.loads(out)
+    assert set(doc["label_metrics"]["amota"]) == {"bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck"}
+    assert dataset.load(tmp_path / "tracks.npz").meta.extra["tracking"]["tracker"] == "nuscenes"

@@ -16,12 +16,14 @@ from fpeval.demo.nuscenes import step_nuscenes  # nuScenes metric
 from fpeval.demo.nuscenes_convert import step_nuscenes_convert  # nuScenes tables -> npz
 from fpeval.demo.pictures import step_pictures  # curves, a frame, the HTML report (fpeval[plot])
 from fpeval.demo.section import DemoSection, DemoStep
+from fpeval.demo.tracking import step_tracking  # nuScenes tracker + tracking metric
 from fpeval.demo.waymo import step_waymo  # Waymo metric
 
-STEPS: list[DemoStep] = [step_format, step_waymo, step_nuscenes_convert, step_nuscenes, step_pictures, step_model]
+STEPS: list[DemoStep] = [step_format, step_waymo, step_nuscenes_convert, step_nuscenes, step_tracking, step_pictures,
+                         step_model]
 
 __all__ = ["STEPS", "DemoSection", "DemoStep", "run_demo", "step_format", "step_model", "step_nuscenes",
-           "step_nuscenes_convert", "step_pictures", "step_waymo"]
+           "step_nuscenes_convert", "step_pictures", "step_tracking", "step_waymo"]
 
 
 def run_demo(workdir: Path, steps: list[DemoStep] | None = None, on_step: Callable[[DemoSection], None] | None = None) -> list[DemoSection]:
