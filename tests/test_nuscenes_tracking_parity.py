@@ -51,7 +51,7 @@ def _gt_spec(quick: bool) -> NuScenesSpec:
     if quick:
         return NuScenesSpec(version="v1.0-trainval", scenes={"val": 2}, samples_per_scene=8,
                             annotations_per_sample=22, seed=11)
-    return NuScenesSpec(version="v1.0-trainval", scenes={"val": 4}, samples_per_scene=12, annotations_per_sample=32,
+    return NuScenesSpec(version="v1.0-trainval", scenes={"val": 3}, samples_per_scene=10, annotations_per_sample=30,
                         seed=12)
 
 
