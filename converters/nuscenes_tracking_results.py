@@ -40,16 +40,29 @@ REQUIRED = ("sample_token", "translation", "size", "rotation", "velocity", "trac
 _NEEDED = frozenset((*REQUIRED, "tracking_score"))
 DEFAULT_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
 SNIFF_BYTES = 1 << 16
+SNIFF_MAX_BYTES = 1 << 24
 
 
 def sniff(path: str | Path) -> str | None:
     """``"tracking"`` / ``"detection"`` for a nuScenes results JSON by its first box's field
-    names (read from the file's first 64 KiB), None when neither occurs there."""
+    names (read 64 KiB at a time, at most 16 MiB), None when neither occurs there."""
     try:
         with open(path, "rb") as fh:
-            head = fh.read(SNIFF_BYTES)
+            head = b""
+            while len(head) < SNIFF_MAX_BYTES:  # samples without boxes may come first: read on
+                chunk = fh.read(SNIFF_BYTES)
+                if not chunk:
+                    break
+                head += chunk
+                kind = _kind_of(head)
+                if kind is not None:
+                    return kind
     except OSError:
         return None
+    return None
+
+
+def _kind_of(head: bytes) -> str | None:
     positions = {k: head.find(k) for k in (b'"tracking_name"', b'"tracking_id"', b'"detection_name"')}
     track = min((p for k, p in positions.items() if k != b'"detection_name"' and p >= 0), default=-1)
     det = positions[b'"detection_name"']
