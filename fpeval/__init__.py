@@ -40,6 +40,14 @@ if TYPE_CHECKING:
     )
 
 
+def register_datasets() -> None:
+    """Register every protocol's ``meta.dataset`` names and columns into :mod:`fpeval.dataset`
+    (which asks for them on first need: a leaf imports no protocol, the package root connects them)."""
+    from fpeval import protocols
+
+    protocols.register_datasets()
+
+
 def __getattr__(name: str) -> Any:
     if name in _API:
         from fpeval import api

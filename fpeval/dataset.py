@@ -36,7 +36,6 @@ from fpeval.errors import FormatError, InputError
 
 FORMAT_VERSION = 1
 KINDS = ("gt", "pred")
-DATASETS = ("waymo", "nuscenes", "custom")
 BOX_FRAMES = ("global", "ego", "lidar")
 
 
@@ -63,10 +62,7 @@ FRAME_COLUMNS: dict[str, Column] = {
     "ego_pose": Column("float64", (4, 4), _EYE, "ego -> global transform"),
     "lidar_to_ego": Column("float64", (4, 4), _EYE, "lidar -> ego transform (calibration)"),
     "lidar_path": Column("U", (), "", "path of the key-frame point cloud, relative to a dataroot"),
-    "context_name": Column("U", (), "", "Waymo segment context name", required=False),
-    "scene_name": Column("U", (), "", "nuScenes scene name", required=False),
-    "source_file": Column("U", (), "", "Waymo .tfrecord: file name of the segment holding the frame's record (relative to --dataroot)", required=False),
-    "record_offset": Column("int64", (), -1, "Waymo .tfrecord: byte offset of the frame's record (its TFRecord header) in source_file; -1 = unknown", required=False),
+    # + the optional columns of each protocol's DatasetSpec (register_dataset)
 }
 
 SWEEP_COLUMNS: dict[str, Column] = {
@@ -88,10 +84,6 @@ BOX_COLUMNS: dict[str, Column] = {
     "attribute": Column("int16", (), -1, "index into meta.attribute_names; -1 = none"),
     "track_id": Column("U", (), "", "object / instance id; '' = unknown"),
     "rotation": Column("float64", (4,), np.nan, "source quaternion w, x, y, z (nuScenes, kept verbatim for lossless export)", required=False),
-    "overlap_nlz": Column("bool", (), False, "Waymo prediction overlaps a no-label zone", required=False),
-    "in_bike_rack": Column("bool", (), False, "nuScenes: centre inside a bicycle rack of its sample", required=False),
-    "num_points_given": Column("bool", (), True, "nuScenes predictions: whether num_pts was present in the results JSON", required=False),
-    "source_index": Column("int64", (), -1, "Waymo .bin: 0-based position of the object in the source file(s) given, in order; export writes boxes in this order, so .bin -> .npz -> .bin keeps the file's object order", required=False),
 }
 
 RACK_COLUMNS: dict[str, Column] = {
@@ -99,6 +91,73 @@ RACK_COLUMNS: dict[str, Column] = {
     "rack_size": Column("float64", (3,), None, "bike-rack length, width, height"),
     "rack_rotation": Column("float64", (4,), None, "bike-rack quaternion w, x, y, z"),
 }
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """One ``meta.dataset`` name and what the format holds for it, declared by its protocol
+    (:attr:`fpeval.protocols.base.ScoringProtocol.datasets`) and registered here.
+
+    * ``frame_columns`` / ``box_columns``: optional columns the dataset's converters write
+      (``required=False`` :class:`Column` s), added to the schema for every file.
+    * ``scores_in_unit_interval``: prediction scores must lie in [0, 1] (Waymo: metrics.proto
+      scores are probabilities).
+    * ``points_frame``: the frame a split's point files (``lidar_path``) are in, ``"lidar"``
+      (moved by ``lidar_to_ego``) or ``"ego"`` (Det3D's Waymo files: the vehicle frame).
+    """
+
+    name: str
+    frame_columns: Mapping[str, Column] = field(default_factory=dict)
+    box_columns: Mapping[str, Column] = field(default_factory=dict)
+    scores_in_unit_interval: bool = False
+    points_frame: str = "lidar"
+
+
+#: ``meta.dataset`` of files no protocol owns (e.g. ``fpeval infer --points``)
+CUSTOM = DatasetSpec("custom")
+_SPECS: dict[str, DatasetSpec] = {CUSTOM.name: CUSTOM}
+_DISCOVERED = [False]
+
+
+def register_dataset(spec: DatasetSpec) -> None:
+    """Add a ``meta.dataset`` name and its extra columns to the format. Called by
+    :func:`fpeval.protocols.register_datasets` for every protocol; registering the same spec
+    twice is a no-op, a different spec under a known name or column a ``ValueError``."""
+    old = _SPECS.get(spec.name)
+    if old is not None and old != spec:
+        raise ValueError(f"dataset '{spec.name}' is registered twice with different specs")
+    for table, extra in (("frame", spec.frame_columns), ("box", spec.box_columns)):
+        schema = TABLE_COLUMNS[table]
+        for name, col in extra.items():
+            if col.required:
+                raise ValueError(f"dataset '{spec.name}': extra {table} column '{name}' must be optional (required=False)")
+            if name in schema and schema[name] != col:
+                raise ValueError(f"dataset '{spec.name}': {table} column '{name}' is already declared differently")
+            schema[name] = col
+    _SPECS[spec.name] = spec
+
+
+def _discover() -> None:
+    """Register every protocol's datasets once, on the first question about them. The names
+    come from the protocol registry; the package root wires it in (a leaf imports no protocol)."""
+    if not _DISCOVERED[0]:
+        _DISCOVERED[0] = True
+        import fpeval
+
+        fpeval.register_datasets()
+
+
+def dataset_names() -> tuple[str, ...]:
+    """Every ``meta.dataset`` value the format accepts: the protocols' and ``custom``."""
+    _discover()
+    return tuple(_SPECS)
+
+
+def spec(name: str) -> DatasetSpec:
+    """The :class:`DatasetSpec` of ``name`` (``custom``'s for a name no protocol registered)."""
+    _discover()
+    return _SPECS.get(name, CUSTOM)
+
 
 # ---- value bounds (docs/format.md "Value rules"): what no real file holds ---------------------
 #: a rotation block R of a pose is orthonormal when max |R^T R - I| <= this (and det R > 0)
@@ -117,15 +176,17 @@ MAX_CENTER_DISTANCE_M = 1000.0
 MAX_ABS_YAW = 1e3
 #: timestamp_us lies in [0, MAX_TIMESTAMP_US]: 2100-01-01T00:00:00Z in microseconds since the epoch
 MAX_TIMESTAMP_US = 4_102_444_800_000_000
-#: datasets whose scores lie in [0, 1] (Waymo: metrics.proto scores are probabilities; the
-#: nuScenes devkit takes any finite score and fpeval keeps its documented choice: a missing
-#: detection_score reads as -1.0, see docs/nuscenes_metrics.md)
-SCORE_IN_UNIT_INTERVAL = ("waymo",)
 #: string columns in which control characters (U+0000-U+001F, U+007F-U+009F) are refused
 ID_COLUMNS = ("frame_id", "context_name", "scene_name", "track_id", "lidar_path", "sweep_path")
 
 OFFSET_NAMES = {"box": "frame_offsets", "sweep": "sweep_offsets", "rack": "rack_offsets"}
 TABLE_COLUMNS = {"frame": FRAME_COLUMNS, "sweep": SWEEP_COLUMNS, "box": BOX_COLUMNS, "rack": RACK_COLUMNS}
+
+
+def _tables() -> dict[str, dict[str, Column]]:
+    """:data:`TABLE_COLUMNS` with every protocol's extra columns registered."""
+    _discover()
+    return TABLE_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -285,7 +346,7 @@ def _fill_column(name: str, col: Column, n: int) -> np.ndarray:
 
 
 def _complete(table: str, given: Mapping[str, object], n: int) -> dict[str, np.ndarray]:
-    schema = TABLE_COLUMNS[table]
+    schema = _tables()[table]
     unknown = sorted(set(given) - set(schema))
     if unknown:
         raise ValueError(f"unknown {table} column '{unknown[0]}'")
@@ -351,7 +412,7 @@ def make_dataset(
             offsets = np.zeros(n_frames + 1, dtype=np.int64)
         offsets = np.asarray(offsets, dtype=np.int64)
         given = dict(given or {})
-        schema = TABLE_COLUMNS[table]
+        schema = _tables()[table]
         if int(offsets[-1]) == 0:
             for name, col in schema.items():
                 if col.required and name not in given:
@@ -396,7 +457,7 @@ def _check_offsets(path: str | None, name: str, offsets: np.ndarray, n_frames: i
 
 
 def _check_table(path: str | None, table: str, cols: Mapping[str, np.ndarray], n: int) -> None:
-    schema = TABLE_COLUMNS[table]
+    schema = _tables()[table]
     for name, col in schema.items():
         if name not in cols:
             if col.required:
@@ -425,7 +486,7 @@ def validate(ds: Dataset, path: str | None = None) -> None:
     m = ds.meta
     if m.format_version != FORMAT_VERSION:
         raise FormatError(path, f"format_version {m.format_version} is not supported (expected {FORMAT_VERSION})", field="meta")
-    for key, value, allowed in (("kind", m.kind, KINDS), ("dataset", m.dataset, DATASETS), ("box_frame", m.box_frame, BOX_FRAMES)):
+    for key, value, allowed in (("kind", m.kind, KINDS), ("dataset", m.dataset, dataset_names()), ("box_frame", m.box_frame, BOX_FRAMES)):
         if value not in allowed:
             raise FormatError(path, f"{key} '{value}' is not one of {', '.join(allowed)}", field="meta")
     if len(set(m.class_names)) != len(m.class_names) or not m.class_names:
@@ -434,7 +495,7 @@ def validate(ds: Dataset, path: str | None = None) -> None:
     n_frames = len(ds.frames.get("frame_id", ()))
     _check_table(path, "frame", ds.frames, n_frames)
     for table, offsets, cols in (("box", ds.frame_offsets, ds.boxes), ("sweep", ds.sweep_offsets, ds.sweeps), ("rack", ds.rack_offsets, ds.racks)):
-        first = next(iter(TABLE_COLUMNS[table]))
+        first = next(iter(_tables()[table]))
         if first not in cols and (n_frames or cols):
             raise FormatError(path, "missing array", field=first)
         n_rows = len(cols[first]) if first in cols else 0
@@ -500,11 +561,12 @@ def validate(ds: Dataset, path: str | None = None) -> None:
         if bad.any():
             raise FormatError(path, "prediction score is not finite", field="score", row=_first_bad(bad))
     bad = np.isinf(score)
-    if m.dataset in SCORE_IN_UNIT_INTERVAL:
+    unit = spec(m.dataset).scores_in_unit_interval
+    if unit:
         bad |= (score < 0) | (score > 1)
     if bad.any():
         row = _first_bad(bad)
-        bound = "outside [0, 1]" if m.dataset in SCORE_IN_UNIT_INTERVAL else "infinite"
+        bound = "outside [0, 1]" if unit else "infinite"
         raise FormatError(path, f"score {float(score[row])!r} is {bound}", field="score", row=row)
     for name in ("num_points", "num_radar_points"):
         bad = b[name] < -1
@@ -685,7 +747,7 @@ def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
     except InputError as exc:  # not a zip of arrays at all: same message, the format's error type
         raise FormatError(exc.path, exc.problem) from None
     with npz:
-        optional = {n for cols in TABLE_COLUMNS.values() for n, c in cols.items() if not c.required}
+        optional = {n for cols in _tables().values() for n, c in cols.items() if not c.required}
         skipped = set(skip_optional) & optional
         names = [n for n in npz.files if n not in skipped]  # file order: a re-save gives the same bytes
         if "meta" not in names:
@@ -703,9 +765,9 @@ def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
 
 def from_members(meta: Meta, arrays: Mapping[str, np.ndarray], p: str) -> Dataset:
     """A validated dataset from the non-meta arrays of an fpeval file, by their on-disk names."""
-    tables: dict[str, dict[str, np.ndarray]] = {t: {} for t in TABLE_COLUMNS}
+    tables: dict[str, dict[str, np.ndarray]] = {t: {} for t in _tables()}
     offsets: dict[str, np.ndarray] = {}
-    owner = {name: t for t, cols in TABLE_COLUMNS.items() for name in cols}
+    owner = {name: t for t, cols in _tables().items() for name in cols}
     offset_owner = {v: k for k, v in OFFSET_NAMES.items()}
     for name, arr in arrays.items():
         if name in offset_owner:

@@ -1,9 +1,12 @@
-"""The scoring protocols and how an input is matched to one.
+"""The protocols and how an input is matched to one.
 
 :data:`REGISTRY` names each protocol's class as ``"module:Class"``, imported on first use (so
 ``fpeval --help`` does not import every metric). Adding a protocol is one module with one
-:class:`~fpeval.protocols.base.ScoringProtocol` subclass and one entry here; third-party
-packages can add theirs through the ``fpeval.protocols`` entry-point group instead.
+:class:`~fpeval.protocols.base.ScoringProtocol` subclass and one entry here; a third-party
+package adds its own through the ``fpeval.protocols`` entry-point group, and a script or test
+through :func:`register`. Everything else (the .npz format's dataset names and columns, the
+sniffer, ``read`` / ``convert`` / ``export``, the CLI verbs and flags, warm-up, pictures) asks
+the registered protocols.
 """
 
 from __future__ import annotations
@@ -30,13 +33,17 @@ from fpeval.protocols.base import (
 
 __all__ = [
     "COMMON_OPTIONS", "REGISTRY", "OptionSpec", "ReportTable", "ScoreResult", "ScoringProtocol",
-    "detect", "get", "names",
+    "all_protocols", "detect", "for_dataset", "get", "names", "register", "register_datasets",
 ]
 
 REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
 }
+
+
+#: Protocols added at run time by :func:`register` (after the built-in ones and plug-ins).
+_ADDED: dict[str, str] = {}
 
 
 @cache
@@ -47,18 +54,62 @@ def _entry_points() -> dict[str, str]:
 
 
 def names() -> list[str]:
-    """Every protocol name: the built-in ones, then those of installed plug-ins."""
-    return [*REGISTRY, *_entry_points()]
+    """Every protocol name: the built-in ones, those of installed plug-ins, then registered ones."""
+    return list(dict.fromkeys([*REGISTRY, *_entry_points(), *_ADDED]))
+
+
+def _target(name: str) -> str | None:
+    return REGISTRY.get(name) or _entry_points().get(name) or _ADDED.get(name)
 
 
 @cache
 def get(name: str) -> ScoringProtocol:
     """The protocol called ``name``; ``InputError`` listing the known ones otherwise."""
-    target = REGISTRY.get(name) or _entry_points().get(name)
+    target = _target(name)
     if target is None:
         raise InputError(None, f"unknown protocol '{name}' (known: {', '.join(names())})")
     module, _, attr = target.partition(":")
     return getattr(importlib.import_module(module), attr)()
+
+
+def all_protocols() -> list[ScoringProtocol]:
+    """Every registered protocol, imported (their modules are light: metric code loads lazily)."""
+    return [get(name) for name in names()]
+
+
+def register(name: str, target: str) -> ScoringProtocol:
+    """Add the protocol ``"module:Class"`` as ``name`` at run time (the registry line, for a
+    script or a test); its datasets are registered into :mod:`fpeval.dataset` at once."""
+    if _target(name) not in (None, target):
+        raise ValueError(f"protocol '{name}' is already registered as {_target(name)}")
+    _ADDED[name] = target
+    proto = get(name)
+    if proto.name != name:
+        raise ValueError(f"{target} calls itself '{proto.name}', registered as '{name}'")
+    _register_specs(proto)
+    from fpeval.protocols import sniff
+
+    sniff.forget()
+    return proto
+
+
+def _register_specs(proto: ScoringProtocol) -> None:
+    for spec in proto.dataset_specs():
+        dataset.register_dataset(spec)
+
+
+def register_datasets() -> None:
+    """Every protocol's :class:`~fpeval.dataset.DatasetSpec` into :mod:`fpeval.dataset`."""
+    for proto in all_protocols():
+        _register_specs(proto)
+
+
+def for_dataset(name: str, source: str | None = None) -> ScoringProtocol:
+    """The protocol whose :attr:`~ScoringProtocol.datasets` hold ``meta.dataset`` ``name``."""
+    for proto in all_protocols():
+        if name in proto.dataset_names():
+            return proto
+    raise InputError(source, f"no protocol for dataset '{name}' (known: {', '.join(names())})", field="meta.dataset")
 
 
 def _dataset_name(source: Source) -> str | None:
@@ -91,16 +142,21 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
         raise InputError(str(source), f"is a directory, expected a {label} file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
-        for name in names():
-            if ds_name in get(name).datasets:
-                return get(name)
+        for proto in all_protocols():
+            if ds_name in proto.dataset_names():
+                return proto
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
-        claimants = [get(name) for name in names() if get(name).claims(Path(source), role)]
-        if len(claimants) == 1:
-            return claimants[0]
-        # several (a framework's prediction pickle): the ground truth's protocol decides
+        from fpeval.protocols.sniff import sniff
+
+        found = sniff(Path(source))
+        if found.protocol is not None:
+            if role not in found.roles:
+                what = "predictions" if role == "gt" else "ground truth"
+                raise InputError(str(source), f"is {found.description}: it holds {what} only")
+            return get(found.protocol)
+        # a generic kind (a framework's prediction pickle): the ground truth's protocol decides
     return None
 
 
@@ -108,6 +164,12 @@ def _label(source: Source, role: str) -> str:
     if isinstance(source, (str, Path)):
         return str(source)
     return "<predictions>" if role == "pred" else "<ground truth>"
+
+
+def _kinds_text(role: str) -> str:
+    """The protocols' own file kinds holding ``role``, for messages."""
+    kinds = [k.description for p in all_protocols() for k in p.file_kinds if role in k.roles]
+    return ", ".join(kinds) or "no other file"
 
 
 def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
@@ -121,13 +183,16 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
                 raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
-        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin")
+        raise InputError(_label(gt, "gt"), f"cannot tell the dataset: expected an fpeval .npz or {_kinds_text('gt')}")
     if pred_proto is None:
         if isinstance(preds, Mapping):
             return gt_proto  # per-box predictions are scored by the GT's protocol
-        if isinstance(preds, (str, Path)) and gt_proto.claims(Path(preds), "pred"):
-            return gt_proto  # a format several protocols read (Det3D / OpenPCDet pickles)
-        raise InputError(_label(preds, "pred"), "cannot tell the dataset: expected .npz, Waymo .bin, nuScenes results .json or a Det3D / OpenPCDet .pkl")
+        if isinstance(preds, (str, Path)):
+            from fpeval.protocols.sniff import sniff
+
+            if sniff(Path(preds)).kind == "prediction_pickle":
+                return gt_proto  # a format every protocol reads against its GT (Det3D / OpenPCDet pickles)
+        raise InputError(_label(preds, "pred"), f"cannot tell the dataset: expected .npz, {_kinds_text('pred')} or a Det3D / OpenPCDet .pkl")
     if gt_proto is not pred_proto:
         raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")
     return gt_proto

@@ -11,7 +11,7 @@ import numpy as np
 
 from fpeval import dataset
 from fpeval.atomic import atomic_output
-from fpeval.dataset import Dataset
+from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError
 from fpeval.jsonio import dumps_strict
 from fpeval.protocols.base import (
@@ -35,10 +35,24 @@ def _fmt(value: float, digits: int) -> str:
     return "nan" if value != value else f"{value:.{digits}f}"
 
 
+NUSCENES = DatasetSpec(
+    "nuscenes",
+    frame_columns={"scene_name": Column("U", (), "", "nuScenes scene name", required=False)},
+    box_columns={
+        "in_bike_rack": Column("bool", (), False, "nuScenes: centre inside a bicycle rack of its sample", required=False),
+        "num_points_given": Column("bool", (), True, "nuScenes predictions: whether num_pts was present in the results JSON", required=False),
+    },
+    # the devkit takes any finite score; a missing detection_score reads as -1.0 (docs/nuscenes_metrics.md)
+    scores_in_unit_interval=False,
+    points_frame="lidar",
+)
+
+
 class NuScenesProtocol(ScoringProtocol):
     name = "nuscenes"
     title = "nuScenes detection (mAP, TP errors, NDS; devkit 1.2.0 rules)"
-    datasets = ("nuscenes",)
+    short_title = "nuScenes"
+    datasets = (NUSCENES,)
     options = (
         OptionSpec("config", Path, None, "A detection config JSON (default: detection_cvpr_2019).",
                    metavar="PATH"),

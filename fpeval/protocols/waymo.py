@@ -10,7 +10,7 @@ import numpy as np
 
 from fpeval import dataset
 from fpeval.atomic import atomic_output
-from fpeval.dataset import Dataset
+from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError, MissingExtraError
 from fpeval.protocols.base import (
     FrameMatch,
@@ -64,10 +64,27 @@ def _percent_table(title: str, table: Mapping[str, Any]) -> ReportTable:
     return ReportTable(title, columns, rows)
 
 
+WAYMO = DatasetSpec(
+    "waymo",
+    frame_columns={
+        "context_name": Column("U", (), "", "Waymo segment context name", required=False),
+        "source_file": Column("U", (), "", "Waymo .tfrecord: file name of the segment holding the frame's record (relative to --dataroot)", required=False),
+        "record_offset": Column("int64", (), -1, "Waymo .tfrecord: byte offset of the frame's record (its TFRecord header) in source_file; -1 = unknown", required=False),
+    },
+    box_columns={
+        "overlap_nlz": Column("bool", (), False, "Waymo prediction overlaps a no-label zone", required=False),
+        "source_index": Column("int64", (), -1, "Waymo .bin: 0-based position of the object in the source file(s) given, in order; export writes boxes in this order, so .bin -> .npz -> .bin keeps the file's object order", required=False),
+    },
+    scores_in_unit_interval=True,  # metrics.proto scores are probabilities
+    points_frame="ego",  # Det3D's and fpeval's Waymo point files are in the vehicle frame
+)
+
+
 class WaymoProtocol(ScoringProtocol):
     name = "waymo"
     title = "Waymo Open Dataset 3D detection (AP / APH, LEVEL_1 / LEVEL_2)"
-    datasets = ("waymo",)
+    short_title = "Waymo"
+    datasets = (WAYMO,)
     options = (
         OptionSpec("breakdown", str, "none", "Also report the official range shards [0,30), [30,50), [50,inf).",
                    choices=("none", "range")),
