@@ -113,11 +113,53 @@ def scan_fields(buf: bytes | bytearray, pos: int, end: int | None = None) -> Ite
         pos = p
 
 
-def payload_start(buf: bytes | bytearray | memoryview, start: int) -> int:
-    """Offset of the payload of the length-delimited field whose tag starts at ``start``."""
-    _, p = _varint(buf, start)
-    _, p = _varint(buf, p)
-    return p
+#: Objects: repeated Object objects = 1; no_label_zone_objects = 2
+_OBJECTS_TOP_FIELDS = (1, 2)
+_OBJECTS_CHECK_RECORDS = 1000
+_SNIFF_FIELDS_BYTES = 1 << 20
+
+
+def _fields_parse(buf: bytes) -> bool:
+    """Whether ``buf`` is exactly a sequence of well-formed protobuf fields."""
+    try:
+        end = 0
+        for _, _, _, stop in scan_fields(buf, 0):
+            end = stop
+    except ValueError:
+        return False
+    return end == len(buf)
+
+
+def looks_like_objects(path: str | Path, size: int | None = None) -> bool:
+    """Sniff: a Waymo Objects .bin. Top-level length-delimited records of the Objects fields
+    tile the file exactly (checked for the first 1000 records, or to the end of a smaller
+    file), and the first parses as protobuf fields. Raw float32 points pass this by chance with
+    negligible probability (a point .bin is only recognised by its size, a much weaker test,
+    so this one runs first and wins)."""
+    size = Path(path).stat().st_size if size is None else size
+    with open(path, "rb") as handle:
+        pos = 0
+        for record in range(_OBJECTS_CHECK_RECORDS):
+            if pos == size:
+                return record > 0
+            handle.seek(pos)
+            head = handle.read(20)
+            try:
+                tag, p = _varint(head, 0)
+                length, start = _varint(head, p)
+            except (_Incomplete, ValueError):
+                return False
+            if tag & 7 != _WIRE_LEN or tag >> 3 not in _OBJECTS_TOP_FIELDS:
+                return False
+            end = pos + start + length
+            if end > size:
+                return False
+            if record == 0 and length <= _SNIFF_FIELDS_BYTES:
+                handle.seek(pos + start)
+                if not _fields_parse(handle.read(length)):
+                    return False
+            pos = end
+        return True
 
 
 class ObjectsStats:

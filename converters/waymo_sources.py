@@ -1,12 +1,13 @@
 """Which Waymo source a path is, and one entry point that reads any of them.
 
 * a v2 folder: holds ``lidar_box/`` (or is ``lidar_box/``) -> :mod:`fpeval.converters.waymo_parquet`
-* ``.tfrecord`` files (name contains ``.tfrecord``, or a valid TFRecord header), or folders of
-  them -> :mod:`fpeval.converters.waymo_tfrecord`
-* Objects ``.bin`` files (anything else that is a file), or folders of ``*.bin`` shards ->
-  :mod:`fpeval.converters.waymo_objects`
+* ``.tfrecord`` files, or folders of them -> :mod:`fpeval.converters.waymo_tfrecord`
+* Objects ``.bin`` files, or folders of ``*.bin`` shards -> :mod:`fpeval.converters.waymo_objects`
 
-All sources given at once must be of one type.
+The type is decided by content (:mod:`fpeval.converters.waymo_sniff`, the same tests the
+sniffer asks the Waymo protocol); only a file no content test recognises falls back to its name
+(``.tfrecord`` in it: the segment reader, else the Objects reader), so that the reader names
+what is wrong with it. All sources given at once must be of one type.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from fpeval.converters import waymo_objects, waymo_parquet, waymo_tfrecord
 from fpeval.converters.waymo_labels import Progress
+from fpeval.converters.waymo_sniff import file_type, folder_type
 from fpeval.dataset import Dataset, concatenate
 from fpeval.errors import InputError
 
@@ -41,9 +43,10 @@ def _classify_one(p: Path) -> tuple[str, list[Path]]:
         root = waymo_parquet.find_v2_root(p)
         if root is not None:
             return "v2", [root]
+        found = folder_type(p)
         records = sorted(q for q in p.iterdir() if q.is_file() and ".tfrecord" in q.name)
-        if records:
-            return "tfrecord", records
+        if found == "tfrecord" or (found is None and records):
+            return "tfrecord", records or sorted(q for q in p.iterdir() if q.is_file() and file_type(q) == "tfrecord")
         bins = sorted(q for q in p.iterdir() if q.is_file() and q.suffix == ".bin")
         if bins:
             return "objects", bins
@@ -53,9 +56,12 @@ def _classify_one(p: Path) -> tuple[str, list[Path]]:
         raise InputError(str(p), "folder holds no Waymo data (no lidar_box/, *.tfrecord or *.bin)")
     if p.suffix == ".parquet" and p.parent.name == "lidar_box":
         return "v2", [p.parent.parent]
-    if ".tfrecord" in p.name or (p.suffix != ".bin" and waymo_tfrecord.is_tfrecord(p)):
-        return "tfrecord", [p]
-    return "objects", [p]
+    found = file_type(p)
+    if found == "v2":
+        return "v2", [p.parent.parent]
+    if found is not None:
+        return found, [p]
+    return ("tfrecord" if ".tfrecord" in p.name else "objects"), [p]
 
 
 def classify(paths: Iterable[str | os.PathLike[str]]) -> WaymoSources:
@@ -95,12 +101,3 @@ def read_sources(
     parts = [waymo_parquet.read_v2(root, progress=progress, warnings=warnings) for root in sources.paths]
     return parts[0] if len(parts) == 1 else concatenate(parts, [str(r) for r in sources.paths])
 
-
-def read_waymo(
-    paths: Iterable[str | os.PathLike[str]],
-    kind: str | None = None,
-    progress: Progress | None = None,
-    warnings: list[str] | None = None,
-) -> Dataset:
-    """Any Waymo source(s) -> Dataset (see the module docstring for how they are recognised)."""
-    return read_sources(classify(paths), kind=kind, progress=progress, warnings=warnings)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +19,7 @@ import numpy as np
 
 from fpeval import dataset
 from fpeval.dataset import Dataset
+from fpeval.engine.inference import InferRun
 from fpeval.errors import InputError
 from fpeval.protocols import ScoreResult
 from fpeval.protocols.base import Progress, Source
@@ -31,10 +31,6 @@ __all__ = ["InferRun", "ScoreResult", "convert", "diff", "export", "infer", "inf
 
 #: The default score cutoff of the pictures: predictions below it are left out of a frame view.
 DEFAULT_SCORE_MIN = 0.3
-
-
-def _is_nuscenes_dataroot(path: Path) -> bool:
-    return path.is_dir() and any((child / "sample.json").is_file() for child in path.iterdir() if child.is_dir())
 
 
 def read(
@@ -49,8 +45,12 @@ def read(
     framework: str | None = None,
     warnings: list[str] | None = None,
     progress: Callable[[int], None] | None = None,
+    **options: Any,
 ) -> Dataset:
     """Read any input fpeval reads into a validated :class:`Dataset`.
+
+    What the input is comes from its content (:func:`fpeval.protocols.sniff.sniff`, the suffix
+    is not trusted), and the protocol owning that kind reads it:
 
     * an fpeval ``.npz``;
     * Waymo: Objects ``.bin`` file(s), v1 ``.tfrecord`` segment(s) or folders of them, a v2
@@ -59,12 +59,16 @@ def read(
     * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth);
     * a Det3D / official FastPillars ``prediction.pkl`` or an OpenPCDet ``result.pkl`` (needs
       ``gt``; read without torch, plain pickle or ``torch.save``; ``framework`` ``"det3d"`` /
-      ``"openpcdet"`` (any file name), else a ``.pkl`` / ``.pickle`` told apart by content;
-      ``classes``: the model's class order, default the shipped model config's).
+      ``"openpcdet"`` (any file name), else told apart by content; ``classes``: the model's
+      class order, default the shipped model config's);
+    * any kind a registered protocol declares (``options``: its ``read_options``).
 
     ``warnings`` collects notes (e.g. dropped TYPE_UNKNOWN objects); ``progress(n)`` is called as
     units (files, records or MiB) are read.
     """
+    from fpeval import protocols
+    from fpeval.protocols.sniff import sniff_all
+
     paths = [Path(source)] if isinstance(source, (str, os.PathLike)) else [Path(p) for p in source]
     if not paths:
         raise InputError(None, "nothing to read: no path given")
@@ -72,33 +76,41 @@ def read(
         if not p.exists():
             raise InputError(str(p), "no such file or folder")
     first = paths[0]
-    if len(paths) == 1 and first.is_file() and dataset.is_fpeval_file(first):
+    if len(paths) == 1 and first.is_file() and framework is not None:
+        found = None
+    else:
+        found = sniff_all(paths)
+    if found is not None and found.kind == "dataset":
+        if len(paths) > 1:
+            raise InputError(str(paths[1]), "one fpeval .npz at a time (fpeval merge joins several)")
         ds = dataset.load(first)
         if kind is not None and ds.meta.kind != kind:
             raise InputError(str(first), f"holds kind '{ds.meta.kind}', expected '{kind}'", field="meta.kind")
         return ds
-    if len(paths) == 1 and first.suffix.lower() == ".json":
-        from fpeval.converters.nuscenes_results import read_results
-
+    description = "a framework prediction pickle" if found is None or found.protocol is None else found.description
+    if found is not None and found.protocol is None and found.kind != "prediction_pickle":
+        raise InputError(str(first), f"is a {found.description}: not a dataset (fpeval reads fpeval .npz, "
+                                     "a protocol's own files and framework prediction pickles)")
+    gt_ds = None
+    if found is None or found.needs_gt:
         if gt is None:
-            raise InputError(str(first), "a nuScenes results JSON is read against its ground truth: pass gt=")
+            raise InputError(str(first), f"{description} is read against its ground truth: pass gt=")
         gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
-        return read_results(first, gt_ds, allow_missing_samples=allow_missing_samples,
-                            gt_path=None if isinstance(gt, Dataset) else str(gt))
-    if len(paths) == 1 and first.is_file() and (framework is not None or first.suffix.lower() in (".pkl", ".pickle")):
+    gt_path = None if gt is None or isinstance(gt, Dataset) else str(gt)
+    if found is None or found.kind == "prediction_pickle":
         from fpeval.converters import prediction_pickles
 
-        if gt is None:
-            raise InputError(str(first), "a framework prediction pickle is read against its ground truth: pass gt=")
-        gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
-        return prediction_pickles.read(first, gt_ds, classes, None if isinstance(gt, Dataset) else str(gt), framework)
-    if len(paths) == 1 and _is_nuscenes_dataroot(first):
-        from fpeval.converters import nuscenes_tables
-
-        return nuscenes_tables.convert_tables(first, version, split, progress=progress)
-    from fpeval.converters.waymo_sources import classify, read_sources
-
-    return read_sources(classify(paths), kind=kind, progress=progress, warnings=warnings)
+        return prediction_pickles.read(first, gt_ds, classes, gt_path, framework)
+    proto = protocols.get(found.protocol)
+    named = {"version": version, "split": split, "allow_missing_samples": allow_missing_samples}
+    accepted = {o.name for o in proto.read_options}
+    unknown = sorted(set(options) - accepted)
+    if unknown:
+        raise TypeError(f"read option '{unknown[0]}' does not apply to {found.description} "
+                        f"(its options: {', '.join(sorted(accepted)) or 'none'})")
+    opts = {k: v for k, v in named.items() if k in accepted} | options
+    return proto.read(paths, found.kind, role=kind, gt=gt_ds, gt_path=gt_path, progress=progress, warnings=warnings,
+                      **opts)
 
 
 def score(
@@ -134,23 +146,23 @@ def convert(source: PathLike | Sequence[PathLike], output: PathLike, kind: str |
 
 
 def export(preds: Dataset | PathLike, output: PathLike, *, gt: Dataset | PathLike | None = None,
-           max_shard_bytes: float = 1.5e9) -> list[Path]:
-    """Write an fpeval dataset in its official format: a Waymo Objects ``.bin`` (sharded past
-    ``max_shard_bytes``) or a nuScenes results JSON (``gt``: samples without boxes written as
-    ``[]``). Returns the files written."""
+           **options: Any) -> list[Path]:
+    """Write an fpeval dataset in its official format, as its protocol does: e.g. a Waymo
+    Objects ``.bin`` (sharded past ``max_shard_bytes``) or a nuScenes results JSON (``gt``:
+    samples without boxes written as ``[]``). ``options``: the protocol's ``export_options``.
+    Returns the files written."""
+    from fpeval import protocols
+    from fpeval.protocols.base import resolve
+
     ds = preds if isinstance(preds, Dataset) else dataset.load(preds)
     name = ds.meta.source or "<predictions>" if isinstance(preds, Dataset) else str(preds)
-    if ds.meta.dataset == "waymo":
-        from fpeval.converters.waymo_objects import write_objects
-
-        return list(write_objects(ds, Path(output), max_bytes=max_shard_bytes))
-    if ds.meta.dataset == "nuscenes":
-        from fpeval.converters import nuscenes_results
-
-        gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
-        nuscenes_results.write_results(nuscenes_results.results_document(ds, gt_ds, name=name), output)
-        return [Path(output)]
-    raise InputError(name, f"no official format for dataset '{ds.meta.dataset}'", field="meta.dataset")
+    proto = protocols.for_dataset(ds.meta.dataset, name)
+    try:
+        opts = resolve(proto.export_options, options, proto.name)
+    except ValueError as exc:
+        raise TypeError(str(exc)) from None
+    gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
+    return proto.export(ds, Path(output), gt=gt_ds, name=name, **opts)
 
 
 def infer(
@@ -185,18 +197,6 @@ def infer(
                      conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard, on_frame=on_frame, engine=engine, **engine_options).preds
 
 
-@dataclass
-class InferRun:
-    """What :func:`infer_run` returns: the predictions, the loaded model's name, the local run's
-    :class:`~fpeval.model.infer.RunStats` (``engine="local"`` without a work directory) or the
-    chunked run's :class:`~fpeval.engine.run.RunSummary`."""
-
-    preds: Dataset
-    model: str
-    stats: Any = None
-    summary: Any = None
-
-
 def infer_run(
     weights: PathLike,
     *,
@@ -220,6 +220,8 @@ def infer_run(
     source: str | None = None,
     connect_timeout: float | None = None,
     model: Any = None,
+    dump_raw: bool = False,
+    dataset_name: str | None = None,
 ) -> InferRun:
     """:func:`infer` with the run's statistics; the engine options:
 
@@ -231,148 +233,48 @@ def infer_run(
     A chunked run reads the split from its path on the workers (``dataset_gt`` must be a path
     there). The predictions equal the local run's, array for array, whatever the engine.
     ``model``: the backend already loaded from ``weights`` (with ``config`` / ``conv_algo``), to
-    skip loading it again here.
+    skip loading it again here. ``dump_raw=True`` (a local run): ``InferRun.raw`` holds the first
+    frame's raw tensors and final det3d boxes (``fpeval infer --dump-raw``). ``dataset_name``:
+    how messages name ``dataset_gt`` (default: its path, or its ``meta.source``).
+
+    The split's protocol says where its frame inputs come from
+    (:meth:`~fpeval.protocols.base.ScoringProtocol.model_inputs`) and finishes the predictions
+    (:meth:`~fpeval.protocols.base.ScoringProtocol.finish_predictions`); the engine runs them
+    (:mod:`fpeval.engine.inference`).
     """
-    from fpeval.model.infer import infer_dataset, infer_point_files, point_frame_ids, select_frames
-    from fpeval.model.inputs import list_point_files
+    from fpeval.engine.inference import run_inference
 
-    if (points is None) == (dataset_gt is None):
-        raise ValueError("give exactly one of points= or dataset_gt=")
-    if dataset_gt is not None and dataroot is None:
-        raise ValueError("dataset_gt= needs dataroot= (the folder its lidar paths are relative to)")
-    net = model if model is not None else _load_model(Path(weights), config, backend, conv_algo)
-    source = source or f"fpeval.infer --backend {backend} --weights {Path(weights).name} (model {net.cfg.name})"
-    if points is not None:
-        items = [points] if isinstance(points, (str, os.PathLike)) else list(points)
-        all_files = list_point_files([Path(p) for p in items])
-        rows = select_frames(len(all_files), limit, shard)
-        files = [all_files[int(r)] for r in rows]
-    else:
-        gt = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
-        rows = select_frames(gt.num_frames, limit, shard)
-        gt_name = gt.meta.source if isinstance(dataset_gt, Dataset) else str(dataset_gt)
-    chunked = not (isinstance(engine, str) and engine == "local" and workdir is None and not resume)
-    if not chunked:
-        if points is not None:
-            preds, _, stats = infer_point_files(net, files, on_frame, False, source)
-        else:
-            clouds = dataset_clouds(gt, Path(dataroot), net.cfg, nsweeps)
-            preds, _, stats = infer_dataset(net, gt, Path(dataroot), rows, nsweeps, on_frame, False, source, gt_name, clouds)
-        return InferRun(preds, net.cfg.name, stats=stats)
-
-    from fpeval.engine.base import DEFAULT_CHUNK_FRAMES
-    from fpeval.engine.infer_chunks import InferJob
-    from fpeval.engine.run import run_inference
-    from fpeval.engine.workdir import file_sha256
-
-    job_args: dict[str, Any] = {"weights": str(Path(weights).resolve()), "weights_sha256": file_sha256(weights),
-                                "backend": backend, "config": config, "source": source,
-                                "backend_options": () if conv_algo is None else (("conv_algo", conv_algo),)}
-    if points is not None:
-        job = InferJob(mode="points", **job_args)
-        frame_ids, run_files, run_rows = point_frame_ids(files), [str(Path(f).resolve()) for f in files], None
-    else:
-        if isinstance(dataset_gt, Dataset):
-            raise ValueError("a chunked run reads the split on its workers: pass dataset_gt as a path")
-        job = InferJob(mode="dataset", dataset_path=str(Path(dataset_gt).resolve()), dataset_sha256=file_sha256(dataset_gt),
-                       dataset_name=gt_name, dataroot=str(Path(dataroot).resolve()), nsweeps=nsweeps, clouds=dataset_clouds,
-                       **job_args)
-        frame_ids, run_files, run_rows = [str(f) for f in gt.frame_id[rows]], None, [int(r) for r in rows]
-    run_engine, owned = _engine(engine, scheduler, workers, connect_timeout)
-    temp = None
-    if workdir is None:
-        import tempfile
-
-        temp = tempfile.mkdtemp(prefix="fpeval-infer-")
-        workdir = Path(temp) / "work"
-    try:
-        preds, summary = run_inference(job, run_engine, frame_ids, workdir, rows=run_rows, files=run_files,
-                                       chunk_frames=chunk_frames or DEFAULT_CHUNK_FRAMES, resume=resume, on_progress=progress)
-    finally:
-        if owned:
-            run_engine.close()
-    if temp is not None:
-        import shutil
-
-        shutil.rmtree(temp, ignore_errors=True)
-    return InferRun(preds, net.cfg.name, summary=summary)
+    proto = gt_ds = None
+    if dataset_gt is not None:
+        gt_ds = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
+        proto = _protocol_of_dataset(gt_ds)
+    run = run_inference(weights, points=points, dataset_gt=gt_ds if isinstance(dataset_gt, Dataset) else dataset_gt,
+                        dataroot=dataroot, config=config, backend=backend, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit,
+                        shard=shard, on_frame=on_frame, engine=engine, scheduler=scheduler, workers=workers,
+                        chunk_frames=chunk_frames, workdir=workdir, resume=resume, progress=progress, source=source,
+                        connect_timeout=connect_timeout, model=model, dump_raw=dump_raw, dataset_name=dataset_name,
+                        clouds=None if proto is None else proto.model_inputs)
+    if proto is not None:
+        run.preds = proto.finish_predictions(run.preds, gt_ds)
+    return run
 
 
-def read_waymo_segments(
-    paths: PathLike | Sequence[PathLike],
-    *,
-    engine: Any = "dask",
-    scheduler: str | None = None,
-    workers: int | None = None,
-    verify_crc: bool = True,
-    points_dir: PathLike | None = None,
-    progress: Callable[[int], None] | None = None,
-    warnings: list[str] | None = None,
-) -> Dataset:
-    """Waymo v1 ``.tfrecord`` segments (files or folders) read one task per segment on an
-    engine (``"dask"``, ``"local"``, a ``distributed.Client`` or an fpeval Engine), joined in
-    file order: the same Dataset as :func:`read` (``fpeval convert waymo`` without
-    ``--engine``). ``points_dir``: each segment's task also writes its frames' points there
-    (``<frame_id>.npy``) and ``lidar_path`` names them. ``progress(n)``: bytes of segments done.
-    """
-    from fpeval.converters import waymo_tfrecord
-    from fpeval.converters.waymo_range_images import write_point_files
-    from fpeval.engine.base import Task
+def _protocol_of_dataset(ds: Dataset) -> Any:
+    """The protocol of ``ds``'s ``meta.dataset``, or None for ``custom`` data."""
+    from fpeval import protocols
 
-    items = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
-    files = waymo_tfrecord.expand_sources(items)
-    if not files:
-        raise InputError(None, "no input files given")
-    names = [str(f) for f in files]
-    sizes = {f"segment-{i:05d}": f.stat().st_size if f.is_file() else 0 for i, f in enumerate(files)}
-    run_engine, owned = _engine(engine, scheduler, workers, None)
-    try:
-        tasks = [Task(f"segment-{i:05d}", (names, i, verify_crc), sizes[f"segment-{i:05d}"]) for i in range(len(files))]
-        scans = {}
-        for key, scan in run_engine.map(waymo_tfrecord.scan_segment, tasks):
-            scans[key] = scan
-            if progress is not None:
-                progress(sizes[key])
-        ds = waymo_tfrecord.join_segments(names, [scans[t.key] for t in tasks], warnings)
-        if points_dir is not None:
-            by_name: dict[str, Path] = {}
-            for f in files:
-                if f.name in by_name and by_name[f.name] != f:
-                    raise InputError(str(f), f"two segments share the file name {f.name} ({by_name[f.name]}); points are written per file name")
-                by_name[f.name] = f
-            source = ds.frames["source_file"]
-            point_tasks = []
-            for i, f in enumerate(files):
-                rows = source == f.name
-                frames = {k: ds.frames[k][rows] for k in ("frame_id", "source_file", "record_offset")}
-                point_tasks.append(Task(f"points-{i:05d}", (frames, [f], Path(points_dir), verify_crc), int(rows.sum())))
-            done = dict(run_engine.map(write_point_files, point_tasks))
-            ds.frames["lidar_path"] = np.concatenate([done[t.key] for t in point_tasks])
-    finally:
-        if owned:
-            run_engine.close()
-    return ds
+    if ds.meta.dataset == dataset.CUSTOM.name:
+        return None
+    return protocols.for_dataset(ds.meta.dataset, ds.meta.source or None)
 
 
-def _engine(engine: Any, scheduler: str | None, workers: int | None, connect_timeout: float | None) -> tuple[Any, bool]:
-    """``(engine, owned)``: the engine to run on, and whether this call must close it."""
-    if isinstance(engine, str):
-        if engine == "local":
-            from fpeval.engine.local import LocalEngine
+def read_waymo_segments(paths: PathLike | Sequence[PathLike], **options: Any) -> Dataset:
+    """Waymo v1 ``.tfrecord`` segments read one task per segment on an engine: see
+    :func:`fpeval.protocols.waymo_io.read_segments` (``engine``, ``scheduler``, ``workers``,
+    ``verify_crc``, ``points_dir``, ``progress``, ``warnings``)."""
+    from fpeval.protocols.waymo_io import read_segments
 
-            return LocalEngine(), True
-        if engine == "dask":
-            from fpeval.engine.dask import CONNECT_TIMEOUT_S, DaskEngine
-
-            return DaskEngine.connect(scheduler, workers, connect_timeout or CONNECT_TIMEOUT_S), True
-        raise ValueError(f"unknown engine '{engine}' (known: local, dask)")
-    if type(engine).__name__ == "Client" and type(engine).__module__.startswith("distributed"):
-        from fpeval.engine.dask import DaskEngine
-
-        return DaskEngine(engine), False
-    if hasattr(engine, "map") and hasattr(engine, "status"):
-        return engine, False
-    raise TypeError(f"engine must be 'local', 'dask', a distributed.Client or an fpeval Engine, not {type(engine).__name__}")
+    return read_segments(paths, **options)
 
 
 def diff(reference: Any, candidate: Any, gt: Dataset | PathLike | None = None, tol: Any = None) -> Any:
@@ -386,58 +288,27 @@ def diff(reference: Any, candidate: Any, gt: Dataset | PathLike | None = None, t
     return diff_module.diff(reference, candidate, gt=gt, tol=tol)
 
 
-def dataset_clouds(gt: Dataset, dataroot: Path, cfg: Any, nsweeps: int = 10, verify_crc: bool = True):
-    """The model inputs of a Waymo split converted from ``.tfrecord`` segments, or None.
-
-    Frames with ``source_file`` / ``record_offset`` whose segment is under ``dataroot`` are read
-    straight from it (seek to the record, decode only the lasers:
-    :mod:`fpeval.converters.waymo_range_images`); otherwise the frame's ``lidar_path`` file
-    under ``dataroot`` is read (e.g. the ``.npy`` files of ``fpeval convert waymo --points``).
-    Points are in the vehicle frame. None for other splits (the model's own file loader).
-    """
-    if gt.meta.dataset != "waymo" or "record_offset" not in gt.frames:
-        return None
-    from fpeval.converters.waymo_range_images import segment_frame_points
-    from fpeval.model.infer import CloudSource, dataset_cloud
-    from fpeval.model.inputs import fit_columns
-
-    def load(row: int):
-        src, offset, fid = str(gt.frames["source_file"][row]), int(gt.frames["record_offset"][row]), str(gt.frame_id[row])
-        segment = dataroot / src
-        if src and offset >= 0 and segment.is_file():
-            pts = segment_frame_points(segment, offset, fid, verify_crc).model_input()
-            return fit_columns(pts, cfg.input.point_features, f"{segment}: frame {fid}")
-        if str(gt.frames["lidar_path"][row]):
-            return dataset_cloud(gt, row, dataroot, cfg, nsweeps)
-        raise InputError(str(segment), f"frame {fid}: no such segment under the dataroot, and the frame has no lidar_path",
-                         field="source_file", row=row)
-
-    return CloudSource(load, "ego")
-
-
-def _load_model(weights: Path, config: str | None, backend: str, conv_algo: str | None = None):
-    from fpeval.model import backends
-
-    if not weights.exists():
-        raise InputError(str(weights), "no such weights file", field="weights")
-    options = {} if conv_algo is None else {"conv_algo": conv_algo}
-    if options and backend != "numpy":
-        raise ValueError(f"conv_algo= is an option of the numpy backend, not of '{backend}'")
-    if conv_algo is not None and conv_algo not in ("auto", "im2col", "winograd"):
-        raise ValueError(f"conv_algo must be auto, im2col or winograd, got '{conv_algo}'")
-    return backends.load(backend, weights, config, **options)
+def dataset_clouds(gt: Dataset, dataroot: Path, cfg: Any, nsweeps: int = 10) -> Any:
+    """Where inference on ``gt``'s frames reads its inputs, as its protocol says
+    (:meth:`~fpeval.protocols.base.ScoringProtocol.model_inputs`; None: the ``lidar_path`` files)."""
+    proto = _protocol_of_dataset(gt)
+    return None if proto is None else proto.model_inputs(gt, Path(dataroot), cfg, nsweeps)
 
 
 # ---- pictures ---------------------------------------------------------------------------------
 def plot_curves(result: ScoreResult, directory: PathLike) -> list[Path]:
     """The curve pictures of a scored run as PNGs in ``directory`` (created); returns their paths.
 
-    Waymo: ``waymo_pr.png`` (+ ``waymo_pr_range.png`` when scored with ``breakdown="range"``),
-    drawn from the ``pr_out`` arrays; nuScenes: ``nuscenes_pr.png``, ``nuscenes_tp.png``,
-    ``nuscenes_summary.png``, drawn from the ``details_out`` curves. Needs ``fpeval[plot]``.
+    The protocol draws them (its ``pictures``): Waymo ``waymo_pr.png`` (+ ``waymo_pr_range.png``
+    when scored with ``breakdown="range"``), drawn from the ``pr_out`` arrays; nuScenes
+    ``nuscenes_pr.png``, ``nuscenes_tp.png``, ``nuscenes_summary.png``, drawn from the
+    ``details_out`` curves. Needs ``fpeval[plot]``.
     """
+    from fpeval import protocols
     from fpeval.plots.curves import plot_result
 
+    if protocols.get(result.protocol).pictures is None:
+        raise InputError(None, f"the {result.protocol} protocol draws no curve pictures")
     return [f.path for f in plot_result(result, directory)]
 
 
@@ -456,10 +327,7 @@ def _protocol_of(gt: Dataset, preds: Any, protocol: str | None):
         return protocols.detect(preds, gt, protocol)
     if protocol is not None:
         return protocols.get(protocol)
-    for name in protocols.names():
-        if gt.meta.dataset in protocols.get(name).datasets:
-            return protocols.get(name)
-    raise InputError(gt.meta.source or None, f"no scoring protocol for dataset '{gt.meta.dataset}'", field="meta.dataset")
+    return protocols.for_dataset(gt.meta.dataset, gt.meta.source or None)
 
 
 def _empty_predictions(gt: Dataset) -> Dataset:
@@ -474,35 +342,22 @@ def _empty_predictions(gt: Dataset) -> Dataset:
 
 
 def frame_points(gt: Dataset, row: int, *, points: PathLike | None = None, dataroot: PathLike | None = None,
-                 verify_crc: bool = True) -> np.ndarray | None:
-    """(N, C) float32 LiDAR points of frame ``row`` in its ego (vehicle) frame, or None.
+                 protocol: str | None = None) -> np.ndarray | None:
+    """(N, C) float32 LiDAR points of frame ``row`` in its ego (vehicle) frame, or None, as the
+    dataset's protocol reads them (:meth:`~fpeval.protocols.base.ScoringProtocol.frame_points`).
 
     ``points``: a point file (``.bin`` nuScenes layout, ``.npy``, Det3D ``.pkl``) in the frame the
     dataset's point files are in (Waymo: vehicle; nuScenes: the key frame's LIDAR_TOP, moved by
     ``lidar_to_ego``). ``dataroot``: a Waymo frame converted from a ``.tfrecord`` is decoded from
     its segment there (as ``infer --dataset`` does); otherwise the frame's ``lidar_path`` file.
     """
-    from fpeval.model.inputs import read_point_file, transform_points
+    from fpeval import protocols
 
-    in_ego = gt.meta.dataset == "waymo"  # Det3D's and fpeval's Waymo points are in the vehicle frame
-    fid = str(gt.frame_id[row])
-    if points is not None:
-        pts = read_point_file(points)
-    elif dataroot is not None:
-        root = Path(dataroot)
-        src = str(gt.frames["source_file"][row]) if "source_file" in gt.frames else ""
-        offset = int(gt.frames["record_offset"][row]) if "record_offset" in gt.frames else -1
-        if src and offset >= 0 and (root / src).is_file():
-            from fpeval.converters.waymo_range_images import segment_frame_points
-
-            return segment_frame_points(root / src, offset, fid, verify_crc).model_input()
-        lidar = str(gt.frames["lidar_path"][row])
-        if not lidar:
-            raise InputError(str(root), f"frame {fid}: no segment under the dataroot and no lidar_path", field="lidar_path", row=row)
-        pts = read_point_file(root / lidar)
-    else:
-        return None
-    return pts if in_ego else transform_points(pts, gt.frames["lidar_to_ego"][row])
+    proto = protocols.get(protocol) if protocol is not None else _protocol_of_dataset(gt)
+    if proto is None:
+        proto = protocols.base.ScoringProtocol()
+    return proto.frame_points(gt, row, points=None if points is None else Path(points),
+                              dataroot=None if dataroot is None else Path(dataroot))
 
 
 def _frame_of(gt: Dataset, pred: Dataset, frame: str | int, gt_name: str) -> str:
@@ -559,7 +414,8 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
     for m in matches:
         if preds is None:
             m.gt_status = np.where(m.gt_status == "fn", "gt", m.gt_status)
-        pts = frame_points(gt_ds, index[m.frame_id], points=points, dataroot=dataroot) if m.frame_id in index else None
+        pts = (frame_points(gt_ds, index[m.frame_id], points=points, dataroot=dataroot, protocol=proto.name)
+               if m.frame_id in index else None)
         scenes.append(frame_scene(gt_ds, None if preds is None else pred_ds, m, proto.name, pts))
     if frames is None:
         render_frame(scenes[0], output, extent_m)
@@ -593,9 +449,7 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
     if dataroot is None and isinstance(gt, (str, os.PathLike)) and "record_offset" in gt_ds.frames:
         dataroot = Path(gt) if Path(gt).is_dir() else Path(gt).parent
     proto = _protocol_of(gt_ds, preds, protocol)
-    if proto.name == "waymo":
-        options.setdefault("breakdown", "range")
-    opts = proto.resolve_options(options)
+    opts = proto.resolve_options({**proto.report_options, **options})
     gt_ds = proto.load_gt(gt_ds, opts)
     pred_ds = proto.load_pred(preds, gt_ds, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (str(preds) if isinstance(preds, (str, os.PathLike)) else "<predictions>", gt_name))
@@ -606,12 +460,13 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
               "fn": int(errors["fn"][i])} for i in order]
     with tempfile.TemporaryDirectory(prefix="fpeval-report-") as scratch:
         tmp = scratch if pictures_dir is None else str(pictures_dir)
-        pictures = plot_result(result, tmp)
+        pictures = plot_result(result, tmp) if proto.pictures is not None else []
         if worst:
             index = gt_ds.frame_index()
             matches = proto.match_frames(pred_ds, gt_ds, [w["frame_id"] for w in worst], score_min, opts)
             scenes = [frame_scene(gt_ds, pred_ds, m, proto.name,
-                                  frame_points(gt_ds, index[m.frame_id], dataroot=dataroot) if m.frame_id in index else None)
+                                  frame_points(gt_ds, index[m.frame_id], dataroot=dataroot, protocol=proto.name)
+                                  if m.frame_id in index else None)
                       for m in matches]
             pictures.append(render_sheet(scenes, Path(tmp) / "worst_frames.png",
                                          f"the {len(scenes)} frames with the most FN + FP at score >= {score_min:g}"))

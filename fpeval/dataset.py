@@ -137,6 +137,17 @@ def register_dataset(spec: DatasetSpec) -> None:
     _SPECS[spec.name] = spec
 
 
+def unregister_dataset(name: str) -> None:
+    """Remove a registered dataset and the extra columns only it declared (a test's protocol)."""
+    spec_ = _SPECS.pop(name, None)
+    if spec_ is None:
+        return
+    for table, extra in (("frame", spec_.frame_columns), ("box", spec_.box_columns)):
+        for col in extra:
+            if not any(col in (s.frame_columns if table == "frame" else s.box_columns) for s in _SPECS.values()):
+                TABLE_COLUMNS[table].pop(col, None)
+
+
 def _discover() -> None:
     """Register every protocol's datasets once, on the first question about them. The names
     come from the protocol registry; the package root wires it in (a leaf imports no protocol)."""

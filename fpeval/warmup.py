@@ -1,8 +1,9 @@
 """numba kernels ahead of use: which exist, whether a first run will compile them, compile them all.
 
 fpeval's kernels are compiled by numba on their first call and cached on disk
-(:mod:`fpeval.cache`); a first run therefore spends tens of seconds compiling. This module groups
-the kernels by the part of fpeval that uses them (:data:`GROUPS`), so that
+(:mod:`fpeval.cache`); a first run therefore spends tens of seconds compiling. The kernels are
+grouped by the part of fpeval that uses them (:func:`groups`: each protocol declares its own in
+its ``kernels``, the model and the IoU API are here), so that
 
 * a command can tell *before* calling kernels that the cache is cold (:func:`cold_seconds`: a
   marker file per group, written once its kernels are compiled, keyed by the numba and Python
@@ -49,26 +50,33 @@ class KernelGroup:
 
 
 _W = "fpeval.warmup:"
-GROUPS: dict[str, KernelGroup] = {g.name: g for g in (
-    KernelGroup("waymo", "Waymo metric (candidate pairs, 3D IoU, matching, measurements)",
-                ("fpeval.metrics.iou", "fpeval.metrics.matching", "fpeval.metrics.waymo.measurements"),
-                (_W + "_warm_waymo_measurements", _W + "_warm_waymo_pairs"), 15.0),
-    KernelGroup("waymo_read", "Waymo Objects .bin decoder", ("fpeval.converters.waymo_objects_wire",),
-                (_W + "_warm_waymo_read",), 5.0),
-    KernelGroup("waymo_write", "Waymo Objects .bin encoder", ("fpeval.converters.waymo_objects_wire",),
-                (_W + "_warm_waymo_write",), 4.0),
+#: the kernel groups no protocol owns; each protocol adds its own (its ``kernels``)
+GENERIC_GROUPS: tuple[KernelGroup, ...] = (
     KernelGroup("iou", "sparse / matrix 3D and BEV IoU (API)", ("fpeval.metrics.iou",), (_W + "_warm_iou",), 5.0),
-    KernelGroup("tfrecord", "TFRecord CRC32C", ("fpeval.converters.waymo_tfrecord",), (_W + "_warm_tfrecord",), 1.0),
-    KernelGroup("waymo_points", "Waymo range images -> points", ("fpeval.converters.waymo_range_images",),
-                (_W + "_warm_waymo_points",), 3.0),
-    KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
-                ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0),
-    KernelGroup("nuscenes_read", "nuScenes results JSON column scanner", ("fpeval.converters.nuscenes_results_scan",
-                "fpeval.converters.decimal_float"), (_W + "_warm_nuscenes_read",), 10.0),
     KernelGroup("model", "NumPy FastPillars (pillars, convolutions, NMS)",
                 ("fpeval.model.pillars", "fpeval.model.layers", "fpeval.model.winograd", "fpeval.model.nms"),
                 (_W + "_warm_model",), 20.0),
-)}
+)
+
+
+def groups() -> dict[str, KernelGroup]:
+    """Every kernel group by name: the protocols' (:attr:`~fpeval.protocols.base.ScoringProtocol.kernels`,
+    in registry order), then the generic ones."""
+    from fpeval import protocols
+
+    out: dict[str, KernelGroup] = {}
+    for group in [g for p in protocols.all_protocols() for g in p.kernels] + list(GENERIC_GROUPS):
+        if group.name in out and out[group.name] != group:
+            raise ValueError(f"kernel group '{group.name}' is declared twice")
+        out[group.name] = group
+    return out
+
+
+def __getattr__(name: str) -> object:
+    if name == "GROUPS":  # the old constant: now built from the protocols
+        return groups()
+    raise AttributeError(f"module 'fpeval.warmup' has no attribute {name!r}")
+
 
 OnCompile = Callable[[float], None]
 Progress = Callable[[str, int, int], None]
@@ -124,12 +132,13 @@ def _marker(group: KernelGroup) -> Path:
 
 def is_warm(name: str) -> bool:
     """True once the group's kernels were compiled into the current cache folder by this code."""
-    return _marker(GROUPS[name]).is_file()
+    return _marker(groups()[name]).is_file()
 
 
 def cold_seconds(names: Iterable[str]) -> float:
     """Estimated compile seconds of the groups whose kernels are not cached yet (0.0: all warm)."""
-    return sum(GROUPS[n].estimate for n in names if not is_warm(n))
+    table = groups()
+    return sum(table[n].estimate for n in names if not is_warm(n))
 
 
 def _mark(group: KernelGroup) -> None:
@@ -212,7 +221,7 @@ def _try_call(target: str, strict: bool) -> bool:
 
 def warm_group(name: str, jobs: int = 1) -> dict[str, object]:
     """Compile (or load from the cache) every kernel of one group; mark it warm. A summary."""
-    group = GROUPS[name]
+    group = groups()[name]
     t0 = time.perf_counter()
     _compile(list(group.warm), jobs)
     seconds = time.perf_counter() - t0
@@ -231,13 +240,14 @@ def prepare(names: Iterable[str], on_compile: OnCompile | None = None, jobs: int
     cold = [n for n in names if not is_warm(n)]
     if not cold:
         return 0.0
+    table = groups()
     if on_compile is not None:
-        on_compile(sum(GROUPS[n].estimate for n in cold) / max(1, min(jobs or _cpus(), 2)) * 1.2)
+        on_compile(sum(table[n].estimate for n in cold) / max(1, min(jobs or _cpus(), 2)) * 1.2)
     t0 = time.perf_counter()
-    targets = list(dict.fromkeys(t for n in cold for t in GROUPS[n].warm))
+    targets = list(dict.fromkeys(t for n in cold for t in table[n].warm))
     if _compile(targets, jobs or _cpus(), strict=False):
         for n in cold:
-            _mark(GROUPS[n])
+            _mark(table[n])
     return time.perf_counter() - t0
 
 
@@ -246,54 +256,29 @@ def compile_all(names: Iterable[str] | None = None, progress: Progress | None = 
     after each group; each group's warm functions run on ``jobs`` processes (0 = one per
     core). Returns a summary: groups, kernels, specialisations compiled here, seconds, cache
     folder."""
-    chosen = list(names) if names is not None else list(GROUPS)
+    table = groups()
+    chosen = list(names) if names is not None else list(table)
     for n in chosen:
-        if n not in GROUPS:
-            raise ValueError(f"unknown kernel group {n!r} (known: {', '.join(GROUPS)})")
+        if n not in table:
+            raise ValueError(f"unknown kernel group {n!r} (known: {', '.join(table)})")
     t0 = time.perf_counter()
-    groups = []
+    done = []
     for i, n in enumerate(chosen):
-        groups.append(warm_group(n, jobs or _cpus()))
+        done.append(warm_group(n, jobs or _cpus()))
         if progress is not None:
             progress(n, i + 1, len(chosen))
     return {
         "cache_dir": cache.numba_cache_dir(),
         "jobs": jobs or _cpus(),
         "seconds": round(time.perf_counter() - t0, 3),
-        "kernels": sum(g["kernels"] for g in groups),
-        "specialisations": sum(g["specialisations"] for g in groups),
-        "compiled": sum(g["compiled"] for g in groups),
-        "groups": groups,
+        "kernels": sum(g["kernels"] for g in done),
+        "specialisations": sum(g["specialisations"] for g in done),
+        "compiled": sum(g["compiled"] for g in done),
+        "groups": done,
     }
 
 
 # ---- warm functions: every kernel once, with the argument types of real calls ---------------
-def _warm_waymo_measurements() -> None:
-    """The per-frame measurements (matching, components, Hungarian): the longest chain."""
-    import numpy as np
-
-    from fpeval.metrics.waymo.measurements import frame_measurements
-
-    one, zero = np.ones(1, np.int64), np.zeros(1, np.int64)
-    off = np.array([0, 1])
-    frame_measurements(0, 1, 1, 2, off, zero, one, np.zeros(1, bool), off, zero, one, off, zero, zero,
-                       np.array([900_000]), np.ones(1, np.float32), workers=1)
-
-
-def _warm_waymo_pairs() -> None:
-    """Candidate pairs, aligned 3D IoU, quantised weights, heading accuracy, the ordered sum."""
-    import numpy as np
-
-    from fpeval.metrics.waymo.algo import can_match_pairs
-    from fpeval.metrics.waymo.config import load_config
-    from fpeval.metrics.waymo.measurements import ordered_sum_ha
-
-    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
-    cls, typ, off = np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, 1])
-    can_match_pairs(box, cls, typ, off, box.copy(), cls, off, load_config(), 1)
-    ordered_sum_ha(np.zeros((1, 2), np.float32), np.zeros((1, 1, 2), np.float32))
-
-
 def _warm_iou() -> None:
     import numpy as np
 
@@ -302,60 +287,6 @@ def _warm_iou() -> None:
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0], [10.5, 0.0, 1.0, 4.0, 2.0, 1.5, 0.1]])
     iou.iou_3d_sparse(box, box)
     iou.iou_bev_aligned(box, box)
-
-
-def _tiny_waymo(kind: str):
-    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
-
-    spec = SceneSpec(frames=2, gt_per_frame=3, pred_per_frame=4, seed=1)
-    gt = synthetic_ground_truth(spec)
-    return gt if kind == "gt" else synthetic_predictions(gt, spec)
-
-
-def _warm_waymo_read() -> None:
-    from fpeval.converters.waymo_objects import read_objects, write_objects
-
-    with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
-        for kind in ("gt", "pred"):
-            path = os.path.join(tmp, f"{kind}.bin")
-            write_objects(_tiny_waymo(kind), path, engine="protobuf")  # the runtime: no encoder kernel
-            read_objects([path], kind=kind)
-
-
-def _warm_waymo_write() -> None:
-    from fpeval.converters.waymo_objects import write_objects
-
-    with tempfile.TemporaryDirectory(prefix="fpeval-warmup-") as tmp:
-        for kind in ("gt", "pred"):
-            write_objects(_tiny_waymo(kind), os.path.join(tmp, f"{kind}.bin"))
-
-
-def _warm_tfrecord() -> None:
-    from fpeval.converters.waymo_tfrecord import crc32c
-
-    crc32c(b"fpeval")
-
-
-def _warm_waymo_points() -> None:
-    import numpy as np
-
-    from fpeval.converters.waymo_range_images import range_image_points
-
-    image = np.ones((2, 3, 4), dtype=np.float32)
-    pose = np.zeros((2, 3, 6))
-    for pixel_pose in (None, pose):  # side lasers, and the TOP laser with its per-pixel pose
-        range_image_points(image, np.eye(4), np.array([0.1, -0.1]), pixel_pose, None if pixel_pose is None else np.eye(4))
-
-
-def _warm_nuscenes_read() -> None:
-    from fpeval.converters.nuscenes_results_scan import ScanTables, scan_groups
-    from fpeval.converters.nuscenes_tables import detection_data
-
-    det = detection_data()
-    # bytes and read-only file maps give the kernel the same (read-only) array type
-    box = (b'[{"sample_token": "t", "translation": [1.5, 2.25, 0.125], "size": [1, 2, 1], "rotation": [1, 0, 0, 0], '
-           b'"velocity": [NaN, 0.5], "detection_name": "car", "detection_score": 0.33, "attribute_name": "", "num_pts": 3}]')
-    scan_groups(box, [(0, len(box))], ["t"], ScanTables(det["class_names"], det["attribute_names"]), 500)
 
 
 def _warm_model() -> None:

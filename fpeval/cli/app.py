@@ -43,19 +43,19 @@ export_app = typer.Typer(
 app.add_typer(convert_app, name="convert")
 app.add_typer(export_app, name="export")
 
-#: Modules under fpeval.cli that register verbs; a new command module is added here.
+#: Modules under fpeval.cli that register the verbs no protocol owns. A protocol's own verbs come
+#: from its ``cli_modules`` (or the generic ``convert NAME`` / ``export NAME``,
+#: :mod:`fpeval.cli.protocol_verbs`): a new protocol edits nothing here.
 COMMAND_MODULES = (
     "demo",
     "diff",
     "inspect",
     "model_infer",
     "model_weights",
-    "nuscenes_convert",
     "pkl_convert",
     "plots",
     "score",
     "warmup",
-    "waymo_convert",
 )
 
 
@@ -75,9 +75,24 @@ def _root(
 
 def load_commands() -> typer.Typer:
     """Import every command module (each registers its verbs on the apps above); the app."""
-    for name in COMMAND_MODULES:
-        importlib.import_module(f"fpeval.cli.{name}")
+    global _LOADED_FOR
+    from fpeval import protocols
+
+    names = tuple(protocols.names())
+    if _LOADED_FOR != names:  # first call, or a protocol registered since (fpeval.protocols.register)
+        for name in COMMAND_MODULES:
+            importlib.import_module(f"fpeval.cli.{name}")
+        from fpeval.cli import score
+        from fpeval.cli.protocol_verbs import register_protocol_verbs
+
+        if _LOADED_FOR is not None:
+            score.register()  # its flags come from every protocol's options
+        register_protocol_verbs()
+        _LOADED_FOR = names
     return app
+
+
+_LOADED_FOR: tuple[str, ...] | None = None
 
 
 _TYPE_METAVARS = {Path: "PATH", int: "N", float: "X", str: "TEXT"}

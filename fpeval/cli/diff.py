@@ -17,7 +17,7 @@ EXIT_OUTSIDE_TOLERANCE = 3
 def diff(
     reference: Path = typer.Argument(..., help="Reference run: a raw dump (infer --dump-raw, or any .npz of tap arrays) or predictions."),
     candidate: Path = typer.Argument(..., help="Candidate run of the same kind (e.g. --backend onnxruntime with an fp16 graph)."),
-    gt: Path | None = typer.Option(None, "--gt", help="Ground truth .npz: score both prediction files and compare the per-class metrics."),
+    gt: Path | None = typer.Option(None, "--gt", help="Ground truth (an fpeval .npz or any GT file fpeval reads): score both prediction files and compare the per-class metrics."),
     tol: float = typer.Option(1e-3, "--tol", min=0.0, metavar="X", help="Max error of a tensor relative to the reference's abs-max (also the element threshold of 'over tol')."),
     score_tol: float = typer.Option(1e-2, "--score-tol", min=0.0, metavar="X", help="Max |score delta| of matched boxes."),
     unmatched_tol: int = typer.Option(0, "--unmatched-tol", min=0, metavar="N", help="Boxes allowed unmatched per frame (both sides together)."),

@@ -12,9 +12,6 @@ from fpeval.cli.app import app
 from fpeval.cli.common import Output
 from fpeval.summary import summarize_file
 
-DATASET_TYPES = ("dataset", "waymo_objects", "tfrecord", "waymo_v2")
-
-
 def _fmt_range(r: list[float] | None, digits: int = 3) -> str:
     return "-" if r is None else f"{r[0]:.{digits}f} .. {r[1]:.{digits}f}"
 
@@ -59,7 +56,7 @@ def _generic_table(info: dict[str, Any]) -> Table:
 
 @app.command()
 def inspect(
-    file: Path = typer.Argument(..., help="Any file fpeval reads: fpeval .npz, Waymo Objects .bin, .tfrecord, v2 parquet folder, nuScenes results JSON or dataroot, checkpoint .pth, model.npz, point .bin / .npy."),
+    file: Path = typer.Argument(..., help="Any file fpeval reads: fpeval .npz, a protocol's own files (Waymo Objects .bin, .tfrecord, v2 parquet folder, nuScenes results JSON or dataroot, ...), checkpoint .pth, model.npz, point .bin / .npy."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No table on stderr."),
 ) -> None:
@@ -75,6 +72,7 @@ def inspect(
     if json_out:
         out.json(info)
         return
-    tables = _dataset_tables(info) if info["type"] in DATASET_TYPES else [_generic_table(info)]
+    # a dataset, or a protocol's file read as one: the summarize() keys
+    tables = _dataset_tables(info) if "boxes_per_frame" in info else [_generic_table(info)]
     for table in tables:
         out.table(table)

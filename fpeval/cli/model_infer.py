@@ -53,10 +53,11 @@ def infer(
       fpeval infer --numpy --weights latest.pth --dataset nusc_val.npz \\
         --dataroot /data/nuscenes --engine dask --workers 2 -o preds.npz
     """
+    from fpeval import api
     from fpeval import dataset as fds
     from fpeval.atomic import atomic_output
     from fpeval.model import backends
-    from fpeval.model.infer import infer_dataset, infer_point_files, parse_shard, select_frames
+    from fpeval.model.infer import parse_shard, select_frames
     from fpeval.model.inputs import list_point_files
 
     out = Output(json_out, quiet)
@@ -67,10 +68,10 @@ def infer(
         backend_factory = backends.get_backend(backend or backends.DEFAULT_BACKEND)
     except backends.UnknownBackendError as exc:
         raise typer.BadParameter(str(exc), param_hint="'--backend'") from None
-    if conv_algo is not None and conv_algo not in ("auto", "im2col", "winograd"):
-        raise typer.BadParameter(f"'{conv_algo}' is not one of auto, im2col, winograd", param_hint="'--conv-algo'")
-    if conv_algo is not None and (backend or backends.DEFAULT_BACKEND) != "numpy":
-        raise typer.BadParameter(f"--conv-algo is an option of the numpy backend, not of '{backend}'", param_hint="'--conv-algo'")
+    try:
+        backend_options = backends.backend_options(backend or backends.DEFAULT_BACKEND, conv_algo)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--conv-algo'") from None
     if (points is None) == (dataset_path is None):
         raise typer.BadParameter("give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", param_hint="'--points' / '--dataset'")
     if dataset_path is not None and dataroot is None:
@@ -91,39 +92,32 @@ def infer(
 
     from fpeval.cli.warmup import compile_notice
 
-    # Waymo splits decode their range images with a kernel of their own.
-    waymo = dataset_path is not None and dataset_path.is_file() and dataset_path.suffix == ".npz" and _holds_waymo(dataset_path)
-    compile_notice(["model", "waymo_points"] if waymo else ["model"], quiet)
-    net = backend_factory(weights, config, **({} if conv_algo is None else {"conv_algo": conv_algo}))
+    compile_notice(["model", *_split_kernel_groups(dataset_path)], quiet)
+    net = backend_factory(weights, config, **backend_options)
     source = f"fpeval infer --backend {net.name} --weights {weights.name} (model {net.cfg.name})"
+    run_options = dict(weights=weights, points=list(points) if points is not None else None, dataset_gt=dataset_path,
+                       dataroot=dataroot, config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit,
+                       shard=shard_kn, source=source, model=net)
     if chunked:
         from fpeval.cli.engine_progress import run_chunked
 
-        run_chunked(out, output, workdir, dict(
-            weights=weights, points=list(points) if points is not None else None, dataset_gt=dataset_path, dataroot=dataroot,
-            config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard_kn, engine=engine.value,
-            scheduler=scheduler, workers=workers, chunk_frames=chunk_frames, resume=resume, source=source, model=net))
+        run_chunked(out, output, workdir, dict(run_options, engine=engine.value, scheduler=scheduler, workers=workers,
+                                               chunk_frames=chunk_frames, resume=resume))
         return
     if points is not None:
-        files = list_point_files(list(points))
-        rows = select_frames(len(files), limit, shard_kn)
-        files = [files[int(r)] for r in rows]
-        with out.progress("infer", len(files)) as advance:
-            preds, results, stats = infer_point_files(net, files, advance, dump_raw is not None, source)
+        total = len(select_frames(len(list_point_files(list(points))), limit, shard_kn))
     else:
-        from fpeval.api import dataset_clouds
-
         gt = fds.load(dataset_path)
-        rows = select_frames(gt.num_frames, limit, shard_kn)
-        clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
-        with out.progress("infer", len(rows)) as advance:
-            preds, results, stats = infer_dataset(net, gt, dataroot, rows, nsweeps, advance, dump_raw is not None, source,
-                                                  str(dataset_path), clouds)
+        total = len(select_frames(gt.num_frames, limit, shard_kn))
+        run_options.update(dataset_gt=gt, dataset_name=str(dataset_path))
+    with out.progress("infer", total) as advance:
+        run = api.infer_run(**run_options, on_frame=advance, dump_raw=dump_raw is not None)
+    preds, stats = run.preds, run.stats
     if stats.dropped_points:
         stderr.print(f"fpeval: warning: dropped {stats.dropped_points} non-finite points (NaN / inf) in {stats.frames_with_dropped} frame(s)")
     fds.save(preds, output)
-    if dump_raw is not None and results:
-        raw = dict(results[0].raw)
+    if dump_raw is not None and run.raw:
+        raw = dict(run.raw)
         raw["frame_id"] = np.array(str(preds.frame_id[0]))
         with atomic_output(dump_raw) as handle:
             np.savez(handle, **raw)
@@ -134,7 +128,7 @@ def infer(
         out.json({"output": str(output), "frames": stats.frames, "boxes": stats.boxes, "seconds": stats.seconds,
                   "frames_per_second": rate, "times": dict(stats.times), "dropped_points": stats.dropped_points,
                   "frames_with_dropped": stats.frames_with_dropped,
-                  "dump_raw": str(dump_raw) if dump_raw is not None and results else None})
+                  "dump_raw": str(dump_raw) if dump_raw is not None and run.raw else None})
 
 
 @app.command()
@@ -160,12 +154,15 @@ def merge(
                   "boxes": merged.num_boxes})
 
 
-def _holds_waymo(path: Path) -> bool:
-    """Whether an fpeval .npz holds a Waymo split (its meta alone is read)."""
-    from fpeval import dataset as fds
+def _split_kernel_groups(path: Path | None) -> list[str]:
+    """The kernel groups reading a converted split's inputs takes, as its protocol says (only the
+    file's meta is read; the real load reports what is wrong with the file)."""
+    if path is None or not path.is_file():
+        return []
+    from fpeval import protocols
 
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            return fds.Meta.from_json(str(npz["meta"]), str(path)).dataset == "waymo"
+        name = protocols.dataset_name_of(path)
+        return [] if name is None else protocols.for_dataset(name).inference_kernel_groups()
     except Exception:
-        return False  # the real load reports what is wrong with the file
+        return []

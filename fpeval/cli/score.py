@@ -21,7 +21,7 @@ from fpeval.protocols import OptionSpec
 
 HELP = """Score PREDS against GT with the official metrics of their dataset.
 
-The protocol (waymo, nuscenes) is recognised from the files; options of another protocol are refused.
+The protocol is recognised from the files' content; options of another protocol are refused.
 
 Examples:
   fpeval score preds.npz gt.npz --json
@@ -29,9 +29,6 @@ Examples:
   fpeval score results_nusc.json gt.npz --details-out details.json
   fpeval score preds.npz gt.npz --breakdown range --plots plots/
 """
-
-_TITLES = {"waymo": "Waymo", "nuscenes": "nuScenes"}
-
 
 def _declared() -> dict[str, tuple[OptionSpec, list[str]]]:
     """Every option of every protocol: ``name -> (spec, [protocols that take it])``."""
@@ -47,7 +44,7 @@ def _declared() -> dict[str, tuple[OptionSpec, list[str]]]:
             else:
                 out[spec.name] = (spec, [name])
             if spec.name not in common:
-                helps.setdefault(spec.name, []).append(f"{_TITLES.get(name, name)}: {spec.help[0].lower()}{spec.help[1:]}")
+                helps.setdefault(spec.name, []).append(f"{protocols.get(name).label}: {spec.help[0].lower()}{spec.help[1:]}")
     for key, texts in helps.items():
         spec, owners = out[key]
         out[key] = (OptionSpec(spec.name, spec.type, spec.default, " ".join(texts), spec.choices, spec.metavar, spec.output), owners)
@@ -62,14 +59,19 @@ def _annotation(spec: OptionSpec) -> Any:
     return spec.type
 
 
+def _kinds(role: str) -> str:
+    """The protocols' own file kinds holding ``role``, for the help."""
+    return ", ".join(k.description for p in protocols.all_protocols() for k in p.file_kinds if role in k.roles) or "-"
+
+
 def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspect.Parameter]:
     kw = inspect.Parameter.KEYWORD_ONLY
     params = [
         inspect.Parameter("ctx", kw, annotation=typer.Context),
         inspect.Parameter("preds", kw, annotation=Path, default=typer.Argument(
-            ..., help="Predictions: fpeval .npz, Waymo Objects .bin, or nuScenes results .json.")),
+            ..., help=f"Predictions: fpeval .npz, a Det3D / OpenPCDet .pkl, or {_kinds('pred')}.")),
         inspect.Parameter("gt", kw, annotation=Path, default=typer.Argument(
-            ..., help="Ground truth: fpeval .npz (or a Waymo Objects .bin).")),
+            ..., help=f"Ground truth: fpeval .npz, or {_kinds('gt')}.")),
         inspect.Parameter("json_out", kw, annotation=bool, default=typer.Option(
             False, "--json", help="Print the metrics document as JSON on stdout.")),
         inspect.Parameter("quiet", kw, annotation=bool, default=typer.Option(
@@ -88,7 +90,7 @@ def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspe
     return params
 
 
-_DECLARED = _declared()
+_DECLARED: dict[str, tuple[OptionSpec, list[str]]] = {}
 
 
 def score(ctx: typer.Context, **kwargs: Any) -> None:
@@ -128,8 +130,16 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
         out.json(result.to_json())
 
 
-score.__signature__ = inspect.Signature(_parameters(_DECLARED))  # type: ignore[attr-defined]
-score.__annotations__ = {p.name: p.annotation for p in score.__signature__.parameters.values()}  # type: ignore[attr-defined]
-score.__doc__ = HELP
-app.command(name="score", help=HELP)(score)
+def register() -> None:
+    """(Re)build ``score``'s flags from every registered protocol and register the verb."""
+    global _DECLARED
+    _DECLARED = _declared()
+    score.__signature__ = inspect.Signature(_parameters(_DECLARED))  # type: ignore[attr-defined]
+    score.__annotations__ = {p.name: p.annotation for p in score.__signature__.parameters.values()}  # type: ignore[attr-defined]
+    score.__doc__ = HELP
+    app.registered_commands[:] = [c for c in app.registered_commands if c.name != "score"]
+    app.command(name="score", help=HELP)(score)
+
+
+register()
 

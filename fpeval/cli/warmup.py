@@ -33,7 +33,7 @@ def compile_notice(groups: list[str], quiet: bool = False) -> None:
 
 @app.command()
 def warmup(
-    group: list[str] | None = typer.Option(None, "--group", "-g", help="Only these kernel groups (repeatable): waymo, waymo_read, waymo_write, iou, tfrecord, waymo_points, nuscenes, model."),
+    group: list[str] | None = typer.Option(None, "--group", "-g", help="Only these kernel groups (repeatable; the protocols' own, e.g. waymo, nuscenes_read, and iou, model; --json lists them)."),
     jobs: int = typer.Option(0, "--jobs", "-j", help="Processes compiling at once (0 = one per core)."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout (groups, kernels, seconds, cache folder)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or table on stderr."),
@@ -43,13 +43,14 @@ def warmup(
 
     Example: fpeval warmup --json
     """
-    from fpeval.warmup import GROUPS, compile_all
+    from fpeval.warmup import compile_all, groups
 
     out = Output(json_out, quiet)
-    names = list(group) if group else list(GROUPS)
-    unknown = [n for n in names if n not in GROUPS]
+    known = groups()
+    names = list(group) if group else list(known)
+    unknown = [n for n in names if n not in known]
     if unknown:
-        raise typer.BadParameter(f"unknown kernel group(s) {', '.join(unknown)} (known: {', '.join(GROUPS)})", param_hint="'--group'")
+        raise typer.BadParameter(f"unknown kernel group(s) {', '.join(unknown)} (known: {', '.join(known)})", param_hint="'--group'")
     with out.progress("compiling kernels", len(names), unit="groups") as advance:
         summary = compile_all(names, progress=lambda name, done, total: advance(1), jobs=jobs)
     if json_out:

@@ -272,35 +272,29 @@ def _raw_boxes(path: str, raw: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nd
     return np.concatenate([center, size, yaw[:, None]], axis=1), np.asarray(raw["scores"]), np.asarray(raw["labels"])
 
 
-def _load_predictions(path: Path, gt: Dataset | None) -> Dataset:
+def _read(path: Path, kind: str, gt: Dataset | None) -> Dataset:
+    """Any file fpeval reads (the sniffer decides what it is)."""
     from fpeval.api import read
 
-    return read(path, "pred", gt=gt)
+    return read(path, kind, gt=gt)
+
+
+def _load_predictions(path: Path, gt: Dataset | None) -> Dataset:
+    return _read(path, "pred", gt)
 
 
 # ---- metrics ----------------------------------------------------------------------------------------
 def per_class_metrics(protocol: str, doc: dict[str, Any]) -> dict[tuple[str, str], float]:
-    """``{(class, metric): value}`` from a ``fpeval score --json`` document.
+    """``{(class, metric): value}`` from a ``fpeval score --json`` document, as the protocol
+    reads its own document (:meth:`~fpeval.protocols.base.ScoringProtocol.per_class`).
 
     Waymo: ``AP`` / ``APH`` per class and difficulty level (``LEVEL_2 APH``); nuScenes: ``AP``
     (mean over the distance thresholds) and the TP errors per class, plus ``mAP`` and ``NDS``
     under ``all``.
     """
-    out: dict[tuple[str, str], float] = {}
-    if protocol == "waymo":
-        for cls, levels in doc.get("metrics", {}).items():
-            for level, values in levels.items():
-                for name, v in values.items():
-                    out[(cls, f"{level} {name}")] = _number(v)
-    elif protocol == "nuscenes":
-        for cls, v in doc.get("mean_dist_aps", {}).items():
-            out[(cls, "AP")] = _number(v)
-        for cls, errs in doc.get("label_tp_errors", {}).items():
-            for name, v in errs.items():
-                out[(cls, name)] = _number(v)
-        out[("all", "mAP")] = _number(doc.get("mean_ap"))
-        out[("all", "NDS")] = _number(doc.get("nd_score"))
-    return out
+    from fpeval import protocols
+
+    return protocols.get(protocol).per_class(doc)
 
 
 def _number(v: Any) -> float:
@@ -328,7 +322,7 @@ def diff(reference: PathLike | Dataset | dict[str, np.ndarray], candidate: PathL
     file for an unreadable side, sides of different kinds, or nothing to compare.
     """
     tol = tol or Tolerance()
-    gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
+    gt_ds = gt if isinstance(gt, Dataset) or gt is None else _read(gt, "gt", None)
     sides = []
     for name, side in (("reference", reference), ("candidate", candidate)):
         sides.append(_open_side(name, side, gt_ds))

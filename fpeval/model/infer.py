@@ -8,10 +8,11 @@ to the fpeval convention (:func:`fpeval.model.decode.det3d_to_fpeval`) and then 
 truth's ``box_frame`` as the official nuScenes writer does (``_lidar_nusc_box_to_global``):
 rotate + translate by ``lidar_to_ego``, then by ``ego_pose``; the velocity is rotated with the
 box, the orientation is the composed rotation (kept as the ``rotation`` quaternion, yaw from it).
-Labels map to the ground truth's ``class_names`` by name. nuScenes predictions get the official
-writer's attributes (``configs/nuscenes_attributes.json``). The box mapping, label map and
-attribute rule live in the leaf :mod:`fpeval.det3d_boxes` (the framework-pickle converters use
-them too).
+Labels map to the ground truth's ``class_names`` by name. What is specific to a dataset is not
+here: the split's protocol says where frame inputs come from and finishes the predictions
+(:meth:`~fpeval.protocols.base.ScoringProtocol.finish_predictions`, e.g. nuScenes' official
+attributes; the API calls it). The box mapping, label map and attribute rule live in the leaf
+:mod:`fpeval.det3d_boxes` (the framework-pickle converters use them too).
 """
 
 from __future__ import annotations
@@ -127,8 +128,11 @@ class CloudSource:
 
 
 def points_frame(gt: Dataset) -> str:
-    """The frame a split's point files are in: Waymo's are in the vehicle frame (Det3D)."""
-    return "ego" if gt.meta.dataset == "waymo" else "lidar"
+    """The frame a split's point files are in, as its dataset's spec says
+    (:attr:`fpeval.dataset.DatasetSpec.points_frame`; Waymo's: the vehicle frame, as Det3D's)."""
+    from fpeval import dataset
+
+    return dataset.spec(gt.meta.dataset).points_frame
 
 
 # ---- frames and boxes -----------------------------------------------------------------------
@@ -177,8 +181,6 @@ def _box_table(results: list[FrameResult], transforms: list[np.ndarray], lab_map
     if not results:
         boxes = {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "yaw": np.zeros(0), "label": np.zeros(0, np.int16),
                  "score": np.zeros(0), "velocity": np.zeros((0, 2)), "rotation": np.zeros((0, 4))}
-    if meta.dataset == "nuscenes" and meta.attribute_names:
-        boxes["attribute"] = nuscenes_attributes(meta.class_names, boxes["label"], boxes["velocity"], meta.attribute_names)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return boxes, offsets
 
@@ -265,8 +267,6 @@ def infer_dataset(backend: Backend, gt: Dataset, dataroot: Path, rows: np.ndarra
     loaders = [lambda r=int(r): src.load(r) for r in rows]
     results, stats = infer_clouds(backend, loaders, on_frame, dump_raw)
     extra: dict[str, object] = {"model": cfg.name}
-    if gt.meta.dataset == "nuscenes":
-        extra["results_meta"] = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
     for k in ("version", "split"):
         if k in gt.meta.extra:
             extra[k] = gt.meta.extra[k]

@@ -3,7 +3,7 @@
 Everything is drawn in the frame's ego (vehicle) frame, x forward to the right, y left up, equal
 aspect: the LiDAR points coloured by height (grey, darker = higher), range rings around the ego,
 the ground truth filled in the colour of its match (green TP, red FN, grey not evaluated; Waymo
-LEVEL_2 boxes dashed) and the predictions in shades of blue by score (solid TP, dashed FP, dotted
+LEVEL_2 boxes dashed: the protocol's :attr:`~fpeval.protocols.base.FrameMatch.levels`) and the predictions in shades of blue by score (solid TP, dashed FP, dotted
 not evaluated; those under the cutoff are left out). Each box has a heading tick from its centre
 to its front. The marks come from the protocol's own matching
 (:meth:`~fpeval.protocols.ScoringProtocol.match_frames`), never from here.
@@ -53,6 +53,7 @@ class FrameScene:
     pred_status: np.ndarray
     points: np.ndarray | None
     with_predictions: bool = True
+    levels: tuple[str, ...] = ()
 
     @property
     def counts(self) -> dict[str, int]:
@@ -93,7 +94,8 @@ def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: 
     return FrameScene(frame_id=match.frame_id, protocol=protocol, cutoff=match.cutoff, rule=match.rule,
                       gt_boxes=_to_ego(gt, match.gt_rows, to_box), gt_status=match.gt_status,
                       gt_level=match.gt_level, gt_names=names, pred_boxes=pred_boxes, pred_score=pred_score,
-                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None)
+                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None,
+                      levels=tuple(match.levels))
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -157,7 +159,7 @@ def draw_scene(ax: Any, scene: FrameScene, extent: float | None = None, compact:
         if not sel.any():
             continue
         colour = GT_COLOURS[status]
-        dashed = (scene.gt_level[sel] >= 2) & (scene.protocol == "waymo")
+        dashed = (scene.gt_level[sel] >= 2) & bool(scene.levels)
         for style, part in (("-", ~dashed), ("--", dashed)):
             if not part.any():
                 continue
@@ -201,8 +203,9 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
     for st in ("tp", "fn", "ignored", "gt"):
         if st in statuses:
             handles.append(Patch(facecolor=GT_COLOURS[st], alpha=0.5, edgecolor=GT_COLOURS[st], label=labels[st]))
-    if any(s.protocol == "waymo" and (s.gt_level >= 2).any() for s in scenes):
-        handles.append(Line2D([], [], color="#555555", ls="--", lw=1.5, label="GT LEVEL_2 (dashed)"))
+    leveled = [s for s in scenes if len(s.levels) > 1 and (s.gt_level >= 2).any()]
+    if leveled:
+        handles.append(Line2D([], [], color="#555555", ls="--", lw=1.5, label=f"GT {leveled[0].levels[1]} (dashed)"))
     if any(s.with_predictions for s in scenes):
         blue = score_colour(np.array([0.8]))[0]
         handles.append(Line2D([], [], color=blue, ls="-", lw=1.5, label="prediction TP"))
@@ -218,9 +221,9 @@ def _summary_lines(scene: FrameScene) -> list[str]:
     if scene.with_predictions:
         hidden = int((scene.pred_status == "below").sum())
         lines += [f"score >= {scene.cutoff:g} ({hidden} below hidden)", f"TP {c['tp']}   FP {c['fp']}   FN {c['fn']}"]
-        if scene.protocol == "waymo":
+        if scene.levels:
             fn1 = int(((scene.gt_status == "fn") & (scene.gt_level <= 1)).sum())
-            lines.append(f"(FN at LEVEL_1: {fn1})")
+            lines.append(f"(FN at {scene.levels[0]}: {fn1})")
     else:
         lines.append(f"{len(scene.gt_boxes)} GT boxes (no predictions)")
     n_pts = 0 if scene.points is None else len(scene.points)

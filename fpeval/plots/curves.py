@@ -1,5 +1,8 @@
 """PR and TP-error curves of a scored run, drawn from the arrays the metric writes.
 
+Each protocol names the function drawing its pictures (its ``pictures``); the Waymo and
+nuScenes ones are here:
+
 * Waymo: the ``--pr-out`` arrays (:meth:`WaymoResult.pr_arrays`): precision and the heading-
   weighted precision against recall at every score cutoff, per class and level; with
   ``--breakdown range`` one more picture with a panel per class and range shard.
@@ -228,24 +231,38 @@ def nuscenes_summary(summary: Mapping[str, Any], path: str | Path) -> PlotFile:
     return save(fig, path, "nuScenes AP and TP errors per class")
 
 
-# ---- one call for a result ------------------------------------------------------------------------
-def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
-    """Every curve picture of a :class:`~fpeval.protocols.ScoreResult` into ``directory``.
+# ---- the protocols' pictures (named by their ``pictures``), and one call for a result ------------
+def waymo_pictures(result: Any, directory: str | Path) -> list[PlotFile]:
+    """``waymo_pr.png`` (+ ``waymo_pr_range.png`` with the range breakdown), from the ``pr_out`` arrays."""
+    out = Path(directory)
+    pr = result.raw.pr_arrays()  # exactly what --pr-out writes
+    files = [waymo_pr(pr, out / "waymo_pr.png")]
+    ranged = waymo_pr_range(pr, out / "waymo_pr_range.png")
+    return files + ([ranged] if ranged is not None else [])
 
-    Waymo: ``waymo_pr.png`` (+ ``waymo_pr_range.png`` with the range breakdown); nuScenes:
-    ``nuscenes_pr.png``, ``nuscenes_tp.png``, ``nuscenes_summary.png``.
-    """
+
+def nuscenes_pictures(result: Any, directory: str | Path) -> list[PlotFile]:
+    """``nuscenes_pr.png``, ``nuscenes_tp.png``, ``nuscenes_summary.png``, from the ``details_out`` curves."""
+    out = Path(directory)
+    details = result.raw.details()  # exactly what --details-out writes
+    summary = result.metrics
+    return [nuscenes_pr(details, summary, out / "nuscenes_pr.png"),
+            nuscenes_tp(details, summary, out / "nuscenes_tp.png"),
+            nuscenes_summary(summary, out / "nuscenes_summary.png")]
+
+
+def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
+    """Every curve picture of a :class:`~fpeval.protocols.ScoreResult` into ``directory``, drawn
+    by the function its protocol names (:attr:`~fpeval.protocols.base.ScoringProtocol.pictures`,
+    ``"module:function"``); ``ValueError`` for a protocol without pictures."""
+    import importlib
+
+    from fpeval import protocols
+
+    target = protocols.get(result.protocol).pictures
+    if target is None:
+        raise ValueError(f"no curve pictures for the {result.protocol} protocol")
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    if result.protocol == "waymo":
-        pr = result.raw.pr_arrays()  # exactly what --pr-out writes
-        files = [waymo_pr(pr, out / "waymo_pr.png")]
-        ranged = waymo_pr_range(pr, out / "waymo_pr_range.png")
-        return files + ([ranged] if ranged is not None else [])
-    if result.protocol == "nuscenes":
-        details = result.raw.details()  # exactly what --details-out writes
-        summary = result.metrics
-        return [nuscenes_pr(details, summary, out / "nuscenes_pr.png"),
-                nuscenes_tp(details, summary, out / "nuscenes_tp.png"),
-                nuscenes_summary(summary, out / "nuscenes_summary.png")]
-    raise ValueError(f"no curve pictures for the {result.protocol} protocol")
+    module, _, function = target.partition(":")
+    return list(getattr(importlib.import_module(module), function)(result, out))

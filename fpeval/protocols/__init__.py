@@ -33,7 +33,7 @@ from fpeval.protocols.base import (
 
 __all__ = [
     "COMMON_OPTIONS", "REGISTRY", "OptionSpec", "ReportTable", "ScoreResult", "ScoringProtocol",
-    "all_protocols", "detect", "for_dataset", "get", "names", "register", "register_datasets",
+    "all_protocols", "detect", "for_dataset", "get", "names", "register", "register_datasets", "unregister",
 ]
 
 REGISTRY: dict[str, str] = {
@@ -93,6 +93,20 @@ def register(name: str, target: str) -> ScoringProtocol:
     return proto
 
 
+def unregister(name: str) -> None:
+    """Undo :func:`register` (a test's protocol): the protocol, its datasets and their columns."""
+    target = _ADDED.pop(name, None)
+    if target is None:
+        raise ValueError(f"protocol '{name}' was not registered with register()")
+    proto_cls = getattr(importlib.import_module(target.partition(":")[0]), target.partition(":")[2])
+    for spec in proto_cls.dataset_specs():
+        dataset.unregister_dataset(spec.name)
+    get.cache_clear()
+    from fpeval.protocols import sniff
+
+    sniff.forget()
+
+
 def _register_specs(proto: ScoringProtocol) -> None:
     for spec in proto.dataset_specs():
         dataset.register_dataset(spec)
@@ -132,6 +146,11 @@ def _dataset_name(source: Source) -> str | None:
             return dataset.Meta.from_json(str(npz["meta"]), str(path)).dataset
     except Exception:
         return dataset.load(path).meta.dataset  # raises the precise FormatError
+
+
+def dataset_name_of(path: str | Path) -> str | None:
+    """``meta.dataset`` of an fpeval .npz (only its meta is read); None for other files."""
+    return _dataset_name(Path(path))
 
 
 def _for_source(source: Source, role: str) -> ScoringProtocol | None:

@@ -78,7 +78,7 @@ Source = str | Path | Dataset | Mapping[str, Any]
 class OptionSpec:
     """One option of a protocol, declared once: the CLI flag and the API keyword come from it.
 
-    ``type`` is one of ``bool``, ``int``, ``str`` (with ``choices``) or ``Path``; ``metavar`` is
+    ``type`` is one of ``bool``, ``int``, ``float``, ``str`` (with ``choices``) or ``Path``; ``metavar`` is
     what ``--help`` shows for a value; ``output`` marks a file the option makes fpeval write.
     """
 
@@ -97,7 +97,7 @@ class OptionSpec:
     def coerce(self, value: Any, protocol: str) -> Any:
         """``value`` as this option's type; ``ValueError`` naming the option otherwise."""
         if value is None:
-            if self.type in (bool, int) or (self.type is str and self.default is not None):
+            if self.type in (bool, int, float) or (self.type is str and self.default is not None):
                 raise ValueError(f"{protocol} option '{self.name}' cannot be None")
             return None
         if self.type is bool:
@@ -108,6 +108,10 @@ class OptionSpec:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise ValueError(f"{protocol} option '{self.name}' must be an integer, got {value!r}")
             return int(value)
+        if self.type is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{protocol} option '{self.name}' must be a number, got {value!r}")
+            return float(value)
         if self.type is Path:
             if not isinstance(value, (str, Path)):
                 raise ValueError(f"{protocol} option '{self.name}' must be a path, got {value!r}")
@@ -310,9 +314,11 @@ class ScoringProtocol:
 
         return summarize(self.read([path], kind))
 
-    def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, **options: Any) -> list[Path]:
-        """Write ``ds`` in the dataset's official format at ``output``; the files written.
-        ``options``: :attr:`export_options`."""
+    def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, name: str | None = None,
+               **options: Any) -> list[Path]:
+        """Write ``ds`` in the dataset's official format at ``output`` (atomically); the files
+        written. ``gt``: its ground truth when the format needs it; ``name``: ``ds``'s file, for
+        messages; ``options``: :attr:`export_options` (resolved)."""
         from fpeval.errors import InputError
 
         raise InputError(ds.meta.source or None, f"the {self.name} protocol has no official format to export", field="meta.dataset")
@@ -359,6 +365,11 @@ class ScoringProtocol:
         """The kernel group names (:attr:`kernels`, or generic :mod:`fpeval.warmup` ones) that
         scoring these inputs compiles, for the first-run notice."""
         return [k.name for k in self.kernels]
+
+    def inference_kernel_groups(self) -> list[str]:
+        """The kernel groups reading this dataset's frame inputs for the model takes (beyond
+        the model's own), for ``fpeval infer``'s first-run notice."""
+        return []
 
     def warm_up(self) -> Any:
         """Start loading the kernels in the background (returns something with ``join()``)."""
@@ -571,9 +582,9 @@ def frame_rows(ds: Dataset, frame_id: str) -> np.ndarray:
 
 def frame_match_of(gt: Dataset, pred: Dataset, frame_id: str, cutoff: float, rule: str,
                    gt_status: np.ndarray, gt_match: np.ndarray, gt_level: np.ndarray,
-                   pred_status: np.ndarray, pred_match: np.ndarray) -> FrameMatch:
+                   pred_status: np.ndarray, pred_match: np.ndarray, levels: tuple[str, ...] = ()) -> FrameMatch:
     """One frame's :class:`FrameMatch`, cut from per-row arrays over the whole datasets."""
     g, p = frame_rows(gt, frame_id), frame_rows(pred, frame_id)
     return FrameMatch(frame_id=frame_id, cutoff=float(cutoff), rule=rule, gt_rows=g, gt_status=gt_status[g],
                       gt_match=gt_match[g], gt_level=gt_level[g], pred_rows=p, pred_status=pred_status[p],
-                      pred_match=pred_match[p])
+                      pred_match=pred_match[p], levels=levels)

@@ -15,6 +15,7 @@ from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError
 from fpeval.jsonio import dumps_strict
 from fpeval.protocols.base import (
+    FileKind,
     FrameMatch,
     OptionSpec,
     Progress,
@@ -24,11 +25,74 @@ from fpeval.protocols.base import (
     Source,
     advance_of,
     frame_match_of,
-    is_framework_pickle,
     per_frame_counts,
     read_framework_pickle,
 )
 from fpeval.protocols.sources import dataset_from_source
+from fpeval.warmup import KernelGroup
+
+#: the results meta of lidar-only predictions (what fpeval infer writes)
+RESULTS_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+
+
+def _versions(folder: Path) -> list[str]:
+    """Version folders of a dataroot: those holding ``sample.json``."""
+    try:
+        return sorted(p.name for p in folder.iterdir() if p.is_dir() and (p / "sample.json").is_file())
+    except OSError:
+        return []
+
+
+def _range(values: np.ndarray) -> list[float] | None:
+    values = values[np.isfinite(values)]
+    return [float(values.min()), float(values.max())] if values.size else None
+
+
+def _results_summary(path: Path) -> dict[str, Any]:
+    """``inspect``'s keys of a results JSON: samples, boxes per class, score range."""
+    import json
+
+    try:
+        doc = json.loads(path.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(str(path), f"not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("results"), dict):
+        raise InputError(str(path), "JSON but not a nuScenes results file (no 'results' object)", field="results")
+    classes: dict[str, int] = {}
+    scores: list[float] = []
+    boxes = 0
+    for token, sample in doc["results"].items():
+        if not isinstance(sample, list):
+            raise InputError(str(path), "must be a list of boxes", field=f"results[{token}]")
+        for i, box in enumerate(sample):
+            if not isinstance(box, dict):
+                raise InputError(str(path), "a box must be a JSON object", field=f"results[{token}]", row=f"box {i}")
+            name = str(box.get("detection_name"))
+            classes[name] = classes.get(name, 0) + 1
+            score = box.get("detection_score")
+            if isinstance(score, (int, float)):
+                scores.append(float(score))
+        boxes += len(sample)
+    return {
+        "meta": doc.get("meta"),
+        "samples": len(doc["results"]),
+        "boxes": boxes,
+        "empty_samples": sum(1 for s in doc["results"].values() if not s),
+        "classes": dict(sorted(classes.items())),
+        "score_range": _range(np.asarray(scores, dtype=np.float64)),
+    }
+
+
+def warm_read() -> None:
+    """The results JSON column scanner, with the argument types of real calls."""
+    from fpeval.converters.nuscenes_results_scan import ScanTables, scan_groups
+    from fpeval.converters.nuscenes_tables import detection_data
+
+    det = detection_data()
+    # bytes and read-only file maps give the kernel the same (read-only) array type
+    box = (b'[{"sample_token": "t", "translation": [1.5, 2.25, 0.125], "size": [1, 2, 1], "rotation": [1, 0, 0, 0], '
+           b'"velocity": [NaN, 0.5], "detection_name": "car", "detection_score": 0.33, "attribute_name": "", "num_pts": 3}]')
+    scan_groups(box, [(0, len(box))], ["t"], ScanTables(det["class_names"], det["attribute_names"]), 500)
 
 
 def _fmt(value: float, digits: int) -> str:
@@ -61,13 +125,96 @@ class NuScenesProtocol(ScoringProtocol):
         OptionSpec("allow_missing_samples", bool, False, "Score only the samples present in the results."),
     )
 
-    def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
-        json_in = isinstance(preds, (str, Path)) and Path(preds).suffix.lower() == ".json"
-        return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
+    read_options = (
+        OptionSpec("version", str, "v1.0-trainval", "Dataroot: the tables' version folder."),
+        OptionSpec("split", str, "val", "Dataroot: the split whose samples are read."),
+        OptionSpec("allow_missing_samples", bool, False, "Results JSON: read only the samples present."),
+    )
+    file_kinds = (
+        FileKind("nuscenes_results", "nuScenes detection results JSON", roles=("pred",), needs_gt=True,
+                 dataset_summary=False),
+        FileKind("nuscenes_dataroot", "nuScenes dataroot (version folders of JSON tables)", roles=("gt",), folder=True,
+                 dataset_summary=False),
+    )
+    kernels = (
+        KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
+                    ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0),
+        KernelGroup("nuscenes_read", "nuScenes results JSON column scanner", ("fpeval.converters.nuscenes_results_scan",
+                    "fpeval.converters.decimal_float"), ("fpeval.protocols.nuscenes:warm_read",), 10.0),
+    )
+    pictures = "fpeval.plots.curves:nuscenes_pictures"
+    cli_modules = ("fpeval.cli.nuscenes_convert",)
 
-    def claims(self, path: Path, role: str) -> bool:
-        # a results JSON or a framework pickle; GT is always an npz
-        return role == "pred" and (path.suffix.lower() == ".json" or is_framework_pickle(path))
+    def class_names(self) -> tuple[str, ...]:
+        from fpeval.protocol_data import nuscenes_detection
+
+        return tuple(nuscenes_detection()["class_names"])
+
+    def attribute_names(self) -> tuple[str, ...]:
+        from fpeval.protocol_data import nuscenes_detection
+
+        return tuple(nuscenes_detection()["attribute_names"])
+
+    # ---- files ------------------------------------------------------------------------------
+    def sniff(self, path: Path, head: bytes) -> str | None:
+        if path.is_dir():
+            return "nuscenes_dataroot" if _versions(path) else None
+        # a JSON object with a top-level "results" member (the meta object before it is small)
+        return "nuscenes_results" if head.lstrip()[:1] == b"{" and b'"results"' in head else None
+
+    def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
+             version: str = "v1.0-trainval", split: str = "val", allow_missing_samples: bool = False,
+             **options: Any) -> Dataset:
+        """A results JSON (against ``gt``) or a dataroot's ``version`` tables and ``split``."""
+        if len(paths) != 1:
+            raise InputError(str(paths[1]), "one nuScenes results JSON or dataroot at a time")
+        path = Path(paths[0])
+        if kind == "nuscenes_results":
+            from fpeval.converters.nuscenes_results import read_results
+
+            if gt is None:
+                raise InputError(str(path), "a nuScenes results JSON is read against its ground truth: pass gt=")
+            return read_results(path, gt, allow_missing_samples=allow_missing_samples, gt_path=gt_path)
+        if role == "pred":
+            raise InputError(str(path), "a nuScenes dataroot holds ground truth only (got kind pred)")
+        from fpeval.converters import nuscenes_tables
+
+        return nuscenes_tables.convert_tables(path, version, split, progress=progress)
+
+    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+        if kind == "nuscenes_dataroot":
+            return {"versions": {v: {"tables": sorted(t.stem for t in (path / v).glob("*.json")),
+                                     "table_bytes": sum(t.stat().st_size for t in (path / v).glob("*.json"))}
+                                 for v in _versions(path)}}
+        return _results_summary(path)
+
+    def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, name: str | None = None,
+               **options: Any) -> list[Path]:
+        """A results JSON (``gt``: samples without boxes written as ``[]``)."""
+        from fpeval.converters import nuscenes_results
+
+        nuscenes_results.write_results(nuscenes_results.results_document(ds, gt, name=name or "<predictions>"), output)
+        return [Path(output)]
+
+    def finish_predictions(self, preds: Dataset, gt: Dataset) -> Dataset:
+        """The model's boxes as a results file has them: attributes by the official rule
+        (:func:`fpeval.det3d_boxes.nuscenes_attributes`) and the results meta (lidar only)."""
+        from dataclasses import replace
+
+        from fpeval.det3d_boxes import nuscenes_attributes
+
+        meta = preds.meta
+        boxes = dict(preds.boxes)
+        if meta.attribute_names:
+            boxes["attribute"] = nuscenes_attributes(meta.class_names, boxes["label"], boxes["velocity"], meta.attribute_names)
+        return replace(preds.with_meta(extra={**meta.extra, "results_meta": dict(RESULTS_META)}), boxes=boxes)
+
+    # ---- scoring ------------------------------------------------------------------------------
+    def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
+        from fpeval.protocols.sniff import sniff
+
+        json_in = isinstance(preds, (str, Path)) and sniff(preds).kind == "nuscenes_results"
+        return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read
@@ -94,12 +241,15 @@ class NuScenesProtocol(ScoringProtocol):
     def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
         if not isinstance(source, (str, Path)):
             return dataset_from_source(source, gt, "<predictions>")[0]
+        from fpeval.protocols.sniff import sniff
+
         path = Path(source)
-        if path.suffix.lower() == ".json":
+        kind = sniff(path).kind
+        if kind == "nuscenes_results":
             from fpeval.converters.nuscenes_results import read_results
 
             return read_results(path, gt, options["allow_missing_samples"])
-        if is_framework_pickle(path):
+        if kind == "prediction_pickle":
             return read_framework_pickle(path, gt)
         # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
         # the quaternions are not needed, so their decompression is skipped.
@@ -160,6 +310,20 @@ class NuScenesProtocol(ScoringProtocol):
             ReportTable("nuScenes detection (devkit 1.2.0 rules)", ("metric", "value"), tuple(head), show_header=False),
             ReportTable("Per-class results", ("Object Class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE"), per),
         ]
+
+    def per_class(self, doc: Mapping[str, Any]) -> dict[tuple[str, str], float]:
+        """``AP`` (mean over the distance thresholds) and the TP errors per class, plus ``mAP``
+        and ``NDS`` under ``all``."""
+        num = lambda v: float("nan") if v is None else float(v)  # noqa: E731
+        out: dict[tuple[str, str], float] = {}
+        for cls, v in doc.get("mean_dist_aps", {}).items():
+            out[(cls, "AP")] = num(v)
+        for cls, errs in doc.get("label_tp_errors", {}).items():
+            for name, v in errs.items():
+                out[(cls, name)] = num(v)
+        out[("all", "mAP")] = num(doc.get("mean_ap"))
+        out[("all", "NDS")] = num(doc.get("nd_score"))
+        return out
 
     # ---- per-frame matching (pictures) --------------------------------------------------
     def _statuses(self, pred: Dataset, gt: Dataset, cutoff: float, options: Mapping[str, Any]):

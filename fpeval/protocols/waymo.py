@@ -8,11 +8,11 @@ from typing import Any
 
 import numpy as np
 
-from fpeval import dataset
 from fpeval.atomic import atomic_output
 from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError, MissingExtraError
 from fpeval.protocols.base import (
+    FileKind,
     FrameMatch,
     OptionSpec,
     Progress,
@@ -24,34 +24,8 @@ from fpeval.protocols.base import (
     frame_match_of,
     is_framework_pickle,
     per_frame_counts,
-    read_framework_pickle,
 )
-from fpeval.protocols.sources import dataset_from_source
-
-
-def _check_side(ds: Dataset, source: str, expected_kind: str) -> Dataset:
-    if ds.meta.dataset != "waymo":
-        raise InputError(source, f"dataset is '{ds.meta.dataset}', expected 'waymo'", field="meta.dataset")
-    if ds.meta.kind != expected_kind:
-        what = "ground truth" if expected_kind == "gt" else "predictions"
-        hint = " (a ground-truth file given as predictions?)" if expected_kind == "pred" else " (predictions given as ground truth?)"
-        raise InputError(source, f"expected {what} (kind '{expected_kind}'), got kind '{ds.meta.kind}'{hint}", field="meta.kind")
-    return ds
-
-
-def read_side(path: Path, expected_kind: str) -> Dataset:
-    """An fpeval .npz, or an Objects .bin (converted in memory); checks its kind."""
-    if path.suffix.lower() == ".bin":
-        try:
-            from fpeval.converters.waymo_objects import read_objects
-        except ImportError as exc:
-            raise MissingExtraError("protobuf", "waymo", f"reading {path.name} ({exc})") from None
-        # The side's role settles an ambiguous file; a clear file of the other kind is an error.
-        ds = read_objects([path], kind=expected_kind)
-        dataset.validate(ds, str(path))
-    else:
-        ds = dataset.load(path)
-    return _check_side(ds, str(path), expected_kind)
+from fpeval.warmup import KernelGroup
 
 
 def _percent_table(title: str, table: Mapping[str, Any]) -> ReportTable:
@@ -80,6 +54,9 @@ WAYMO = DatasetSpec(
 )
 
 
+_W = "fpeval.protocols.waymo_io:"
+
+
 class WaymoProtocol(ScoringProtocol):
     name = "waymo"
     title = "Waymo Open Dataset 3D detection (AP / APH, LEVEL_1 / LEVEL_2)"
@@ -98,14 +75,96 @@ class WaymoProtocol(ScoringProtocol):
                    metavar="PATH"),
     )
 
+    file_kinds = (
+        FileKind("waymo_objects", "Waymo Objects .bin (protobuf)"),
+        FileKind("tfrecord", "Waymo v1 .tfrecord segment", roles=("gt",)),
+        FileKind("waymo_v2", "Waymo v2 parquet folder (lidar_box/)", roles=("gt",), folder=True),
+    )
+    read_options = (
+        OptionSpec("verify_crc", bool, True, ".tfrecord: check the CRC32C of every record."),
+    )
+    export_options = (
+        OptionSpec("max_shard_bytes", float, 1.5e9, "Start a new .bin shard past this many bytes.", metavar="BYTES"),
+    )
+    kernels = (
+        KernelGroup("waymo", "Waymo metric (candidate pairs, 3D IoU, matching, measurements)",
+                    ("fpeval.metrics.iou", "fpeval.metrics.matching", "fpeval.metrics.waymo.measurements"),
+                    (_W + "warm_measurements", _W + "warm_pairs"), 15.0),
+        KernelGroup("waymo_read", "Waymo Objects .bin decoder", ("fpeval.converters.waymo_objects_wire",),
+                    (_W + "warm_read",), 5.0),
+        KernelGroup("waymo_write", "Waymo Objects .bin encoder", ("fpeval.converters.waymo_objects_wire",),
+                    (_W + "warm_write",), 4.0),
+        KernelGroup("tfrecord", "TFRecord CRC32C", ("fpeval.converters.waymo_tfrecord",), (_W + "warm_tfrecord",), 1.0),
+        KernelGroup("waymo_points", "Waymo range images -> points", ("fpeval.converters.waymo_range_images",),
+                    (_W + "warm_points",), 3.0),
+    )
+    pictures = "fpeval.plots.curves:waymo_pictures"
+    report_options = {"breakdown": "range"}
+    cli_modules = ("fpeval.cli.waymo_convert",)
+
+    def class_names(self) -> tuple[str, ...]:
+        from fpeval.protocol_data import waymo_class_names
+
+        return waymo_class_names()
+
+    # ---- files ------------------------------------------------------------------------------
+    def sniff(self, path: Path, head: bytes) -> str | None:
+        from fpeval.converters.waymo_sniff import content_type
+
+        return {"objects": "waymo_objects", "tfrecord": "tfrecord", "v2": "waymo_v2"}.get(content_type(path, head))
+
+    def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
+             verify_crc: bool = True, **options: Any) -> Dataset:
+        """Objects .bin file(s) (``role`` settles an ambiguous file), .tfrecord segments or a v2 folder."""
+        try:
+            from fpeval.converters.waymo_sources import classify, read_sources
+        except ImportError as exc:
+            raise MissingExtraError("protobuf", "waymo", f"reading {Path(paths[0]).name} ({exc})") from None
+        return read_sources(classify(paths), kind=role, progress=progress, warnings=warnings, verify_crc=verify_crc)
+
+    def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, name: str | None = None,
+               max_shard_bytes: float = 1.5e9, **options: Any) -> list[Path]:
+        """An Objects .bin (sharded past ``max_shard_bytes``, in ``source_index`` order)."""
+        from fpeval.converters.waymo_objects import write_objects
+
+        return list(write_objects(ds, Path(output), max_bytes=max_shard_bytes))
+
+    # ---- points ------------------------------------------------------------------------------
+    def frame_points(self, gt: Dataset, row: int, *, points: Path | None = None,
+                     dataroot: Path | None = None) -> np.ndarray | None:
+        """A frame converted from a ``.tfrecord`` is decoded from its segment under ``dataroot``
+        (as ``infer --dataset`` does); otherwise the frame's point file (vehicle frame)."""
+        if points is None and dataroot is not None:
+            from fpeval.protocols.waymo_io import segment_points
+
+            pts = segment_points(gt, row, Path(dataroot))
+            if pts is not None:
+                return pts
+        return super().frame_points(gt, row, points=points, dataroot=dataroot)
+
+    def inference_kernel_groups(self) -> list[str]:
+        return ["waymo_points"]  # range images decoded from the segments
+
+    def model_inputs(self, gt: Dataset, dataroot: Path, cfg: Any, nsweeps: int) -> Any:
+        from fpeval.protocols.waymo_io import dataset_clouds
+
+        return dataset_clouds(gt, Path(dataroot), cfg, nsweeps)
+
+    # ---- scoring ------------------------------------------------------------------------------
     def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
-        bins = any(isinstance(s, (str, Path)) and Path(s).suffix.lower() == ".bin" for s in (preds, gt))
+        from fpeval.protocols.sniff import sniff
+
+        bins = any(isinstance(s, (str, Path)) and sniff(s).kind == "waymo_objects" for s in (preds, gt))
         return ["waymo", "waymo_read"] if bins else ["waymo"]
 
-    def claims(self, path: Path, role: str) -> bool:
-        if role == "pred" and is_framework_pickle(path):
-            return True  # a Det3D / OpenPCDet pickle, read against the GT
-        return path.suffix.lower() == ".bin"  # Objects files hold either side
+    def check_side(self, ds: Dataset, name: str, role: str) -> Dataset:
+        if ds.meta.dataset != "waymo":
+            raise InputError(name, f"dataset is '{ds.meta.dataset}', expected 'waymo'", field="meta.dataset")
+        if ds.meta.kind != role:
+            what = "ground truth" if role == "gt" else "predictions"
+            hint = " (a ground-truth file given as predictions?)" if role == "pred" else " (predictions given as ground truth?)"
+            raise InputError(name, f"expected {what} (kind '{role}'), got kind '{ds.meta.kind}'{hint}", field="meta.kind")
+        return ds
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
         """Both files at once (decompression releases the GIL) while numba loads its kernels."""
@@ -124,19 +183,10 @@ class WaymoProtocol(ScoringProtocol):
             pred_ds = slim(pred_future.result())
         return pred_ds, gt_ds
 
-    def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
-        if isinstance(source, (str, Path)):
-            return read_side(Path(source), "gt")
-        ds, name = dataset_from_source(source, None, "<ground truth>")
-        return _check_side(ds, name, "gt")
+    def slim_predictions(self, preds: Dataset) -> Dataset:
+        from fpeval.metrics.waymo import slim
 
-    def load_pred(self, source: Source, gt: Dataset | None, options: Mapping[str, Any]) -> Dataset:
-        if is_framework_pickle(source) and gt is not None:
-            return _check_side(read_framework_pickle(source, gt), str(source), "pred")
-        if isinstance(source, (str, Path)):
-            return read_side(Path(source), "pred")
-        ds, name = dataset_from_source(source, gt, "<predictions>")
-        return _check_side(ds, name, "pred")
+        return slim(preds)
 
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
@@ -182,6 +232,15 @@ class WaymoProtocol(ScoringProtocol):
         )
         return tables
 
+    def per_class(self, doc: Mapping[str, Any]) -> dict[tuple[str, str], float]:
+        """``AP`` / ``APH`` per class and difficulty level (``("VEHICLE", "LEVEL_2 APH")``)."""
+        out: dict[tuple[str, str], float] = {}
+        for cls, levels in doc.get("metrics", {}).items():
+            for level, values in levels.items():
+                for name, v in values.items():
+                    out[(cls, f"{level} {name}")] = float("nan") if v is None else float(v)
+        return out
+
     # ---- per-frame matching (pictures) --------------------------------------------------
     def frame_errors(self, pred: Dataset, gt: Dataset, cutoff: float,
                      options: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -225,5 +284,5 @@ class WaymoProtocol(ScoringProtocol):
             pred_status[p_here] = np.where(pm >= 0, "tp", np.where(~above, "below", np.where(in_nlz, "ignored", "fp")))
             pred_match[p_here] = np.where(pm >= 0, g_here[np.maximum(pm, 0)] if len(g_here) else -1, -1)
             out.append(frame_match_of(gt, pred, fid, cutoff, f"3D IoU >= {thresholds}; Hungarian per class",
-                                      gt_status, gt_match, level, pred_status, pred_match))
+                                      gt_status, gt_match, level, pred_status, pred_match, levels=("LEVEL_1", "LEVEL_2")))
         return out

@@ -55,6 +55,21 @@ def get_backend(name: str) -> BackendFactory:
         raise UnknownBackendError(f"unknown model backend '{name}' (known backends: {', '.join(known_backends())})") from None
 
 
+def backend_options(name: str, conv_algo: str | None = None) -> dict[str, str]:
+    """The keywords of backend ``name`` from the user's choices, checked once for every caller
+    (API and CLI): ``conv_algo`` is the numpy backend's (one of
+    :data:`fpeval.model.network.CONV_ALGOS`). ``ValueError`` naming the option otherwise."""
+    if conv_algo is None:
+        return {}
+    from fpeval.model.network import CONV_ALGOS
+
+    if name != "numpy":
+        raise ValueError(f"conv_algo is an option of the numpy backend, not of '{name}'")
+    if conv_algo not in CONV_ALGOS:
+        raise ValueError(f"conv_algo must be one of {', '.join(CONV_ALGOS)}, got '{conv_algo}'")
+    return {"conv_algo": conv_algo}
+
+
 def load(name: str, weights: str | os.PathLike[str], config: str | ModelConfig | None = None, **options: object) -> Backend:
     """Backend ``name`` loaded with ``weights`` for ``config`` (``None``: the weights' own config,
     else the default, see :func:`fpeval.model.weights_npz.load_weights_and_config`).
@@ -63,4 +78,4 @@ def load(name: str, weights: str | os.PathLike[str], config: str | ModelConfig |
 
 
 __all__ = ["BACKENDS", "DEFAULT_BACKEND", "Backend", "BackendFactory", "ForwardResult", "UnknownBackendError",
-           "get_backend", "known_backends", "load"]
+           "backend_options", "get_backend", "known_backends", "load"]
