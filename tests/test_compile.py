@@ -176,19 +176,26 @@ def test_single_specialisation_helpers_match_numpy():
 
 def test_every_name_the_warm_functions_import_exists():
     # The warm functions import kernels inside their bodies; a renamed kernel must fail here,
-    # not only when `fpeval warmup` runs (the first-run notice path skips failures).
+    # not only when `fpeval warmup` runs (the first-run notice path skips failures). They live
+    # with their kernel groups: fpeval.warmup (model, iou) and each protocol's module.
     import ast
     import importlib
+    import inspect
 
     import fpeval.warmup as w
 
-    tree = ast.parse(Path(w.__file__).read_text())
     checked = 0
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("fpeval"):
-            module = importlib.import_module(node.module)
-            for alias in node.names:
-                assert hasattr(module, alias.name) or importlib.util.find_spec(f"{node.module}.{alias.name}"), \
-                    f"fpeval/warmup.py imports {alias.name} from {node.module}, which has no such name"
-                checked += 1
+    for group in w.groups().values():
+        for target in group.warm:
+            module_name, _, function = target.partition(":")
+            module = importlib.import_module(module_name)
+            assert callable(getattr(module, function, None)), f"{group.name}: no warm function {target}"
+            tree = ast.parse(inspect.getsource(getattr(module, function)))
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("fpeval"):
+                    imported = importlib.import_module(node.module)
+                    for alias in node.names:
+                        assert hasattr(imported, alias.name) or importlib.util.find_spec(f"{node.module}.{alias.name}"), \
+                            f"{target} imports {alias.name} from {node.module}, which has no such name"
+                        checked += 1
     assert checked > 10

@@ -12,6 +12,7 @@ from fpeval.cli.app import app
 from fpeval.cli.common import Output
 from fpeval.summary import summarize_file
 
+
 def _fmt_range(r: list[float] | None, digits: int = 3) -> str:
     return "-" if r is None else f"{r[0]:.{digits}f} .. {r[1]:.{digits}f}"
 
