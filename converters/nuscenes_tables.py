@@ -1082,10 +1082,6 @@ def _box_velocity(path: Path, is_box: np.ndarray, tokens: list[str], prev: list[
     return vel
 
 
-def default_output_name(split: str) -> str:
-    return f"nuscenes_{split}_gt.npz"
-
-
 def table_bytes(dataroot: str | Path, version: str) -> int:
     """Bytes of sample_annotation.json (the unit of the progress callback)."""
     path = Path(dataroot) / version / "sample_annotation.json"

@@ -32,6 +32,7 @@ from typing import IO
 import numpy as np
 
 from fpeval.atomic import temp_beside
+from fpeval.converters.protobuf_wire import Truncated, varint
 from fpeval.converters.waymo_labels import (
     WAYMO_CLASS_NAMES,
     Progress,
@@ -54,26 +55,8 @@ MAX_SHARD_BYTES = 1.5e9  # official tools parse one Objects message per file: st
 _WIRE_VARINT, _WIRE_I64, _WIRE_LEN, _WIRE_I32 = 0, 1, 2, 5
 
 
-class _Incomplete(Exception):
-    """The buffer ends inside a record."""
-
-
-def _varint(buf: bytes | bytearray, pos: int) -> tuple[int, int]:
-    """Decode a varint at ``pos``; return (value, next position). Raises _Incomplete."""
-    result = 0
-    shift = 0
-    n = len(buf)
-    while True:
-        if pos >= n:
-            raise _Incomplete
-        b = buf[pos]
-        pos += 1
-        result |= (b & 0x7F) << shift
-        if b < 0x80:
-            return result, pos
-        shift += 7
-        if shift >= 70:
-            raise ValueError("varint longer than 10 bytes")
+_Incomplete = Truncated  # the buffer ends inside a record
+_varint = varint
 
 
 def scan_fields(buf: bytes | bytearray, pos: int, end: int | None = None) -> Iterator[tuple[int, int, int, int]]:

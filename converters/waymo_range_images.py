@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from fpeval.converters.protobuf_wire import WireError, varint
 from fpeval.det3d_boxes import det3d_waymo_points
 from fpeval.errors import InputError
 
@@ -63,25 +64,7 @@ _SHAPE_DIMS = 1
 _TRANSFORM = 1
 
 
-class WireError(ValueError):
-    """Malformed protobuf bytes."""
-
-
-# ---- protobuf wire walking -------------------------------------------------------------------
-def _varint(buf: memoryview, pos: int, end: int) -> tuple[int, int]:
-    result = 0
-    shift = 0
-    while True:
-        if pos >= end:
-            raise WireError("truncated varint")
-        b = buf[pos]
-        pos += 1
-        result |= (b & 0x7F) << shift
-        if not b & 0x80:
-            return result, pos
-        shift += 7
-        if shift >= 70:
-            raise WireError("varint longer than 10 bytes")
+_varint = varint
 
 
 def _fields(buf: memoryview, pos: int = 0, end: int | None = None):

@@ -22,11 +22,12 @@ cache.configure_numba_cache()
 # From a checkout, ``fpeval.converters`` / ``fpeval.metrics`` are the sibling folders.
 _layout.install(__path__[0])
 
-_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "ScoreResult")
+_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "Evaluator", "ScoreResult")
 __all__ = ["__version__", *_API]
 
 if TYPE_CHECKING:
     from fpeval.api import (  # noqa: F401
+        Evaluator,
         ScoreResult,
         convert,
         diff,

@@ -22,11 +22,11 @@ from fpeval.dataset import Dataset
 from fpeval.engine.inference import InferRun
 from fpeval.errors import InputError
 from fpeval.protocols import ScoreResult
-from fpeval.protocols.base import Progress, Source
+from fpeval.protocols.base import BoxStatus, Progress, Source
 
 PathLike = str | os.PathLike[str]
 
-__all__ = ["InferRun", "ScoreResult", "convert", "diff", "export", "infer", "infer_run", "plot_curves", "read", "report",
+__all__ = ["Evaluator", "InferRun", "ScoreResult", "convert", "diff", "export", "infer", "infer_run", "plot_curves", "read", "report",
            "score", "view"]
 
 #: The default score cutoff of the pictures: predictions below it are left out of a frame view.
@@ -76,10 +76,9 @@ def read(
         if not p.exists():
             raise InputError(str(p), "no such file or folder")
     first = paths[0]
-    if len(paths) == 1 and first.is_file() and framework is not None:
-        found = None
-    else:
-        found = sniff_all(paths)
+    found = None if len(paths) == 1 and first.is_file() and framework is not None else sniff_all(paths)
+    if found is not None and found.kind == "checkpoint" and gt is not None:
+        found = None  # a pickle the sniffer could not read as predictions: the reader says why
     if found is not None and found.kind == "dataset":
         if len(paths) > 1:
             raise InputError(str(paths[1]), "one fpeval .npz at a time (fpeval merge joins several)")
@@ -135,6 +134,84 @@ def score(
     from fpeval import protocols
 
     return protocols.score(preds, gt, protocol, progress, **options)
+
+
+class Evaluator:
+    """Scores predictions that arrive in batches of frames (a training loop's validation)::
+
+        ev = fpeval.Evaluator("gt.npz")            # or a Dataset; protocol / options as for score
+        for batch in loader:
+            ev.update(model_predictions(batch))    # a predictions Dataset, per-box arrays, or a file
+        result = ev.compute()                      # the ScoreResult fpeval.score gives
+
+    ``compute()`` gives the numbers :func:`score` gives on the concatenation of every batch (in
+    update order; a frame may come once). Memory: the ground truth plus what the protocol's
+    accumulator keeps (:meth:`~fpeval.protocols.base.ScoringProtocol.accumulator`; by default
+    the columns its metric reads of each batch). Every protocol goes through the same interface.
+    ``protocol`` forces one (default: the ground truth's); ``options`` are :func:`score`'s
+    (output options are written by ``compute``).
+    """
+
+    def __init__(self, gt: Source, protocol: str | None = None, **options: Any) -> None:
+        from fpeval import protocols
+
+        self.protocol = protocols.get(protocol) if protocol is not None else protocols.for_ground_truth(gt)
+        try:
+            self.options = self.protocol.resolve_options(options)
+        except ValueError as exc:
+            raise TypeError(str(exc)) from None
+        self.gt = self.protocol.load_gt(gt, self.options)
+        self._accumulator = self.protocol.accumulator(self.gt, self.options)
+        self._frames: set[str] = set()
+        self._empty: Dataset | None = None  # per-box batches: where the frames no batch names come from
+
+    def update(self, preds: Source, frames: Sequence[str] = ()) -> None:
+        """Add a batch of predicted frames (validated as :func:`score` validates them).
+
+        Per-box arrays (the dict form of :mod:`fpeval.arrays`) cover the frames their
+        ``frame_id`` names, and ``frames`` (frames of the batch without boxes); the GT frames
+        no batch covered are added without boxes at :meth:`compute`, as :func:`score` does."""
+        from collections.abc import Mapping
+
+        from fpeval import arrays
+
+        ds = self.protocol.load_pred(preds, self.gt, self.options)
+        if isinstance(preds, Mapping) and not arrays.is_members(preds):
+            named = set(np.asarray(preds["frame_id"]).astype(str).tolist()) | {str(f) for f in frames}
+            covered = np.isin(ds.frame_id, sorted(named))
+            if self._empty is None:
+                self._empty = _frames_of(ds, ~covered)
+            ds = _frames_of(ds, covered)
+        ids = set(ds.frame_id.tolist())
+        again = sorted(ids & self._frames)
+        if again:
+            raise InputError(ds.meta.source or "<predictions>", f"frame '{again[0]}' was given in an earlier update()",
+                             field="frame_id")
+        self._frames |= ids
+        self._accumulator.update(ds)
+
+    def compute(self, progress: Progress | None = None) -> ScoreResult:
+        """The score of every batch so far (more updates may follow, of other frames)."""
+        if self._empty is not None:
+            rest = np.isin(self._empty.frame_id, sorted(self._frames), invert=True)
+            if rest.any():
+                self.update(_frames_of(self._empty, rest))
+        result = self._accumulator.compute(progress)
+        self.protocol.write_outputs(result, self.options)
+        return result
+
+
+def _frames_of(ds: Dataset, keep: np.ndarray) -> Dataset:
+    """The frames of ``ds`` where ``keep`` ((F,) bool) holds, with their boxes (no sweeps / racks)."""
+    from dataclasses import replace
+
+    rows = ds.box_frame_index()
+    boxes = {k: v[keep[rows]] for k, v in ds.boxes.items()}
+    counts = np.diff(ds.frame_offsets)[keep]
+    empty = np.zeros(int(keep.sum()) + 1, dtype=np.int64)
+    return replace(ds, frames={k: v[keep] for k, v in ds.frames.items()}, boxes=boxes,
+                   frame_offsets=dataset.offsets_from_counts(counts), sweeps={k: v[:0] for k, v in ds.sweeps.items()},
+                   sweep_offsets=empty, racks={k: v[:0] for k, v in ds.racks.items()}, rack_offsets=empty.copy())
 
 
 def convert(source: PathLike | Sequence[PathLike], output: PathLike, kind: str | None = None,
@@ -413,7 +490,7 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
     scenes = []
     for m in matches:
         if preds is None:
-            m.gt_status = np.where(m.gt_status == "fn", "gt", m.gt_status)
+            m.gt_status = np.where(m.gt_status == BoxStatus.FN, BoxStatus.GT, m.gt_status)
         pts = (frame_points(gt_ds, index[m.frame_id], points=points, dataroot=dataroot, protocol=proto.name)
                if m.frame_id in index else None)
         scenes.append(frame_scene(gt_ds, None if preds is None else pred_ds, m, proto.name, pts))

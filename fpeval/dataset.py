@@ -813,8 +813,11 @@ def is_fpeval_file(path: str | Path) -> bool:
         return False
 
 
-def concatenate(parts: list[Dataset], names: list[str] | None = None) -> Dataset:
-    """Join datasets frame-wise (e.g. inference shards). Metas must agree except ``source``."""
+def concatenate(parts: list[Dataset], names: list[str] | None = None, check: bool = True) -> Dataset:
+    """Join datasets frame-wise (e.g. inference shards). Metas must agree except ``source``.
+
+    ``check=False``: the parts were validated already and may lack columns a metric does not
+    read (an accumulator's slimmed batches); the join is then not validated again."""
     if not parts:
         raise ValueError("nothing to concatenate")
     names = names or [f"part {i}" for i in range(len(parts))]
@@ -846,5 +849,6 @@ def concatenate(parts: list[Dataset], names: list[str] | None = None) -> Dataset
         racks=cat([p.racks for p in parts]),
         rack_offsets=cat_offsets([p.rack_offsets for p in parts]),
     )
-    validate(merged, names[0])
+    if check:
+        validate(merged, names[0])
     return merged

@@ -36,12 +36,6 @@ import numpy as np
 from fpeval.atomic import atomic_output
 
 
-def _detection_data() -> dict:
-    from fpeval.converters import nuscenes_tables  # the mapping is data owned by the converter
-
-    return nuscenes_tables.detection_data()
-
-
 def _splits() -> dict[str, list[str]]:
     from fpeval.converters import nuscenes_tables
 

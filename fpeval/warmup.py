@@ -10,7 +10,11 @@ its ``kernels``, the model and the IoU API are here), so that
   versions and the kernel source files; no numba import) and have them compiled behind one
   notice (:func:`prepare`, whose ``on_compile`` callback the CLI turns into a spinner);
 * ``fpeval warmup`` compiles every kernel (:func:`compile_all`, with a progress callback), for
-  images and CI.
+  images and CI;
+* scoring loads a protocol's metric kernels on a thread while the inputs are read
+  (:func:`start`, the groups marked ``background``).
+
+One mechanism: the groups' warm functions serve all three.
 
 Importing this module imports neither numba nor any kernel module.
 """
@@ -24,6 +28,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -39,7 +44,8 @@ class KernelGroup:
     ``modules``: importable names of the modules holding the kernels; ``warm``: ``module:function``
     names that together call every kernel with the argument types of real calls (tiny inputs),
     each compiling a separate chain of kernels, so that they can run in parallel processes;
-    ``estimate``: cold compile seconds on a 2-core machine (for the notice only).
+    ``estimate``: cold compile seconds on a 2-core machine (for the notice only); ``background``:
+    scoring loads the group in this process on a thread while the inputs are read (:func:`start`).
     """
 
     name: str
@@ -47,6 +53,7 @@ class KernelGroup:
     modules: tuple[str, ...]
     warm: tuple[str, ...]
     estimate: float
+    background: bool = False  # a protocol loads it on a thread while its inputs are read (start())
 
 
 _W = "fpeval.warmup:"
@@ -276,6 +283,28 @@ def compile_all(names: Iterable[str] | None = None, progress: Progress | None = 
         "compiled": sum(g["compiled"] for g in done),
         "groups": done,
     }
+
+
+# ---- loading in this process ---------------------------------------------------------------
+def load(names: Iterable[str]) -> None:
+    """Call the warm functions of the groups ``names`` here: their kernels load from the cache
+    (or compile) now rather than at the first real call. Failures are skipped: the real call
+    raises its own error."""
+    table = groups()
+    for target in dict.fromkeys(t for n in names for t in table[n].warm):
+        _try_call(target, strict=False)
+
+
+def start(names: Iterable[str]) -> threading.Thread | None:
+    """:func:`load` the ``background`` groups among ``names`` on a daemon thread (None if there
+    are none): numba's start-up then overlaps with reading the inputs (zlib, JSON, protobuf)."""
+    table = groups()
+    chosen = [n for n in names if table[n].background]
+    if not chosen:
+        return None
+    thread = threading.Thread(target=load, args=(chosen,), daemon=True, name="fpeval-warm-up")
+    thread.start()
+    return thread
 
 
 # ---- warm functions: every kernel once, with the argument types of real calls ---------------

@@ -172,3 +172,13 @@ def test_python_api_pictures(files):
     assert doc["frames"][0]["gt"] == 3 and not doc["predictions"]
     doc = fpeval.report(files["pred"], files["gt"], d / "r.html", frames=1)
     assert doc["metrics"]["classes"]["person"]["tp"] == 1
+
+
+def test_evaluator_goes_through_the_same_interface(files):
+    gt, preds = fpeval.read(files["gt"]), fpeval.read(files["pred"])
+    ev = fpeval.Evaluator(files["gt"], max_dist=0.45)
+    for f in range(preds.num_frames):
+        rows = slice(preds.frame_offsets[f], preds.frame_offsets[f + 1])
+        ev.update({"frame_id": np.full(rows.stop - rows.start, preds.frame_id[f]), "boxes": preds.boxes7()[rows],
+                   "score": preds.score[rows], "label": preds.label[rows]})
+    assert ev.compute().metrics == fpeval.score(preds, gt, max_dist=0.45).metrics

@@ -27,6 +27,7 @@ from fpeval.atomic import atomic_output
 from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError
 from fpeval.protocols.base import (
+    BoxStatus,
     FileKind,
     FrameMatch,
     OptionSpec,
@@ -196,8 +197,8 @@ class ToyProtocol(ScoringProtocol):
                      options: Mapping[str, Any]) -> list[FrameMatch]:
         max_dist = options.get("max_dist", 1.0)
         gt_match, pred_match = _match(pred, gt, max_dist, cutoff)
-        gt_status = np.where(gt_match >= 0, "tp", "fn")
-        pred_status = np.where(pred.score < cutoff, "below", np.where(pred_match >= 0, "tp", "fp"))
+        gt_status = np.where(gt_match >= 0, BoxStatus.TP, BoxStatus.FN)
+        pred_status = np.where(pred.score < cutoff, BoxStatus.BELOW, np.where(pred_match >= 0, BoxStatus.TP, BoxStatus.FP))
         level = np.ones(gt.num_boxes, dtype=np.int64)
         return [frame_match_of(gt, pred, fid, cutoff, f"centre distance < {max_dist:g} m; greedy by score",
                                gt_status, gt_match, level, pred_status, pred_match) for fid in frame_ids]

@@ -153,10 +153,6 @@ class HeadConfig:
         return "vel" in self.branch_names
 
     @property
-    def has_iou(self) -> bool:
-        return "iou" in self.branch_names
-
-    @property
     def box_dim(self) -> int:
         """Width of the decoded det3d box: 9 with ``vel``, else 7."""
         return 9 if self.has_vel else 7

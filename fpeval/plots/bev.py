@@ -20,12 +20,13 @@ import numpy as np
 from fpeval.dataset import Dataset
 from fpeval.det3d_boxes import ego_to_box_frame
 from fpeval.plots.canvas import PlotFile, new_figure, save
-from fpeval.protocols.base import FrameMatch
+from fpeval.protocols.base import BoxStatus, FrameMatch
 
-GT_COLOURS = {"tp": "#1a9641", "fn": "#d7191c", "ignored": "#8c8c8c", "gt": "#1a9641"}
+S = BoxStatus
+GT_COLOURS = {S.TP.value: "#1a9641", S.FN.value: "#d7191c", S.IGNORED.value: "#8c8c8c", S.GT.value: "#1a9641"}
 GT_FILL_ALPHA = 0.25
 PRED_FILL_ALPHA = 0.18
-PRED_STYLES = {"tp": "-", "fp": "--", "ignored": ":"}
+PRED_STYLES = {S.TP.value: "-", S.FP.value: "--", S.IGNORED.value: ":"}
 SCORE_CMAP = "Blues"
 SCORE_CMAP_RANGE = (0.4, 1.0)  # the pale end of Blues vanishes on white
 POINT_CMAP = "Greys"
@@ -57,8 +58,8 @@ class FrameScene:
 
     @property
     def counts(self) -> dict[str, int]:
-        return {"tp": int((self.pred_status == "tp").sum()), "fp": int((self.pred_status == "fp").sum()),
-                "fn": int((self.gt_status == "fn").sum())}
+        return {"tp": int((self.pred_status == S.TP).sum()), "fp": int((self.pred_status == S.FP).sum()),
+                "fn": int((self.gt_status == S.FN).sum())}
 
 
 def _to_ego(ds: Dataset, rows: np.ndarray, to_box: np.ndarray) -> np.ndarray:
@@ -113,7 +114,7 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
 def auto_extent(scene: FrameScene) -> float:
     """Half-width of the view in metres: the boxes and most points, rounded up to 10 m, 20..100."""
     reach = [0.0]
-    for b in (scene.gt_boxes, scene.pred_boxes[scene.pred_status != "below"]):
+    for b in (scene.gt_boxes, scene.pred_boxes[scene.pred_status != S.BELOW]):
         if len(b):
             reach.append(float(np.max(np.abs(b[:, :2]) + np.hypot(b[:, 3], b[:, 4])[:, None] / 2)))
     if scene.points is not None and len(scene.points):
@@ -154,7 +155,7 @@ def draw_scene(ax: Any, scene: FrameScene, extent: float | None = None, compact:
     lw = 0.7 if compact else 1.2  # GT outlines are drawn wider, so a matched pair shows both rims
 
     gt_corners = box_corners(scene.gt_boxes)
-    for status in ("ignored", "gt", "fn", "tp"):
+    for status in (S.IGNORED.value, S.GT.value, S.FN.value, S.TP.value):
         sel = scene.gt_status == status
         if not sel.any():
             continue
@@ -169,7 +170,7 @@ def draw_scene(ax: Any, scene: FrameScene, extent: float | None = None, compact:
                                              linestyles=style, zorder=4))
         ax.add_collection(LineCollection(_heading_ticks(scene.gt_boxes[sel]), colors=colour, linewidths=lw, zorder=4))
 
-    shown = scene.pred_status != "below"
+    shown = scene.pred_status != S.BELOW
     if shown.any():
         boxes, status = scene.pred_boxes[shown], scene.pred_status[shown]
         colours = score_colour(scene.pred_score[shown])
@@ -199,8 +200,8 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
 
     statuses = set().union(*(set(s.gt_status.tolist()) for s in scenes))
     handles = []
-    labels = {"tp": "GT matched (TP)", "fn": "GT missed (FN)", "ignored": "GT not evaluated", "gt": "GT"}
-    for st in ("tp", "fn", "ignored", "gt"):
+    labels = {S.TP.value: "GT matched (TP)", S.FN.value: "GT missed (FN)", S.IGNORED.value: "GT not evaluated", S.GT.value: "GT"}
+    for st in labels:
         if st in statuses:
             handles.append(Patch(facecolor=GT_COLOURS[st], alpha=0.5, edgecolor=GT_COLOURS[st], label=labels[st]))
     leveled = [s for s in scenes if len(s.levels) > 1 and (s.gt_level >= 2).any()]
@@ -210,7 +211,7 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
         blue = score_colour(np.array([0.8]))[0]
         handles.append(Line2D([], [], color=blue, ls="-", lw=1.5, label="prediction TP"))
         handles.append(Line2D([], [], color=blue, ls="--", lw=1.5, label="prediction FP"))
-        if any((s.pred_status == "ignored").any() for s in scenes):
+        if any((s.pred_status == S.IGNORED).any() for s in scenes):
             handles.append(Line2D([], [], color=blue, ls=":", lw=1.5, label="prediction not evaluated"))
     return handles
 
@@ -219,10 +220,10 @@ def _summary_lines(scene: FrameScene) -> list[str]:
     c = scene.counts
     lines = [f"frame {scene.frame_id}"]
     if scene.with_predictions:
-        hidden = int((scene.pred_status == "below").sum())
+        hidden = int((scene.pred_status == S.BELOW).sum())
         lines += [f"score >= {scene.cutoff:g} ({hidden} below hidden)", f"TP {c['tp']}   FP {c['fp']}   FN {c['fn']}"]
         if scene.levels:
-            fn1 = int(((scene.gt_status == "fn") & (scene.gt_level <= 1)).sum())
+            fn1 = int(((scene.gt_status == S.FN) & (scene.gt_level <= 1)).sum())
             lines.append(f"(FN at {scene.levels[0]}: {fn1})")
     else:
         lines.append(f"{len(scene.gt_boxes)} GT boxes (no predictions)")

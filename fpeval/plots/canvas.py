@@ -80,12 +80,3 @@ def save(fig: Any, path: str | Path, title: str, map_axes: Any = None) -> PlotFi
         box = {"px": (ext.x0, height - ext.y1, ext.x1, height - ext.y0),
                "data": (*map_axes.get_xlim(), *map_axes.get_ylim())}
     return PlotFile(path, title, width, height, drawn_lines(fig), box)
-
-
-def png_bytes(fig: Any) -> bytes:
-    """``fig`` as PNG bytes (for embedding)."""
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
-    return buf.getvalue()

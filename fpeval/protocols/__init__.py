@@ -185,6 +185,14 @@ def _label(source: Source, role: str) -> str:
     return "<predictions>" if role == "pred" else "<ground truth>"
 
 
+def for_ground_truth(gt: Source) -> ScoringProtocol:
+    """The protocol of a ground-truth side (a path, Dataset or dict of .npz members)."""
+    found = _for_source(gt, "gt")
+    if found is None:
+        raise InputError(_label(gt, "gt"), f"cannot tell the dataset: expected an fpeval .npz or {_kinds_text('gt')}")
+    return found
+
+
 def _kinds_text(role: str) -> str:
     """The protocols' own file kinds holding ``role``, for messages."""
     kinds = [k.description for p in all_protocols() for k in p.file_kinds if role in k.roles]

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
@@ -55,9 +56,28 @@ import numpy as np
 from fpeval.dataset import Dataset, DatasetSpec
 
 __all__ = [
-    "COMMON_OPTIONS", "Accumulator", "DatasetSpec", "FileKind", "FrameMatch", "OptionSpec", "Progress",
+    "COMMON_OPTIONS", "STATUS_DTYPE", "Accumulator", "BoxStatus", "DatasetSpec", "FileKind", "FrameMatch", "OptionSpec", "Progress",
     "ReportTable", "ScoreResult", "ScoringProtocol", "Source",
 ]
+
+
+class BoxStatus(str, Enum):
+    """What the per-frame matching says of one box (:class:`FrameMatch`); members are ``str``,
+    so the status arrays (``STATUS_DTYPE``) hold their plain values and compare equal to them."""
+
+    TP = "tp"            # matched
+    FP = "fp"            # a prediction above the cutoff matching nothing
+    FN = "fn"            # an evaluated GT box matching nothing
+    IGNORED = "ignored"  # not evaluated (the metric's filters, a no-label zone)
+    BELOW = "below"      # a prediction under the score cutoff
+    GT = "gt"            # a GT box drawn without predictions
+
+    def __str__(self) -> str:
+        return self.value
+
+
+#: dtype of the status arrays (the longest value, "ignored", fits)
+STATUS_DTYPE = "<U7"
 
 
 class Progress(Protocol):
@@ -193,8 +213,8 @@ class FrameMatch:
     """Every box of one frame marked by the protocol's own matching at a score cutoff.
 
     * ``gt_rows`` (G,) int64: the frame's rows of the ground truth (all its boxes, in order);
-      ``gt_status`` (G,) str ``"tp"`` / ``"fn"`` / ``"ignored"`` (not evaluated: the metric's
-      filters drop it) / ``"gt"`` (no predictions given); ``gt_match`` (G,) int64 the
+      ``gt_status`` (G,) str, :class:`BoxStatus` values ``"tp"`` / ``"fn"`` / ``"ignored"`` (not
+      evaluated: the metric's filters drop it) / ``"gt"`` (no predictions given); ``gt_match`` (G,) int64 the
       prediction row matched (-1: none); ``gt_level`` (G,) int64 difficulty (Waymo 1 / 2,
       else 1).
     * ``pred_rows`` (P,) int64, ``pred_status`` (P,) str ``"tp"`` / ``"fp"`` / ``"below"``
@@ -221,8 +241,8 @@ class FrameMatch:
     @property
     def counts(self) -> dict[str, int]:
         """``{"tp", "fp", "fn"}`` of the frame (Waymo: FN at LEVEL_2, i.e. every evaluated GT)."""
-        return {"tp": int((self.pred_status == "tp").sum()), "fp": int((self.pred_status == "fp").sum()),
-                "fn": int((self.gt_status == "fn").sum())}
+        return {"tp": int((self.pred_status == BoxStatus.TP).sum()), "fp": int((self.pred_status == BoxStatus.FP).sum()),
+                "fn": int((self.gt_status == BoxStatus.FN).sum())}
 
 
 class ScoringProtocol:
@@ -371,10 +391,6 @@ class ScoringProtocol:
         the model's own), for ``fpeval infer``'s first-run notice."""
         return []
 
-    def warm_up(self) -> Any:
-        """Start loading the kernels in the background (returns something with ``join()``)."""
-        return None
-
     # ---- inputs of a score --------------------------------------------------------------------
     def claims(self, path: Path, role: str) -> bool:
         """Whether ``path`` (not an fpeval .npz) is one of this protocol's own formats for
@@ -385,8 +401,12 @@ class ScoringProtocol:
         return found.protocol == self.name and role in found.roles
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
-        """``(predictions, ground truth)``: GT first (predictions may need it), kernels warming meanwhile."""
-        warm = self.warm_up()
+        """``(predictions, ground truth)``: GT first (predictions may need it), the metric's kernels
+        loading meanwhile (:func:`fpeval.warmup.start`: the ``background`` groups of
+        :meth:`kernel_groups`)."""
+        from fpeval import warmup
+
+        warm = warmup.start(self.kernel_groups(preds, gt))
         gt_ds = self.load_gt(gt, options)
         pred_ds = self.load_pred(preds, gt_ds, options)
         if warm is not None:
@@ -435,7 +455,9 @@ class ScoringProtocol:
 
             raise InputError(str(path), f"is {found.description}, not a {self.name} {'predictions' if role == 'pred' else 'ground truth'} file")
         read_opts = {o.name: options[o.name] for o in self.read_options if o.name in options}
-        return self.read([path], found.kind, role=role, gt=gt, **read_opts), str(path)
+        ds = self.read([path], found.kind, role=role, gt=gt, **read_opts)
+        dataset.validate(ds, str(path))
+        return ds, str(path)
 
     # ---- scoring and reporting ----------------------------------------------------------
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
@@ -534,18 +556,9 @@ class Accumulator:
 
         if not self.parts:
             raise ValueError("compute() before any update(): no predictions given")
-        merged = self.parts[0] if len(self.parts) == 1 else dataset.concatenate(self.parts)
+        merged = self.parts[0] if len(self.parts) == 1 else dataset.concatenate(self.parts, check=False)
         return self.protocol.evaluate(merged, self.gt, self.options, ("<predictions>", self.gt.meta.source or "<ground truth>"),
                                       progress)
-
-
-#: Suffixes of the framework prediction pickles (Det3D ``prediction.pkl``, OpenPCDet ``result.pkl``)
-#: that every protocol reads against its ground truth.
-PICKLE_SUFFIXES = (".pkl", ".pickle")
-
-
-def is_framework_pickle(source: Source) -> bool:
-    return isinstance(source, (str, Path)) and Path(source).suffix.lower() in PICKLE_SUFFIXES
 
 
 def read_framework_pickle(path: str | Path, gt: Dataset) -> Dataset:

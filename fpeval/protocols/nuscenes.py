@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import threading
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -14,6 +14,7 @@ from fpeval.atomic import atomic_output
 from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError
 from fpeval.jsonio import dumps_strict
+from fpeval.protocols.base import BoxStatus as S
 from fpeval.protocols.base import (
     FileKind,
     FrameMatch,
@@ -33,6 +34,9 @@ from fpeval.warmup import KernelGroup
 
 #: the results meta of lidar-only predictions (what fpeval infer writes)
 RESULTS_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+
+
+_RESULTS_KEY = re.compile(rb'"results"\s*:')
 
 
 def _versions(folder: Path) -> list[str]:
@@ -138,7 +142,7 @@ class NuScenesProtocol(ScoringProtocol):
     )
     kernels = (
         KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
-                    ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0),
+                    ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0, background=True),
         KernelGroup("nuscenes_read", "nuScenes results JSON column scanner", ("fpeval.converters.nuscenes_results_scan",
                     "fpeval.converters.decimal_float"), ("fpeval.protocols.nuscenes:warm_read",), 10.0),
     )
@@ -159,8 +163,8 @@ class NuScenesProtocol(ScoringProtocol):
     def sniff(self, path: Path, head: bytes) -> str | None:
         if path.is_dir():
             return "nuscenes_dataroot" if _versions(path) else None
-        # a JSON object with a top-level "results" member (the meta object before it is small)
-        return "nuscenes_results" if head.lstrip()[:1] == b"{" and b'"results"' in head else None
+        # a JSON object with a "results" member in its first bytes (the meta object before it is small)
+        return "nuscenes_results" if head.lstrip()[:1] == b"{" and _RESULTS_KEY.search(head) else None
 
     def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
              version: str = "v1.0-trainval", split: str = "val", allow_missing_samples: bool = False,
@@ -216,19 +220,6 @@ class NuScenesProtocol(ScoringProtocol):
         json_in = isinstance(preds, (str, Path)) and sniff(preds).kind == "nuscenes_results"
         return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
-    def warm_up(self) -> threading.Thread:
-        """Import numba and load the matching kernel on a thread while the files are read
-        (zlib / JSON parsing and numba's start-up then share the two cores)."""
-
-        def run() -> None:
-            from fpeval.metrics.nuscenes.algo import warm_up
-
-            warm_up()
-
-        thread = threading.Thread(target=run, daemon=True)
-        thread.start()
-        return thread
-
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
         if isinstance(source, (str, Path)):
             gt, name = dataset.load(source), str(source)
@@ -279,6 +270,9 @@ class NuScenesProtocol(ScoringProtocol):
             side = "predictions" if result.counts["pred"]["total"] == 0 else "ground truth"
             notes.append(f"warning: no boxes at all in the {side} (the devkit raises 'Invalid box type: None' "
                          "here; fpeval reports mAP 0, NDS 0)")
+        c = result.counts
+        notes.append(f"GT boxes {c['gt']['kept']} of {c['gt']['total']} kept by the filters; "
+                     f"predictions {c['pred']['kept']} of {c['pred']['total']}")
         return ScoreResult("nuscenes", result.summary(), pr, per_frame_counts(gt, pred), dict(options),
                            raw=result, notes=notes)
 
@@ -300,11 +294,6 @@ class NuScenesProtocol(ScoringProtocol):
         per = tuple(
             (name, _fmt(aps[name], 3), *[_fmt(raw.label_tp_errors[name][m], 3) for m in TP_METRICS])
             for name in raw.cfg.class_names
-        )
-        c = raw.counts
-        result.notes.append(
-            f"GT boxes {c['gt']['kept']} of {c['gt']['total']} kept by the filters; "
-            f"predictions {c['pred']['kept']} of {c['pred']['total']}"
         )
         return [
             ReportTable("nuScenes detection (devkit 1.2.0 rules)", ("metric", "value"), tuple(head), show_header=False),
@@ -334,8 +323,8 @@ class NuScenesProtocol(ScoringProtocol):
         above = pred.score >= cutoff
         matched_above = m.gt_match >= 0
         matched_above[matched_above] = above[m.gt_match[matched_above]]
-        gt_status = np.where(~m.gt_keep, "ignored", np.where(matched_above, "tp", "fn"))
-        pred_status = np.where(~m.pred_keep, "ignored", np.where(~above, "below", np.where(m.pred_match >= 0, "tp", "fp")))
+        gt_status = np.where(~m.gt_keep, S.IGNORED, np.where(matched_above, S.TP, S.FN))
+        pred_status = np.where(~m.pred_keep, S.IGNORED, np.where(~above, S.BELOW, np.where(m.pred_match >= 0, S.TP, S.FP)))
         gt_match = np.where(matched_above, m.gt_match, -1)
         pred_match = np.where(above, m.pred_match, -1)
         rule = f"centre distance < {m.dist_th:g} m; greedy in descending score"
@@ -352,8 +341,8 @@ class NuScenesProtocol(ScoringProtocol):
             box_row = np.repeat(frame_rows, np.diff(ds.frame_offsets))
             return np.bincount(box_row[flags], minlength=len(ids)).astype(np.int64)
 
-        return {"frame_id": ids, "tp": per_frame(pred, pred_status == "tp"), "fp": per_frame(pred, pred_status == "fp"),
-                "fn": per_frame(gt, gt_status == "fn")}
+        return {"frame_id": ids, "tp": per_frame(pred, pred_status == S.TP), "fp": per_frame(pred, pred_status == S.FP),
+                "fn": per_frame(gt, gt_status == S.FN)}
 
     def match_frames(self, pred: Dataset, gt: Dataset, frame_ids: list[str], cutoff: float,
                      options: Mapping[str, Any]) -> list[FrameMatch]:

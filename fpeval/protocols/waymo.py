@@ -12,6 +12,7 @@ from fpeval.atomic import atomic_output
 from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError, MissingExtraError
 from fpeval.protocols.base import (
+    STATUS_DTYPE,
     FileKind,
     FrameMatch,
     OptionSpec,
@@ -22,9 +23,9 @@ from fpeval.protocols.base import (
     Source,
     advance_of,
     frame_match_of,
-    is_framework_pickle,
     per_frame_counts,
 )
+from fpeval.protocols.base import BoxStatus as S
 from fpeval.warmup import KernelGroup
 
 
@@ -89,7 +90,7 @@ class WaymoProtocol(ScoringProtocol):
     kernels = (
         KernelGroup("waymo", "Waymo metric (candidate pairs, 3D IoU, matching, measurements)",
                     ("fpeval.metrics.iou", "fpeval.metrics.matching", "fpeval.metrics.waymo.measurements"),
-                    (_W + "warm_measurements", _W + "warm_pairs"), 15.0),
+                    (_W + "warm_measurements", _W + "warm_pairs"), 15.0, background=True),
         KernelGroup("waymo_read", "Waymo Objects .bin decoder", ("fpeval.converters.waymo_objects_wire",),
                     (_W + "warm_read",), 5.0),
         KernelGroup("waymo_write", "Waymo Objects .bin encoder", ("fpeval.converters.waymo_objects_wire",),
@@ -170,15 +171,17 @@ class WaymoProtocol(ScoringProtocol):
         """Both files at once (decompression releases the GIL) while numba loads its kernels."""
         from concurrent.futures import ThreadPoolExecutor
 
-        from fpeval.metrics.waymo import slim, warm_up
+        from fpeval import warmup
+        from fpeval.metrics.waymo import slim
+        from fpeval.protocols.sniff import sniff
 
-        if not isinstance(preds, (str, Path)) or is_framework_pickle(preds):  # these predictions need the GT
+        if not isinstance(preds, (str, Path)) or sniff(preds).needs_gt:  # these predictions need the GT (a pickle)
             gt_ds = self.load_gt(gt, options)
             return slim(self.load_pred(preds, gt_ds, options)), slim(gt_ds)
         with ThreadPoolExecutor(max_workers=2) as pool:
             gt_future = pool.submit(self.load_gt, gt, options)
             pred_future = pool.submit(self.load_pred, preds, None, options)
-            warm_up()
+            warmup.load(["waymo"])  # the metric's kernels, here while the files are read
             gt_ds = slim(gt_future.result())
             pred_ds = slim(pred_future.result())
         return pred_ds, gt_ds
@@ -207,7 +210,11 @@ class WaymoProtocol(ScoringProtocol):
             | {"score_cutoffs": arrays["score_cutoffs"]}
             for i, name in enumerate(arrays["names"].tolist())
         }
-        return ScoreResult("waymo", result.to_json(), pr, per_frame, dict(options), raw=result)
+        doc = result.to_json()
+        c = doc["counts"]
+        notes = [f"{c['frames']} frames ({c['frames_only_in_predictions']} only in predictions), "
+                 f"{c['gt_boxes']} GT boxes ({c['gt_dropped_zero_points']} 0-point GT dropped), {c['predictions']} predictions"]
+        return ScoreResult("waymo", doc, pr, per_frame, dict(options), raw=result, notes=notes)
 
     def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
         if options["pr_out"] is None:
@@ -225,11 +232,6 @@ class WaymoProtocol(ScoringProtocol):
             doc["metrics"],
         )]
         tables += [_percent_table(name, table) for name, table in doc["breakdowns"].items()]
-        c = doc["counts"]
-        result.notes.append(
-            f"{c['frames']} frames ({c['frames_only_in_predictions']} only in predictions), "
-            f"{c['gt_boxes']} GT boxes ({c['gt_dropped_zero_points']} 0-point GT dropped), {c['predictions']} predictions"
-        )
         return tables
 
     def per_class(self, doc: Mapping[str, Any]) -> dict[tuple[str, str], float]:
@@ -265,8 +267,8 @@ class WaymoProtocol(ScoringProtocol):
         inputs = prepare(gt, pred, difficulty_rule=rule, config=cfg)
         g_rows, p_rows, level = input_rows(gt, pred, rule, cfg)
         position = {fid: i for i, fid in enumerate(per_frame_counts(gt, pred)["frame_id"].tolist())}
-        gt_status = np.full(gt.num_boxes, "ignored", dtype="<U7")
-        pred_status = np.full(pred.num_boxes, "ignored", dtype="<U7")
+        gt_status = np.full(gt.num_boxes, S.IGNORED, dtype=STATUS_DTYPE)
+        pred_status = np.full(pred.num_boxes, S.IGNORED, dtype=STATUS_DTYPE)
         gt_match = np.full(gt.num_boxes, -1, dtype=np.int64)
         pred_match = np.full(pred.num_boxes, -1, dtype=np.int64)
         thresholds = ", ".join(f"{name.lower()} {cfg.iou_thresholds[cfg.type_id(name)]:g}" for name in cfg.reported_types)
@@ -276,12 +278,12 @@ class WaymoProtocol(ScoringProtocol):
             ga, gb, pa, pb = inputs.g_off[f], inputs.g_off[f + 1], inputs.p_off[f], inputs.p_off[f + 1]
             gm, pm = match_frame(inputs, f, cutoff, cfg)
             g_here, p_here = g_rows[ga:gb], p_rows[pa:pb]
-            gt_status[g_here] = np.where(gm >= 0, "tp", "fn")
+            gt_status[g_here] = np.where(gm >= 0, S.TP, S.FN)
             gt_match[g_here] = np.where(gm >= 0, p_here[np.maximum(gm, 0)] if len(p_here) else -1, -1)
             score32 = inputs.p_score[pa:pb]
             above = ~np.isnan(score32) & (np.float32(cutoff) <= score32)
             in_nlz = inputs.p_nlz[pa:pb]  # unmatched in a no-label zone: not a false positive
-            pred_status[p_here] = np.where(pm >= 0, "tp", np.where(~above, "below", np.where(in_nlz, "ignored", "fp")))
+            pred_status[p_here] = np.where(pm >= 0, S.TP, np.where(~above, S.BELOW, np.where(in_nlz, S.IGNORED, S.FP)))
             pred_match[p_here] = np.where(pm >= 0, g_here[np.maximum(pm, 0)] if len(g_here) else -1, -1)
             out.append(frame_match_of(gt, pred, fid, cutoff, f"3D IoU >= {thresholds}; Hungarian per class",
                                       gt_status, gt_match, level, pred_status, pred_match, levels=("LEVEL_1", "LEVEL_2")))
