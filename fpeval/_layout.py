@@ -1,11 +1,15 @@
-"""The checkout layout: ``converters/`` and ``metrics/`` beside ``fpeval/`` as ``fpeval.*``.
+"""The checkout layout's fallback: ``converters/`` and ``metrics/`` beside ``fpeval/`` as ``fpeval.*``.
 
 Installed, the wheel puts the repository's top-level ``converters/`` and ``metrics/`` folders
 inside the ``fpeval`` package (setuptools' ``package-dir`` mapping in ``pyproject.toml``), so
-``site-packages`` holds ``fpeval`` alone. From a checkout (``python -m fpeval`` or pytest run at
-the repository root, where ``fpeval/`` has no ``metrics/`` inside), this finder serves the same
-two names from the sibling folders. It answers for exactly those two packages and nothing
-else; their submodules then resolve through the package ``__path__`` as usual.
+``site-packages`` holds ``fpeval`` alone. A checkout has two committed symlinks,
+``fpeval/converters -> ../converters`` and ``fpeval/metrics -> ../metrics``: Python and editors
+(go-to-definition) then resolve both names with no help, and this module does nothing.
+
+Only where the symlinks are missing (a checkout made with ``core.symlinks=false``, e.g. on
+Windows without developer mode, leaves small text files instead) does :func:`install` put this
+finder first on ``sys.meta_path``; it answers for exactly those two packages and nothing else,
+their submodules then resolving through the package ``__path__`` as usual.
 """
 
 from __future__ import annotations

@@ -72,5 +72,28 @@ def test_checkout_layout_serves_the_installed_names():
     out = subprocess.run([sys.executable, "-c", "import fpeval.metrics.iou as m, fpeval.converters as c; print(m.__file__); print(c.__file__)"],
                          cwd=ROOT, capture_output=True, text=True, check=True)
     lines = out.stdout.split()
-    assert Path(lines[0]) == ROOT / "metrics" / "iou.py"
-    assert Path(lines[1]) == ROOT / "converters" / "__init__.py"
+    assert Path(lines[0]).resolve() == ROOT / "metrics" / "iou.py"
+    assert Path(lines[1]).resolve() == ROOT / "converters" / "__init__.py"
+
+
+def test_the_checkout_links_the_mapped_folders_into_the_package():
+    # What static tools (an editor's go-to-definition) follow: see docs/architecture.md, bench/goto_definition.py.
+    for name in ("converters", "metrics"):
+        link = ROOT / "fpeval" / name
+        assert link.is_symlink() and os.readlink(link) == f"../{name}" and link.resolve() == ROOT / name
+
+
+def test_without_the_links_the_finder_serves_the_same_names(tmp_path):
+    # A checkout without symlinks (core.symlinks=false): fpeval/_layout.py's finder takes over.
+    import shutil
+
+    copy = tmp_path / "checkout"
+    for name in ("fpeval", "converters", "metrics"):
+        shutil.copytree(ROOT / name, copy / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("converters", "metrics"):
+        (copy / "fpeval" / name).unlink()
+    code = "import fpeval.metrics.iou as m, fpeval.converters.waymo_sniff as c; print(m.__file__); print(c.__file__)"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=copy, env=env, capture_output=True, text=True, check=True)
+    lines = out.stdout.split()
+    assert Path(lines[0]) == copy / "metrics" / "iou.py" and Path(lines[1]) == copy / "converters" / "waymo_sniff.py"
