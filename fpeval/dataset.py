@@ -122,9 +122,13 @@ _DISCOVERED = [False]
 def register_dataset(spec: DatasetSpec) -> None:
     """Add a ``meta.dataset`` name and its extra columns to the format. Called by
     :func:`fpeval.protocols.register_datasets` for every protocol; registering the same spec
-    twice is a no-op, a different spec under a known name or column a ``ValueError``."""
+    twice, or a bare name (``DatasetSpec(name)``, e.g. a tracking protocol naming the
+    dataset its detection protocol declares) is a no-op; a different spec under a known name,
+    or a column declared differently, a ``ValueError``."""
     old = _SPECS.get(spec.name)
-    if old is not None and old != spec:
+    if old is not None and spec == DatasetSpec(spec.name):
+        return  # a bare name: another protocol of a dataset already declared (e.g. its tracking task)
+    if old is not None and old != spec and old != DatasetSpec(spec.name):
         raise ValueError(f"dataset '{spec.name}' is registered twice with different specs")
     for table, extra in (("frame", spec.frame_columns), ("box", spec.box_columns)):
         schema = TABLE_COLUMNS[table]

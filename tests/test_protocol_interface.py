@@ -147,8 +147,10 @@ def test_dataset_names_and_columns_come_from_the_protocols():
     assert dataset.spec("waymo").scores_in_unit_interval and not dataset.spec("nuscenes").scores_in_unit_interval
     assert dataset.spec("waymo").points_frame == "ego" and dataset.spec("nuscenes").points_frame == "lidar"
     assert "source_index" in dataset.TABLE_COLUMNS["box"] and "scene_name" in dataset.TABLE_COLUMNS["frame"]
+    dataset.register_dataset(dataset.DatasetSpec("waymo"))  # a bare name (a second task of the dataset): no-op
+    assert dataset.spec("waymo").scores_in_unit_interval
     with pytest.raises(ValueError, match="registered twice"):
-        dataset.register_dataset(dataset.DatasetSpec("waymo"))
+        dataset.register_dataset(dataset.DatasetSpec("waymo", points_frame="lidar", scores_in_unit_interval=True))
     for proto in protocols.all_protocols():
         assert set(proto.dataset_names()) <= set(names)
 

@@ -39,6 +39,14 @@ CONV_ALGOS = ("auto", "im2col", "winograd")
 WINOGRAD_TILE = 4
 
 
+def check_conv_algo(conv_algo: str) -> str:
+    """``conv_algo`` if it is one of :data:`CONV_ALGOS`; the one ``ValueError`` otherwise (the
+    API and the CLI ask here before loading weights, the network when it is built)."""
+    if conv_algo not in CONV_ALGOS:
+        raise ValueError(f"conv_algo must be one of {', '.join(CONV_ALGOS)}, got '{conv_algo}'")
+    return conv_algo
+
+
 def choose_conv_algo(stride: int, in_channels: int, out_channels: int, height: int, width: int) -> tuple[str, int]:
     """The ``auto`` rule for a 3x3 conv on an H x W output: ``("im2col", 0)`` or
     ``("winograd", m)`` with output tile m = 2 or 4.
@@ -93,8 +101,7 @@ class FastPillarsNet:
         """``conv_algo``: ``"im2col"`` (every conv by the tiled im2col), ``"winograd"`` (every
         stride-1 3x3 conv by Winograd F(WINOGRAD_TILE), the rest by im2col) or ``"auto"`` (per
         layer, :func:`choose_conv_algo`, from the layer's channels and output size)."""
-        if conv_algo not in CONV_ALGOS:
-            raise ValueError(f"conv_algo must be one of {', '.join(CONV_ALGOS)}, got '{conv_algo}'")
+        check_conv_algo(conv_algo)
         self.cfg = cfg
         self.conv_algo = conv_algo
         self._fused = fused

@@ -154,11 +154,8 @@ def dataset_name_of(path: str | Path) -> str | None:
 
 
 def _for_source(source: Source, role: str) -> ScoringProtocol | None:
-    label = "predictions" if role == "pred" else "ground truth"
     if isinstance(source, (str, Path)) and not Path(source).exists():
         raise InputError(str(source), "no such file")
-    if isinstance(source, (str, Path)) and Path(source).is_dir():
-        raise InputError(str(source), f"is a directory, expected a {label} file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
         for proto in all_protocols():
@@ -215,10 +212,10 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
         if isinstance(preds, Mapping):
             return gt_proto  # per-box predictions are scored by the GT's protocol
         if isinstance(preds, (str, Path)):
-            from fpeval.protocols.sniff import sniff
+            from fpeval.protocols.sniff import PICKLE_KINDS, sniff
 
-            if sniff(Path(preds)).kind == "prediction_pickle":
-                return gt_proto  # a format every protocol reads against its GT (Det3D / OpenPCDet pickles)
+            if sniff(Path(preds)).kind in PICKLE_KINDS:
+                return gt_proto  # read against the GT by every protocol (Det3D / OpenPCDet pickles; else the reader says why not)
         raise InputError(_label(preds, "pred"), f"cannot tell the dataset: expected .npz, {_kinds_text('pred')} or a Det3D / OpenPCDet .pkl")
     if gt_proto is not pred_proto:
         raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")

@@ -442,13 +442,13 @@ class ScoringProtocol:
         if not isinstance(source, (str, Path)):
             return dataset_from_source(source, gt, "<predictions>" if role == "pred" else "<ground truth>")
         from fpeval import dataset
-        from fpeval.protocols.sniff import sniff
+        from fpeval.protocols.sniff import PICKLE_KINDS, sniff
 
         path = Path(source)
         found = sniff(path)
         if found.kind == "dataset":
             return dataset.load(path), str(path)
-        if found.kind == "prediction_pickle" and role == "pred" and gt is not None:
+        if found.kind in PICKLE_KINDS and role == "pred" and gt is not None:
             return read_framework_pickle(path, gt), str(path)
         if found.protocol != self.name:
             from fpeval.errors import InputError

@@ -232,7 +232,7 @@ class NuScenesProtocol(ScoringProtocol):
     def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
         if not isinstance(source, (str, Path)):
             return dataset_from_source(source, gt, "<predictions>")[0]
-        from fpeval.protocols.sniff import sniff
+        from fpeval.protocols.sniff import PICKLE_KINDS, sniff
 
         path = Path(source)
         kind = sniff(path).kind
@@ -240,7 +240,7 @@ class NuScenesProtocol(ScoringProtocol):
             from fpeval.converters.nuscenes_results import read_results
 
             return read_results(path, gt, options["allow_missing_samples"])
-        if kind == "prediction_pickle":
+        if kind in PICKLE_KINDS:  # a framework pickle (for another pickle the reader says why not)
             return read_framework_pickle(path, gt)
         # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
         # the quaternions are not needed, so their decompression is skipped.

@@ -38,6 +38,8 @@ GENERIC_KINDS = {
     "prediction_pickle": "framework predictions (Det3D prediction.pkl / OpenPCDet result.pkl)",
     "points": "point cloud (.bin float32 x 5, or .npy N x C)",
 }
+#: pickles (and torch zips): a prediction pickle, or one the reader must look at to say why not
+PICKLE_KINDS = ("prediction_pickle", "checkpoint")
 #: how many first bytes a protocol's sniff sees
 HEAD_BYTES = 1 << 16
 POINT_BIN_BYTES = 20  # nuScenes .bin: float32 x, y, z, intensity, ring
@@ -56,6 +58,12 @@ class Sniffed:
     roles: tuple[str, ...] = ()
     needs_gt: bool = False
     folder: bool = False
+
+    @property
+    def read_against_gt(self) -> bool:
+        """Predictions read against the ground truth: a kind that needs it, or any pickle (a
+        framework prediction pickle; for another pickle the pickle reader says what is wrong)."""
+        return self.needs_gt or self.kind in PICKLE_KINDS
 
 
 _CACHE: dict[tuple[str, int, int], Sniffed] = {}

@@ -175,7 +175,7 @@ class WaymoProtocol(ScoringProtocol):
         from fpeval.metrics.waymo import slim
         from fpeval.protocols.sniff import sniff
 
-        if not isinstance(preds, (str, Path)) or sniff(preds).needs_gt:  # these predictions need the GT (a pickle)
+        if not isinstance(preds, (str, Path)) or sniff(preds).read_against_gt:  # these predictions need the GT
             gt_ds = self.load_gt(gt, options)
             return slim(self.load_pred(preds, gt_ds, options)), slim(gt_ds)
         with ThreadPoolExecutor(max_workers=2) as pool:

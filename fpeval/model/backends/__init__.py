@@ -57,17 +57,15 @@ def get_backend(name: str) -> BackendFactory:
 
 def backend_options(name: str, conv_algo: str | None = None) -> dict[str, str]:
     """The keywords of backend ``name`` from the user's choices, checked once for every caller
-    (API and CLI): ``conv_algo`` is the numpy backend's (one of
-    :data:`fpeval.model.network.CONV_ALGOS`). ``ValueError`` naming the option otherwise."""
+    (API and CLI): ``conv_algo`` is the numpy backend's (checked by
+    :func:`fpeval.model.network.check_conv_algo`). ``ValueError`` naming the option otherwise."""
     if conv_algo is None:
         return {}
-    from fpeval.model.network import CONV_ALGOS
+    from fpeval.model.network import check_conv_algo
 
     if name != "numpy":
         raise ValueError(f"conv_algo is an option of the numpy backend, not of '{name}'")
-    if conv_algo not in CONV_ALGOS:
-        raise ValueError(f"conv_algo must be one of {', '.join(CONV_ALGOS)}, got '{conv_algo}'")
-    return {"conv_algo": conv_algo}
+    return {"conv_algo": check_conv_algo(conv_algo)}
 
 
 def load(name: str, weights: str | os.PathLike[str], config: str | ModelConfig | None = None, **options: object) -> Backend:
