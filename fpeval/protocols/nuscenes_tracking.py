@@ -20,6 +20,7 @@ from fpeval.dataset import Dataset, Meta
 from fpeval.errors import InputError
 from fpeval.jsonio import dumps_strict
 from fpeval.protocols.base import (
+    FileKind,
     OptionSpec,
     Progress,
     ReportTable,
@@ -30,6 +31,7 @@ from fpeval.protocols.base import (
     per_frame_counts,
 )
 from fpeval.protocols.sources import dataset_from_source
+from fpeval.warmup import KernelGroup
 
 #: the summary table's metrics, in the devkit's print order
 SUMMARY_ORDER = ("amota", "amotp", "recall", "motar", "gt", "mota", "motp", "mt", "ml", "faf", "tp", "fp", "fn",
@@ -58,6 +60,7 @@ def is_tracking_meta(meta: Meta) -> bool:
 class NuScenesTrackingProtocol(ScoringProtocol):
     name = "nuscenes_tracking"
     title = "nuScenes tracking (AMOTA, AMOTP, CLEAR MOT; devkit 1.2.0 rules)"
+    short_title = "nuScenes tracking"
     datasets = ("nuscenes",)
     options = (
         OptionSpec("config", Path, None, "A tracking config JSON (default: tracking_nips_2019).", metavar="PATH"),
@@ -65,18 +68,52 @@ class NuScenesTrackingProtocol(ScoringProtocol):
                    metavar="PATH", output=True),
     )
 
-    # ---- which inputs are ours --------------------------------------------------------------
-    def claims(self, path: Path, role: str) -> bool:
-        if role != "pred":
-            return False
-        if path.suffix.lower() == ".json":
-            from fpeval.converters.nuscenes_tracking_results import sniff
+    file_kinds = (
+        FileKind("nuscenes_tracking_results", "nuScenes tracking results JSON", roles=("pred",), needs_gt=True,
+                 dataset_summary=False),
+    )
+    kernels = (
+        KernelGroup("nuscenes_tracking", "nuScenes tracking metric (motmetrics' matching, SciPy-step assignment)",
+                    ("fpeval.metrics.nuscenes_tracking.algo", "fpeval.lsap"),
+                    ("fpeval.metrics.nuscenes_tracking.algo:warm_up",), 4.0),
+    )
+    pictures = "fpeval.plots.curves:nuscenes_tracking_pictures"
+    cli_modules = ("fpeval.cli.track",)  # fpeval track, fpeval export nuscenes-tracking
 
-            return sniff(path) == "tracking"
-        return self.claims_meta(_npz_meta(path), role) if dataset.is_fpeval_file(path) else False
+    def class_names(self) -> tuple[str, ...]:
+        from fpeval.protocol_data import nuscenes_detection
+
+        return tuple(nuscenes_detection()["class_names"])
+
+    # ---- which inputs are ours --------------------------------------------------------------
+    def sniff(self, path: Path, head: bytes) -> str | None:
+        if path.is_dir() or head.lstrip()[:1] != b"{":
+            return None
+        from fpeval.converters.nuscenes_tracking_results import sniff
+
+        return "nuscenes_tracking_results" if sniff(path) == "tracking" else None
+
+    def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
+             **options: Any) -> Dataset:
+        from fpeval.converters.nuscenes_tracking_results import read_tracking_results
+
+        if len(paths) != 1:
+            raise InputError(str(paths[1]), "one tracking results JSON at a time")
+        if gt is None:
+            raise InputError(str(paths[0]), "a nuScenes tracking results JSON is read against its ground truth: pass gt=")
+        return read_tracking_results(Path(paths[0]), gt)
+
+    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+        import json
+
+        doc = json.loads(Path(path).read_text())
+        results = doc.get("results", {}) if isinstance(doc, dict) else {}
+        boxes = [b for v in results.values() if isinstance(v, list) for b in v]
+        ids = {(b.get("sample_token"), b.get("tracking_id")) for b in boxes if isinstance(b, dict)}
+        return {"samples": len(results), "boxes": len(boxes), "tracking_ids": len({t for _, t in ids})}
 
     def claims_meta(self, meta: Meta | None, role: str) -> bool:
-        return role == "pred" and meta is not None and meta.dataset in self.datasets and is_tracking_meta(meta)
+        return role == "pred" and meta is not None and meta.dataset in self.dataset_names() and is_tracking_meta(meta)
 
     def locate(self, path: Path) -> str | None:
         if path.suffix.lower() == ".json":
@@ -100,8 +137,10 @@ class NuScenesTrackingProtocol(ScoringProtocol):
     def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
         if not isinstance(source, (str, Path)):
             return dataset_from_source(source, gt, "<predictions>")[0]
+        from fpeval.protocols.sniff import sniff
+
         path = Path(source)
-        if path.suffix.lower() == ".json":
+        if sniff(path).kind == "nuscenes_tracking_results":
             from fpeval.converters.nuscenes_tracking_results import read_tracking_results
 
             return read_tracking_results(path, gt)
