@@ -131,7 +131,7 @@ def test_options_of_another_protocol_are_refused(waymo_files, nuscenes_files):
         fpeval.score(*waymo_files, breakdown="distance")
     cli = _cli("score", *map(str, waymo_files), "--details-out", "x.json")
     text = " ".join(cli.stderr.replace("│", " ").split())
-    assert cli.returncode == 2 and "--details-out" in text and "applies to nuscenes only; these files are waymo" in text
+    assert cli.returncode == 2 and "--details-out" in text and "applies to nuscenes, nuscenes_tracking only; these files are waymo" in text
 
 
 def test_bad_dict_input_is_one_message(waymo_files):
