@@ -37,6 +37,33 @@ def _is_nuscenes_dataroot(path: Path) -> bool:
     return path.is_dir() and any((child / "sample.json").is_file() for child in path.iterdir() if child.is_dir())
 
 
+def _info_pickle(path: Path, box_convention: str | None = None) -> Dataset | None:
+    """The dataset of an info pickle, or None when ``path`` is another pickle."""
+    from fpeval.converters.framework_infos import read_infos
+    from fpeval.converters.framework_pickles import load_pickle
+    from fpeval.converters.pickle_kinds import INFO_KINDS, kind_of
+
+    obj = load_pickle(str(path), "pickle")
+    if kind_of(obj) not in INFO_KINDS:
+        return None
+    ds = read_infos(str(path), obj, box_convention).dataset
+    dataset.validate(ds, str(path))
+    return ds
+
+
+def _load_gt(gt: Dataset | PathLike) -> Dataset:
+    """A GT side: a Dataset, an fpeval .npz, or an info pickle (.pkl / .pickle)."""
+    if isinstance(gt, Dataset):
+        return gt
+    p = Path(gt)
+    if p.suffix.lower() in (".pkl", ".pickle") and p.is_file():
+        ds = _info_pickle(p)
+        if ds is None:
+            raise InputError(str(p), "not an info pickle (a ground truth must be an fpeval .npz or an info pickle)")
+        return ds
+    return dataset.load(gt)
+
+
 def read(
     source: PathLike | Sequence[PathLike],
     kind: str | None = None,
@@ -49,6 +76,8 @@ def read(
     framework: str | None = None,
     warnings: list[str] | None = None,
     progress: Callable[[int], None] | None = None,
+    infos: PathLike | None = None,
+    box_convention: str | None = None,
 ) -> Dataset:
     """Read any input fpeval reads into a validated :class:`Dataset`.
 
@@ -60,7 +89,11 @@ def read(
     * a Det3D / official FastPillars ``prediction.pkl`` or an OpenPCDet ``result.pkl`` (needs
       ``gt``; read without torch, plain pickle or ``torch.save``; ``framework`` ``"det3d"`` /
       ``"openpcdet"`` (any file name), else a ``.pkl`` / ``.pickle`` told apart by content;
-      ``classes``: the model's class order, default the shipped model config's).
+      ``classes``: the model's class order, default the shipped model config's);
+    * an mmdetection3d ``results.pkl`` (0.x / 1.x; needs ``gt``; ``infos``: the info pickle the
+      test ran on, ``box_convention`` ``"0.x"`` / ``"1.x"`` of a 0.x-layout file);
+    * an info pickle (Det3D nuScenes infos, mmdetection3d v1 / v2 nuScenes infos): the nuScenes
+      ground truth / inference dataset it describes (``box_convention`` of v1 ``gt_boxes``).
 
     ``warnings`` collects notes (e.g. dropped TYPE_UNKNOWN objects); ``progress(n)`` is called as
     units (files, records or MiB) are read.
@@ -88,10 +121,14 @@ def read(
     if len(paths) == 1 and first.is_file() and (framework is not None or first.suffix.lower() in (".pkl", ".pickle")):
         from fpeval.converters import prediction_pickles
 
+        info = _info_pickle(first, box_convention) if framework is None else None
+        if info is not None:
+            return info
         if gt is None:
             raise InputError(str(first), "a framework prediction pickle is read against its ground truth: pass gt=")
-        gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
-        return prediction_pickles.read(first, gt_ds, classes, None if isinstance(gt, Dataset) else str(gt), framework)
+        gt_ds = _load_gt(gt)
+        return prediction_pickles.read(first, gt_ds, classes, None if isinstance(gt, Dataset) else str(gt), framework,
+                                       infos=infos, box_convention=box_convention)
     if len(paths) == 1 and _is_nuscenes_dataroot(first):
         from fpeval.converters import nuscenes_tables
 
@@ -248,7 +285,7 @@ def infer_run(
         rows = select_frames(len(all_files), limit, shard)
         files = [all_files[int(r)] for r in rows]
     else:
-        gt = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
+        gt = _load_gt(dataset_gt)
         rows = select_frames(gt.num_frames, limit, shard)
         gt_name = gt.meta.source if isinstance(dataset_gt, Dataset) else str(dataset_gt)
     chunked = not (isinstance(engine, str) and engine == "local" and workdir is None and not resume)
@@ -274,6 +311,9 @@ def infer_run(
     else:
         if isinstance(dataset_gt, Dataset):
             raise ValueError("a chunked run reads the split on its workers: pass dataset_gt as a path")
+        if Path(dataset_gt).suffix.lower() in (".pkl", ".pickle"):
+            raise InputError(str(dataset_gt), "a chunked run reads the split from an fpeval .npz on its workers: "
+                                              "convert the info pickle first (fpeval convert infos INFOS.pkl -o split.npz)")
         job = InferJob(mode="dataset", dataset_path=str(Path(dataset_gt).resolve()), dataset_sha256=file_sha256(dataset_gt),
                        dataset_name=gt_name, dataroot=str(Path(dataroot).resolve()), nsweeps=nsweeps, clouds=dataset_clouds,
                        **job_args)

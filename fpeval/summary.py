@@ -74,7 +74,8 @@ FILE_TYPES = {
     "model": "fused model.npz (fpeval export-weights)",
     "npz": "npz archive of arrays (e.g. infer --dump-raw)",
     "checkpoint": "torch checkpoint (.pth, zip or legacy pickle)",
-    "prediction_pickle": "framework predictions (Det3D prediction.pkl / OpenPCDet result.pkl)",
+    "prediction_pickle": "framework predictions (Det3D prediction.pkl / OpenPCDet result.pkl / mmdetection3d results.pkl)",
+    "info_pickle": "framework info pickle (Det3D / mmdetection3d infos): ground truth and the inference dataset",
     "waymo_objects": "Waymo Objects .bin (protobuf)",
     "tfrecord": "Waymo v1 .tfrecord segment",
     "waymo_v2": "Waymo v2 parquet folder (lidar_box/)",
@@ -165,37 +166,57 @@ def _nuscenes_versions(folder: Path) -> list[str]:
 
 
 def _load_framework_pickle(p: Path) -> tuple[str | None, object]:
-    """``(framework, object)`` of a pickle through the restricted unpickler; framework None
-    when it is not a prediction pickle (a checkpoint, or a pickle it refuses)."""
-    from fpeval.converters import det3d_predictions, openpcdet_results
+    """``(kind, object)`` of a pickle through the restricted unpickler: the
+    :data:`fpeval.converters.pickle_kinds.KINDS` key, None when it is no framework file (a
+    checkpoint, or a pickle it refuses)."""
     from fpeval.converters.framework_pickles import load_pickle
+    from fpeval.converters.pickle_kinds import kind_of
 
     try:
         obj = load_pickle(str(p), "pickle")
     except InputError:
         return None, None
-    if isinstance(obj, dict) and obj and det3d_predictions.is_prediction_pkl(obj):
-        return "det3d", obj
-    if isinstance(obj, list) and obj and openpcdet_results.is_result_pkl(obj):
-        return "openpcdet", obj
-    return None, obj
+    return kind_of(obj), obj
 
 
 def _pickle_kind(p: Path) -> str:
-    return "prediction_pickle" if _load_framework_pickle(p)[0] is not None else "checkpoint"
+    from fpeval.converters.pickle_kinds import INFO_KINDS, PREDICTION_KINDS
+
+    kind = _load_framework_pickle(p)[0]
+    return "prediction_pickle" if kind in PREDICTION_KINDS else "info_pickle" if kind in INFO_KINDS else "checkpoint"
 
 
 def _prediction_pickle_summary(p: Path) -> dict[str, Any]:
-    framework, obj = _load_framework_pickle(p)
+    from fpeval.converters.pickle_kinds import KINDS
+
+    kind, obj = _load_framework_pickle(p)
     frames = list(obj.values()) if isinstance(obj, dict) else list(obj)
-    box_key = "box3d_lidar" if framework == "det3d" else "boxes_lidar"
-    score_key = "scores" if framework == "det3d" else "score"
-    boxes = [np.asarray(f[box_key]) for f in frames]
-    scores = np.concatenate([np.asarray(f.get(score_key, np.zeros(0)), dtype=np.float64).reshape(-1) for f in frames])
+    if kind.startswith("mmdet3d_results"):
+        inner = [f["pred_instances_3d"] if "pred_instances_3d" in f else f.get("pts_bbox", f) for f in frames]
+        states = [getattr(f.get("bboxes_3d", f.get("boxes_3d")), "state", None) or {} for f in inner]
+        boxes = [np.asarray(st.get("tensor", np.zeros((0, 0)))) for st in states]
+        scores = np.concatenate([np.asarray(f.get("scores_3d", np.zeros(0)), dtype=np.float64).reshape(-1) for f in inner])
+        keys = sorted(map(str, frames[0])) if frames else []
+    else:
+        box_key = "box3d_lidar" if kind == "det3d_predictions" else "boxes_lidar"
+        score_key = "scores" if kind == "det3d_predictions" else "score"
+        boxes = [np.asarray(f[box_key]) for f in frames]
+        scores = np.concatenate([np.asarray(f.get(score_key, np.zeros(0)), dtype=np.float64).reshape(-1) for f in frames])
+        keys = sorted(frames[0]) if frames else []
     widths = sorted({int(b.shape[1]) for b in boxes if b.ndim == 2})
-    return {"framework": framework, "frames": len(frames), "boxes": int(sum(len(b) for b in boxes)),
-            "box_columns": widths, "score_range": [float(scores.min()), float(scores.max())] if scores.size else None,
-            "frame_keys": sorted(frames[0]) if frames else []}
+    framework = kind.split("_")[0]
+    return {"description": KINDS[kind], "pickle_kind": kind, "framework": framework, "frames": len(frames),
+            "boxes": int(sum(len(b) for b in boxes)), "box_columns": widths,
+            "score_range": [float(scores.min()), float(scores.max())] if scores.size else None, "frame_keys": keys}
+
+
+def _info_pickle_summary(p: Path) -> dict[str, Any]:
+    from fpeval.converters.framework_infos import read_infos
+    from fpeval.converters.pickle_kinds import KINDS
+
+    kind, obj = _load_framework_pickle(p)
+    read = read_infos(str(p), obj)
+    return summarize(read.dataset) | {"description": KINDS[kind], "pickle_kind": kind, "notes": read.notes}
 
 
 def detect(path: str | Path) -> str:
@@ -354,6 +375,8 @@ def summarize_file(path: str | Path) -> dict[str, Any]:
                        "parameters": int(sum(a.size for a in fused.values()))}
     if kind == "prediction_pickle":
         return head | _prediction_pickle_summary(p)
+    if kind == "info_pickle":
+        return head | _info_pickle_summary(p)
     if kind == "checkpoint":
         from fpeval.model.checkpoint import read_state_dict
 

@@ -232,6 +232,47 @@ class _LoadFromBytes:
         return obj
 
 
+class PickledObject:
+    """Stand-in for an allowed framework class (mmdetection3d's box types and ``Box3DMode``).
+
+    Nothing of the framework runs: an instance pickled by ``object.__reduce_ex__`` (``NEWOBJ`` +
+    ``BUILD``) keeps its state dict in :attr:`state`; an enum member pickled as ``Class(value)``
+    keeps the value in :attr:`args`. The class object itself (e.g. mmdetection3d's
+    ``box_type_3d`` metainfo) stays the stand-in class, named by :attr:`global_name`.
+    """
+
+    global_name = ""
+    args: tuple = ()
+    state: Any = None
+
+    def __init__(self, *args: Any) -> None:
+        if not all(isinstance(a, (int, str)) for a in args):
+            raise pickle.UnpicklingError(f"{self.global_name}() with unexpected arguments")
+        self.args = args
+
+    def __setstate__(self, state: Any) -> None:
+        if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
+            raise pickle.UnpicklingError(f"{self.global_name} with an unexpected state")
+        self.state = state
+
+
+def _object_type(module: str, name: str) -> type[PickledObject]:
+    return type(name, (PickledObject,), {"global_name": f"{module}.{name}", "__module__": __name__})
+
+
+#: mmdetection3d classes a results / info pickle may reference: the box types (1.x
+#: ``mmdet3d.structures.bbox_3d``, 0.x ``mmdet3d.core.bbox.structures``) and the box-mode enum.
+MMDET3D_CLASSES = ("LiDARInstance3DBoxes", "CameraInstance3DBoxes", "DepthInstance3DBoxes", "Box3DMode")
+_MMDET3D_MODULES = {
+    "LiDARInstance3DBoxes": "lidar_box3d", "CameraInstance3DBoxes": "cam_box3d",
+    "DepthInstance3DBoxes": "depth_box3d", "Box3DMode": "box_3d_mode",
+}
+MMDET3D_GLOBALS: dict[tuple[str, str], type[PickledObject]] = {
+    (f"{pkg}.{_MMDET3D_MODULES[cls]}", cls): _object_type(f"{pkg}.{_MMDET3D_MODULES[cls]}", cls)
+    for pkg in ("mmdet3d.structures.bbox_3d", "mmdet3d.core.bbox.structures") for cls in MMDET3D_CLASSES
+}
+
+
 def _globals(storage_dtypes: Mapping[str, str]) -> dict[tuple[str, str], Any]:
     return {("torch", name): StorageType(name, dt) for name, dt in storage_dtypes.items()}
 
@@ -248,9 +289,10 @@ CHECKPOINT_GLOBALS: dict[tuple[str, str], Any] = {
     ("_codecs", "encode"): _codecs_encode,
 }
 
-# Every global a Det3D prediction.pkl or an OpenPCDet result.pkl may reference: tensors (inline
-# storages of plain pickle, or torch.save containers), NumPy arrays and scalars of numpy 1 and 2,
-# Det3D's pathlib metadata. ``torch.storage._load_from_bytes`` is added per file (it needs the
+# Every global a framework pickle may reference (Det3D prediction.pkl and infos, OpenPCDet
+# result.pkl, mmdetection3d results and infos): tensors (inline storages of plain pickle, or
+# torch.save containers), NumPy arrays and scalars of numpy 1 and 2, Det3D's pathlib metadata,
+# mmdetection3d's box types and box-mode enum (stand-ins that only record their state). ``torch.storage._load_from_bytes`` is added per file (it needs the
 # file name for its errors).
 PREDICTION_GLOBALS: dict[tuple[str, str], Any] = {
     ("collections", "OrderedDict"): OrderedDict,
@@ -265,6 +307,7 @@ PREDICTION_GLOBALS: dict[tuple[str, str], Any] = {
     ("_codecs", "encode"): _codecs_encode,
     **{(mod, "bytes"): _empty_bytes for mod in ("builtins", "__builtin__")},
     **{(mod, cls): _path for mod in ("pathlib", "pathlib._local") for cls in ("PosixPath", "WindowsPath", "PurePosixPath", "PureWindowsPath", "Path")},
+    **MMDET3D_GLOBALS,
 }
 LOAD_FROM_BYTES = ("torch.storage", "_load_from_bytes")
 
@@ -487,6 +530,12 @@ def _resolve(path: str, obj: Any, read: StorageReader, error: ErrorFactory) -> A
             res = items if isinstance(o, list) else tuple(items)
             seen[id(o)] = res
             return res
+        if isinstance(o, PickledObject):
+            if id(o) not in seen:
+                seen[id(o)] = o
+                if o.state is not None:
+                    o.state = walk(o.state, f"{where}.__dict__", depth + 1)
+            return o
         if isinstance(o, (Storage, StorageType, NumpyDtype, _NdarrayType)):
             raise error(path, f"unexpected {type(o).__name__} object", field=where or None)
         return o

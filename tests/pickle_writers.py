@@ -143,3 +143,78 @@ def dump_det3d(path, frames: dict[str, dict[str, np.ndarray]], non_contiguous: b
         data = pickle.dumps(det3d_outputs(frames, non_contiguous))
     with open(path, "wb") as fh:
         fh.write(data)
+
+
+# ---- mmdetection3d ------------------------------------------------------------------------------
+MMDET3D_BOX_MODULES = {"1.x": "mmdet3d.structures.bbox_3d", "0.x": "mmdet3d.core.bbox.structures"}
+
+
+@contextmanager
+def fake_mmdet3d(version: str = "1.x") -> Iterator[types.SimpleNamespace]:
+    """Stand-in mmdetection3d box modules (inside :func:`fake_torch`): ``LiDARInstance3DBoxes``,
+    ``CameraInstance3DBoxes`` pickle as mmdetection3d's do (``object.__reduce_ex__``: the class by
+    reference, ``NEWOBJ``, the ``__dict__`` ``{box_dim, with_yaw, tensor}`` by ``BUILD``);
+    ``Box3DMode`` is an ``IntEnum`` (pickled as ``Box3DMode(value)``)."""
+    import enum
+
+    pkg = MMDET3D_BOX_MODULES[version]
+    names = {"lidar_box3d": "LiDARInstance3DBoxes", "cam_box3d": "CameraInstance3DBoxes", "depth_box3d": "DepthInstance3DBoxes"}
+    mods: dict[str, types.ModuleType] = {}
+    parts = pkg.split(".")
+    for i in range(1, len(parts) + 1):
+        mods[".".join(parts[:i])] = types.ModuleType(".".join(parts[:i]))
+    classes = {}
+    for mod, cls_name in names.items():
+        m = types.ModuleType(f"{pkg}.{mod}")
+
+        def init(self, tensor, box_dim=7, with_yaw=True):
+            self.box_dim, self.with_yaw, self.tensor = box_dim, with_yaw, tensor
+        cls = type(cls_name, (), {"__init__": init, "__module__": f"{pkg}.{mod}"})
+        setattr(m, cls_name, cls)
+        mods[f"{pkg}.{mod}"] = m
+        classes[cls_name] = cls
+    mode_mod = types.ModuleType(f"{pkg}.box_3d_mode")
+    box_mode = enum.IntEnum("Box3DMode", {"LIDAR": 0, "CAM": 1, "DEPTH": 2})
+    box_mode.__module__ = f"{pkg}.box_3d_mode"
+    mode_mod.Box3DMode = box_mode
+    mods[f"{pkg}.box_3d_mode"] = mode_mod
+    saved = {k: sys.modules.get(k) for k in mods}
+    sys.modules.update(mods)
+    try:
+        yield types.SimpleNamespace(Box3DMode=box_mode, **classes)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+
+
+def mmdet3d_results(frames: list[dict], version: str = "1.x", box_class: str = "LiDARInstance3DBoxes") -> bytes:
+    """``mmengine.dump(results, 'results.pkl')`` (``pickle`` protocol 2) of per-sample results.
+
+    ``frames``: dicts with ``tensor`` (N, 7|9) float32 (mmdetection3d LiDAR boxes), ``scores``,
+    ``labels`` and the metainfo to carry (``sample_idx``, ``lidar_path``, ``token``,
+    ``context_name``, ``timestamp``). 1.x: ``Det3DDataSample.to_dict()`` entries as
+    ``DumpResults`` keeps them (metainfo + ``pred_instances_3d`` + an empty ``pred_instances``);
+    0.x: ``[{'pts_bbox': {'boxes_3d', 'scores_3d', 'labels_3d'}}]`` (``single_gpu_test``).
+    """
+    with fake_torch(), fake_mmdet3d(version) as mm:
+        cls = getattr(mm, box_class)
+        out = []
+        for f in frames:
+            t = np.asarray(f["tensor"], dtype=np.float32)
+            boxes = cls(FakeTensor(t), box_dim=t.shape[1], with_yaw=True)
+            inst = {"bboxes_3d" if version == "1.x" else "boxes_3d": boxes,
+                    "scores_3d": FakeTensor(np.asarray(f["scores"], dtype=np.float32)),
+                    "labels_3d": FakeTensor(np.asarray(f["labels"], dtype=np.int64))}
+            if version == "1.x":
+                entry = {k: f[k] for k in ("sample_idx", "lidar_path", "token", "context_name", "timestamp") if k in f}
+                entry.update({"box_type_3d": cls, "box_mode_3d": mm.Box3DMode.LIDAR, "num_pts_feats": 5, "flip": False,
+                              "pcd_rotation": FakeTensor(np.eye(3, dtype=np.float32)), "pcd_scale_factor": 1.0,
+                              "transformation_3d_flow": ["R", "S", "T"], "axis_align_matrix": np.eye(4),
+                              "pred_instances_3d": inst, "pred_instances": {}})
+                out.append(entry)
+            else:
+                out.append({"pts_bbox": inst})
+        return pickle.dumps(out, protocol=2)

@@ -27,7 +27,7 @@ def infer(
     conv_algo: str | None = typer.Option(None, "--conv-algo", metavar="auto|im2col|winograd", help="numpy backend: 3x3 conv algorithm (default auto: Winograd F(4x4) or F(2x2) for stride-1 layers where measured faster, tiled im2col for the rest)."),
     config: str | None = typer.Option(None, "--config", metavar="NAME|PATH", help="Model YAML or shipped config name (default: the model.npz's own config, else nuscenes_fastpillars_6631)."),
     points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, .npy N x C, or a Det3D Waymo lidar/seq_i_frame_j.pkl) or folder of them; one frame each. Repeatable."),
-    dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz: run its frames as the official loader does."),
+    dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz, or a Det3D / mmdetection3d nuScenes info pickle: run its frames as the official loader does."),
     dataroot: Path | None = typer.Option(None, "--dataroot", help="Folder the dataset's lidar_path / sweep_path are relative to (Waymo from .tfrecord: the segments folder; points are decoded from it)."),
     nsweeps: int = typer.Option(10, "--nsweeps", min=1, help="nuScenes: key frame + previous sweeps per input (official: 10)."),
     limit: int | None = typer.Option(None, "--limit", min=0, help="Only the first N frames."),
@@ -111,9 +111,9 @@ def infer(
         with out.progress("infer", len(files)) as advance:
             preds, results, stats = infer_point_files(net, files, advance, dump_raw is not None, source)
     else:
-        from fpeval.api import dataset_clouds
+        from fpeval.api import _load_gt, dataset_clouds
 
-        gt = fds.load(dataset_path)
+        gt = _load_gt(dataset_path)  # an fpeval .npz or an info pickle (Det3D / mmdetection3d infos)
         rows = select_frames(gt.num_frames, limit, shard_kn)
         clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
         with out.progress("infer", len(rows)) as advance:
