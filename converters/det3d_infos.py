@@ -59,6 +59,24 @@ def _rigid_inverse(m: np.ndarray) -> np.ndarray:
     return out
 
 
+def _gt_boxes(path: str, value: Any, where: str) -> np.ndarray:
+    """(N, 9|7) float64; finite but for the velocity columns (NaN: the devkit knew no velocity)."""
+    try:
+        b = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(path, "not an array of numbers", field=where) from None
+    if b.size == 0:
+        return np.zeros((0, 9))
+    if b.ndim != 2 or b.shape[1] not in (9, 7):
+        raise InputError(path, f"shape {b.shape}, expected (N, 9) or (N, 7)", field=where)
+    cols = [0, 1, 2, 3, 4, 5, b.shape[1] - 1]
+    bad = ~np.isfinite(b[:, cols]).all(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(path, f"must be finite, got {b[row].tolist()}", field=where, row=row)
+    return b
+
+
 def _frame(path: str, info: Mapping[str, Any], i: int) -> InfoFrame:
     where = f"[{i}]"
     for k in KEYS:
@@ -92,7 +110,7 @@ def _frame(path: str, info: Mapping[str, Any], i: int) -> InfoFrame:
         f.sweep_to_lidar.append(matrix(path, sw["transform_matrix"], f"{sw_where}.transform_matrix"))
         f.sweep_lags.append(float(lag))
     if "gt_boxes" in info:
-        boxes = array(path, info["gt_boxes"], f"{where}.gt_boxes", (9, 7), "float")
+        boxes = _gt_boxes(path, info["gt_boxes"], f"{where}.gt_boxes")
         names = array(path, info.get("gt_names", np.zeros(0, dtype=str)), f"{where}.gt_names", None, "str")
         if len(names) != len(boxes):
             raise InputError(path, f"{len(names)} names for {len(boxes)} boxes", field=f"{where}.gt_names")

@@ -145,7 +145,7 @@ def _v2_frame(path: str, info: Mapping[str, Any], i: int, classes: dict[int, str
             rows.append(o)
         boxes = array(path, [o["bbox_3d"] for o in rows] if rows else np.zeros((0, 7)), f"{where}.instances.bbox_3d", 7, "float")
         names = [classes.get(int(o["bbox_label_3d"]), "") for o in rows]
-        vel = np.array([o.get("velocity", [np.nan, np.nan]) for o in rows], dtype=np.float64).reshape(-1, 2)
+        vel = np.array([o.get("velocity", [np.nan, np.nan]) for o in rows], dtype=np.float64).reshape(-1, 2)  # NaN: unknown
         nl = np.array([o.get("num_lidar_pts", -1) for o in rows], dtype=np.int64)
         nr = np.array([o.get("num_radar_pts", -1) for o in rows], dtype=np.int64)
         _boxes(f, path, boxes, names, vel, nl, nr, "1.x", f"{where}.instances")

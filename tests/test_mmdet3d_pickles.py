@@ -73,7 +73,7 @@ def _to_lidar(gt, f):
     c = gt.boxes["center"][sl] @ r.T + t[:3, 3]
     m = np.einsum("ij,njk->nik", r, np.stack([quat_matrix(q) for q in gt.boxes["rotation"][sl]])) if len(c) else np.zeros((0, 3, 3))
     yaw = np.arctan2(m[:, 1, 0], m[:, 0, 0])
-    v = np.nan_to_num(gt.boxes["velocity"][sl])
+    v = gt.boxes["velocity"][sl]  # NaN (unknown) stays NaN, as the devkit's box_velocity gives it to the infos
     vl = (np.c_[v, np.zeros(len(v))] @ r.T)[:, :2]
     labels = np.array([MM_NUS.index(gt.meta.class_names[lab]) for lab in gt.boxes["label"][sl]], dtype=np.int64)
     return c, gt.boxes["size"][sl], yaw, vl, labels
@@ -86,6 +86,7 @@ def _mm_frames(gt, seed=0, convention="1.x"):
     out = []
     for f in range(gt.num_frames):
         c, s, yaw, v, labels = _to_lidar(gt, f)
+        v = np.nan_to_num(v)
         c = c + rng.normal(0, 0.2, c.shape)
         far = np.array([[45.0, 3.0, 0.0], [45.0, -3.0, 0.0]])
         c = np.concatenate([c, far])
@@ -269,8 +270,6 @@ def test_waymo_results_pkl_scores_like_prediction2waymo_bin(tmp_path):
 # ---- info pickles -------------------------------------------------------------------------------
 def _det3d_infos(gt, prefix="data/nuScenes", nsweeps=10):
     """infos_val_10sweeps_withvelo_filter_True.pkl as nusc_common._fill_trainval_infos writes it."""
-    from tests.test_framework_pickles import _lidar_det3d
-
     out = []
     for f in range(gt.num_frames):
         l2e, e2g = gt.frames["lidar_to_ego"][f], gt.frames["ego_pose"][f]
@@ -287,9 +286,8 @@ def _det3d_infos(gt, prefix="data/nuScenes", nsweeps=10):
                 sweeps.append({"lidar_path": key, "sample_data_token": f"key{f}", "transform_matrix": None, "time_lag": 0})
             else:
                 sweeps.append(sweeps[-1])
-        boxes, labels = _lidar_det3d(gt, f)
-        from tests.test_framework_pickles import NUS_MODEL
-
+        c, s, yaw, v, labels = _to_lidar(gt, f)
+        boxes = np.c_[c, s[:, [1, 0, 2]], v, -yaw - np.pi / 2]  # [x, y, z, w, l, h, vx, vy, -yaw - pi/2]
         sl = gt.frame_boxes(f)
         mask = (gt.boxes["num_points"][sl] + gt.boxes["num_radar_points"][sl]) > 0  # filter_zero=True
         boxes, labels = boxes[mask], labels[mask]
@@ -299,7 +297,7 @@ def _det3d_infos(gt, prefix="data/nuScenes", nsweeps=10):
                     "timestamp": 1e-6 * int(gt.frames["timestamp_us"][f]),
                     "all_cams_from_lidar": [np.eye(4)], "all_cams_intrinsic": [np.eye(3)], "all_cams_path": ["c.jpg"],
                     "gt_boxes": boxes, "gt_boxes_velocity": np.c_[boxes[:, 6:8], np.zeros(len(boxes))],
-                    "gt_names": np.array([NUS_MODEL[k] for k in labels]), "gt_boxes_token": np.array([f"a{f}_{i}" for i in range(len(boxes))])})
+                    "gt_names": np.array([MM_NUS[k] for k in labels]), "gt_boxes_token": np.array([f"a{f}_{i}" for i in range(len(boxes))])})
     return out
 
 
@@ -361,11 +359,8 @@ def test_info_pickles_as_ground_truth(nus, tmp_path, capsys, layout):
     assert doc["layout"] == layout and doc["frames"] == gt.num_frames and "attribute" in doc["missing"][0]
     got = dataset.load(tmp_path / "gt.npz")
     np.testing.assert_array_equal(got.frame_id, gt.frame_id)
-    if layout == "det3d":
-        keep = (gt.boxes["num_points"] + gt.boxes["num_radar_points"]) > 0
-        frame = np.repeat(np.arange(gt.num_frames), np.diff(gt.frame_offsets))[keep]
-        gt = dataset.make_dataset(gt.meta, gt.frames, boxes={k: v[keep] for k, v in gt.boxes.items()}, box_frame=frame,
-                                  sweeps=gt.sweeps, sweep_offsets=gt.sweep_offsets, racks=gt.racks, rack_offsets=gt.rack_offsets)
+    if layout == "det3d":  # written with filter_zero: boxes without lidar or radar points are not in it
+        gt = _drop(gt, (gt.boxes["num_points"] + gt.boxes["num_radar_points"]) == 0)
     np.testing.assert_allclose(got.boxes["center"], gt.boxes["center"], atol=1e-6)
     np.testing.assert_allclose(got.boxes["size"], gt.boxes["size"], atol=1e-9)
     d = (got.boxes["yaw"] - gt.boxes["yaw"] + np.pi) % (2 * np.pi) - np.pi
@@ -375,11 +370,36 @@ def test_info_pickles_as_ground_truth(nus, tmp_path, capsys, layout):
     np.testing.assert_array_equal(got.frames["lidar_path"], gt.frames["lidar_path"])
     if layout != "det3d":
         np.testing.assert_array_equal(got.boxes["num_points"], gt.boxes["num_points"])
-    # scored as GT: the infos GT scores (mAP compared with the tables' GT is left to a follow-up:
-    # it differs on this synthetic split although the boxes agree as checked above)
+    # scored as GT: the numbers of the tables' GT without what an info pickle cannot carry (bike
+    # racks; attributes: mAAE), boxes placed exactly on a class-range boundary by the synthetic
+    # split left out of both (the lidar-frame round trip moves them by 1e-13 m across it)
+    bare = dataclasses.replace(gt, racks={k: v[:0] for k, v in gt.racks.items()}, rack_offsets=np.zeros_like(gt.rack_offsets))
+    edge = _on_range_boundary(gt)
     preds = tmp_path / "results.pkl"
     preds.write_bytes(mmdet3d_results(_mm_frames(gt, seed=3)))
-    assert fpeval.score(preds, tmp_path / "gt.npz").metrics["mean_ap"] > 0.2
+    a = fpeval.score(preds, _drop(got, edge)).metrics
+    b = fpeval.score(preds, _drop(bare, edge)).metrics
+    assert a["mean_ap"] == b["mean_ap"] > 0.2
+    for k in ("trans_err", "scale_err"):
+        assert a["tp_errors"][k] == pytest.approx(b["tp_errors"][k], abs=1e-9), k
+    # an info keeps the lidar-frame yaw and (vx, vy) only: the pose's pitch / roll is not in them
+    for k in ("orient_err", "vel_err"):
+        assert a["tp_errors"][k] == pytest.approx(b["tp_errors"][k], abs=1e-3), k
+
+
+def _on_range_boundary(gt):
+    """(N,) bool: GT boxes within 1e-9 m of their class range (devkit ego distance)."""
+    fr = np.repeat(np.arange(gt.num_frames), np.diff(gt.frame_offsets))
+    dist = np.linalg.norm(gt.boxes["center"][:, :2] - gt.frames["ego_pose"][fr][:, :2, 3], axis=1)
+    lim = np.array([CLASS_RANGE[gt.meta.class_names[k]] for k in gt.boxes["label"]])
+    return np.abs(dist - lim) < 1e-9
+
+
+def _drop(ds, mask):
+    keep = ~mask
+    fr = np.repeat(np.arange(ds.num_frames), np.diff(ds.frame_offsets))[keep]
+    return dataset.make_dataset(ds.meta, ds.frames, boxes={k: v[keep] for k, v in ds.boxes.items()}, box_frame=fr,
+                                sweeps=ds.sweeps, sweep_offsets=ds.sweep_offsets, racks=ds.racks, rack_offsets=ds.rack_offsets)
 
 
 def test_det3d_infos_drive_inference_as_the_npz(nus, tmp_path, capsys):
