@@ -16,13 +16,13 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
 from fpeval import protocol_data
 from fpeval.converters.nuscenes_tables import transform_matrices
-from fpeval.dataset import Dataset, Meta, make_dataset, offsets_from_counts
+from fpeval.dataset import Dataset, Meta, load, make_dataset, offsets_from_counts, validate
 from fpeval.det3d_boxes import columns_to_frame
 from fpeval.errors import InputError
 
@@ -167,6 +167,33 @@ def build_nuscenes(path: str, frames: list[InfoFrame], layout: str, version: str
                 "sweep_time_lag": np.array([t for f in frames for t in f.sweep_lags], dtype=np.float64)},
         sweep_offsets=offsets_from_counts(sweep_counts),
     )
+
+
+def info_dataset(path: str | Path, box_convention: str | None = None) -> Dataset | None:
+    """The validated dataset of an info pickle, or None when ``path`` is another pickle."""
+    from fpeval.converters.framework_pickles import load_pickle
+    from fpeval.converters.pickle_kinds import INFO_KINDS, kind_of
+
+    obj = load_pickle(str(path), "pickle")
+    if kind_of(obj) not in INFO_KINDS:
+        return None
+    ds = read_infos(str(path), obj, box_convention).dataset
+    validate(ds, str(path))
+    return ds
+
+
+def load_split(source: Dataset | str | Path) -> Dataset:
+    """A ground-truth / inference split: a Dataset, an fpeval .npz or an info pickle (.pkl / .pickle)."""
+    if isinstance(source, Dataset):
+        return source
+    p = Path(source)
+    if p.suffix.lower() in (".pkl", ".pickle") and p.is_file():
+        ds = info_dataset(p)
+        if ds is None:
+            raise InputError(str(p), "not an info pickle (a ground truth / split must be an fpeval .npz or a "
+                                     "Det3D / mmdetection3d nuScenes info pickle)")
+        return ds
+    return load(p)
 
 
 def read_infos(path: str, obj: object = None, box_convention: str | None = None) -> InfosRead:

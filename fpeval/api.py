@@ -38,30 +38,16 @@ def _is_nuscenes_dataroot(path: Path) -> bool:
 
 
 def _info_pickle(path: Path, box_convention: str | None = None) -> Dataset | None:
-    """The dataset of an info pickle, or None when ``path`` is another pickle."""
-    from fpeval.converters.framework_infos import read_infos
-    from fpeval.converters.framework_pickles import load_pickle
-    from fpeval.converters.pickle_kinds import INFO_KINDS, kind_of
+    from fpeval.converters.framework_infos import info_dataset
 
-    obj = load_pickle(str(path), "pickle")
-    if kind_of(obj) not in INFO_KINDS:
-        return None
-    ds = read_infos(str(path), obj, box_convention).dataset
-    dataset.validate(ds, str(path))
-    return ds
+    return info_dataset(path, box_convention)
 
 
 def _load_gt(gt: Dataset | PathLike) -> Dataset:
     """A GT side: a Dataset, an fpeval .npz, or an info pickle (.pkl / .pickle)."""
-    if isinstance(gt, Dataset):
-        return gt
-    p = Path(gt)
-    if p.suffix.lower() in (".pkl", ".pickle") and p.is_file():
-        ds = _info_pickle(p)
-        if ds is None:
-            raise InputError(str(p), "not an info pickle (a ground truth must be an fpeval .npz or an info pickle)")
-        return ds
-    return dataset.load(gt)
+    from fpeval.converters.framework_infos import load_split
+
+    return load_split(gt)
 
 
 def read(

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pickle
+import re
 
 import numpy as np
 import pytest
@@ -403,7 +404,7 @@ def _drop(ds, mask):
 
 
 def test_det3d_infos_drive_inference_as_the_npz(nus, tmp_path, capsys):
-    from fpeval.api import _load_gt
+    from fpeval.converters.framework_infos import load_split
     from fpeval.model.config import load_config
     from fpeval.model.infer import dataset_cloud
     from tests.test_model_forward import TINY, export_fused, random_fused
@@ -412,7 +413,7 @@ def test_det3d_infos_drive_inference_as_the_npz(nus, tmp_path, capsys):
     assert gt.sweep_offsets[-1] > 0
     infos = tmp_path / "infos_val_10sweeps_withvelo_filter_True.pkl"
     infos.write_bytes(pickle.dumps(_det3d_infos(gt)))
-    from_infos = _load_gt(infos)
+    from_infos = load_split(infos)
     cfg = load_config("nuscenes_fastpillars_6631")
     for row in range(gt.num_frames):
         a = dataset_cloud(gt, row, root, cfg, 10)
@@ -453,3 +454,85 @@ def test_inspect_names_each_pickle(nus, tmp_path, capsys):
     (tmp_path / "other.pkl").write_bytes(pickle.dumps({"infos": 3}, protocol=2))
     code, _, err = run(capsys, "inspect", tmp_path / "other.pkl")
     assert code == 1
+
+
+def test_score_against_an_info_pickle_and_read_it(nus, tmp_path, capsys):
+    gt, gt_path, _ = nus
+    infos = tmp_path / "nuscenes_infos_val.pkl"
+    infos.write_bytes(pickle.dumps(_v2_infos(gt), protocol=2))
+    preds = _dump(tmp_path / "results.pkl", _mm_frames(gt, seed=4))
+    code, out, err = run(capsys, "score", preds, infos, "--json")
+    assert code == 0, err
+    assert json.loads(out)["mean_ap"] == fpeval.score(preds, fpeval.read(infos)).metrics["mean_ap"] > 0.2
+    assert fpeval.read(infos).meta.extra["infos_layout"] == "mmdet3d_v2"
+    from fpeval.converters import prediction_pickles
+
+    with pytest.raises(InputError, match="info pickle.*not predictions"):
+        prediction_pickles.read(infos, gt)
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("box_dim", r"\[0\].pred_instances_3d.bboxes_3d: box_dim 8, expected 7 or 9"),
+    ("no_yaw", "with_yaw=False"),
+    ("label", r"\[0\].labels_3d row 0: label 12 outside the model's 10 classes"),
+    ("nan", r"\[0\].pred_instances_3d.bboxes_3d.tensor row 0: must be finite"),
+    ("infos_key", r"data_list\[1\].lidar_points: missing key 'lidar2ego'"),
+    ("det3d_waymo", "Det3D Waymo infos hold no context names"),
+])
+def test_bad_pickles_are_one_line(nus, tmp_path, capsys, case, needle):
+    gt, gt_path, _ = nus
+    frames = _mm_frames(gt)
+    path = tmp_path / "bad.pkl"
+    if case in ("box_dim", "no_yaw", "label", "nan"):
+        if case == "label":
+            frames[0]["labels"] = frames[0]["labels"].copy()
+            frames[0]["labels"][0] = 12
+        if case == "nan":
+            frames[0]["tensor"] = frames[0]["tensor"].copy()
+            frames[0]["tensor"][0, 1] = np.nan
+        raw = mmdet3d_results(frames)
+        if case in ("box_dim", "no_yaw"):  # boxes of box_dim 8 / with_yaw False
+            from tests.pickle_writers import FakeTensor, fake_mmdet3d
+
+            with fake_torch(), fake_mmdet3d() as mm:
+                t = frames[0]["tensor"]
+                boxes = mm.LiDARInstance3DBoxes(FakeTensor(t), box_dim=8 if case == "box_dim" else 9, with_yaw=case != "no_yaw")
+                raw = pickle.dumps([{"sample_idx": 0, "lidar_path": frames[0]["lidar_path"],
+                                     "pred_instances_3d": {"bboxes_3d": boxes, "scores_3d": FakeTensor(frames[0]["scores"]),
+                                                           "labels_3d": FakeTensor(frames[0]["labels"])}}], protocol=2)
+        path.write_bytes(raw)
+        args = ("convert", "mmdet3d", path, "--gt", gt_path, "-o", tmp_path / "out.npz")
+    elif case == "infos_key":
+        obj = _v2_infos(gt)
+        del obj["data_list"][1]["lidar_points"]["lidar2ego"]
+        path.write_bytes(pickle.dumps(obj, protocol=2))
+        args = ("convert", "infos", path, "-o", tmp_path / "out.npz")
+    else:
+        path.write_bytes(pickle.dumps([{"path": "a.pkl", "anno_path": "b.pkl", "token": "seq_0_frame_0.pkl", "sweeps": []}]))
+        args = ("convert", "infos", path, "-o", tmp_path / "out.npz")
+    code, out, err = run(capsys, *args)
+    assert code == 1, err
+    assert len(err.strip().splitlines()) == 1 and str(path) in err
+    assert re.search(needle, err), err
+    assert not (tmp_path / "out.npz").exists()
+
+
+@pytest.mark.oracle
+def test_results_pkl_written_by_real_torch(nus, tmp_path):
+    from tests.oracles import run_oracle
+
+    gt, gt_path, _ = nus
+    frames = _mm_frames(gt, seed=5)
+    arrays = {"n": np.array(len(frames))}
+    for i, f in enumerate(frames):
+        arrays |= {f"{i}_tensor": f["tensor"], f"{i}_scores": f["scores"], f"{i}_labels": f["labels"],
+                   f"{i}_sample_idx": np.array(f["sample_idx"]), f"{i}_lidar_path": np.array(f["lidar_path"])}
+    np.savez(tmp_path / "in.npz", **arrays)
+    run_oracle("torch", "torch_pickle_runner.py", "mmdet3d", tmp_path / "in.npz", tmp_path / "torch.pkl")
+    want = fpeval.read(_dump(tmp_path / "fake.pkl", frames), gt=gt_path)
+    got = fpeval.read(tmp_path / "torch.pkl", gt=gt_path)
+    for k in ("center", "size", "yaw", "velocity", "score", "label", "attribute"):
+        np.testing.assert_array_equal(got.boxes[k], want.boxes[k], err_msg=k)
+    np.testing.assert_array_equal(got.frame_id, want.frame_id)
+    raw = (tmp_path / "torch.pkl").read_bytes()
+    assert b"LiDARInstance3DBoxes" in raw and b"_rebuild_tensor_v2" in raw and raw[:2] == b"\x80\x02"

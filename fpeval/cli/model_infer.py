@@ -111,9 +111,10 @@ def infer(
         with out.progress("infer", len(files)) as advance:
             preds, results, stats = infer_point_files(net, files, advance, dump_raw is not None, source)
     else:
-        from fpeval.api import _load_gt, dataset_clouds
+        from fpeval.api import dataset_clouds
+        from fpeval.converters.framework_infos import load_split
 
-        gt = _load_gt(dataset_path)  # an fpeval .npz or an info pickle (Det3D / mmdetection3d infos)
+        gt = load_split(dataset_path)  # an fpeval .npz or an info pickle (Det3D / mmdetection3d infos)
         rows = select_frames(gt.num_frames, limit, shard_kn)
         clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
         with out.progress("infer", len(rows)) as advance:

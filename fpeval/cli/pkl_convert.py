@@ -17,11 +17,11 @@ _CLASSES_HELP = ("The model's class order, comma-separated (what the labels inde
 
 def _convert(framework: str, src: Path, gt: Path, output: Path, classes: str | None, json_out: bool, quiet: bool,
              **mmdet3d: object) -> None:
-    from fpeval.api import _load_gt
     from fpeval.converters import prediction_pickles
+    from fpeval.converters.framework_infos import load_split
 
     out = Output(json_out, quiet)
-    gt_ds = _load_gt(gt)
+    gt_ds = load_split(gt)
     names = [c.strip() for c in classes.split(",") if c.strip()] if classes else None
     preds = prediction_pickles.read(src, gt_ds, names, str(gt), framework=framework, **mmdet3d)
     dataset.save(preds, output)

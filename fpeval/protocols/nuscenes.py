@@ -52,8 +52,10 @@ class NuScenesProtocol(ScoringProtocol):
         return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
     def claims(self, path: Path, role: str) -> bool:
-        # a results JSON or a framework pickle; GT is always an npz
-        return role == "pred" and (path.suffix.lower() == ".json" or is_framework_pickle(path))
+        # a results JSON or a framework pickle; GT: an npz or a nuScenes info pickle (Det3D / mmdetection3d)
+        if role == "gt":
+            return is_framework_pickle(path)
+        return path.suffix.lower() == ".json" or is_framework_pickle(path)
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read
@@ -69,7 +71,11 @@ class NuScenesProtocol(ScoringProtocol):
         return thread
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
-        if isinstance(source, (str, Path)):
+        if isinstance(source, (str, Path)) and is_framework_pickle(source):
+            from fpeval.converters.framework_infos import load_split
+
+            gt, name = load_split(source), str(source)  # an info pickle: the nuScenes split it describes
+        elif isinstance(source, (str, Path)):
             gt, name = dataset.load(source), str(source)
         else:
             gt, name = dataset_from_source(source, None, "<ground truth>")
