@@ -88,6 +88,17 @@ def files(tmp_path_factory) -> dict[str, Path]:
                                               "frame_id": "x", "metadata": {"context_name": str(gt.frames["context_name"][0]),
                                                                             "timestamp_micros": int(gt.frames["timestamp_us"][0])}}]))
 
+    from tests.pickle_writers import mmdet3d_results
+
+    f["mmdet3d_pkl"], f["infos_pkl"] = d / "results.pkl", d / "infos.pkl"
+    f["mmdet3d_pkl"].write_bytes(mmdet3d_results([{"tensor": np.zeros((0, 9), np.float32), "scores": np.zeros(0), "labels": np.zeros(0),
+                                                   "sample_idx": i, "lidar_path": str(ngt.frames["lidar_path"][i])}
+                                                  for i in range(ngt.num_frames)]))
+    f["infos_pkl"].write_bytes(pickle.dumps([{"lidar_path": f"data/nuScenes/{ngt.frames['lidar_path'][i]}", "token": str(t), "sweeps": [],
+                                              "ref_from_car": np.eye(4), "car_from_global": np.eye(4), "timestamp": 1.5 + i,
+                                              "gt_boxes": np.zeros((0, 9)), "gt_names": np.zeros(0, "<U3")}
+                                             for i, t in enumerate(ngt.frame_id)]))
+
     cfg = load_config("tiny")
     f["model"] = d / "model.npz"
     export_fused(f["model"], seeded_weights(cfg), cfg)
@@ -184,6 +195,13 @@ CASES: dict[tuple[str, ...], Case] = {
     ("convert", "openpcdet"): Case(ok=["convert", "openpcdet", "{pcdet_pkl}", "--gt", "{gt}", "-o", "{out}", "--json"],
                                    slots=[(["convert", "openpcdet", "{bad}", "--gt", "{gt}", "-o", "{out}"], ()),
                                           (["convert", "openpcdet", "{pcdet_pkl}", "--gt", "{bad}", "-o", "{out}"], ())]),
+    ("convert", "mmdet3d"): Case(ok=["convert", "mmdet3d", "{mmdet3d_pkl}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
+                                 slots=[(["convert", "mmdet3d", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
+                                        (["convert", "mmdet3d", "{mmdet3d_pkl}", "--gt", "{bad}", "-o", "{out}"], ())],
+                                 usage=[["convert", "mmdet3d", "{mmdet3d_pkl}", "--gt", "{nus_gt}", "-o", "{out}", "--box-convention", "2.x"]]),
+    ("convert", "infos"): Case(ok=["convert", "infos", "{infos_pkl}", "-o", "{out}", "--json"],
+                               slots=[(["convert", "infos", "{bad}", "-o", "{out}"], ())],
+                               usage=[["convert", "infos", "{infos_pkl}"]]),
     ("export", "waymo"): Case(ok=["export", "waymo", "{pred}", "-o", "{out}", "--json"], out_suffix=".bin",
                               slots=[(["export", "waymo", "{bad}", "-o", "{out}"], ()),
                                      (["export", "waymo", "{nus_pred}", "-o", "{out}"], ())],
