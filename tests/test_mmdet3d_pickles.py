@@ -338,8 +338,17 @@ def _v1_infos(gt):
         c, s, yaw, v, labels = _to_lidar(gt, f)
         sl = gt.frame_boxes(f)
         l2e, e2g = gt.frames["lidar_to_ego"][f], gt.frames["ego_pose"][f]
+        sweeps = []
+        for j in range(int(gt.sweep_offsets[f]), int(gt.sweep_offsets[f + 1])):
+            sw_e2g = e2g @ l2e @ gt.sweeps["sweep_to_lidar"][j]
+            sweeps.append({"data_path": f"./data/nuscenes/{gt.sweeps['sweep_path'][j]}", "type": "lidar", "sample_data_token": f"sd{j}",
+                           "sensor2ego_translation": [0.0, 0.0, 0.0], "sensor2ego_rotation": [1.0, 0.0, 0.0, 0.0],
+                           "ego2global_translation": sw_e2g[:3, 3].tolist(),
+                           "ego2global_rotation": rotation_to_quaternion(sw_e2g[None, :3, :3])[0].tolist(),
+                           "timestamp": int(gt.frames["timestamp_us"][f]) - round(gt.sweeps["sweep_time_lag"][j] * 1e6),
+                           "sensor2lidar_rotation": np.eye(3), "sensor2lidar_translation": np.zeros(3)})
         infos.append({"lidar_path": f"./data/nuscenes/{gt.frames['lidar_path'][f]}", "token": str(gt.frame_id[f]),
-                      "sweeps": [], "cams": {}, "timestamp": int(gt.frames["timestamp_us"][f]),
+                      "sweeps": sweeps, "cams": {}, "timestamp": int(gt.frames["timestamp_us"][f]),
                       "lidar2ego_translation": l2e[:3, 3].tolist(), "lidar2ego_rotation": rotation_to_quaternion(l2e[None, :3, :3])[0].tolist(),
                       "ego2global_translation": e2g[:3, 3].tolist(), "ego2global_rotation": rotation_to_quaternion(e2g[None, :3, :3])[0].tolist(),
                       "gt_boxes": np.c_[c, s[:, [1, 0, 2]], -yaw - np.pi / 2], "gt_names": np.array([MM_NUS[k] for k in labels]),
@@ -371,6 +380,15 @@ def test_info_pickles_as_ground_truth(nus, tmp_path, capsys, layout):
     np.testing.assert_array_equal(got.frames["lidar_path"], gt.frames["lidar_path"])
     if layout != "det3d":
         np.testing.assert_array_equal(got.boxes["num_points"], gt.boxes["num_points"])
+    # the inference side: the same sweeps, transforms and time lags as the tables' npz
+    assert gt.sweep_offsets[-1] > 0
+    np.testing.assert_array_equal(got.sweep_offsets, gt.sweep_offsets)
+    np.testing.assert_array_equal(got.sweeps["sweep_path"], gt.sweeps["sweep_path"])
+    np.testing.assert_allclose(got.sweeps["sweep_to_lidar"], gt.sweeps["sweep_to_lidar"], atol=1e-9)
+    np.testing.assert_allclose(got.sweeps["sweep_time_lag"], gt.sweeps["sweep_time_lag"], atol=1e-6)
+    if layout == "det3d":
+        np.testing.assert_array_equal(got.sweeps["sweep_to_lidar"], gt.sweeps["sweep_to_lidar"])
+        np.testing.assert_array_equal(got.sweeps["sweep_time_lag"], gt.sweeps["sweep_time_lag"])
     # scored as GT: the numbers of the tables' GT without what an info pickle cannot carry (bike
     # racks; attributes: mAAE), boxes placed exactly on a class-range boundary by the synthetic
     # split left out of both (the lidar-frame round trip moves them by 1e-13 m across it)
