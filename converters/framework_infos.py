@@ -105,6 +105,10 @@ MISSING = {
                    "scene names", "instance tokens"],
     "mmdet3d_v2": ["attribute (mAAE and so NDS need the tables)", "bike racks (the bicycle / motorcycle rack filter)",
                    "scene names", "instance tokens"],
+    "mmdet3d_waymo_v2": ["detection_difficulty_level (every box gets LEVEL_2 by the <= 5 points rule, never by the "
+                         "annotators' label)", "SIGN boxes (not among the converter's classes)",
+                         "boxes without lidar points (filter_empty_3dboxes; the metric drops them anyway)",
+                         "no-label zones and speeds (breakdowns only)", "float64 box values (stored as float32)"],
 }
 
 
@@ -169,16 +173,30 @@ def build_nuscenes(path: str, frames: list[InfoFrame], layout: str, version: str
     )
 
 
+_LAST: dict[tuple, Dataset | None] = {}  # the last info pickle read (sniffed, then loaded by the protocol)
+
+
 def info_dataset(path: str | Path, box_convention: str | None = None) -> Dataset | None:
-    """The validated dataset of an info pickle, or None when ``path`` is another pickle."""
+    """The validated dataset of an info pickle, or None when ``path`` is another pickle (the last
+    file read is kept, keyed by path, size and mtime, so sniffing it and loading it read it once)."""
     from fpeval.converters.framework_pickles import load_pickle
     from fpeval.converters.pickle_kinds import INFO_KINDS, kind_of
 
+    try:
+        st = Path(path).stat()
+        key: tuple | None = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, box_convention)
+    except OSError:
+        key = None
+    if key is not None and key in _LAST:
+        return _LAST[key]
     obj = load_pickle(str(path), "pickle")
-    if kind_of(obj) not in INFO_KINDS:
-        return None
-    ds = read_infos(str(path), obj, box_convention).dataset
-    validate(ds, str(path))
+    ds = None
+    if kind_of(obj) in INFO_KINDS:
+        ds = read_infos(str(path), obj, box_convention).dataset
+        validate(ds, str(path))
+    if key is not None:
+        _LAST.clear()
+        _LAST[key] = ds
     return ds
 
 
@@ -197,7 +215,7 @@ def load_split(source: Dataset | str | Path) -> Dataset:
 
 
 def read_infos(path: str, obj: object = None, box_convention: str | None = None) -> InfosRead:
-    """An info pickle (Det3D nuScenes, mmdetection3d v1 / v2 nuScenes) by content; the notes
+    """An info pickle (Det3D nuScenes, mmdetection3d v1 / v2 nuScenes, v2 Waymo) by content; the notes
     (and the list of what is missing for the official numbers) also go to ``meta.extra``."""
     from fpeval.converters import det3d_infos, mmdet3d_infos
     from fpeval.converters.framework_pickles import load_pickle

@@ -155,6 +155,71 @@ def _v2_frame(path: str, info: Mapping[str, Any], i: int, classes: dict[int, str
     return f, idx
 
 
+#: ``WaymoConverter.selected_waymo_classes``: what ``bbox_label_3d`` indexes in Waymo v2 infos
+WAYMO_INFO_CLASSES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+
+
+def _waymo_v2(path: str, obj: Mapping[str, Any]) -> InfosRead:
+    """Waymo v2 infos (1.x ``waymo_converter.py``): per frame ``sample_idx``, ``context_name``,
+    ``timestamp`` (us), ``ego2global``; ``instances`` with ``bbox_3d`` float32 ``[x, y, z_bottom,
+    length, width, height, heading]`` in the vehicle frame, ``bbox_label_3d`` (VEHICLE,
+    PEDESTRIAN, CYCLIST), ``num_lidar_pts``, ``track_id`` when saved."""
+    from fpeval import protocol_data
+    from fpeval.dataset import Meta, make_dataset, offsets_from_counts
+
+    classes = protocol_data.waymo_class_names()
+    frames: dict[str, list] = {k: [] for k in ("frame_id", "timestamp_us", "context_name", "ego_pose")}
+    cols: dict[str, list] = {k: [] for k in ("center", "size", "yaw", "label", "num_points", "track_id")}
+    counts, sample_idx = [], []
+    for i, info in enumerate(obj["data_list"]):
+        where = f"data_list[{i}]"
+        _need(path, info, ("sample_idx", "context_name", "timestamp", "ego2global"), where)
+        ctx, ts = info["context_name"], info["timestamp"]
+        if not isinstance(ctx, str) or not isinstance(ts, int):
+            raise InputError(path, "context_name must be a string and timestamp an integer (microseconds)", field=where)
+        frames["frame_id"].append(f"{ctx}_{ts}")
+        frames["timestamp_us"].append(ts)
+        frames["context_name"].append(ctx)
+        frames["ego_pose"].append(matrix(path, info["ego2global"], f"{where}.ego2global"))
+        sample_idx.append(int(info["sample_idx"]))
+        inst = info.get("instances") or []
+        b = array(path, [o.get("bbox_3d") for o in inst] if inst else np.zeros((0, 7)), f"{where}.instances.bbox_3d", 7, "float")
+        b32 = b.astype(np.float32)
+        center = b32[:, :3].astype(np.float64)
+        center[:, 2] = (b32[:, 2] + b32[:, 5] / np.float32(2)).astype(np.float64)  # bottom -> centre as Prediction2Waymo
+        labels = []
+        for k, o in enumerate(inst):
+            lab = o.get("bbox_label_3d")
+            if not isinstance(lab, int) or not 0 <= lab < len(WAYMO_INFO_CLASSES):
+                raise InputError(path, f"bbox_label_3d {lab!r} is not 0, 1 or 2 (VEHICLE, PEDESTRIAN, CYCLIST)",
+                                 field=f"{where}.instances[{k}]")
+            labels.append(classes.index(WAYMO_INFO_CLASSES[lab]))
+        cols["center"].append(center)
+        cols["size"].append(b[:, 3:6])
+        cols["yaw"].append(b[:, 6])
+        cols["label"].append(np.array(labels, dtype=np.int16))
+        cols["num_points"].append(np.array([int(o.get("num_lidar_pts", -1)) for o in inst], dtype=np.int32))
+        cols["track_id"].append(np.array([str(o.get("track_id", "")) for o in inst], dtype=str) if inst else np.zeros(0, "<U1"))
+        counts.append(len(inst))
+    boxes = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+    n = len(boxes["yaw"])
+    boxes["score"] = np.full(n, np.nan)
+    from fpeval.converters.framework_infos import MISSING
+
+    meta = Meta(kind="gt", dataset="waymo", box_frame="ego", class_names=classes, source=path,
+                allow_zero_size=bool(n and (boxes["size"] == 0).any()),
+                extra={"infos_layout": "mmdet3d_waymo_v2", "missing": list(MISSING["mmdet3d_waymo_v2"])})
+    ds = make_dataset(meta, frames={"frame_id": np.array(frames["frame_id"], dtype=str),
+                                    "timestamp_us": np.array(frames["timestamp_us"], dtype=np.int64),
+                                    "context_name": np.array(frames["context_name"], dtype=str),
+                                    "ego_pose": np.array(frames["ego_pose"]).reshape(-1, 4, 4),
+                                    "lidar_to_ego": np.repeat(np.eye(4)[None], len(counts), 0),
+                                    "lidar_path": np.array([""] * len(counts), dtype=str)},
+                      boxes=boxes, frame_offsets=offsets_from_counts(counts))
+    return InfosRead(ds, sample_idx, ["mmdetection3d Waymo infos: boxes stored in float32 (centre from the bottom as "
+                                      "Prediction2Waymo adds it)"])
+
+
 def read(path: str, obj: object, convention: str | None = None) -> InfosRead:
     """The nuScenes GT / inference dataset of an mmdetection3d info pickle (v1 or v2)."""
     lay = layout(obj)
@@ -163,8 +228,12 @@ def read(path: str, obj: object, convention: str | None = None) -> InfosRead:
     notes: list[str] = []
     if lay == "v2":
         meta = obj["metainfo"]
-        if str(meta.get("dataset", "nuscenes")).lower() != "nuscenes":
-            raise InputError(path, f"mmdetection3d {meta.get('dataset')} infos are not read (nuScenes only)", field="metainfo.dataset")
+        name = str(meta.get("dataset", "nuscenes")).lower()
+        if name == "waymo":
+            return _waymo_v2(path, obj)
+        if name != "nuscenes":
+            raise InputError(path, f"mmdetection3d {meta.get('dataset')} infos are not read (nuScenes and Waymo only)",
+                             field="metainfo.dataset")
         cats = meta.get("categories") or {}
         classes = {int(v): str(k) for k, v in cats.items() if int(v) >= 0}
         pairs = [_v2_frame(path, info, i, classes) for i, info in enumerate(obj["data_list"])]

@@ -12,7 +12,9 @@ Two layouts, both written by ``mmcv.dump`` / ``mmengine.dump`` (``pickle`` proto
   (``sample_idx``, ``lidar_path``, on Waymo ``context_name`` and ``timestamp``, ``box_type_3d``,
   ``box_mode_3d``...) and ``pred_instances_3d`` ``{'bboxes_3d', 'scores_3d', 'labels_3d'}``.
   Frames by ``token``, else (Waymo) ``context_name`` + ``timestamp``, else the ``lidar_path``
-  file name, else ``sample_idx`` through the infos pickle it ran on (``infos=``).
+  file name, else ``sample_idx`` through the infos pickle it ran on (``infos=``), else (Waymo)
+  ``sample_idx`` = ``<prefix><segment:03d><frame:03d>`` of ``waymo_converter.py`` (segment ``i``
+  of the sorted tfrecord list, i.e. of the GT's sorted context names, frame by timestamp).
 
 ``LiDARInstance3DBoxes`` is rebuilt from its pickled state (``tensor``, ``box_dim``,
 ``with_yaw``): the tensor is already bottom-centred (``origin`` was applied when the boxes were
@@ -156,6 +158,12 @@ class FrameResolver:
             keys = list(sample_idx) if sample_idx is not None else list(range(len(ids)))
             self.infos_ids = dict(zip(keys, ids, strict=True))
         self._positions: list[int] | None = None
+        self._waymo: WaymoFrames | None = None
+
+    def waymo_frames(self) -> WaymoFrames:
+        if self._waymo is None:
+            self._waymo = WaymoFrames.of(self.gt)
+        return self._waymo
 
     def positions(self, n: int) -> list[int]:
         """GT rows in the 0.x dataset order (entry ``i`` -> row)."""
@@ -170,7 +178,7 @@ class FrameResolver:
             elif self.nuscenes:
                 self._positions = np.argsort(gt.frames["timestamp_us"], kind="stable").tolist()
             else:
-                wf = WaymoFrames.of(gt)
+                wf = self.waymo_frames()
                 self._positions = [r for c in wf.contexts for r in wf.by_context[c]]
         if len(self._positions) != n:
             raise InputError(self.path, f"0.x results hold no frame keys, so entry i is the i-th sample of the test set: "
@@ -195,6 +203,13 @@ class FrameResolver:
         idx = entry.get("sample_idx")
         if self.infos_ids is not None and isinstance(idx, int) and idx in self.infos_ids:
             r = self.index.get(self.infos_ids[idx])
+            if r is not None:
+                return r
+        if not self.nuscenes and self.infos_ids is None and isinstance(idx, int) and idx >= 0:
+            # waymo_converter: sample_idx = <prefix><segment:03d><frame:03d>, segments of the sorted tfrecord list
+            wf = self.waymo_frames()
+            seg, pos = (idx // 1000) % 1000, idx % 1000
+            r = wf.at(wf.contexts[seg], pos) if seg < len(wf.contexts) else None
             if r is not None:
                 return r
         have = ", ".join(k for k in ("token", "context_name", "timestamp", "lidar_path", "sample_idx") if k in entry) or "none"

@@ -554,3 +554,88 @@ def test_results_pkl_written_by_real_torch(nus, tmp_path):
     np.testing.assert_array_equal(got.frame_id, want.frame_id)
     raw = (tmp_path / "torch.pkl").read_bytes()
     assert b"LiDARInstance3DBoxes" in raw and b"_rebuild_tensor_v2" in raw and raw[:2] == b"\x80\x02"
+
+
+
+def _waymo_sample_idx(gt):
+    """(F,) waymo_converter sample_idx: 1 <segment:03d> <frame:03d>, segments by sorted context."""
+    ctx = gt.frames["context_name"].tolist()
+    order = sorted(set(ctx))
+    out = np.zeros(gt.num_frames, dtype=np.int64)
+    for c in order:
+        rows = sorted((r for r in range(gt.num_frames) if ctx[r] == c), key=lambda r: gt.frames["timestamp_us"][r])
+        for pos, r in enumerate(rows):
+            out[r] = 1000000 + order.index(c) * 1000 + pos
+    return out
+
+
+def _waymo_v2_infos(gt):
+    """Waymo v2 infos as 1.x waymo_converter.py writes them (bbox_3d float32, bottom centre;
+    VEHICLE / PEDESTRIAN / CYCLIST only; no difficulty)."""
+    sel = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+    idx = _waymo_sample_idx(gt)
+    data = []
+    for f in range(gt.num_frames):
+        sl = gt.frame_boxes(f)
+        inst = []
+        for k in range(sl.start, sl.stop):
+            name = gt.meta.class_names[gt.boxes["label"][k]]
+            if name not in sel or gt.boxes["num_points"][k] < 1:
+                continue
+            c, s, y = gt.boxes["center"][k], gt.boxes["size"][k], gt.boxes["yaw"][k]
+            inst.append({"bbox_3d": np.array([c[0], c[1], c[2] - s[2] / 2, s[0], s[1], s[2], y]).astype(np.float32).tolist(),
+                         "bbox_label_3d": sel.index(name), "bbox_label": sel.index(name), "num_lidar_pts": int(gt.boxes["num_points"][k]),
+                         "group_id": len(inst) + 1, "camera_id": 0, "bbox": [0.0, 0.0, 0.0, 0.0]})
+        data.append({"sample_idx": int(idx[f]), "timestamp": int(gt.frames["timestamp_us"][f]), "context_name": str(gt.frames["context_name"][f]),
+                     "ego2global": gt.frames["ego_pose"][f], "images": {}, "lidar_points": {"lidar_path": f"{idx[f]}.bin", "num_pts_feats": 6},
+                     "lidar_sweeps": [], "instances": inst})
+    return {"data_list": data, "metainfo": {"dataset": "waymo", "version": "waymo_v1.4", "info_version": "mmdet3d_v1.4"}}
+
+
+def test_waymo_infos_and_sample_idx_frames(tmp_path, capsys):
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+
+    spec = SceneSpec(frames=6, gt_per_frame=12, pred_per_frame=20, seed=8)
+    gt = synthetic_ground_truth(spec)
+    ctx = np.array(["ctx_b", "ctx_a"] * 3)  # two segments, interleaved in the file
+    gt = dataclasses.replace(gt, frames={**gt.frames, "context_name": ctx,
+                                         "frame_id": np.array([f"{c}_{t}" for c, t in zip(ctx, gt.frames["timestamp_us"], strict=True)])})
+    dataset.save(gt, tmp_path / "gt.npz")
+    infos = tmp_path / "waymo_infos_val.pkl"
+    infos.write_bytes(pickle.dumps(_waymo_v2_infos(gt), protocol=2))
+    code, out, err = run(capsys, "convert", "infos", infos, "-o", tmp_path / "gt_infos.npz", "--json")
+    assert code == 0, err
+    assert json.loads(out)["layout"] == "mmdet3d_waymo_v2" and "detection_difficulty_level" in json.loads(out)["missing"][0]
+    got = dataset.load(tmp_path / "gt_infos.npz")
+    np.testing.assert_array_equal(got.frame_id, gt.frame_id)
+    keep = np.isin(np.array(gt.meta.class_names)[gt.boxes["label"]], ["VEHICLE", "PEDESTRIAN", "CYCLIST"]) & (gt.boxes["num_points"] > 0)
+    np.testing.assert_allclose(got.boxes["center"], gt.boxes["center"][keep], atol=1e-4)
+    np.testing.assert_array_equal(got.boxes["label"], gt.boxes["label"][keep])
+    np.testing.assert_array_equal(got.boxes["num_points"], gt.boxes["num_points"][keep])
+    # results with sample_idx only: frames by waymo_converter's numbering (sorted segments), no infos needed
+    preds = synthetic_predictions(gt, spec)
+    names = {"VEHICLE": 0, "PEDESTRIAN": 1, "CYCLIST": 2}
+    idx = _waymo_sample_idx(gt)
+    frames = []
+    for f in range(gt.num_frames):
+        sl = preds.frame_boxes(f)
+        lab = np.array(preds.meta.class_names)[preds.boxes["label"][sl]]
+        m = np.isin(lab, list(names))
+        c, s, y = preds.boxes["center"][sl][m], preds.boxes["size"][sl][m], preds.boxes["yaw"][sl][m]
+        frames.append({"tensor": np.c_[c[:, :2], c[:, 2] - s[:, 2] / 2, s, y].astype(np.float32),
+                       "scores": preds.boxes["score"][sl][m], "labels": np.array([names[n] for n in lab[m]]), "sample_idx": int(idx[f])})
+    pkl = _dump(tmp_path / "results.pkl", frames[::-1])
+    a = fpeval.read(pkl, gt=tmp_path / "gt.npz")
+    np.testing.assert_array_equal(a.frame_id, gt.frame_id[::-1])
+    b = fpeval.read(pkl, gt=tmp_path / "gt.npz", infos=infos)  # the same through the infos' sample_idx
+    np.testing.assert_array_equal(b.frame_id, a.frame_id)
+    # scored against the infos GT: as against the tables' GT without SIGN, 0-point boxes and the difficulty label
+    bare = _drop(gt, ~keep)
+    bare = dataclasses.replace(bare, boxes={**bare.boxes, "difficulty": np.zeros(bare.num_boxes, np.int8)})
+    m_infos = fpeval.score(pkl, tmp_path / "gt_infos.npz").metrics["metrics"]
+    assert fpeval.score(pkl, infos).metrics["metrics"] == m_infos  # the info pickle itself as the GT
+    m_bare = fpeval.score(pkl, bare).metrics["metrics"]
+    for cls in ("VEHICLE", "PEDESTRIAN", "CYCLIST"):
+        for lvl in ("LEVEL_1", "LEVEL_2"):
+            assert m_infos[cls][lvl]["AP"] == pytest.approx(m_bare[cls][lvl]["AP"], abs=1e-6), (cls, lvl)
+    assert m_bare["VEHICLE"]["LEVEL_2"]["AP"] > 0.3

@@ -73,6 +73,11 @@ def _dataset_name(source: Source) -> str | None:
             return str(meta.get("dataset"))
         return dataset.Meta.from_json(str(np.asarray(meta)), "<arrays>").dataset
     path = Path(source)
+    if path.suffix.lower() in (".pkl", ".pickle") and path.is_file():
+        from fpeval.converters.framework_infos import info_dataset
+
+        info = info_dataset(path)  # an info pickle names its dataset; predictions pickles do not
+        return info.meta.dataset if info is not None else None
     if not dataset.is_fpeval_file(path):
         return None
     # Only the meta document is read here: the protocol loads (and validates) the whole file.
@@ -89,7 +94,8 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
         raise InputError(str(source), "no such file")
     if isinstance(source, (str, Path)) and Path(source).is_dir():
         raise InputError(str(source), f"is a directory, expected a {label} file")
-    ds_name = _dataset_name(source)
+    pickle_pred = role == "pred" and isinstance(source, (str, Path)) and Path(source).suffix.lower() in (".pkl", ".pickle")
+    ds_name = None if pickle_pred else _dataset_name(source)  # a predictions pickle takes the GT's dataset
     if ds_name is not None:
         for name in names():
             if ds_name in get(name).datasets:

@@ -52,10 +52,8 @@ class NuScenesProtocol(ScoringProtocol):
         return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
     def claims(self, path: Path, role: str) -> bool:
-        # a results JSON or a framework pickle; GT: an npz or a nuScenes info pickle (Det3D / mmdetection3d)
-        if role == "gt":
-            return is_framework_pickle(path)
-        return path.suffix.lower() == ".json" or is_framework_pickle(path)
+        # a results JSON or a framework pickle; GT: an npz or an info pickle (told by its dataset name)
+        return role == "pred" and (path.suffix.lower() == ".json" or is_framework_pickle(path))
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read

@@ -108,6 +108,10 @@ class WaymoProtocol(ScoringProtocol):
         return pred_ds, gt_ds
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
+        if is_framework_pickle(source):
+            from fpeval.converters.framework_infos import load_split
+
+            return _check_side(load_split(source), str(source), "gt")  # an mmdetection3d Waymo info pickle
         if isinstance(source, (str, Path)):
             return read_side(Path(source), "gt")
         ds, name = dataset_from_source(source, None, "<ground truth>")
