@@ -469,9 +469,10 @@ def test_inspect_names_each_pickle(nus, tmp_path, capsys):
         assert doc["frames"] == gt.num_frames
     code, out, _ = run(capsys, "inspect", tmp_path / "v2.pkl", "--json")
     assert code == 0 and "mmdetection3d v2 info pickle" in json.loads(out)["description"]
-    (tmp_path / "other.pkl").write_bytes(pickle.dumps({"infos": 3}, protocol=2))
+    # another framework's infos (OpenPCDet's): named for what it is not, never read as a checkpoint
+    (tmp_path / "other.pkl").write_bytes(pickle.dumps([{"point_cloud": {"lidar_idx": "x"}, "annos": {"name": np.array(["Car"])}}]))
     code, _, err = run(capsys, "inspect", tmp_path / "other.pkl")
-    assert code == 1
+    assert code == 1 and "a pickle fpeval does not read (a list of 1 of dict (keys point_cloud, annos))" in err
 
 
 def test_score_against_an_info_pickle_and_read_it(nus, tmp_path, capsys):
