@@ -537,6 +537,7 @@ def test_bad_pickles_are_one_line(nus, tmp_path, capsys, case, needle):
 
 
 @pytest.mark.oracle
+@pytest.mark.slow
 def test_results_pkl_written_by_real_torch(nus, tmp_path):
     from tests.oracles import run_oracle
 
