@@ -162,6 +162,7 @@ def test_results_pkl_scores_like_mmdet3d_results_json(nus, tmp_path, capsys, ver
     official = fpeval.score(tmp_path / "results_nusc.json", gt_path)
     assert official.metrics["mean_ap"] > 0.2
     got = fpeval.score(pkl, gt_path)
+    assert any(n.startswith("predictions: ") and "class range" in n for n in got.notes)  # the writer's rule, said
     assert got.metrics["mean_ap"] == official.metrics["mean_ap"]  # the matching is exact
     _assert_same_metrics(_metrics(got), _metrics(official))
     code, out, err = run(capsys, "convert", "mmdet3d", pkl, "--gt", gt_path, "-o", tmp_path / "p.npz", "--json")
@@ -482,6 +483,7 @@ def test_score_against_an_info_pickle_and_read_it(nus, tmp_path, capsys):
     preds = _dump(tmp_path / "results.pkl", _mm_frames(gt, seed=4))
     code, out, err = run(capsys, "score", preds, infos, "--json")
     assert code == 0, err
+    assert "ground truth: not in the info pickle, so not in the ground truth: attribute" in " ".join(err.split())
     assert json.loads(out)["mean_ap"] == fpeval.score(preds, fpeval.read(infos)).metrics["mean_ap"] > 0.2
     assert fpeval.read(infos).meta.extra["infos_layout"] == "mmdet3d_v2"
     from fpeval.converters import prediction_pickles

@@ -117,6 +117,7 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
     with out.progress_sink() as sink:
         pred_ds, gt_ds = proto.load(preds, gt, options)
         result = proto.evaluate(pred_ds, gt_ds, options, (str(preds), str(gt)), sink)
+    result.notes.extend(protocols.reader_notes(pred_ds, gt_ds))
     proto.write_outputs(result, options)
     render_report(out, proto.report(result), result.notes)
     if plots is not None:

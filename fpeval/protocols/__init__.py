@@ -149,5 +149,13 @@ def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any 
         raise TypeError(str(exc)) from None
     pred_ds, gt_ds = proto.load(preds, gt, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (_label(preds, "pred"), _label(gt, "gt")), progress)
+    result.notes.extend(reader_notes(pred_ds, gt_ds))
     proto.write_outputs(result, opts)
     return result
+
+
+def reader_notes(pred: Dataset, gt: Dataset) -> list[str]:
+    """What the readers of the two sides noted (``meta.extra["notes"]``: an official rule a
+    framework-file reader followed, what an info pickle lacks), each named by its side."""
+    return [f"{side}: {n}" for side, ds in (("predictions", pred), ("ground truth", gt))
+            for n in ds.meta.extra.get("notes", []) if isinstance(n, str)]
