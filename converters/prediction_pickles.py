@@ -14,7 +14,14 @@ from fpeval.dataset import Dataset, validate
 from fpeval.errors import InputError
 
 FRAMEWORKS = ("det3d", "openpcdet", "mmdet3d")
+_FRAMEWORK_OF = {"det3d_predictions": "det3d", "openpcdet_results": "openpcdet", "mmdet3d_results_0.x": "mmdet3d",
+                 "mmdet3d_results_1.x": "mmdet3d"}
 SUFFIXES = (".pkl", ".pickle")
+
+
+def _a(text: str) -> str:
+    """``text`` with its article ("an mmdetection3d ...", "an OpenPCDet ...", "a Det3D ...")."""
+    return f"{'an' if text[:1].lower() in 'aeiou' or text.startswith('mm') else 'a'} {text}"
 
 
 def read(path: str | Path, gt: Dataset, class_names: Sequence[str] | None = None, gt_path: str | None = None,
@@ -29,12 +36,14 @@ def read(path: str | Path, gt: Dataset, class_names: Sequence[str] | None = None
     name = {"det3d": "Det3D prediction.pkl", "openpcdet": "OpenPCDet result.pkl",
             "mmdet3d": "mmdetection3d results.pkl"}.get(framework or "", "prediction pickle")
     obj = load_pickle(p, name)
+    kind = kind_of(obj)
+    if kind in INFO_KINDS:
+        raise InputError(p, f"is {_a(KINDS[kind])}: ground truth / the inference dataset, not predictions "
+                            "(fpeval convert infos, or give it as the GT)")
+    if framework is not None and kind is not None and _FRAMEWORK_OF[kind] != framework:
+        raise InputError(p, f"is {_a(KINDS[kind])}, not {_a(name)} (fpeval convert {_FRAMEWORK_OF[kind]})")
     if framework is None:
-        kind = kind_of(obj)
-        if kind in INFO_KINDS:
-            raise InputError(p, f"is an {KINDS[kind]}: ground truth / the inference dataset, not predictions")
-        framework = {"det3d_predictions": "det3d", "openpcdet_results": "openpcdet", "mmdet3d_results_0.x": "mmdet3d",
-                     "mmdet3d_results_1.x": "mmdet3d"}.get(kind or "")
+        framework = _FRAMEWORK_OF.get(kind or "")
         if framework is None:
             raise InputError(p, f"neither a Det3D prediction.pkl (dict of token -> {{'box3d_lidar', 'scores', 'label_preds'}}), "
                                 f"an OpenPCDet result.pkl (list of {{'name', 'score', 'boxes_lidar', 'frame_id'}}) "

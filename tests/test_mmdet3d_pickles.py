@@ -643,3 +643,16 @@ def test_waymo_infos_and_sample_idx_frames(tmp_path, capsys):
         for lvl in ("LEVEL_1", "LEVEL_2"):
             assert m_infos[cls][lvl]["AP"] == pytest.approx(m_bare[cls][lvl]["AP"], abs=1e-6), (cls, lvl)
     assert m_bare["VEHICLE"]["LEVEL_2"]["AP"] > 0.3
+
+
+def test_a_framework_file_given_to_the_wrong_reader_is_named(nus, tmp_path, capsys):
+    """The issue's first tries: an info pickle to convert det3d, a results.pkl to convert openpcdet."""
+    gt, gt_path, _ = nus
+    infos = tmp_path / "nus_info.pkl"
+    infos.write_bytes(pickle.dumps(_v2_infos(gt), protocol=2))
+    code, _, err = run(capsys, "convert", "det3d", infos, "--gt", gt_path, "-o", tmp_path / "x.npz")
+    assert code == 1 and "is an mmdetection3d v2 info pickle" in err and "fpeval convert infos" in err
+    res = _dump(tmp_path / "results.pkl", _mm_frames(gt))
+    code, _, err = run(capsys, "convert", "openpcdet", res, "--gt", gt_path, "-o", tmp_path / "x.npz")
+    assert code == 1 and "is an mmdetection3d 1.x results.pkl" in err and "not an OpenPCDet result.pkl" in err and "fpeval convert mmdet3d" in err
+    assert not (tmp_path / "x.npz").exists()
