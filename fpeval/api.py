@@ -194,6 +194,8 @@ def infer(
 ) -> Dataset:
     """Run FastPillars on point files (``points``) or on the frames of a converted split
     (``dataset_gt`` + ``dataroot``, as the official loader builds them); returns predictions.
+    ``dataset_gt``: a Dataset, an fpeval .npz or an info pickle (Det3D / mmdetection3d nuScenes
+    infos: the split the official ``dist_test.py`` runs from; a chunked run needs the .npz).
 
     ``weights``: an official checkpoint (``.pth``, train or deploy form) or an exported
     model.npz; ``config``: a model YAML or shipped config name; ``backend``: a registered model
