@@ -119,6 +119,16 @@ def build_inputs(d: Path) -> dict[str, Path]:
                                               "boxes_lidar": np.array([[1, 2, 0, 4, 2, 1.5, 0.1]], np.float32),
                                               "frame_id": "x", "metadata": {"context_name": str(gt.frames["context_name"][0]),
                                                                             "timestamp_micros": int(gt.frames["timestamp_us"][0])}}]))
+    from tests.pickle_writers import mmdet3d_results
+
+    f["mmdet3d_pkl"], f["infos_pkl"] = d / "results.pkl", d / "infos.pkl"
+    f["mmdet3d_pkl"].write_bytes(mmdet3d_results([{"tensor": np.array([[1, 2, 0, 4, 2, 1.5, 0.1, 0, 0]], np.float32),
+                                                   "scores": np.array([0.5]), "labels": np.array([0]), "sample_idx": i,
+                                                   "lidar_path": str(ngt.frames["lidar_path"][i])} for i in range(ngt.num_frames)]))
+    f["infos_pkl"].write_bytes(pickle.dumps([{"lidar_path": f"data/nuScenes/{ngt.frames['lidar_path'][i]}", "token": str(t),
+                                              "sweeps": [], "ref_from_car": np.eye(4), "car_from_global": np.eye(4),
+                                              "timestamp": 1.5 + i, "gt_boxes": np.array([[1, 2, 0, 2, 4, 1.5, 0, 0, 0.1]]),
+                                              "gt_names": np.array(["car"])} for i, t in enumerate(ngt.frame_id)]))
     cfg = load_config("tiny")
     f["model"] = d / "model.npz"
     export_fused(f["model"], seeded_weights(cfg), cfg)

@@ -370,6 +370,8 @@ CASES.update({
 DET3D = ["convert", "det3d", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"]
 PCDET = ["convert", "openpcdet", "{bad}", "--gt", "{gt}", "-o", "{out}"]
 WEIGHTS = ["export-weights", "{bad}", "--config", "tiny", "-o", "{out}"]
+MMDET3D = ["convert", "mmdet3d", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"]
+INFOS = ["convert", "infos", "{bad}", "-o", "{out}"]
 
 CASES.update({
     "det3d-payload": Case(data(".pkl", evil_pickle()), DET3D),
@@ -379,6 +381,14 @@ CASES.update({
     "pcdet-payload": Case(data(".pkl", evil_pickle()), PCDET),
     "pcdet-truncated": Case(raw("pcdet_pkl", ".pkl", lambda b: b[:-9]), PCDET),
     "pcdet-unknown-global": Case(data(".pkl", b"\x80\x04csubprocess\nPopen\n)R."), PCDET),
+    "mmdet3d-payload": Case(data(".pkl", evil_pickle()), MMDET3D),
+    "mmdet3d-truncated": Case(raw("mmdet3d_pkl", ".pkl", lambda b: b[: len(b) // 2]), MMDET3D),
+    "mmdet3d-other-mmdet3d-global": Case(data(".pkl", b"\x80\x02cmmdet3d.apis\ninit_model\n)R."), MMDET3D, "mmdet3d.apis.init_model"),
+    "mmdet3d-box-wrong-state": Case(raw("mmdet3d_pkl", ".pkl", lambda b: b.replace(b"box_dim", b"box_dix")), MMDET3D, "box_dim"),
+    "infos-payload": Case(data(".pkl", evil_pickle()), INFOS),
+    "infos-truncated": Case(raw("infos_pkl", ".pkl", lambda b: b[:-7]), INFOS),
+    "infos-not-infos": Case(data(".pkl", __import__("pickle").dumps({"infos": 3})), INFOS, "not an info pickle"),
+    "infos-no-token": Case(raw("infos_pkl", ".pkl", lambda b: b.replace(b"token", b"tokex")), INFOS, "not an info pickle"),
     "weights-payload": Case(data(".pth", evil_pickle()), WEIGHTS),
     "weights-truncated": Case(raw("checkpoint", ".pth", lambda b: b[:-5]), WEIGHTS),
     "weights-unknown-global": Case(data(".pth", b"\x80\x04cbuiltins\neval\n)R."), WEIGHTS),
@@ -412,7 +422,7 @@ CASES.update({
 def test_corpus_is_large_enough():
     assert len(CASES) >= 60
     prefixes = {name.split("-")[0] for name in CASES}
-    assert {"npz", "bin", "tfrecord", "v2", "json", "table", "det3d", "pcdet", "weights", "points"} <= prefixes
+    assert {"npz", "bin", "tfrecord", "v2", "json", "table", "det3d", "pcdet", "mmdet3d", "infos", "weights", "points"} <= prefixes
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=c.marks) for n, c in CASES.items()])
