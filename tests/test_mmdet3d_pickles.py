@@ -633,6 +633,13 @@ def test_waymo_infos_and_sample_idx_frames(tmp_path, capsys):
     np.testing.assert_array_equal(a.frame_id, gt.frame_id[::-1])
     b = fpeval.read(pkl, gt=tmp_path / "gt.npz", infos=infos)  # the same through the infos' sample_idx
     np.testing.assert_array_equal(b.frame_id, a.frame_id)
+    # 0.x: no keys, entry i is the i-th info (sorted segments, frames in record order)
+    order = np.argsort(idx)
+    c = fpeval.read(_dump(tmp_path / "r0.pkl", [frames[r] for r in order], version="0.x"), gt=tmp_path / "gt.npz",
+                    box_convention="1.x")
+    np.testing.assert_array_equal(c.frame_id, gt.frame_id[order])
+    np.testing.assert_array_equal(c.boxes["center"], fpeval.read(_dump(tmp_path / "r1.pkl", [frames[r] for r in order]),
+                                                                 gt=tmp_path / "gt.npz").boxes["center"])
     # scored against the infos GT: as against the tables' GT without SIGN, 0-point boxes and the difficulty label
     bare = _drop(gt, ~keep)
     bare = dataclasses.replace(bare, boxes={**bare.boxes, "difficulty": np.zeros(bare.num_boxes, np.int8)})
