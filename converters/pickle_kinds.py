@@ -7,6 +7,8 @@ info pickles are ground truth / the inference dataset (:mod:`fpeval.converters.f
 
 from __future__ import annotations
 
+import numpy as np
+
 from fpeval.converters import (
     det3d_infos,
     det3d_predictions,
@@ -44,3 +46,24 @@ def kind_of(obj: object) -> str | None:
     if isinstance(obj, list) and obj and openpcdet_results.is_result_pkl(obj):
         return "openpcdet_results"
     return None
+
+
+def looks_like_state_dict(obj: object) -> bool:
+    """A dict of arrays (tensors), or a checkpoint dict holding one (``state_dict`` / ``model``)."""
+    if not isinstance(obj, dict) or not obj:
+        return False
+    if any(k in obj for k in ("state_dict", "model", "model_state")):
+        return True
+    return all(isinstance(v, np.ndarray) for v in obj.values())
+
+
+def describe(obj: object) -> str:
+    """A short account of an unpickled object's structure, for the line that refuses it."""
+    if isinstance(obj, dict):
+        keys = ", ".join(map(str, list(obj)[:6]))
+        return f"a dict with keys {keys}{', ...' if len(obj) > 6 else ''}"
+    if isinstance(obj, list):
+        inner = f" of {type(obj[0]).__name__}" if obj else ""
+        keys = f" (keys {', '.join(map(str, list(obj[0])[:6]))})" if obj and isinstance(obj[0], dict) else ""
+        return f"a list of {len(obj)}{inner}{keys}"
+    return f"a {type(obj).__name__}"

@@ -180,37 +180,17 @@ def _load_framework_pickle(p: Path) -> tuple[str | None, object]:
 
 
 def _pickle_kind(p: Path) -> str:
-    from fpeval.converters.pickle_kinds import INFO_KINDS, PREDICTION_KINDS
+    from fpeval.converters.pickle_kinds import INFO_KINDS, PREDICTION_KINDS, describe, looks_like_state_dict
 
     kind, obj = _load_framework_pickle(p)
     if kind in PREDICTION_KINDS:
         return "prediction_pickle"
     if kind in INFO_KINDS:
         return "info_pickle"
-    if obj is not None and not _looks_like_state_dict(obj):
-        raise InputError(str(p), f"a pickle fpeval does not read ({_shape_of(obj)}): not a framework prediction or info "
+    if obj is not None and not looks_like_state_dict(obj):
+        raise InputError(str(p), f"a pickle fpeval does not read ({describe(obj)}): not a framework prediction or info "
                                  "pickle fpeval knows, nor a checkpoint")
     return "checkpoint"
-
-
-def _looks_like_state_dict(obj: object) -> bool:
-    """A dict of arrays (tensors), or a checkpoint dict holding one."""
-    if not isinstance(obj, dict) or not obj:
-        return False
-    if any(k in obj for k in ("state_dict", "model", "model_state")):
-        return True
-    return all(isinstance(v, np.ndarray) for v in obj.values())
-
-
-def _shape_of(obj: object) -> str:
-    if isinstance(obj, dict):
-        keys = ", ".join(map(str, list(obj)[:6]))
-        return f"a dict with keys {keys}{', ...' if len(obj) > 6 else ''}"
-    if isinstance(obj, list):
-        inner = f" of {type(obj[0]).__name__}" if obj else ""
-        keys = f" (keys {', '.join(map(str, list(obj[0])[:6]))})" if obj and isinstance(obj[0], dict) else ""
-        return f"a list of {len(obj)}{inner}{keys}"
-    return f"a {type(obj).__name__}"
 
 
 def _prediction_pickle_summary(p: Path) -> dict[str, Any]:
