@@ -180,7 +180,12 @@ def _load_framework_pickle(p: Path) -> tuple[str | None, object]:
 
 
 def _pickle_kind(p: Path) -> str:
-    from fpeval.converters.pickle_kinds import INFO_KINDS, PREDICTION_KINDS, describe, looks_like_state_dict
+    from fpeval.converters.pickle_kinds import (
+        INFO_KINDS,
+        PREDICTION_KINDS,
+        describe,
+        looks_like_state_dict,
+    )
 
     kind, obj = _load_framework_pickle(p)
     if kind in PREDICTION_KINDS:
