@@ -176,9 +176,10 @@ def build_nuscenes(path: str, frames: list[InfoFrame], layout: str, version: str
 _LAST: dict[tuple, Dataset | None] = {}  # the last info pickle read (sniffed, then loaded by the protocol)
 
 
-def info_dataset(path: str | Path, box_convention: str | None = None) -> Dataset | None:
+def info_dataset(path: str | Path, box_convention: str | None = None, obj: object = None) -> Dataset | None:
     """The validated dataset of an info pickle, or None when ``path`` is another pickle (the last
-    file read is kept, keyed by path, size and mtime, so sniffing it and loading it read it once)."""
+    file read is kept, keyed by path, size and mtime, so sniffing it and loading it read it once;
+    ``obj``: the file's object when the caller has unpickled it already)."""
     from fpeval.converters.framework_pickles import load_pickle
     from fpeval.converters.pickle_kinds import INFO_KINDS, kind_of
 
@@ -189,7 +190,8 @@ def info_dataset(path: str | Path, box_convention: str | None = None) -> Dataset
         key = None
     if key is not None and key in _LAST:
         return _LAST[key]
-    obj = load_pickle(str(path), "pickle")
+    if obj is None:
+        obj = load_pickle(str(path), "pickle")
     ds = None
     if kind_of(obj) in INFO_KINDS:
         ds = read_infos(str(path), obj, box_convention).dataset

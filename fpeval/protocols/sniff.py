@@ -117,6 +117,9 @@ def _pickle(path: Path) -> Sniffed:
     if kind in PREDICTION_KINDS:
         return _generic(path, "prediction_pickle")
     if kind in INFO_KINDS:
+        from fpeval.converters.framework_infos import info_dataset
+
+        info_dataset(path, obj=obj)  # built now from the object in hand: the GT loader then finds it
         return _generic(path, "info_pickle")
     if obj is not None and not looks_like_state_dict(obj):
         raise InputError(str(path), f"a pickle fpeval does not read ({describe(obj)}): not a framework prediction or "
