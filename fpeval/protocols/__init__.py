@@ -186,6 +186,10 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
         from fpeval.protocols.sniff import sniff
 
         found = sniff(Path(source))
+        if found.kind == "info_pickle" and role == "gt":
+            from fpeval.converters.framework_infos import load_split
+
+            return for_dataset(load_split(source).meta.dataset, str(source))  # read once: the reader keeps it
         if found.protocol is not None:
             if role not in found.roles:
                 what = "predictions" if role == "gt" else "ground truth"
@@ -257,5 +261,13 @@ def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any 
         raise TypeError(str(exc)) from None
     pred_ds, gt_ds = proto.load(preds, gt, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (_label(preds, "pred"), _label(gt, "gt")), progress)
+    result.notes.extend(reader_notes(pred_ds, gt_ds))
     proto.write_outputs(result, opts)
     return result
+
+
+def reader_notes(pred: Dataset, gt: Dataset) -> list[str]:
+    """What the readers of the two sides noted (``meta.extra["notes"]``: an official rule a
+    framework-file reader followed, what an info pickle lacks), each named by its side."""
+    return [f"{side}: {n}" for side, ds in (("predictions", pred), ("ground truth", gt))
+            for n in ds.meta.extra.get("notes", []) if isinstance(n, str)]
