@@ -60,6 +60,8 @@ _W = "fpeval.warmup:"
 #: the kernel groups no protocol owns; each protocol adds its own (its ``kernels``)
 GENERIC_GROUPS: tuple[KernelGroup, ...] = (
     KernelGroup("iou", "sparse / matrix 3D and BEV IoU (API)", ("fpeval.metrics.iou",), (_W + "_warm_iou",), 5.0),
+    KernelGroup("tracker", "trackers (greedy and SciPy-step assignment)", ("fpeval.tracking.assignment", "fpeval.lsap"),
+                ("fpeval.tracking.assignment:warm_up",), 3.0),
     KernelGroup("model", "NumPy FastPillars (pillars, convolutions, NMS)",
                 ("fpeval.model.pillars", "fpeval.model.layers", "fpeval.model.winograd", "fpeval.model.nms"),
                 (_W + "_warm_model",), 20.0),

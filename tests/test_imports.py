@@ -16,7 +16,7 @@ import pytest
 import fpeval
 
 LEAVES = ("fpeval.dataset", "fpeval.errors", "fpeval.atomic", "fpeval.quaternion", "fpeval.filetype", "fpeval.jsonio",
-          "fpeval.cache", "fpeval.protocol_data", "fpeval.torchpickle", "fpeval.det3d_boxes")
+          "fpeval.cache", "fpeval.protocol_data", "fpeval.torchpickle", "fpeval.det3d_boxes", "fpeval.lsap")
 
 
 def _modules() -> dict[str, Path]:
@@ -123,6 +123,9 @@ RULES = [
     ("fpeval.engine", "fpeval.protocols", "the engine never imports protocols"),
     ("fpeval.engine", "fpeval.api", "the engine sits below the API"),
     ("fpeval.engine", "fpeval.cli", "the engine sits below the CLI"),
+    *[("fpeval.tracking", t, "trackers are leaf-level: fpeval.dataset and leaves only")
+      for t in ("fpeval.metrics", "fpeval.converters", "fpeval.protocols", "fpeval.model", "fpeval.engine",
+                "fpeval.api", "fpeval.cli", "fpeval.plots")],
 ]
 
 #: Heavy optional packages: imported inside functions only, never at module level.

@@ -55,6 +55,7 @@ COMMAND_MODULES = (
     "pkl_convert",
     "plots",
     "score",
+    "track",
     "warmup",
 )
 

@@ -39,6 +39,7 @@ __all__ = [
 REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
+    "nuscenes_tracking": "fpeval.protocols.nuscenes_tracking:NuScenesTrackingProtocol",
 }
 
 
@@ -153,14 +154,32 @@ def dataset_name_of(path: str | Path) -> str | None:
     return _dataset_name(Path(path))
 
 
+def _meta_of(source: Source) -> dataset.Meta | None:
+    """The :class:`~fpeval.dataset.Meta` of a Dataset, an fpeval .npz or a dict with ``meta``."""
+    try:
+        if isinstance(source, Dataset):
+            return source.meta
+        if isinstance(source, Mapping):
+            meta = source.get("meta")
+            if isinstance(meta, Mapping):
+                return dataset.Meta(**{k: v for k, v in meta.items() if k in dataset.Meta.__dataclass_fields__})
+            return dataset.Meta.from_json(str(np.asarray(meta)), "<arrays>") if meta is not None else None
+        with np.load(Path(source), allow_pickle=False) as npz:
+            return dataset.Meta.from_json(str(npz["meta"]), str(source))
+    except Exception:
+        return None
+
+
 def _for_source(source: Source, role: str) -> ScoringProtocol | None:
     if isinstance(source, (str, Path)) and not Path(source).exists():
         raise InputError(str(source), "no such file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
-        for proto in all_protocols():
-            if ds_name in proto.dataset_names():
-                return proto
+        owners = [p for p in all_protocols() if ds_name in p.dataset_names()]
+        if owners:
+            # the dataset's first protocol, unless a task protocol of the same dataset claims the data
+            meta = _meta_of(source)
+            return next((p for p in owners[1:] if p.claims_meta(meta, role)), owners[0])
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
@@ -207,8 +226,12 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
     if protocol is not None:
         forced = get(protocol)
         for side, found, role in ((gt, gt_proto, "gt"), (preds, pred_proto, "pred")):
-            if found is not None and found is not forced:
-                raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
+            if found is None or found is forced:
+                continue
+            if role == "gt" and set(found.dataset_names()) & set(forced.dataset_names()):
+                continue  # a task protocol on the GT's dataset (e.g. tracking on a nuScenes GT)
+            where = found.locate(Path(side)) if isinstance(side, (str, Path)) else None
+            raise InputError(_label(side, role), f"{where + ': ' if where else ''}holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
         raise InputError(_label(gt, "gt"), f"cannot tell the dataset: expected an fpeval .npz or {_kinds_text('gt')}")
@@ -221,6 +244,8 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
             if sniff(Path(preds)).kind in PICKLE_KINDS:
                 return gt_proto  # read against the GT by every protocol (Det3D / OpenPCDet pickles; else the reader says why not)
         raise InputError(_label(preds, "pred"), f"cannot tell the dataset: expected .npz, {_kinds_text('pred')} or a Det3D / OpenPCDet .pkl")
+    if gt_proto is not pred_proto and set(gt_proto.dataset_names()) & set(pred_proto.dataset_names()):
+        return pred_proto  # a task protocol of the GT's dataset claimed the predictions
     if gt_proto is not pred_proto:
         raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")
     return gt_proto

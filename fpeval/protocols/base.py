@@ -392,6 +392,17 @@ class ScoringProtocol:
         return []
 
     # ---- inputs of a score --------------------------------------------------------------------
+    def claims_meta(self, meta: Any, role: str) -> bool:
+        """Whether an fpeval dataset of one of :attr:`datasets` is this protocol's rather than the
+        dataset's first protocol's (a task on the same dataset, e.g. tracks; ``meta``: its
+        :class:`~fpeval.dataset.Meta`, None if unreadable)."""
+        return False
+
+    def locate(self, path: Path) -> str | None:
+        """Where ``path`` shows it is this protocol's (for the one-line message when another
+        protocol is forced on it), e.g. ``"sample X box 0 has tracking_name"``."""
+        return None
+
     def claims(self, path: Path, role: str) -> bool:
         """Whether ``path`` (not an fpeval .npz) is one of this protocol's own formats for
         ``role`` (``"gt"`` or ``"pred"``): its sniffed kind is this protocol's and holds ``role``."""

@@ -163,8 +163,31 @@ class NuScenesProtocol(ScoringProtocol):
     def sniff(self, path: Path, head: bytes) -> str | None:
         if path.is_dir():
             return "nuscenes_dataroot" if _versions(path) else None
-        # a JSON object with a "results" member in its first bytes (the meta object before it is small)
-        return "nuscenes_results" if head.lstrip()[:1] == b"{" and _RESULTS_KEY.search(head) else None
+        # a JSON object with a "results" member in its first bytes (the meta object before it is small);
+        # tracking results (tracking_name / tracking_id) belong to nuscenes_tracking
+        if not (head.lstrip()[:1] == b"{" and _RESULTS_KEY.search(head)):
+            return None
+        from fpeval.converters.nuscenes_tracking_results import sniff as results_kind
+
+        return None if results_kind(path) == "tracking" else "nuscenes_results"
+
+    def locate(self, path: Path) -> str | None:
+        if path.suffix.lower() == ".json":
+            from fpeval.converters.nuscenes_tracking_results import first_box
+
+            return f"{first_box(path)} has detection_name, no tracking_id (a detection results file; make tracks with fpeval track)"
+        if dataset.is_fpeval_file(path):
+            try:
+                ds = dataset.load(path)
+            except Exception:
+                return None
+            empty = np.flatnonzero(ds.boxes["track_id"] == "")
+            if len(empty):
+                r = int(empty[0])
+                f = int(np.searchsorted(ds.frame_offsets, r, side="right") - 1)
+                return (f"sample {ds.frame_id[f]} box {r - int(ds.frame_offsets[f])} has no track_id "
+                        "(detections; make tracks with fpeval track)")
+        return None
 
     def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
              version: str = "v1.0-trainval", split: str = "val", allow_missing_samples: bool = False,
