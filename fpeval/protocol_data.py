@@ -43,3 +43,8 @@ def waymo_class_names() -> tuple[str, ...]:
 def nuscenes_detection() -> dict:
     """The nuScenes detection data: ``class_names``, ``attribute_names``, category mapping, limits."""
     return load("nuscenes_detection")
+
+
+def kitti_detection() -> dict:
+    """The KITTI detection data: ``type_names`` (every label type, DontCare included), evaluated classes, rules."""
+    return load("kitti_detection")

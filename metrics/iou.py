@@ -37,6 +37,7 @@ __all__ = [
     "iou_bev_matrix",
     "iou_3d_sparse",
     "iou_bev_sparse",
+    "iou_pairs_by_frame",
 ]
 
 # iou.cc : kMinBoxDim, kMaxBoxDim, kEpsilon (union threshold); polygon2d.h : kEpsilon (area).
@@ -525,3 +526,52 @@ def iou_bev_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a64 = _as_boxes(a, "a")
     b64 = _as_boxes(b, "b")
     return _dense_from_sparse((a64.shape[0], b64.shape[0]), _sparse(a64, b64, False))
+
+
+@njit(cache=True)
+def _pairs_by_frame_kernel(a: np.ndarray, a_offsets: np.ndarray, b: np.ndarray, b_offsets: np.ndarray,
+                           is_3d: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    capacity = max(16, 4 * (a.shape[0] + b.shape[0]))
+    rows = np.empty(capacity, dtype=np.int64)
+    cols = np.empty(capacity, dtype=np.int64)
+    vals = np.empty(capacity, dtype=np.float64)
+    count = 0
+    verts = np.empty((2, 2, _MAX_VERTS))
+    for f in range(a_offsets.shape[0] - 1):
+        for i in range(a_offsets[f], a_offsets[f + 1]):
+            for j in range(b_offsets[f], b_offsets[f + 1]):
+                value = _pair_iou(a, i, b, j, is_3d, True, verts)
+                if value > 0.0:
+                    if count == capacity:
+                        capacity *= 2
+                        rows = _grow_int(rows, capacity)
+                        cols = _grow_int(cols, capacity)
+                        vals = _grow_float(vals, capacity)
+                    rows[count] = i
+                    cols[count] = j
+                    vals[count] = value
+                    count += 1
+    return rows[:count], cols[:count], vals[:count]
+
+
+def iou_pairs_by_frame(a: np.ndarray, a_offsets: np.ndarray, b: np.ndarray, b_offsets: np.ndarray,
+                       is_3d: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nonzero IoUs of the pairs of ``a`` x ``b`` that share a frame.
+
+    Args:
+        a: (M, 7) boxes ``[x, y, z, l, w, h, yaw]``, rows grouped by frame.
+        a_offsets: (F+1,) int64 CSR offsets of ``a``'s frames.
+        b: (N, 7) boxes, same layout; b_offsets: (F+1,) int64, the same frames.
+        is_3d: 3D IoU, else BEV.
+
+    Returns:
+        ``(rows, cols, values)`` (K,) int64 / int64 / float64, rows ascending, columns
+        ascending within a row; values equal :func:`iou_3d_aligned` / :func:`iou_bev_aligned`.
+    """
+    a64 = _as_boxes(a, "a")
+    b64 = _as_boxes(b, "b")
+    a_off = np.ascontiguousarray(a_offsets, dtype=np.int64)
+    b_off = np.ascontiguousarray(b_offsets, dtype=np.int64)
+    if a_off.shape != b_off.shape:
+        raise ValueError(f"a and b need the same frames: {a_off.shape} vs {b_off.shape} offsets")
+    return _pairs_by_frame_kernel(a64, a_off, b64, b_off, bool(is_3d))

@@ -2,7 +2,7 @@
 # Build the official tools used as test oracles, each in its own venv, outside the clone.
 #
 #   FPEVAL_ORACLE_HOME   cache folder (default: ~/.cache/fpeval-oracles)
-#   args                 which oracles to build: nuscenes waymo torch (default: all)
+#   args                 which oracles to build: nuscenes waymo torch kitti (default: all)
 #
 # Each venv is reused when its marker file exists, so CI on the same machine does not rebuild.
 # The oracles pin old numpy / TensorFlow and must never share the project's environment.
@@ -11,7 +11,7 @@ set -euo pipefail
 home="${FPEVAL_ORACLE_HOME:-$HOME/.cache/fpeval-oracles}"
 mkdir -p "$home"
 which_ones=("$@")
-[ ${#which_ones[@]} -gt 0 ] || which_ones=(nuscenes waymo torch)
+[ ${#which_ones[@]} -gt 0 ] || which_ones=(nuscenes waymo torch kitti)
 
 find_python() {  # find_python 3.10 -> path of a python3.10 interpreter
   local v=$1 p
@@ -62,7 +62,19 @@ for o in "${which_ones[@]}"; do
         "$venv/bin/python" -c "import torch; assert not torch.cuda.is_available() or True"
         touch "$venv/.fpeval-ready"
       fi ;;
-    *) echo "unknown oracle: $o (nuscenes, waymo, torch)" >&2; exit 2 ;;
+    kitti)
+      # mmdetection3d 1.4.0's KITTI eval (kitti_utils/eval.py + rotate_iou.py): the wheel with
+      # --no-deps (mmcv / mmengine / torch are not needed: the runner loads the two files by
+      # path) plus what they import. Its numba.cuda IoU kernel runs on the CPU under numba's
+      # CUDA simulator (NUMBA_ENABLE_CUDASIM=1, set by the runner).
+      if build kitti 3.11; then
+        "$venv/bin/pip" install -q "numba>=0.60" "numpy>=2,<3"
+        "$venv/bin/pip" install -q --no-deps "mmdet3d==1.4.0"
+        NUMBA_ENABLE_CUDASIM=1 "$venv/bin/python" -c "import importlib.util as u, pathlib; \
+p = pathlib.Path(u.find_spec('mmdet3d').origin).parent / 'evaluation/functional/kitti_utils/eval.py'; assert p.exists(), p"
+        touch "$venv/.fpeval-ready"
+      fi ;;
+    *) echo "unknown oracle: $o (nuscenes, waymo, torch, kitti)" >&2; exit 2 ;;
   esac
 done
 echo "oracles in $home"
