@@ -58,7 +58,7 @@ class KittiResult:
         for m in metrics:
             arr = np.array([[self.ap[(m, c, overlap_set, d)][which] for d in self.cfg.difficulties]
                             for c in self.cfg.classes])
-            out[m] = {d: float(v) for d, v in zip(self.cfg.difficulties, arr.mean(axis=0))}
+            out[m] = {d: float(v) for d, v in zip(self.cfg.difficulties, arr.mean(axis=0), strict=True)}
         return out
 
     def summary(self) -> dict[str, Any]:
@@ -69,7 +69,7 @@ class KittiResult:
             "aos": self.compute_aos,
             "classes": list(self.cfg.classes),
             "difficulties": list(self.cfg.difficulties),
-            "min_overlap": {s: {m: dict(zip(self.cfg.classes, self.cfg.overlaps[s][m])) for m in METRICS}
+            "min_overlap": {s: {m: dict(zip(self.cfg.classes, self.cfg.overlaps[s][m], strict=True)) for m in METRICS}
                             for s in sets},
             "AP_R40": {s: self.table("AP_R40", s) for s in sets},
             "AP_R11": {s: self.table("AP_R11", s) for s in sets},

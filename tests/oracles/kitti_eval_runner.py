@@ -87,7 +87,7 @@ def run_eval(ev, data, name):
     t0 = time.perf_counter()
     res = ev.do_eval(gt, dt, [0, 1, 2], min_overlaps, eval_types)
     keys = ["mAP11_bbox", "mAP11_bev", "mAP11_3d", "mAP11_aos", "mAP40_bbox", "mAP40_bev", "mAP40_3d", "mAP40_aos"]
-    out = {k: (None if v is None else np.asarray(v).tolist()) for k, v in zip(keys, res)}
+    out = {k: (None if v is None else np.asarray(v).tolist()) for k, v in zip(keys, res, strict=False)}
     out["compute_aos"] = compute_aos
     out["seconds"] = time.perf_counter() - t0
     return out
