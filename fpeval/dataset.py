@@ -36,7 +36,7 @@ from fpeval.errors import FormatError, InputError
 
 FORMAT_VERSION = 1
 KINDS = ("gt", "pred")
-DATASETS = ("waymo", "nuscenes", "custom")
+DATASETS = ("waymo", "nuscenes", "kitti", "custom")
 BOX_FRAMES = ("global", "ego", "lidar")
 
 
@@ -67,6 +67,10 @@ FRAME_COLUMNS: dict[str, Column] = {
     "scene_name": Column("U", (), "", "nuScenes scene name", required=False),
     "source_file": Column("U", (), "", "Waymo .tfrecord: file name of the segment holding the frame's record (relative to --dataroot)", required=False),
     "record_offset": Column("int64", (), -1, "Waymo .tfrecord: byte offset of the frame's record (its TFRecord header) in source_file; -1 = unknown", required=False),
+    "kitti_P2": Column("float64", (3, 4), np.nan, "KITTI calib P2: rectified camera 2 projection", required=False),
+    "kitti_R0_rect": Column("float64", (3, 3), np.nan, "KITTI calib R0_rect: rectifying rotation", required=False),
+    "kitti_Tr_velo_to_cam": Column("float64", (3, 4), np.nan, "KITTI calib Tr_velo_to_cam: LiDAR -> camera 0", required=False),
+    "image_shape": Column("int64", (2,), -1, "KITTI image height, width in pixels; -1 = unknown", required=False),
 }
 
 SWEEP_COLUMNS: dict[str, Column] = {
@@ -91,6 +95,13 @@ BOX_COLUMNS: dict[str, Column] = {
     "overlap_nlz": Column("bool", (), False, "Waymo prediction overlaps a no-label zone", required=False),
     "in_bike_rack": Column("bool", (), False, "nuScenes: centre inside a bicycle rack of its sample", required=False),
     "num_points_given": Column("bool", (), True, "nuScenes predictions: whether num_pts was present in the results JSON", required=False),
+    "kitti_truncated": Column("float64", (), -1.0, "KITTI label: truncation 0..1 (-1 DontCare)", required=False),
+    "kitti_occluded": Column("int8", (), -1, "KITTI label: occlusion 0 visible .. 3 unknown (-1 DontCare)", required=False),
+    "kitti_alpha": Column("float64", (), -10.0, "KITTI label: observation angle, radians (-10 = none)", required=False),
+    "kitti_bbox": Column("float64", (4,), np.nan, "KITTI label: 2D box x1, y1, x2, y2 in image 2, pixels", required=False),
+    "kitti_dimensions": Column("float64", (3,), np.nan, "KITTI label: height, width, length, metres (the file's order)", required=False),
+    "kitti_location": Column("float64", (3,), np.nan, "KITTI label: bottom centre x, y, z in the rectified camera frame, metres", required=False),
+    "kitti_rotation_y": Column("float64", (), np.nan, "KITTI label: rotation about the camera y axis, radians", required=False),
     "source_index": Column("int64", (), -1, "Waymo .bin: 0-based position of the object in the source file(s) given, in order; export writes boxes in this order, so .bin -> .npz -> .bin keeps the file's object order", required=False),
 }
 

@@ -48,6 +48,7 @@ COMMAND_MODULES = (
     "demo",
     "diff",
     "inspect",
+    "kitti_convert",
     "model_infer",
     "model_weights",
     "nuscenes_convert",

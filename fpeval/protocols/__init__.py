@@ -36,6 +36,7 @@ __all__ = [
 REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
+    "kitti": "fpeval.protocols.kitti:KittiProtocol",
 }
 
 
@@ -88,6 +89,9 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
     if isinstance(source, (str, Path)) and not Path(source).exists():
         raise InputError(str(source), "no such file")
     if isinstance(source, (str, Path)) and Path(source).is_dir():
+        claimants = [get(name) for name in names() if get(name).claims(Path(source), role)]
+        if len(claimants) == 1:
+            return claimants[0]
         raise InputError(str(source), f"is a directory, expected a {label} file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
