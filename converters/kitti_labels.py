@@ -134,6 +134,8 @@ def read_kitti(root: str | Path, split: str | None = None, label_dir: str = "lab
     as ground truth, frames of ``split`` (a name in ``ImageSets`` or a file of ids; default: every
     label file, sorted)."""
     base = Path(root)
+    if not base.is_dir():
+        raise InputError(str(base), "no such folder (expected a KITTI training/ folder with label_2/ and calib/)")
     labels = base / label_dir
     calib_dir = base / "calib"
     for d in (labels, calib_dir):

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fpeval.atomic import _current_umask
 from fpeval.converters.kitti_calib import calib_of_frame, image_boxes, lidar_alpha, lidar_to_camera
 from fpeval.converters.kitti_labels import box_columns, parse_label_lines
 from fpeval.dataset import Dataset, make_dataset, validate
@@ -43,6 +44,8 @@ def read_results(folder: str | Path, gt: Dataset) -> Dataset:
     base = Path(folder)
     if not base.is_dir():
         raise InputError(str(base), "not a folder of KITTI result files")
+    if not any(base.glob("*.txt")):
+        raise InputError(str(base), "holds no <frame_id>.txt result files")
     index = gt.frame_index()
     extra_files = sorted(p.stem for p in base.glob("*.txt") if p.stem not in index)
     if extra_files:
@@ -109,19 +112,21 @@ def with_camera_columns(pred: Dataset, gt: Dataset, source: str) -> tuple[Datase
     return replace(pred, boxes={**pred.boxes, **out}), notes
 
 
-def write_results(pred: Dataset, out_dir: str | Path, gt: Dataset | None = None) -> list[Path]:
+def write_results(pred: Dataset, out_dir: str | Path, gt: Dataset | None = None, name: str | None = None) -> list[Path]:
     """One ``<frame_id>.txt`` per frame of ``pred`` in ``out_dir`` (created; written to a
-    temporary folder beside it and renamed, so a failure leaves nothing half-written)."""
+    temporary folder beside it and renamed, so a failure leaves nothing half-written).
+    ``name``: how messages call ``pred`` (its path)."""
+    name = name or pred.meta.source or "<predictions>"
+    if pred.meta.dataset != "kitti":
+        raise InputError(name, f"holds {pred.meta.dataset} data, not KITTI", field="meta.dataset")
     if pred.meta.kind != "pred":
-        raise InputError(pred.meta.source or None, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}'",
-                         field="meta")
+        raise InputError(name, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}'", field="meta.kind")
     if not all(c in pred.boxes for c in CAMERA_COLUMNS):
         if gt is None:
-            if "kitti_P2" not in pred.frames:
-                raise InputError(pred.meta.source or None, "LiDAR predictions need the GT's calibration: pass --gt",
-                                 field="kitti_bbox")
+            if calib_of_frame(pred.frames, 0) is None and pred.num_frames:
+                raise InputError(name, "LiDAR predictions need the GT's calibration: pass --gt", field="kitti_bbox")
             gt = pred
-        pred, _ = with_camera_columns(pred, gt, pred.meta.source or "<predictions>")
+        pred, _ = with_camera_columns(pred, gt, name)
     target = Path(out_dir)
     if target.exists() and (not target.is_dir() or any(target.iterdir())):
         raise InputError(str(target), "exists and is not an empty folder")
@@ -143,6 +148,7 @@ def write_results(pred: Dataset, out_dir: str | Path, gt: Dataset | None = None)
                              f"{b['score'][k]:.4f}\n")
             (tmp / f"{fid}.txt").write_text("".join(lines))
             written.append(target / f"{fid}.txt")
+        os.chmod(tmp, 0o777 & ~_current_umask())
         if target.exists():
             target.rmdir()
         os.replace(tmp, target)

@@ -88,6 +88,20 @@ def files(tmp_path_factory) -> dict[str, Path]:
                                               "frame_id": "x", "metadata": {"context_name": str(gt.frames["context_name"][0]),
                                                                             "timestamp_micros": int(gt.frames["timestamp_us"][0])}}]))
 
+    from fpeval.converters.kitti_labels import read_kitti
+    from fpeval.converters.kitti_results import read_results as read_kitti_results
+    from tests.kitti_cases import make_case
+    from tests.kitti_files import rounded, write_results_folder, write_root
+
+    kgt, kdt = make_case(4, frames=3, gt_per_frame=5, fp_per_frame=2)
+    write_root(d / "kitti", rounded(kgt))
+    f["kitti_root"], f["kitti_results"] = d / "kitti" / "training", d / "kitti_results"
+    write_results_folder(f["kitti_results"], rounded(kdt))
+    f["kitti_gt"], f["kitti_pred"] = d / "kitti_gt.npz", d / "kitti_pred.npz"
+    kgt_ds = read_kitti(f["kitti_root"])
+    dataset.save(kgt_ds, f["kitti_gt"])
+    dataset.save(read_kitti_results(f["kitti_results"], kgt_ds), f["kitti_pred"])
+
     cfg = load_config("tiny")
     f["model"] = d / "model.npz"
     export_fused(f["model"], seeded_weights(cfg), cfg)
@@ -184,6 +198,16 @@ CASES: dict[tuple[str, ...], Case] = {
     ("convert", "openpcdet"): Case(ok=["convert", "openpcdet", "{pcdet_pkl}", "--gt", "{gt}", "-o", "{out}", "--json"],
                                    slots=[(["convert", "openpcdet", "{bad}", "--gt", "{gt}", "-o", "{out}"], ()),
                                           (["convert", "openpcdet", "{pcdet_pkl}", "--gt", "{bad}", "-o", "{out}"], ())]),
+    ("convert", "kitti"): Case(ok=["convert", "kitti", "{kitti_root}", "-o", "{out}", "--json"],
+                               slots=[(["convert", "kitti", "{bad}", "-o", "{out}"], ())],
+                               usage=[["convert", "kitti", "{kitti_root}"]]),
+    ("convert", "kitti-results"): Case(ok=["convert", "kitti-results", "{kitti_results}", "--gt", "{kitti_gt}", "-o", "{out}", "--json"],
+                                       slots=[(["convert", "kitti-results", "{bad}", "--gt", "{kitti_gt}", "-o", "{out}"], ()),
+                                              (["convert", "kitti-results", "{kitti_results}", "--gt", "{bad}", "-o", "{out}"], ())]),
+    ("export", "kitti"): Case(ok=["export", "kitti", "{kitti_pred}", "-o", "{out}", "--json"], out_suffix="",
+                              slots=[(["export", "kitti", "{bad}", "-o", "{out}"], ()),
+                                     (["export", "kitti", "{nus_pred}", "-o", "{out}"], ())],
+                              usage=[["export", "kitti", "{kitti_pred}"]]),
     ("export", "waymo"): Case(ok=["export", "waymo", "{pred}", "-o", "{out}", "--json"], out_suffix=".bin",
                               slots=[(["export", "waymo", "{bad}", "-o", "{out}"], ()),
                                      (["export", "waymo", "{nus_pred}", "-o", "{out}"], ())],
@@ -265,7 +289,7 @@ def test_json_parses_and_outputs_get_open_permissions(capsys, files, tmp_path, v
     assert isinstance(doc, (dict, list))
     if "{out}" in case.ok:
         assert out_path.exists()
-        assert out_path.stat().st_mode & 0o777 == 0o644
+        assert out_path.stat().st_mode & 0o777 == (0o755 if out_path.is_dir() else 0o644)
         assert doc.get("output", doc.get("files", [{}])[0].get("path")) == str(out_path)
 
 

@@ -74,7 +74,7 @@ def export_kitti(
     out = Output(json_out, quiet)
     ds = dataset.load(preds)
     gt_ds = dataset.load(gt) if gt is not None else None
-    files = write_results(ds, output, gt_ds)
+    files = write_results(ds, output, gt_ds, str(preds))
     out.info(f"wrote {len(files)} files into {output}: {ds.num_boxes} boxes")
     if json_out:
-        out.json({"output": str(output), "files": len(files), "boxes": ds.num_boxes})
+        out.json({"output": str(output), "frames": len(files), "boxes": ds.num_boxes})

@@ -88,7 +88,11 @@ class KittiProtocol(ScoringProtocol):
     def read(self, path: str | Path, role: str, gt: Dataset | None = None, **options: Any) -> Dataset:
         """A KITTI file or folder as a Dataset (``role`` ``gt`` / ``pred``; predictions need ``gt``)."""
         p = Path(path)
+        if not p.exists():
+            raise InputError(str(p), "no such file or folder")
         if role == "gt":
+            if p.is_dir() and not is_kitti_root(p):
+                raise InputError(str(p), "is a folder but not a KITTI training/ folder (label_2/ and calib/)")
             if is_kitti_root(p):
                 from fpeval.converters.kitti_labels import read_kitti
 
@@ -138,7 +142,7 @@ class KittiProtocol(ScoringProtocol):
         """KITTI submission files: one ``<frame_id>.txt`` per frame in folder ``output``."""
         from fpeval.converters.kitti_results import write_results
 
-        return write_results(ds, output, gt)
+        return write_results(ds, output, gt, ds.meta.source or None)
 
     # ---- scoring ------------------------------------------------------------------------
     def _inputs(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any]):

@@ -182,3 +182,15 @@ def box_pairs(dt_cam: np.ndarray, dt_off: np.ndarray, gt_cam: np.ndarray, gt_off
     if mode == "exact":
         return exact_pairs(dt_cam, dt_off, gt_cam, gt_off, is_3d)
     raise ValueError(f"unknown KITTI IoU mode '{mode}' (one of {', '.join(MODES)})")
+
+
+def warm_up() -> None:
+    """Load (compile on the first run) the overlap kernels of both modes."""
+    cam = np.array([[0.0, 1.6, 10.0, 3.9, 1.5, 1.6, 0.3]])
+    bbox = np.array([[10.0, 10.0, 60.0, 50.0]])
+    off = np.array([0, 1], dtype=np.int64)
+    image_pairs(bbox, off, bbox, off)
+    dont_care_hits(bbox, off, bbox, off, 0.5)
+    for is_3d in (False, True):
+        for mode in MODES:
+            box_pairs(cam, off, cam, off, is_3d, mode)
