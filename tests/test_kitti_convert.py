@@ -10,14 +10,29 @@ import pytest
 
 import fpeval
 from fpeval import dataset
-from fpeval.converters.kitti_calib import Calib, camera_to_lidar, image_boxes, lidar_to_camera, parse_calib
+from fpeval.converters.kitti_calib import (
+    Calib,
+    camera_to_lidar,
+    image_boxes,
+    lidar_to_camera,
+    parse_calib,
+)
 from fpeval.converters.kitti_labels import read_kitti
 from fpeval.converters.kitti_results import read_results, write_results
 from fpeval.errors import InputError
 from fpeval.metrics.kitti import evaluate_boxes, load_config
 from tests.fuzz_inputs import run
 from tests.kitti_cases import make_case
-from tests.kitti_files import P2, R0, TR, calib_text, png_header, rounded, write_results_folder, write_root
+from tests.kitti_files import (
+    P2,
+    R0,
+    TR,
+    calib_text,
+    png_header,
+    rounded,
+    write_results_folder,
+    write_root,
+)
 
 CFG = load_config()
 

@@ -250,8 +250,8 @@ class KittiProtocol(ScoringProtocol):
 
 def _is_annos_pickle(path: Path) -> bool:
     try:
-        from fpeval.converters.kitti_annos import is_annos_pkl
         from fpeval.converters.framework_pickles import load_pickle
+        from fpeval.converters.kitti_annos import is_annos_pkl
 
         return is_annos_pkl(load_pickle(str(path), "KITTI results pickle"))
     except InputError:
