@@ -537,9 +537,16 @@ def _pairs_by_frame_kernel(a: np.ndarray, a_offsets: np.ndarray, b: np.ndarray, 
     vals = np.empty(capacity, dtype=np.float64)
     count = 0
     verts = np.empty((2, 2, _MAX_VERTS))
+    radius_b = np.empty(b.shape[0])
+    for j in range(b.shape[0]):
+        radius_b[j] = _circle_radius(b[j, 3], b[j, 4])
     for f in range(a_offsets.shape[0] - 1):
         for i in range(a_offsets[f], a_offsets[f + 1]):
+            radius_a = _circle_radius(a[i, 3], a[i, 4])
             for j in range(b_offsets[f], b_offsets[f + 1]):
+                # the test _pair_iou makes itself, first: most pairs of a frame are far apart
+                if _circles_apart(b[j, 0] - a[i, 0], b[j, 1] - a[i, 1], radius_a + radius_b[j]):
+                    continue
                 value = _pair_iou(a, i, b, j, is_3d, True, verts)
                 if value > 0.0:
                     if count == capacity:

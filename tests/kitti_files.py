@@ -67,3 +67,28 @@ def rounded(b: KittiBoxes, score_decimals: int = 4) -> KittiBoxes:
     """``b`` as the label files hold it (two decimals; scores four)."""
     return KittiBoxes(b.offsets, b.names, np.round(b.bbox, 2), np.round(b.alpha, 2), np.round(b.cam, 2),
                       np.round(b.score, score_decimals), np.round(b.truncated, 2), b.occluded)
+
+
+def datasets(gt: KittiBoxes, dt: KittiBoxes):
+    """``(gt, pred)`` fpeval Datasets of generated boxes (frame ids ``000000``..., the fixed calibration)."""
+    from fpeval.converters.kitti_calib import Calib
+    from fpeval.converters.kitti_labels import box_columns, calib_columns, type_names
+    from fpeval.dataset import Meta, make_dataset
+
+    calib = Calib(P2, R0, TR)
+    names = type_names()
+    ids = np.array([f"{i:06d}" for i in range(gt.num_frames)])
+    frames = {"frame_id": ids, "lidar_path": np.array([f"velodyne/{i}.bin" for i in ids]),
+              "image_shape": np.tile([375, 1242], (len(ids), 1)), **calib_columns([calib] * len(ids))}
+    out = []
+    for b, kind in ((gt, "gt"), (dt, "pred")):
+        rows = {"name": b.names, "truncated": b.truncated, "occluded": b.occluded.astype(np.float64), "alpha": b.alpha,
+                "bbox": b.bbox, "dimensions": b.cam[:, [4, 5, 3]], "location": b.cam[:, :3], "rotation_y": b.cam[:, 6],
+                "score": b.score}
+        cols = box_columns(rows, calib, names, "<generated>")
+        if kind == "gt":
+            cols.pop("score")
+        meta = Meta(kind=kind, dataset="kitti", box_frame="lidar", class_names=names, source="<generated>",
+                    allow_zero_size=bool((cols["size"] == 0).any()))
+        out.append(make_dataset(meta, frames=frames, boxes=cols, frame_offsets=b.offsets))
+    return out[0], out[1]

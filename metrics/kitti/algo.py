@@ -32,28 +32,40 @@ from numba import njit
 NO_DETECTION = -10000000.0
 
 
-def ignore_flags(gt_names: np.ndarray, gt_height: np.ndarray, gt_occluded: np.ndarray, gt_truncated: np.ndarray,
-                 dt_names: np.ndarray, dt_height: np.ndarray, cls: str, neighbour: str | None,
+def name_codes(names: np.ndarray, vocabulary: list[str], label: np.ndarray | None = None,
+               label_names: tuple[str, ...] = ()) -> np.ndarray:
+    """(N,) int64 index of each name in ``vocabulary`` compared case-insensitively (as the port
+    lowercases both sides); -1 for a name not in it. With ``label`` / ``label_names``
+    (``names == label_names[label]``) the names are looked up once per label."""
+    folded = {v.lower(): k for k, v in enumerate(vocabulary)}
+    if label is not None:
+        lut = np.array([folded.get(n.lower(), -1) for n in label_names], dtype=np.int64)
+        return lut[label] if len(lut) else np.full(len(label), -1, dtype=np.int64)
+    uniq, inverse = np.unique(np.asarray(names).astype(str), return_inverse=True)
+    codes = np.array([folded.get(u.lower(), -1) for u in uniq.tolist()], dtype=np.int64)
+    return codes[inverse.reshape(-1)] if len(uniq) else np.zeros(0, dtype=np.int64)
+
+
+def ignore_flags(gt_code: np.ndarray, gt_height: np.ndarray, gt_occluded: np.ndarray, gt_truncated: np.ndarray,
+                 dt_code: np.ndarray, dt_height: np.ndarray, cls: int, neighbour: int,
                  min_height: float, max_occlusion: int, max_truncation: float) -> tuple[np.ndarray, np.ndarray]:
     """``(ignored_gt (G,) int8, ignored_dt (D,) int8)`` for one class and difficulty.
 
-    Names compare case-insensitively (as the port lowercases them). ``gt_height`` is
-    ``y2 - y1`` of the GT box; ``dt_height`` is ``|y2 - y1|`` of the detection's.
+    ``gt_code`` / ``dt_code``: :func:`name_codes` of the names; ``cls`` / ``neighbour`` codes
+    (-1: no neighbour class). ``gt_height`` is ``y2 - y1`` of the GT box; ``dt_height``
+    ``|y2 - y1|`` of the detection's.
     """
-    cls_l = cls.lower()
-    gt_l = np.char.lower(gt_names.astype(str))
-    same = gt_l == cls_l
-    near = (gt_l == neighbour.lower()) if neighbour else np.zeros(len(gt_l), dtype=bool)
+    same = gt_code == cls
+    near = (gt_code == neighbour) if neighbour >= 0 else np.zeros(len(gt_code), dtype=bool)
     hard = (gt_occluded > max_occlusion) | (gt_truncated > max_truncation) | (gt_height <= min_height)
-    ig_gt = np.full(len(gt_l), -1, dtype=np.int8)
+    ig_gt = np.full(len(gt_code), -1, dtype=np.int8)
     ig_gt[near | (same & hard)] = 1
     ig_gt[same & ~hard] = 0
-    dt_l = np.char.lower(dt_names.astype(str))
-    ig_dt = np.where(dt_height < min_height, 1, np.where(dt_l == cls_l, 0, -1)).astype(np.int8)
+    ig_dt = np.where(dt_height < min_height, 1, np.where(dt_code == cls, 0, -1)).astype(np.int8)
     return ig_gt, ig_dt
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tp_scores(gt_off: np.ndarray, dt_off: np.ndarray, ig_gt: np.ndarray, ig_dt: np.ndarray, score: np.ndarray,
               pair_off: np.ndarray, pair_dt: np.ndarray, pair_val: np.ndarray, min_overlap: float) -> np.ndarray:
     """Scores of the true positives of the port's first pass (highest score wins), any order.
@@ -86,7 +98,7 @@ def tp_scores(gt_off: np.ndarray, dt_off: np.ndarray, ig_gt: np.ndarray, ig_dt: 
     return out[:n]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sample_thresholds(scores: np.ndarray, num_gt: int, num_sample_points: int) -> np.ndarray:
     """The port's ``get_thresholds``: from the TP scores (descending), the score at each point
     where recall (i + 1) / num_gt is nearest the next 1 / (num_sample_points - 1) step; the
@@ -106,39 +118,36 @@ def sample_thresholds(scores: np.ndarray, num_gt: int, num_sample_points: int) -
     return out[:n]
 
 
-@njit(cache=True)
-def _frame_match(g0: int, g1: int, ig_gt: np.ndarray, ig_dt: np.ndarray, score: np.ndarray, alpha_gt: np.ndarray,
-                 alpha_dt: np.ndarray, dc: np.ndarray, pair_off: np.ndarray, pair_dt: np.ndarray, pair_val: np.ndarray,
-                 min_overlap: float, thresh: float, assigned: np.ndarray, compute_aos: bool):
-    """One frame at one threshold: ``(tp, fn, similarity, assigned evaluated non-DontCare dets)``.
-
-    ``assigned`` is a scratch (D,) bool array, left as it was."""
+@njit(cache=True, nogil=True)
+def _frame_match(n_gt: int, lg: np.ndarray, lp_off: np.ndarray, ld: np.ndarray, lv: np.ndarray, ig_gt: np.ndarray,
+                 ig_dt: np.ndarray, score: np.ndarray, alpha_gt: np.ndarray, alpha_dt: np.ndarray, dc: np.ndarray,
+                 thresh: float, assigned: np.ndarray, compute_aos: bool):
+    """One frame at one threshold: ``(tp, fn, similarity, assigned evaluated non-DontCare dets)``
+    over its ``n_gt`` GT rows ``lg`` that have candidates (local CSR ``lp_off`` into detection
+    rows ``ld`` / overlaps ``lv``, already restricted to ``overlap > min_overlap`` and
+    detections not of another class). ``assigned``: a scratch (D,) bool array, left as it was."""
     tp = 0
     fn = 0
     sim = 0.0
     n_assigned = 0
-    for g in range(g0, g1):
-        if ig_gt[g] == -1:
-            continue
+    for i in range(n_gt):
+        g = lg[i]
         best = -1
-        found = False
         max_overlap = 0.0
         took_ignored = False
-        for p in range(pair_off[g], pair_off[g + 1]):
-            d = pair_dt[p]
-            if ig_dt[d] == -1 or assigned[d] or score[d] < thresh:
+        for p in range(lp_off[i], lp_off[i + 1]):
+            d = ld[p]
+            if assigned[d] or score[d] < thresh:
                 continue
-            v = pair_val[p]
-            if v > min_overlap and (v > max_overlap or took_ignored) and ig_dt[d] == 0:
+            v = lv[p]
+            if (v > max_overlap or took_ignored) and ig_dt[d] == 0:
                 max_overlap = v
                 best = d
-                found = True
                 took_ignored = False
-            elif v > min_overlap and not found and ig_dt[d] == 1:
+            elif best < 0 and ig_dt[d] == 1:
                 best = d
-                found = True
                 took_ignored = True
-        if not found:
+        if best < 0:
             if ig_gt[g] == 0:
                 fn += 1
             continue
@@ -150,70 +159,92 @@ def _frame_match(g0: int, g1: int, ig_gt: np.ndarray, ig_dt: np.ndarray, score: 
         tp += 1
         if compute_aos:
             sim += (1.0 + np.cos(alpha_gt[g] - alpha_dt[best])) / 2.0
-    # reset the scratch
-    for g in range(g0, g1):
-        for p in range(pair_off[g], pair_off[g + 1]):
-            assigned[pair_dt[p]] = False
+    for p in range(lp_off[n_gt]):
+        assigned[ld[p]] = False
     return tp, fn, sim, n_assigned
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def accumulate(gt_off: np.ndarray, ig_gt: np.ndarray, ig_dt: np.ndarray, score: np.ndarray, alpha_gt: np.ndarray,
                alpha_dt: np.ndarray, dc: np.ndarray, pair_off: np.ndarray, pair_dt: np.ndarray, pair_val: np.ndarray,
-               min_overlap: float, thresholds: np.ndarray, compute_aos: bool) -> np.ndarray:
+               min_overlap: float, thresholds: np.ndarray, compute_aos: bool, sorted_scores: np.ndarray,
+               free_sorted: np.ndarray) -> np.ndarray:
     """(T, 4) float64 ``[tp, fp, fn, similarity]`` summed over frames at each threshold.
 
     ``dc`` (D,) bool: the detection covers a DontCare region (2D boxes; all False otherwise).
-    False positives are counted as (evaluated detections above the threshold, not DontCare)
+    ``sorted_scores`` (D,) the scores descending, ``free_sorted`` (D,) bool in that order:
+    evaluated (``ig_dt == 0``) and not DontCare. False positives are counted as (evaluated detections above the threshold, not DontCare)
     minus those assigned, the first term over all frames at once.
     """
     t_count = len(thresholds)
     pr = np.zeros((t_count, 4), dtype=np.float64)
-    # evaluated, non-DontCare detections above each threshold (all frames)
-    free = np.sort(score[(ig_dt == 0) & ~dc])
+    # evaluated, non-DontCare detections at or above each threshold (all frames): one walk
+    # down the scores in descending order, the thresholds descending too
+    n_free = 0
+    q = 0
     for k in range(t_count):
-        pr[k, 1] = len(free) - np.searchsorted(free, thresholds[k], side="left")
+        while q < len(sorted_scores) and sorted_scores[q] >= thresholds[k]:
+            if free_sorted[q]:
+                n_free += 1
+            q += 1
+        pr[k, 1] = n_free
     assigned = np.zeros(len(score), dtype=np.bool_)
-    cand = np.empty(len(score), dtype=np.float64)
+    n_pairs = len(pair_dt)
+    ld = np.empty(n_pairs, dtype=np.int64)
+    lv = np.empty(n_pairs, dtype=np.float64)
+    cs = np.empty(n_pairs, dtype=np.float64)
+    lg = np.empty(len(ig_gt), dtype=np.int64)
+    lp_off = np.zeros(len(ig_gt) + 1, dtype=np.int64)
     for f in range(len(gt_off) - 1):
-        g0 = gt_off[f]
-        g1 = gt_off[f + 1]
-        # scores of the frame's candidate detections, descending
+        # the frame's GT with candidates, their candidate pairs, and the candidates' scores
+        n_gt = 0
         nc = 0
-        for g in range(g0, g1):
+        base_fn = 0
+        for g in range(gt_off[f], gt_off[f + 1]):
             if ig_gt[g] == -1:
                 continue
+            start = nc
             for p in range(pair_off[g], pair_off[g + 1]):
                 d = pair_dt[p]
                 if ig_dt[d] != -1 and pair_val[p] > min_overlap:
-                    cand[nc] = score[d]
+                    ld[nc] = d
+                    lv[nc] = pair_val[p]
                     nc += 1
-        if nc == 0:
-            n_valid = 0
-            for g in range(g0, g1):
+            if nc == start:
                 if ig_gt[g] == 0:
-                    n_valid += 1
+                    base_fn += 1
+                continue
+            lg[n_gt] = g
+            lp_off[n_gt + 1] = nc
+            n_gt += 1
+        if nc == 0:
             for k in range(t_count):
-                pr[k, 2] += n_valid
+                pr[k, 2] += base_fn
             continue
-        cs = np.sort(cand[:nc])[::-1]
+        # candidate scores, descending (insertion sort: a handful per frame)
+        for i in range(nc):
+            v = score[ld[i]]
+            j = i
+            while j > 0 and cs[j - 1] < v:
+                cs[j] = cs[j - 1]
+                j -= 1
+            cs[j] = v
         active = -1
         tp = 0
         fn = 0
         sim = 0.0
         n_assigned = 0
+        a = 0
         for k in range(t_count):
-            a = 0
-            while a < nc and cs[a] >= thresholds[k]:
+            while a < nc and cs[a] >= thresholds[k]:  # thresholds descend: a only grows
                 a += 1
             if a != active:
                 active = a
-                tp, fn, sim, n_assigned = _frame_match(g0, g1, ig_gt, ig_dt, score, alpha_gt, alpha_dt, dc, pair_off,
-                                                       pair_dt, pair_val, min_overlap, thresholds[k], assigned,
-                                                       compute_aos)
+                tp, fn, sim, n_assigned = _frame_match(n_gt, lg, lp_off, ld, lv, ig_gt, ig_dt, score, alpha_gt,
+                                                       alpha_dt, dc, thresholds[k], assigned, compute_aos)
             pr[k, 0] += tp
             pr[k, 1] -= n_assigned
-            pr[k, 2] += fn
+            pr[k, 2] += fn + base_fn
             pr[k, 3] += sim
     return pr
 
@@ -260,4 +291,5 @@ def warm_up() -> None:
     pdt = np.zeros(1, dtype=np.int64)
     pv = np.ones(1)
     th = sample_thresholds(tp_scores(off, off, ig, ig, s, po, pdt, pv, 0.5), 1, 41)
-    accumulate(off, ig, ig, s, s, s, np.zeros(1, dtype=np.bool_), po, pdt, pv, 0.5, th, True)
+    accumulate(off, ig, ig, s, s, s, np.zeros(1, dtype=np.bool_), po, pdt, pv, 0.5, th, True, s,
+               np.ones(1, dtype=np.bool_))

@@ -9,7 +9,7 @@ them in the order of a given frame list.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,7 +27,9 @@ class KittiBoxes:
     * ``names`` (N,) str label types; ``bbox`` (N, 4) float64 ``[x1, y1, x2, y2]`` pixels;
       ``alpha`` (N,) float64 observation angle (-10 = none);
     * ``cam`` (N, 7) float64 ``[x, y, z, l, h, w, ry]`` camera frame, metres / radians;
-    * ``score`` (N,) float64 (NaN for GT); ``truncated`` (N,) float64; ``occluded`` (N,) int64.
+    * ``score`` (N,) float64 (NaN for GT); ``truncated`` (N,) float64; ``occluded`` (N,) int64;
+    * ``label`` (N,) int64 / ``label_names``: when given, ``names == label_names[label]`` (a
+      dataset's labels: the metric then compares integers, not strings).
     """
 
     offsets: np.ndarray
@@ -38,6 +40,8 @@ class KittiBoxes:
     score: np.ndarray
     truncated: np.ndarray
     occluded: np.ndarray
+    label: np.ndarray | None = None
+    label_names: tuple[str, ...] = ()
 
     @property
     def num_frames(self) -> int:
@@ -47,7 +51,8 @@ class KittiBoxes:
         """The boxes where ``keep`` ((N,) bool) holds, frames unchanged."""
         before = np.concatenate([[0], np.cumsum(keep, dtype=np.int64)])
         return KittiBoxes(before[self.offsets], self.names[keep], self.bbox[keep], self.alpha[keep],
-                          self.cam[keep], self.score[keep], self.truncated[keep], self.occluded[keep])
+                          self.cam[keep], self.score[keep], self.truncated[keep], self.occluded[keep],
+                          None if self.label is None else self.label[keep], self.label_names)
 
 
 def make_boxes(offsets: np.ndarray, names: np.ndarray, bbox: np.ndarray, alpha: np.ndarray, cam: np.ndarray,
@@ -76,27 +81,36 @@ def from_dataset(ds: Dataset, frame_ids: np.ndarray, source: str) -> KittiBoxes:
     if missing and ds.num_boxes:
         raise InputError(source, "has no KITTI camera columns (convert it with 'fpeval convert kitti', "
                          "or give LiDAR boxes with the GT's calibration)", field=missing[0])
-    index = ds.frame_index()
-    rows_list = []
-    counts = np.zeros(len(frame_ids), dtype=np.int64)
-    for i, fid in enumerate(frame_ids.tolist()):
-        f = index.get(fid)
-        if f is None:
-            continue
-        s, e = int(ds.frame_offsets[f]), int(ds.frame_offsets[f + 1])
-        rows_list.append(np.arange(s, e, dtype=np.int64))
-        counts[i] = e - s
-    rows = np.concatenate(rows_list) if rows_list else np.zeros(0, dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    names = np.asarray(ds.meta.class_names, dtype=str)[ds.label[rows]] if len(rows) else np.zeros(0, dtype=str)
+    if len(frame_ids) == ds.num_frames and np.array_equal(frame_ids, ds.frame_id):
+        rows = np.arange(ds.num_boxes, dtype=np.int64)  # the same frames in the same order
+        offsets = ds.frame_offsets.astype(np.int64)
+    else:
+        index = ds.frame_index()
+        rows_list = []
+        counts = np.zeros(len(frame_ids), dtype=np.int64)
+        for i, fid in enumerate(frame_ids.tolist()):
+            f = index.get(fid)
+            if f is None:
+                continue
+            s, e = int(ds.frame_offsets[f]), int(ds.frame_offsets[f + 1])
+            rows_list.append(np.arange(s, e, dtype=np.int64))
+            counts[i] = e - s
+        rows = np.concatenate(rows_list) if rows_list else np.zeros(0, dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    whole = len(rows) == ds.num_boxes and (len(rows) == 0 or (rows[0] == 0 and (np.diff(rows) == 1).all()))
+    label = (ds.label if whole else ds.label[rows]).astype(np.int64)
+    names = np.asarray(ds.meta.class_names, dtype=str)[label] if len(rows) else np.zeros(0, dtype=str)
     n = len(rows)
     b = ds.boxes
 
     def col(name: str, shape: tuple[int, ...], fill: float) -> np.ndarray:
-        return b[name][rows] if name in b else np.full((n, *shape), fill)
+        if name not in b:
+            return np.full((n, *shape), fill)
+        return b[name] if whole else b[name][rows]
 
     cam = camera_boxes(col("kitti_location", (3,), 0.0), col("kitti_dimensions", (3,), 0.0),
                        col("kitti_rotation_y", (), 0.0))
-    return make_boxes(offsets, names, col("kitti_bbox", (4,), 0.0), col("kitti_alpha", (), -10.0), cam,
-                      score=b["score"][rows], truncated=col("kitti_truncated", (), 0.0),
-                      occluded=col("kitti_occluded", (), 0).astype(np.int64))
+    out = make_boxes(offsets, names, col("kitti_bbox", (4,), 0.0), col("kitti_alpha", (), -10.0), cam,
+                     score=col("score", (), np.nan), truncated=col("kitti_truncated", (), 0.0),
+                     occluded=col("kitti_occluded", (), 0).astype(np.int64))
+    return replace(out, label=label, label_names=tuple(ds.meta.class_names))

@@ -7,8 +7,10 @@ and its :meth:`~KittiResult.summary` is the ``fpeval score --json`` document.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -84,13 +86,39 @@ def _csr_by_gt(g: np.ndarray, n_gt: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(np.bincount(g, minlength=n_gt))]).astype(np.int64)
 
 
-def pairs_for(metric: str, gt: KittiBoxes, dt: KittiBoxes, iou_mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(pair_off (G+1,), pair_dt (P,), pair_val (P,))`` of ``metric``, GT-major."""
+def pairs_for(metric: str, gt: KittiBoxes, dt: KittiBoxes, iou_mode: str, bev: Any = None,
+              floor: float | None = None):
+    """``(pair_off (G+1,), pair_dt (P,), pair_val (P,), raw)`` of ``metric``, GT-major, only
+    pairs overlapping by more than ``floor``; ``raw`` every nonzero ``(gt_rows, dt_rows,
+    values)`` (pass BEV's back as ``bev`` for the 3D call)."""
     if metric == "bbox":
-        g, d, v = overlaps.image_pairs(dt.bbox, dt.offsets, gt.bbox, gt.offsets)
+        g, d, v = overlaps.image_pairs(dt.bbox, dt.offsets, gt.bbox, gt.offsets, floor or 0.0)
     else:
-        g, d, v = overlaps.box_pairs(dt.cam, dt.offsets, gt.cam, gt.offsets, metric == "3d", iou_mode)
-    return _csr_by_gt(g, len(gt.names)), np.ascontiguousarray(d), np.ascontiguousarray(v)
+        g, d, v = overlaps.box_pairs(dt.cam, dt.offsets, gt.cam, gt.offsets, metric == "3d", iou_mode,
+                                     bev if metric == "3d" else None)
+    raw = (g, d, v)
+    if floor is not None:  # pairs at or below every minimum overlap never match: dropped
+        keep = v > floor
+        g, d, v = g[keep], d[keep], v[keep]
+    return _csr_by_gt(g, len(gt.names)), np.ascontiguousarray(d), np.ascontiguousarray(v), raw
+
+
+def class_flags(gt: KittiBoxes, dt: KittiBoxes, cfg: KittiConfig) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+    """``{(class, difficulty): (ignored_gt, ignored_dt)}`` (:func:`.algo.ignore_flags`)."""
+    vocab = list(dict.fromkeys([*cfg.classes, *cfg.neighbour_class.values()]))
+    gt_code = algo.name_codes(gt.names, vocab, gt.label, gt.label_names)
+    dt_code = algo.name_codes(dt.names, vocab, dt.label, dt.label_names)
+    gt_height = gt.bbox[:, 3] - gt.bbox[:, 1]
+    dt_height = np.abs(dt.bbox[:, 3] - dt.bbox[:, 1])
+    out = {}
+    for cls in cfg.classes:
+        neighbour = cfg.neighbour_class.get(cls)
+        for di, diff in enumerate(cfg.difficulties):
+            out[(cls, diff)] = algo.ignore_flags(
+                gt_code, gt_height, gt.occluded, gt.truncated, dt_code, dt_height, vocab.index(cls),
+                vocab.index(neighbour) if neighbour else -1, cfg.min_height_px[di], cfg.max_occlusion[di],
+                cfg.max_truncation[di])
+    return out
 
 
 def aos_applies(gt: KittiBoxes, dt: KittiBoxes, invalid_alpha: float) -> bool:
@@ -102,51 +130,62 @@ def aos_applies(gt: KittiBoxes, dt: KittiBoxes, invalid_alpha: float) -> bool:
 
 
 def evaluate_boxes(gt: KittiBoxes, dt: KittiBoxes, cfg: KittiConfig, iou_mode: str = "exact",
-                   progress: Callable[[int], None] | None = None) -> KittiResult:
-    """Score ``dt`` against ``gt`` (same frames, same order)."""
+                   progress: Callable[[int], None] | None = None, workers: int = 0) -> KittiResult:
+    """Score ``dt`` against ``gt`` (same frames, same order); ``workers`` threads run the
+    (class, difficulty, overlap set) passes of a metric side by side (0: one per core)."""
     if gt.num_frames != dt.num_frames:
         raise ValueError(f"GT has {gt.num_frames} frames, detections {dt.num_frames}")
     t0 = time.perf_counter()
     compute_aos = aos_applies(gt, dt, cfg.invalid_alpha)
-    gt_height = gt.bbox[:, 3] - gt.bbox[:, 1]
-    dt_height = np.abs(dt.bbox[:, 3] - dt.bbox[:, 1])
     is_dc = gt.names == cfg.dont_care
     dc_bbox = np.ascontiguousarray(gt.bbox[is_dc])
     dc_off = np.concatenate([[0], np.cumsum(is_dc)])[gt.offsets].astype(np.int64)
     curves: dict = {}
     ap: dict = {}
-    num_valid: dict = {}
     n_sample = cfg.num_sample_points
-    no_dc = np.zeros(len(dt.names), dtype=np.bool_)
-    for metric in METRICS:
-        pair_off, pair_dt, pair_val = pairs_for(metric, gt, dt, iou_mode)
-        with_aos = compute_aos and metric == "bbox"
-        for cls in cfg.classes:
-            for di, diff in enumerate(cfg.difficulties):
-                ig_gt, ig_dt = algo.ignore_flags(
-                    gt.names, gt_height, gt.occluded, gt.truncated, dt.names, dt_height, cls,
-                    cfg.neighbour_class.get(cls), cfg.min_height_px[di], cfg.max_occlusion[di], cfg.max_truncation[di])
-                n_valid = int((ig_gt == 0).sum())
-                num_valid[(cls, diff)] = n_valid
-                for oset in cfg.overlap_sets:
-                    mo = cfg.min_overlap(oset, metric, cls)
-                    scores = algo.tp_scores(gt.offsets, dt.offsets, ig_gt, ig_dt, dt.score, pair_off, pair_dt,
-                                            pair_val, mo)
-                    th = algo.sample_thresholds(scores, max(n_valid, 1), n_sample) if len(scores) else np.zeros(0)
-                    dc = (overlaps.dont_care_hits(dt.bbox, dt.offsets, dc_bbox, dc_off, mo)
-                          if metric == "bbox" and len(dc_bbox) else no_dc)
-                    pr = algo.accumulate(gt.offsets, ig_gt, ig_dt, dt.score, gt.alpha, dt.alpha, dc, pair_off, pair_dt,
-                                         pair_val, mo, th, with_aos)
-                    c = algo.curves(pr, n_sample)
-                    c["thresholds"] = th
-                    curves[(metric, cls, oset, diff)] = c
-                    ap[(metric, cls, oset, diff)] = {"AP_R11": algo.ap_r11(c["precision"]),
-                                                     "AP_R40": algo.ap_r40(c["precision"])}
-                    if with_aos:
-                        ap[("aos", cls, oset, diff)] = {"AP_R11": algo.ap_r11(c["aos"]),
-                                                        "AP_R40": algo.ap_r40(c["aos"])}
+    flags = class_flags(gt, dt, cfg)
+    num_valid = {k: int((v[0] == 0).sum()) for k, v in flags.items()}
+    by_score = np.argsort(-dt.score, kind="stable")
+    sorted_scores = dt.score[by_score]
+    ig_sorted = {k: v[1][by_score] == 0 for k, v in flags.items()}  # evaluated detections, by score
+    n_threads = workers if workers > 0 else (os.cpu_count() or 1)
+    bev = None
+    with ThreadPoolExecutor(max_workers=n_threads) as pool:
+        for metric in METRICS:
+            floor = min(min(cfg.overlaps[o][metric]) for o in cfg.overlap_sets)
+            pair_off, pair_dt, pair_val, bev = pairs_for(metric, gt, dt, iou_mode, bev, floor)
+            with_aos = compute_aos and metric == "bbox"
+            dc_of: dict[float, tuple[np.ndarray | None, dict]] = {}
+            if metric == "bbox" and len(dc_bbox):
+                for mo in sorted({cfg.min_overlap(o, metric, c) for o in cfg.overlap_sets for c in cfg.classes}):
+                    hits = overlaps.dont_care_hits(dt.bbox, dt.offsets, dc_bbox, dc_off, mo)
+                    dc_of[mo] = (hits, {k: v & ~hits[by_score] for k, v in ig_sorted.items()})
+
+            def one(cls: str, diff: str, oset: str, metric: str = metric, pair_off: np.ndarray = pair_off,
+                    pair_dt: np.ndarray = pair_dt, pair_val: np.ndarray = pair_val, with_aos: bool = with_aos,
+                    dc_of: dict = dc_of) -> tuple:
+                ig_gt, ig_dt = flags[(cls, diff)]
+                mo = cfg.min_overlap(oset, metric, cls)
+                scores = algo.tp_scores(gt.offsets, dt.offsets, ig_gt, ig_dt, dt.score, pair_off, pair_dt, pair_val, mo)
+                th = (algo.sample_thresholds(scores, max(num_valid[(cls, diff)], 1), n_sample) if len(scores)
+                      else np.zeros(0))
+                dc, free = dc_of.get(mo, (None, ig_sorted))
+                pr = algo.accumulate(gt.offsets, ig_gt, ig_dt, dt.score, gt.alpha, dt.alpha,
+                                     np.zeros(len(dt.names), dtype=np.bool_) if dc is None else dc, pair_off, pair_dt,
+                                     pair_val, mo, th, with_aos, sorted_scores, free[(cls, diff)])
+                c = algo.curves(pr, n_sample)
+                c["thresholds"] = th
+                return (metric, cls, oset, diff), c
+
+            jobs = [pool.submit(one, c, d, o) for c in cfg.classes for d in cfg.difficulties for o in cfg.overlap_sets]
+            for job in jobs:
+                key, c = job.result()
+                curves[key] = c
+                ap[key] = {"AP_R11": algo.ap_r11(c["precision"]), "AP_R40": algo.ap_r40(c["precision"])}
+                if with_aos:
+                    ap[("aos", *key[1:])] = {"AP_R11": algo.ap_r11(c["aos"]), "AP_R40": algo.ap_r40(c["aos"])}
             if progress is not None:
-                progress(1)
+                progress(len(cfg.classes))
     counts = {"gt": int(len(gt.names)), "gt_dont_care": int(is_dc.sum()), "pred": int(len(dt.names)),
               "frames": int(gt.num_frames)}
     return KittiResult(cfg, iou_mode, compute_aos, curves, ap, num_valid, counts, time.perf_counter() - t0)

@@ -12,10 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fpeval.metrics.kitti import algo
 from fpeval.metrics.kitti.config import KittiConfig
 from fpeval.metrics.kitti.data import KittiBoxes
-from fpeval.metrics.kitti.evaluate import pairs_for
+from fpeval.metrics.kitti.evaluate import class_flags, pairs_for
 
 
 @dataclass
@@ -32,18 +31,16 @@ class BoxMarks:
 
 def mark_boxes(gt: KittiBoxes, dt: KittiBoxes, cfg: KittiConfig, iou_mode: str, cutoff: float,
                metric: str = "3d", difficulty: str = "moderate", overlap_set: str = "standard") -> BoxMarks:
-    di = cfg.difficulties.index(difficulty)
-    pair_off, pair_dt, pair_val = pairs_for(metric, gt, dt, iou_mode)
+    floor = min(cfg.overlaps[overlap_set][metric])
+    pair_off, pair_dt, pair_val, _ = pairs_for(metric, gt, dt, iou_mode, None if metric != "3d" else
+                                               pairs_for("bev", gt, dt, iou_mode)[3], floor)
+    flags = class_flags(gt, dt, cfg)
     gt_status = np.full(len(gt.names), "ignored", dtype="<U7")
     dt_status = np.where(dt.score < cutoff, "below", "ignored").astype("<U7")
     gt_match = np.full(len(gt.names), -1, dtype=np.int64)
     dt_match = np.full(len(dt.names), -1, dtype=np.int64)
-    gt_h = gt.bbox[:, 3] - gt.bbox[:, 1]
-    dt_h = np.abs(dt.bbox[:, 3] - dt.bbox[:, 1])
     for cls in cfg.classes:
-        ig_gt, ig_dt = algo.ignore_flags(gt.names, gt_h, gt.occluded, gt.truncated, dt.names, dt_h, cls,
-                                         cfg.neighbour_class.get(cls), cfg.min_height_px[di], cfg.max_occlusion[di],
-                                         cfg.max_truncation[di])
+        ig_gt, ig_dt = flags[(cls, difficulty)]
         mo = cfg.min_overlap(overlap_set, metric, cls)
         own = (np.char.lower(dt.names.astype(str)) == cls.lower()) & (ig_dt == 0) & (dt.score >= cutoff)
         assigned = np.zeros(len(dt.names), dtype=bool)

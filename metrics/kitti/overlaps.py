@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from fpeval.metrics.iou import iou_pairs_by_frame
+from fpeval.metrics.iou import iou_3d_aligned, iou_pairs_by_frame
 from fpeval.metrics.kitti.legacy_iou import legacy_pairs
 
 MODES = ("exact", "legacy")
@@ -30,8 +30,8 @@ _LEGACY_SLACK_REL = 1e-3
 _LEGACY_SLACK_ABS = 1e-2
 
 
-@njit(cache=True)
-def _image_pairs_kernel(dt: np.ndarray, dt_off: np.ndarray, gt: np.ndarray, gt_off: np.ndarray):
+@njit(cache=True, nogil=True)
+def _image_pairs_kernel(dt: np.ndarray, dt_off: np.ndarray, gt: np.ndarray, gt_off: np.ndarray, floor: float):
     cap = max(16, 4 * (dt.shape[0] + gt.shape[0]))
     g_rows = np.empty(cap, dtype=np.int64)
     d_rows = np.empty(cap, dtype=np.int64)
@@ -47,7 +47,7 @@ def _image_pairs_kernel(dt: np.ndarray, dt_off: np.ndarray, gt: np.ndarray, gt_o
                     if ih > 0:
                         ua = (dt[d, 2] - dt[d, 0]) * (dt[d, 3] - dt[d, 1]) + q_area - iw * ih
                         value = iw * ih / ua
-                        if value > 0:
+                        if value > floor:
                             if n == cap:
                                 cap *= 2
                                 g_rows = np.concatenate((g_rows, np.empty(cap - n, dtype=np.int64)))
@@ -61,16 +61,17 @@ def _image_pairs_kernel(dt: np.ndarray, dt_off: np.ndarray, gt: np.ndarray, gt_o
 
 
 def image_pairs(dt_bbox: np.ndarray, dt_off: np.ndarray, gt_bbox: np.ndarray,
-                gt_off: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Nonzero 2D IoUs (the port's ``image_box_overlap``, float64, no +1 pixel).
+                gt_off: np.ndarray, floor: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """2D IoUs above ``floor`` (the port's ``image_box_overlap``, float64, no +1 pixel).
 
     ``dt_bbox`` (D, 4) / ``gt_bbox`` (G, 4) float64 ``[x1, y1, x2, y2]``; offsets (F+1,) int64.
     """
     return _image_pairs_kernel(np.ascontiguousarray(dt_bbox, dtype=np.float64), np.asarray(dt_off, np.int64),
-                               np.ascontiguousarray(gt_bbox, dtype=np.float64), np.asarray(gt_off, np.int64))
+                               np.ascontiguousarray(gt_bbox, dtype=np.float64), np.asarray(gt_off, np.int64),
+                               float(floor))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dont_care_hits(dt_bbox: np.ndarray, dt_off: np.ndarray, dc_bbox: np.ndarray, dc_off: np.ndarray,
                    min_overlap: float) -> np.ndarray:
     """(D,) bool: whether a detection covers a DontCare region of its frame by more than
@@ -98,10 +99,19 @@ def _to_iou_layout(cam: np.ndarray) -> np.ndarray:
 
 
 def exact_pairs(dt_cam: np.ndarray, dt_off: np.ndarray, gt_cam: np.ndarray, gt_off: np.ndarray,
-                is_3d: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Nonzero float64 BEV (``is_3d`` False) or 3D IoUs of camera boxes sharing a frame."""
-    g, d, v = iou_pairs_by_frame(_to_iou_layout(gt_cam), gt_off, _to_iou_layout(dt_cam), dt_off, is_3d)
-    return g, d, v  # rows (GT) ascending, columns ascending within a row
+                is_3d: bool, bev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nonzero float64 BEV (``is_3d`` False) or 3D IoUs of camera boxes sharing a frame.
+
+    ``bev``: the BEV pairs already computed; a 3D overlap is then evaluated on those only (a
+    pair with no BEV overlap has none in 3D)."""
+    a, b = _to_iou_layout(gt_cam), _to_iou_layout(dt_cam)
+    if is_3d and bev is not None:
+        g, d, _ = bev
+        v = iou_3d_aligned(a[g], b[d])
+        keep = v > 0
+        return g[keep], d[keep], v[keep]
+    return iou_pairs_by_frame(a, gt_off, b, dt_off, is_3d)  # rows (GT) ascending, columns ascending
 
 
 @njit(cache=True)
@@ -175,12 +185,13 @@ def legacy_pairs_frames(dt_cam: np.ndarray, dt_off: np.ndarray, gt_cam: np.ndarr
 
 
 def box_pairs(dt_cam: np.ndarray, dt_off: np.ndarray, gt_cam: np.ndarray, gt_off: np.ndarray,
-              is_3d: bool, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """BEV / 3D pairs in ``mode`` (``exact`` or ``legacy``), GT-major."""
+              is_3d: bool, mode: str, bev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """BEV / 3D pairs in ``mode`` (``exact`` or ``legacy``), GT-major (``bev``: see :func:`exact_pairs`)."""
     if mode == "legacy":
         return legacy_pairs_frames(dt_cam, dt_off, gt_cam, gt_off, is_3d)
     if mode == "exact":
-        return exact_pairs(dt_cam, dt_off, gt_cam, gt_off, is_3d)
+        return exact_pairs(dt_cam, dt_off, gt_cam, gt_off, is_3d, bev)
     raise ValueError(f"unknown KITTI IoU mode '{mode}' (one of {', '.join(MODES)})")
 
 
