@@ -248,4 +248,13 @@ def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
         return [nuscenes_pr(details, summary, out / "nuscenes_pr.png"),
                 nuscenes_tp(details, summary, out / "nuscenes_tp.png"),
                 nuscenes_summary(summary, out / "nuscenes_summary.png")]
+    # a protocol that draws its own: ScoringProtocol.pictures = "module:function"
+    import importlib
+
+    from fpeval import protocols
+
+    target = getattr(protocols.get(result.protocol), "pictures", None)
+    if target:
+        module, _, attr = target.partition(":")
+        return list(getattr(importlib.import_module(module), attr)(result, out))
     raise ValueError(f"no curve pictures for the {result.protocol} protocol")

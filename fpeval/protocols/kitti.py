@@ -58,6 +58,7 @@ class KittiProtocol(ScoringProtocol):
     title = "KITTI 3D object detection (2D / BEV / 3D AP, AOS; R11 and R40)"
     short_title = "KITTI"
     datasets = ("kitti",)
+    pictures = "fpeval.plots.kitti:kitti_pr"
     options = (
         OptionSpec("kitti_iou", str, "exact", "BEV / 3D overlaps: exact (float64) or legacy (the python port's float32 "
                    "kernel, as published numbers).", choices=("exact", "legacy")),
@@ -156,6 +157,7 @@ class KittiProtocol(ScoringProtocol):
                 raise InputError(pred.meta.source or "<predictions>",
                                  f"frame '{with_boxes[0]}' is not a frame of the ground truth", field="frame_id")
         cfg = load_config(options.get("kitti_config"))
+        pred = self.finish_predictions(pred, gt, pred.meta.source or "<predictions>")  # LiDAR-only batches
         ids = gt.frame_id
         return cfg, from_dataset(gt, ids, gt.meta.source or "<ground truth>"), \
             from_dataset(pred, ids, pred.meta.source or "<predictions>")
