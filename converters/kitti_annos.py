@@ -6,9 +6,12 @@ are both a list of per-frame dicts of NumPy arrays: ``name``, ``alpha``, ``bbox`
 ``dimensions`` (N, 3) **l, h, w** (not the label file's h, w, l), ``location`` (N, 3),
 ``rotation_y``, ``score``, plus ``frame_id`` (OpenPCDet, ``'000123'``) or ``sample_idx``
 (mmdetection3d, ``123``). A list of dicts with only ``boxes_lidar`` (N, 7) ``[x, y, z, dx, dy,
-dz, heading]``, ``name`` and ``score`` (a LiDAR detector's plain arrays) is read too; its camera
-fields are derived by the protocol from the GT's calibration. Read through fpeval's restricted
-unpickler (:mod:`fpeval.torchpickle`).
+dz, heading]``, ``name`` and ``score`` (a LiDAR detector's plain arrays) is read too, and so is
+a Det3D ``prediction.pkl`` on KITTI: a dict of frame id -> ``{"box3d_lidar" (N, 7|9) [x, y, z,
+w, l, h, (vx, vy,) rot], "scores", "label_preds"}`` (labels index ``classes``, default Car,
+Pedestrian, Cyclist: Det3D's KITTI class order); their camera fields are derived by the
+protocol from the GT's calibration. Read through fpeval's restricted unpickler
+(:mod:`fpeval.torchpickle`).
 """
 
 from __future__ import annotations
@@ -28,10 +31,50 @@ from fpeval.errors import InputError
 CAMERA_KEYS = ("name", "alpha", "bbox", "dimensions", "location", "rotation_y", "score")
 
 
+#: Det3D's KITTI class order (what ``label_preds`` index unless told otherwise)
+DET3D_KITTI_CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+
+def is_det3d_dict(obj: object) -> bool:
+    """A Det3D prediction.pkl: frame id -> ``{"box3d_lidar", "scores", "label_preds"}``."""
+    return (isinstance(obj, Mapping) and len(obj) > 0
+            and all(isinstance(v, Mapping) and "box3d_lidar" in v and "scores" in v for v in obj.values()))
+
+
 def is_annos_pkl(obj: object) -> bool:
-    """A list of per-frame dicts with KITTI camera fields or ``boxes_lidar``, and a frame key."""
+    """A list of per-frame dicts with KITTI camera fields or ``boxes_lidar``, and a frame key;
+    or a Det3D dict of frames (:func:`is_det3d_dict`)."""
+    if is_det3d_dict(obj):
+        return True
     return (isinstance(obj, list) and len(obj) > 0 and all(isinstance(v, Mapping) for v in obj)
             and all(("frame_id" in v or "sample_idx" in v) and ("location" in v or "boxes_lidar" in v) for v in obj))
+
+
+def _from_det3d(path: str, obj: Mapping, classes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """A Det3D dict as the list-of-frames form (``boxes_lidar`` in OpenPCDet's layout)."""
+    from fpeval.det3d_boxes import det3d_to_fpeval
+
+    out = []
+    for key, det in obj.items():
+        where = f"[{str(key)[:40]}]"
+        boxes = _arr(path, det, "box3d_lidar", where, None if np.size(det["box3d_lidar"]) == 0 else
+                     np.shape(det["box3d_lidar"])[-1], "float")
+        if boxes.size and boxes.shape[1] not in (7, 9):
+            raise InputError(path, f"shape {boxes.shape}, expected (N, 7) or (N, 9)", field=f"{where}.box3d_lidar")
+        labels = np.asarray(det.get("label_preds", np.zeros(0)), dtype=np.int64).reshape(-1)
+        if len(labels) and ((labels < 0) | (labels >= len(classes))).any():
+            k = int(np.flatnonzero((labels < 0) | (labels >= len(classes)))[0])
+            raise InputError(path, f"label {labels[k]} outside 0..{len(classes) - 1} ({', '.join(classes)})",
+                             field=f"{where}.label_preds", row=k)
+        if boxes.size:
+            center, size, yaw, _ = det3d_to_fpeval(boxes)
+            lidar = np.concatenate([center, size, yaw[:, None]], axis=1)
+        else:
+            lidar = np.zeros((0, 7))
+        out.append({"frame_id": f"{int(key):06d}" if isinstance(key, (int, np.integer)) else str(key),
+                    "name": np.array([classes[i] for i in labels.tolist()], dtype=str),
+                    "score": det["scores"], "boxes_lidar": lidar})
+    return out
 
 
 def _arr(path: str, det: Mapping, key: str, where: str, width: int | None, kind: str) -> np.ndarray:
@@ -59,11 +102,15 @@ def _frame_key(det: Mapping) -> str:
     return f"{int(idx):06d}" if isinstance(idx, (int, np.integer)) else str(idx)
 
 
-def read_annos_pkl(path: str | Path, gt: Dataset, obj: Any = None) -> Dataset:
-    """Read the pickle at ``path`` against the KITTI GT ``gt`` (frames in GT order)."""
+def read_annos_pkl(path: str | Path, gt: Dataset, obj: Any = None,
+                   classes: tuple[str, ...] = DET3D_KITTI_CLASSES) -> Dataset:
+    """Read the pickle at ``path`` against the KITTI GT ``gt`` (frames in GT order);
+    ``classes``: what a Det3D file's ``label_preds`` index."""
     p = str(path)
     if obj is None:
         obj = torchpickle.load(p, InputError, what="KITTI results pickle")
+    if is_det3d_dict(obj):
+        obj = _from_det3d(p, obj, tuple(classes))
     if not is_annos_pkl(obj):
         raise InputError(p, "expected a list of per-frame KITTI dicts (OpenPCDet result.pkl / mmdetection3d "
                             "KITTI results: name, bbox, dimensions, location, rotation_y, score, frame_id or sample_idx)")

@@ -207,3 +207,34 @@ def test_export_needs_calibration_for_lidar_only(kitti, tmp_path):
         write_results(lidar_only, tmp_path / "out")
     files = write_results(lidar_only, tmp_path / "out", kitti["gt_ds"])
     assert len(files) == preds.num_frames
+
+
+def test_det3d_dict_pickle(kitti, tmp_path):
+    from fpeval.det3d_boxes import fpeval_to_det3d
+
+    preds = read_results(kitti["tmp"] / "results", kitti["gt_ds"])
+    names = np.asarray(preds.meta.class_names)[preds.label]
+    order = ("Car", "Pedestrian", "Cyclist")
+    keep = np.isin(names, order)
+    sel = preds.select_boxes(keep)
+    doc = {}
+    for f, fid in enumerate(sel.frame_id.tolist()):
+        s = sel.frame_boxes(f)
+        doc[fid] = {"box3d_lidar": fpeval_to_det3d(sel.center[s], sel.size[s], sel.yaw[s]).astype(np.float32),
+                    "scores": sel.score[s].astype(np.float32),
+                    "label_preds": np.array([order.index(n) for n in np.asarray(sel.meta.class_names)[sel.label[s]]])}
+    with open(tmp_path / "prediction.pkl", "wb") as fh:
+        pickle.dump(doc, fh)
+    res = fpeval.score(str(tmp_path / "prediction.pkl"), str(kitti["tmp"] / "gt.npz"))
+    assert any("derived through" in n for n in res.notes)
+    # the same float32 boxes given as plain LiDAR arrays: the same numbers exactly
+    from fpeval.det3d_boxes import det3d_to_fpeval
+
+    rows = [det3d_to_fpeval(doc[fid]["box3d_lidar"]) for fid in sel.frame_id.tolist() if len(doc[fid]["scores"])]
+    boxes = np.concatenate([np.concatenate([c, sz, y[:, None]], axis=1) for c, sz, y, _ in rows])
+    arrays = {"frame_id": np.repeat(sel.frame_id, np.diff(sel.frame_offsets)), "boxes": boxes,
+              "score": np.concatenate([doc[f]["scores"] for f in sel.frame_id.tolist()]).astype(np.float64),
+              "name": np.asarray(sel.meta.class_names)[sel.label]}
+    ref = fpeval.score(arrays, str(kitti["tmp"] / "gt.npz"))
+    assert res.metrics["AP_R40"] == ref.metrics["AP_R40"] and res.metrics["AP_R11"] == ref.metrics["AP_R11"]
+    assert res.metrics["counts"]["pred"] == int(keep.sum())
