@@ -56,6 +56,7 @@ def test_plots_draw_the_metric_arrays(files, tmp_path):
     np.testing.assert_array_equal(drawn[f"{name}|precision"]["x"], result.pr[name]["recall"][:n])
 
 
+@pytest.mark.slow
 def test_view_report_inspect(files, tmp_path, capsys):
     code, out, err = run(capsys, "view", files["gt"], files["pred"], "--frame", "0", "-o", tmp_path / "f.png", "--json")
     assert code == 0, err
