@@ -105,3 +105,34 @@ def test_thresholds_twin():
         ours = sample_thresholds(scores.copy(), n_gt, 41)
         assert ours.tolist() == kitti_twin._thresholds(scores.tolist(), n_gt)
         assert len(ours) <= 42
+
+
+def test_aos_rule_walks_the_frames_first_boxes():
+    from fpeval.metrics.kitti.evaluate import aos_applies
+
+    gt, dt = make_case(2, frames=3, dont_care=0)
+    first = gt.offsets[:-1][np.diff(gt.offsets) > 0]
+    gt.alpha[first[0]] = -10.0  # the first frame's first box has no alpha: the next frame decides
+    assert aos_applies(gt, dt, -10.0)
+    gt.alpha[first] = -10.0
+    assert not aos_applies(gt, dt, -10.0)
+    gt.alpha[:] = 0.0
+    dt.alpha[:] = -10.0
+    assert not aos_applies(gt, dt, -10.0)
+
+
+def test_curves_envelope_twin():
+    from fpeval.metrics.kitti.algo import curves
+
+    rng = np.random.default_rng(1)
+    pr = np.column_stack([rng.integers(0, 9, 30), rng.integers(0, 9, 30), rng.integers(0, 9, 30), rng.uniform(0, 5, 30)])
+    pr[3, :2] = 0  # 0 / 0 precision: NaN, which the port's np.max carries to every earlier point
+    c = curves(pr.astype(np.float64), 41)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        prec = np.zeros(41)
+        for i in range(30):
+            prec[i] = pr[i, 0] / (pr[i, 0] + pr[i, 1])
+    for i in range(30):
+        prec[i] = np.max(prec[i:])
+    np.testing.assert_array_equal(c["precision"], prec)
+    assert np.isnan(c["precision"][:4]).all() and (c["precision"][30:] == 0).all()

@@ -69,6 +69,17 @@ def test_legacy_parity_sweep(tmp_path):
     gt, dt = cases["seed1"]
     dt.alpha[:] = -10.0
     cases["nodc"] = make_case(99, frames=6, dont_care=0)
+    # the first GT box is a DontCare region (alpha -10): the port's AOS test looks further
+    for seed in range(7, 40):
+        gt, dt = make_case(seed, frames=6, dont_care=2)
+        s, e = gt.offsets[0], gt.offsets[1]
+        dc = np.flatnonzero(gt.names[s:e] == "DontCare")
+        if len(dc):
+            break
+    order = np.concatenate([[dc[0]], np.delete(np.arange(e - s), dc[0])]) + s
+    for arr in (gt.names, gt.bbox, gt.alpha, gt.cam, gt.truncated, gt.occluded):
+        arr[s:e] = arr[order]
+    cases["dcfirst"] = (gt, dt)
     out = _run(tmp_path, cases)
     for name, (gt, dt) in cases.items():
         _compare(name, gt, dt, out[name])

@@ -251,18 +251,18 @@ def accumulate(gt_off: np.ndarray, ig_gt: np.ndarray, ig_dt: np.ndarray, score: 
 
 def curves(pr: np.ndarray, num_sample_points: int) -> dict[str, np.ndarray]:
     """``recall``, ``precision``, ``aos`` (num_sample_points,) from :func:`accumulate`'s sums,
-    each replaced by its maximum over the later points (the port's envelope); points past the
-    last threshold stay 0."""
-    out = {k: np.zeros(num_sample_points) for k in ("recall", "precision", "aos")}
+    each replaced by its maximum over the later points (the port's envelope, NaN kept as its
+    ``np.max`` keeps it); points past the last threshold stay 0."""
+    out = {}
+    t = len(pr)
     with np.errstate(divide="ignore", invalid="ignore"):
-        for i in range(len(pr)):
-            out["recall"][i] = pr[i, 0] / (pr[i, 0] + pr[i, 2])
-            out["precision"][i] = pr[i, 0] / (pr[i, 0] + pr[i, 1])
-            out["aos"][i] = pr[i, 3] / (pr[i, 0] + pr[i, 1])
-    for key in out:
-        arr = out[key]
-        for i in range(len(pr)):
-            arr[i] = np.max(arr[i:])
+        raw = {"recall": pr[:, 0] / (pr[:, 0] + pr[:, 2]), "precision": pr[:, 0] / (pr[:, 0] + pr[:, 1]),
+               "aos": pr[:, 3] / (pr[:, 0] + pr[:, 1])}
+    for key, values in raw.items():
+        arr = np.zeros(num_sample_points)
+        arr[:t] = values
+        arr[:t] = np.maximum.accumulate(arr[::-1])[::-1][:t]
+        out[key] = arr
     return out
 
 

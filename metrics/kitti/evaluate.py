@@ -122,11 +122,12 @@ def class_flags(gt: KittiBoxes, dt: KittiBoxes, cfg: KittiConfig) -> dict[tuple[
 
 
 def aos_applies(gt: KittiBoxes, dt: KittiBoxes, invalid_alpha: float) -> bool:
-    """The port's test: some detection has an alpha other than -10, and the first box of the
-    first GT frame that has boxes does too."""
+    """The port's test: some detection has an alpha other than -10, and so does the first box
+    of some GT frame (the port walks the frames until one does; it raises on an empty frame
+    met before that, fpeval skips it)."""
     pred_alpha = bool((dt.alpha != invalid_alpha).any())
     first = gt.offsets[:-1][np.diff(gt.offsets) > 0]
-    return pred_alpha and len(first) > 0 and bool(gt.alpha[first[0]] != invalid_alpha)
+    return pred_alpha and bool((gt.alpha[first] != invalid_alpha).any())
 
 
 def evaluate_boxes(gt: KittiBoxes, dt: KittiBoxes, cfg: KittiConfig, iou_mode: str = "exact",
