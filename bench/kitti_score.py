@@ -74,7 +74,25 @@ def time_reference(gt_path: Path, pred_path: Path, frames: int, workdir: Path) -
     write_oracle_cases(cases, {"bench": (g, d)})
     out = workdir / "kitti_ref.json"
     subprocess.run([str(python), str(RUNNERS / "kitti_eval_runner.py"), str(cases), str(out)], check=True)
-    return json.loads(out.read_text())["bench"]["seconds"]
+    ref = json.loads(out.read_text())["bench"]
+    # the same subset in fpeval's legacy mode: every AP should be equal
+    from fpeval.metrics.kitti import evaluate_boxes, load_config
+
+    cfg = load_config()
+    ours = evaluate_boxes(g, d, cfg, "legacy")
+    equal = total = 0
+    for metric in ("bbox", "bev", "3d", "aos"):
+        for which, key in (("AP_R11", "mAP11"), ("AP_R40", "mAP40")):
+            arr = ref.get(f"{key}_{metric}")
+            if arr is None:
+                continue
+            for ci, c in enumerate(cfg.classes):
+                for di, dname in enumerate(cfg.difficulties):
+                    for si, o in enumerate(cfg.overlap_sets):
+                        total += 1
+                        equal += ours.ap[(metric, c, o, dname)][which] == arr[ci][di][si]
+    print(f"legacy mode on the same {frames} frames: {equal} of {total} APs equal to the port's")
+    return ref["seconds"]
 
 
 def main() -> None:

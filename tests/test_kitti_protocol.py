@@ -96,3 +96,19 @@ def test_api_lidar_arrays_and_legacy_keyword(files):
     assert any("legacy IoU" in n for n in res.notes)
     with pytest.raises(TypeError, match="kitti_iou"):
         fpeval.score(arrays, str(files["gt"]), kitti_iou="nope")
+
+
+def test_evaluator_batches_equal_score(files):
+    if not hasattr(fpeval, "Evaluator"):
+        pytest.skip("fpeval.Evaluator comes with the protocol interface of issue 21")
+    p = files["p"]
+    rows = np.repeat(np.arange(p.num_frames), np.diff(p.frame_offsets))
+    ev = fpeval.Evaluator(str(files["gt"]), kitti_iou="legacy")
+    for batch in (range(0, 3), range(3, p.num_frames)):
+        keep = np.isin(rows, list(batch))
+        ev.update({"frame_id": p.frame_id[rows[keep]], "boxes": p.boxes7()[keep], "score": p.score[keep],
+                   "label": p.label[keep]}, frames=[str(p.frame_id[f]) for f in batch])
+    got = ev.compute()
+    arrays = {"frame_id": p.frame_id[rows], "boxes": p.boxes7(), "score": p.score, "label": p.label}
+    want = fpeval.score(arrays, str(files["gt"]), kitti_iou="legacy")
+    assert got.metrics["AP_R40"] == want.metrics["AP_R40"] and got.metrics["AP_R11"] == want.metrics["AP_R11"]
