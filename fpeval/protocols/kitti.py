@@ -19,10 +19,11 @@ import numpy as np
 
 from fpeval import dataset
 from fpeval.atomic import atomic_output
-from fpeval.dataset import Dataset
+from fpeval.dataset import Column, Dataset, DatasetSpec
 from fpeval.errors import InputError
 from fpeval.jsonio import dumps_strict
 from fpeval.protocols.base import (
+    FileKind,
     FrameMatch,
     OptionSpec,
     Progress,
@@ -35,8 +36,37 @@ from fpeval.protocols.base import (
     per_frame_counts,
 )
 from fpeval.protocols.sources import dataset_from_source
+from fpeval.warmup import KernelGroup
 
 PICKLES = (".pkl", ".pickle")
+
+#: the KITTI dataset's columns (written by the KITTI converters; docs/format.md)
+KITTI = DatasetSpec(
+    "kitti",
+    frame_columns={
+        "kitti_P2": Column("float64", (3, 4), np.nan, "KITTI calib P2: rectified camera 2 projection", required=False),
+        "kitti_R0_rect": Column("float64", (3, 3), np.nan, "KITTI calib R0_rect: rectifying rotation", required=False),
+        "kitti_Tr_velo_to_cam": Column("float64", (3, 4), np.nan, "KITTI calib Tr_velo_to_cam: LiDAR -> camera 0",
+                                       required=False),
+        "image_shape": Column("int64", (2,), -1, "KITTI image height, width in pixels; -1 = unknown", required=False),
+    },
+    box_columns={
+        "kitti_truncated": Column("float64", (), -1.0, "KITTI label: truncation 0..1 (-1 DontCare)", required=False),
+        "kitti_occluded": Column("int8", (), -1, "KITTI label: occlusion 0 visible .. 3 unknown (-1 DontCare)",
+                                 required=False),
+        "kitti_alpha": Column("float64", (), -10.0, "KITTI label: observation angle, radians (-10 = none)", required=False),
+        "kitti_bbox": Column("float64", (4,), np.nan, "KITTI label: 2D box x1, y1, x2, y2 in image 2, pixels",
+                             required=False),
+        "kitti_dimensions": Column("float64", (3,), np.nan, "KITTI label: height, width, length, metres (the file's order)",
+                                   required=False),
+        "kitti_location": Column("float64", (3,), np.nan,
+                                 "KITTI label: bottom centre x, y, z in the rectified camera frame, metres", required=False),
+        "kitti_rotation_y": Column("float64", (), np.nan, "KITTI label: rotation about the camera y axis, radians",
+                                   required=False),
+    },
+    scores_in_unit_interval=False,
+    points_frame="lidar",
+)
 
 
 def _fmt(v: float) -> str:
@@ -57,8 +87,24 @@ class KittiProtocol(ScoringProtocol):
     name = "kitti"
     title = "KITTI 3D object detection (2D / BEV / 3D AP, AOS; R11 and R40)"
     short_title = "KITTI"
-    datasets = ("kitti",)
+    datasets = (KITTI,)
     pictures = "fpeval.plots.kitti:kitti_pr"
+    cli_modules = ("fpeval.cli.kitti_convert",)
+    file_kinds = (
+        FileKind("kitti_training", "KITTI object folder (label_2/ + calib/)", roles=("gt",), folder=True),
+        FileKind("kitti_results", "folder of KITTI result files (<frame>.txt with scores)", roles=("pred",),
+                 needs_gt=True, folder=True, dataset_summary=False),
+    )
+    read_options = (
+        OptionSpec("split", str, None, "KITTI folder: train / val / trainval / test (ImageSets) or a file of ids.",
+                   metavar="NAME|FILE"),
+    )
+    kernels = (
+        KernelGroup("kitti", "KITTI metric (2D / BEV / 3D overlaps, exact and legacy; matching)",
+                    ("fpeval.metrics.kitti.overlaps", "fpeval.metrics.kitti.legacy_iou", "fpeval.metrics.kitti.algo",
+                     "fpeval.metrics.iou"),
+                    ("fpeval.metrics.kitti.overlaps:warm_up", "fpeval.metrics.kitti.algo:warm_up"), 25.0),
+    )
     options = (
         OptionSpec("kitti_iou", str, "exact", "BEV / 3D overlaps: exact (float64) or legacy (the python port's float32 "
                    "kernel, as published numbers).", choices=("exact", "legacy")),
@@ -68,13 +114,17 @@ class KittiProtocol(ScoringProtocol):
     )
 
     # ---- inputs -------------------------------------------------------------------------
-    def claims(self, path: Path, role: str) -> bool:
-        if role == "gt":
-            return is_kitti_root(path)
-        return is_results_folder(path) or (path.suffix.lower() in PICKLES and _is_annos_pickle(path))
+    def class_names(self) -> tuple[str, ...]:
+        from fpeval.protocol_data import kitti_detection
 
-    def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
-        return ["kitti"]
+        return tuple(kitti_detection()["type_names"])
+
+    def sniff(self, path: Path, head: bytes) -> str | None:
+        if is_kitti_root(path):
+            return "kitti_training"
+        if is_results_folder(path):
+            return "kitti_results"
+        return None
 
     def warm_up(self) -> threading.Thread:
         def run() -> None:
@@ -86,9 +136,14 @@ class KittiProtocol(ScoringProtocol):
         thread.start()
         return thread
 
-    def read(self, path: str | Path, role: str, gt: Dataset | None = None, **options: Any) -> Dataset:
-        """A KITTI file or folder as a Dataset (``role`` ``gt`` / ``pred``; predictions need ``gt``)."""
-        p = Path(path)
+    def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
+             split: str | None = None, **options: Any) -> Dataset:
+        """A KITTI ``training/`` folder (``split``) or a folder of result files (against ``gt``)."""
+        if len(paths) != 1:
+            raise InputError(str(paths[1]), "one KITTI folder at a time")
+        return self._read_path(Path(paths[0]), "gt" if kind == "kitti_training" else "pred", gt, split=split)
+
+    def _read_path(self, p: Path, role: str, gt: Dataset | None = None, split: str | None = None) -> Dataset:
         if not p.exists():
             raise InputError(str(p), "no such file or folder")
         if role == "gt":
@@ -97,7 +152,7 @@ class KittiProtocol(ScoringProtocol):
             if is_kitti_root(p):
                 from fpeval.converters.kitti_labels import read_kitti
 
-                return read_kitti(p, options.get("split"))
+                return read_kitti(p, split)
             return dataset.load(p)
         if gt is None:
             raise InputError(str(p), "KITTI predictions are read against the ground truth: give the GT")
@@ -105,7 +160,7 @@ class KittiProtocol(ScoringProtocol):
             from fpeval.converters.kitti_results import read_results
 
             return read_results(p, gt)
-        if p.suffix.lower() in PICKLES:
+        if not dataset.is_fpeval_file(p) and (p.suffix.lower() in PICKLES or _is_pickle(p)):
             from fpeval.converters.kitti_annos import read_annos_pkl
 
             return read_annos_pkl(p, gt)
@@ -113,7 +168,7 @@ class KittiProtocol(ScoringProtocol):
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
         if isinstance(source, (str, Path)):
-            gt, name = self.read(source, "gt"), str(source)
+            gt, name = self._read_path(Path(source), "gt"), str(source)
         else:
             gt, name = dataset_from_source(source, None, "<ground truth>")
         if gt.meta.kind != "gt" or gt.meta.dataset != "kitti":
@@ -123,7 +178,7 @@ class KittiProtocol(ScoringProtocol):
 
     def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
         if isinstance(source, (str, Path)):
-            pred, name = self.read(source, "pred", gt), str(source)
+            pred, name = self._read_path(Path(source), "pred", gt), str(source)
         else:
             pred, name = dataset_from_source(source, gt, "<predictions>")
         if pred.meta.kind != "pred":
@@ -139,11 +194,12 @@ class KittiProtocol(ScoringProtocol):
             out = out.with_meta(extra={**out.meta.extra, "notes": notes})
         return out
 
-    def export(self, ds: Dataset, output: Path, gt: Dataset | None = None) -> list[Path]:
+    def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, name: str | None = None,
+               **options: Any) -> list[Path]:
         """KITTI submission files: one ``<frame_id>.txt`` per frame in folder ``output``."""
         from fpeval.converters.kitti_results import write_results
 
-        return write_results(ds, output, gt, ds.meta.source or None)
+        return write_results(ds, output, gt, name or ds.meta.source or None)
 
     # ---- scoring ------------------------------------------------------------------------
     def _inputs(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any]):
@@ -250,11 +306,7 @@ class KittiProtocol(ScoringProtocol):
                 for fid in frame_ids]
 
 
-def _is_annos_pickle(path: Path) -> bool:
-    try:
-        from fpeval.converters.framework_pickles import load_pickle
-        from fpeval.converters.kitti_annos import is_annos_pkl
+def _is_pickle(path: Path) -> bool:
+    from fpeval import filetype
 
-        return is_annos_pkl(load_pickle(str(path), "KITTI results pickle"))
-    except InputError:
-        return False
+    return path.is_file() and filetype.guess(filetype.read_head(path, 64)) in ("pickle", "zip")
