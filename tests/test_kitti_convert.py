@@ -238,3 +238,14 @@ def test_det3d_dict_pickle(kitti, tmp_path):
     ref = fpeval.score(arrays, str(kitti["tmp"] / "gt.npz"))
     assert res.metrics["AP_R40"] == ref.metrics["AP_R40"] and res.metrics["AP_R11"] == ref.metrics["AP_R11"]
     assert res.metrics["counts"]["pred"] == int(keep.sum())
+
+
+def test_inspect_result_folder_without_gt(kitti, capsys):
+    code, out, err = run(capsys, "inspect", kitti["tmp"] / "results", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["type"] == "kitti_results" and doc["files"] == 6
+    assert doc["detections"] == len(kitti["dt"].names)
+    code, out, err = run(capsys, "inspect", kitti["tmp"] / "training", "--json")
+    assert code == 0, err
+    assert json.loads(out)["boxes"] == len(kitti["gt"].names)

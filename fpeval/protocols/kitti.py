@@ -143,6 +143,29 @@ class KittiProtocol(ScoringProtocol):
             raise InputError(str(paths[1]), "one KITTI folder at a time")
         return self._read_path(Path(paths[0]), "gt" if kind == "kitti_training" else "pred", gt, split=split)
 
+    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+        """``inspect`` of a result folder (read without the GT): files, detections per type,
+        score range; a ``training/`` folder is read and summarised as a Dataset."""
+        if kind != "kitti_results":
+            from fpeval.summary import summarize
+
+            return summarize(self._read_path(Path(path), "gt"))
+        from fpeval.converters.kitti_labels import parse_label_lines
+
+        files = sorted(Path(path).glob("*.txt"))
+        types: dict[str, int] = {}
+        scores = []
+        for f in files:
+            rows = parse_label_lines(str(f), f.read_text(), with_score=True)
+            for name in rows["name"].tolist():
+                types[name] = types.get(name, 0) + 1
+            scores.append(rows["score"])
+        s = np.concatenate(scores) if scores else np.zeros(0)
+        s = s[np.isfinite(s)]
+        return {"files": len(files), "empty_files": sum(1 for f in files if not f.read_text().strip()),
+                "detections": int(sum(types.values())), "types": dict(sorted(types.items())),
+                "score_range": [float(s.min()), float(s.max())] if s.size else None}
+
     def _read_path(self, p: Path, role: str, gt: Dataset | None = None, split: str | None = None) -> Dataset:
         if not p.exists():
             raise InputError(str(p), "no such file or folder")
