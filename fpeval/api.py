@@ -45,6 +45,8 @@ def read(
     framework: str | None = None,
     warnings: list[str] | None = None,
     progress: Callable[[int], None] | None = None,
+    infos: PathLike | None = None,
+    box_convention: str | None = None,
     **options: Any,
 ) -> Dataset:
     """Read any input fpeval reads into a validated :class:`Dataset`.
@@ -61,6 +63,11 @@ def read(
       ``gt``; read without torch, plain pickle or ``torch.save``; ``framework`` ``"det3d"`` /
       ``"openpcdet"`` (any file name), else told apart by content; ``classes``: the model's
       class order, default the shipped model config's);
+    * an mmdetection3d ``results.pkl`` (0.x / 1.x; needs ``gt``; ``infos``: the info pickle the
+      test ran on, ``box_convention`` ``"0.x"`` / ``"1.x"`` of a 0.x-layout file);
+    * an info pickle (Det3D nuScenes infos, mmdetection3d v1 / v2 nuScenes infos, v2 Waymo
+      infos): the ground truth / inference split it describes (``box_convention`` of v1
+      ``gt_boxes``); ``gt`` may be one too;
     * any kind a registered protocol declares (``options``: its ``read_options``).
 
     ``warnings`` collects notes (e.g. dropped TYPE_UNKNOWN objects); ``progress(n)`` is called as
@@ -86,6 +93,10 @@ def read(
         if kind is not None and ds.meta.kind != kind:
             raise InputError(str(first), f"holds kind '{ds.meta.kind}', expected '{kind}'", field="meta.kind")
         return ds
+    if found is not None and found.kind == "info_pickle":
+        from fpeval.converters.framework_infos import info_dataset
+
+        return info_dataset(first, box_convention)
     description = "a framework prediction pickle" if found is None or found.protocol is None else found.description
     if found is not None and found.protocol is None and found.kind != "prediction_pickle":
         raise InputError(str(first), f"is a {found.description}: not a dataset (fpeval reads fpeval .npz, "
@@ -94,12 +105,14 @@ def read(
     if found is None or found.needs_gt:
         if gt is None:
             raise InputError(str(first), f"{description} is read against its ground truth: pass gt=")
-        gt_ds = gt if isinstance(gt, Dataset) else dataset.load(gt)
+        from fpeval.converters.framework_infos import load_split
+
+        gt_ds = load_split(gt)  # a Dataset, an fpeval .npz or an info pickle
     gt_path = None if gt is None or isinstance(gt, Dataset) else str(gt)
     if found is None or found.kind == "prediction_pickle":
         from fpeval.converters import prediction_pickles
 
-        return prediction_pickles.read(first, gt_ds, classes, gt_path, framework)
+        return prediction_pickles.read(first, gt_ds, classes, gt_path, framework, infos=infos, box_convention=box_convention)
     proto = protocols.get(found.protocol)
     named = {"version": version, "split": split, "allow_missing_samples": allow_missing_samples}
     accepted = {o.name for o in proto.read_options}
@@ -260,6 +273,8 @@ def infer(
 ) -> Dataset:
     """Run FastPillars on point files (``points``) or on the frames of a converted split
     (``dataset_gt`` + ``dataroot``, as the official loader builds them); returns predictions.
+    ``dataset_gt``: a Dataset, an fpeval .npz or an info pickle (Det3D / mmdetection3d nuScenes
+    infos: the split the official ``dist_test.py`` runs from; a chunked run needs the .npz).
 
     ``weights``: an official checkpoint (``.pth``, train or deploy form) or an exported
     model.npz; ``config``: a model YAML or shipped config name; ``backend``: a registered model
@@ -322,10 +337,20 @@ def infer_run(
     from fpeval.engine.inference import run_inference
 
     proto = gt_ds = None
+    info = dataset_gt is not None and not isinstance(dataset_gt, Dataset) and Path(dataset_gt).suffix.lower() in (".pkl", ".pickle")
     if dataset_gt is not None:
-        gt_ds = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
+        if info:  # a Det3D / mmdetection3d info pickle: the split the official dist_test.py runs from
+            from fpeval.converters.framework_infos import load_split
+
+            if not (isinstance(engine, str) and engine == "local" and workdir is None and not resume):
+                raise InputError(str(dataset_gt), "a chunked run reads the split from an fpeval .npz on its workers: "
+                                                  "convert the info pickle first (fpeval convert infos INFOS.pkl -o split.npz)")
+            gt_ds = load_split(dataset_gt)
+            dataset_name = dataset_name or str(dataset_gt)
+        else:
+            gt_ds = dataset_gt if isinstance(dataset_gt, Dataset) else dataset.load(dataset_gt)
         proto = _protocol_of_dataset(gt_ds)
-    run = run_inference(weights, points=points, dataset_gt=gt_ds if isinstance(dataset_gt, Dataset) else dataset_gt,
+    run = run_inference(weights, points=points, dataset_gt=gt_ds if isinstance(dataset_gt, Dataset) or info else dataset_gt,
                         dataroot=dataroot, config=config, backend=backend, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit,
                         shard=shard, on_frame=on_frame, engine=engine, scheduler=scheduler, workers=workers,
                         chunk_frames=chunk_frames, workdir=workdir, resume=resume, progress=progress, source=source,

@@ -222,7 +222,9 @@ class NuScenesProtocol(ScoringProtocol):
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
         if isinstance(source, (str, Path)):
-            gt, name = dataset.load(source), str(source)
+            from fpeval.converters.framework_infos import load_split
+
+            gt, name = load_split(source), str(source)  # an fpeval .npz or an info pickle
         else:
             gt, name = dataset_from_source(source, None, "<ground truth>")
         if gt.meta.kind != "gt":

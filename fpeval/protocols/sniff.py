@@ -35,11 +35,12 @@ GENERIC_KINDS = {
     "model": "fused model.npz (fpeval export-weights)",
     "npz": "npz archive of arrays (e.g. infer --dump-raw)",
     "checkpoint": "torch checkpoint (.pth, zip or legacy pickle)",
-    "prediction_pickle": "framework predictions (Det3D prediction.pkl / OpenPCDet result.pkl)",
+    "prediction_pickle": "framework predictions (Det3D prediction.pkl / OpenPCDet result.pkl / mmdetection3d results.pkl)",
+    "info_pickle": "framework info pickle (Det3D / mmdetection3d infos): ground truth and the inference dataset",
     "points": "point cloud (.bin float32 x 5, or .npy N x C)",
 }
 #: pickles (and torch zips): a prediction pickle, or one the reader must look at to say why not
-PICKLE_KINDS = ("prediction_pickle", "checkpoint")
+PICKLE_KINDS = ("prediction_pickle", "checkpoint", "info_pickle")
 #: how many first bytes a protocol's sniff sees
 HEAD_BYTES = 1 << 16
 POINT_BIN_BYTES = 20  # nuScenes .bin: float32 x, y, z, intensity, ring
@@ -75,7 +76,7 @@ def forget() -> None:
 
 
 def _generic(path: Path, kind: str) -> Sniffed:
-    roles = {"dataset": ("gt", "pred"), "prediction_pickle": ("pred",)}.get(kind, ())
+    roles = {"dataset": ("gt", "pred"), "prediction_pickle": ("pred",), "info_pickle": ("gt",)}.get(kind, ())
     return Sniffed(path, kind, None, GENERIC_KINDS[kind], roles, needs_gt=kind == "prediction_pickle")
 
 
@@ -91,24 +92,39 @@ def _of_protocol(path: Path, head: bytes) -> Sniffed | None:
 
 
 def framework_of_pickle(path: Path) -> tuple[str | None, object]:
-    """``(framework, object)`` of a pickle through the restricted unpickler; framework None
-    when it is not a prediction pickle (a checkpoint, or a pickle it refuses)."""
-    from fpeval.converters import det3d_predictions, openpcdet_results
+    """``(kind, object)`` of a pickle through the restricted unpickler: the
+    :data:`fpeval.converters.pickle_kinds.KINDS` key (the one place that tells the layouts
+    apart), None when it is no framework file (a checkpoint, or a pickle it refuses)."""
     from fpeval.converters.framework_pickles import load_pickle
+    from fpeval.converters.pickle_kinds import kind_of
 
     try:
         obj = load_pickle(str(path), "pickle")
     except InputError:
         return None, None
-    if isinstance(obj, dict) and obj and det3d_predictions.is_prediction_pkl(obj):
-        return "det3d", obj
-    if isinstance(obj, list) and obj and openpcdet_results.is_result_pkl(obj):
-        return "openpcdet", obj
-    return None, obj
+    return kind_of(obj), obj
 
 
 def _pickle(path: Path) -> Sniffed:
-    return _generic(path, "prediction_pickle" if framework_of_pickle(path)[0] is not None else "checkpoint")
+    from fpeval.converters.pickle_kinds import (
+        INFO_KINDS,
+        PREDICTION_KINDS,
+        describe,
+        looks_like_state_dict,
+    )
+
+    kind, obj = framework_of_pickle(path)
+    if kind in PREDICTION_KINDS:
+        return _generic(path, "prediction_pickle")
+    if kind in INFO_KINDS:
+        from fpeval.converters.framework_infos import info_dataset
+
+        info_dataset(path, obj=obj)  # built now from the object in hand: the GT loader then finds it
+        return _generic(path, "info_pickle")
+    if obj is not None and not looks_like_state_dict(obj):
+        raise InputError(str(path), f"a pickle fpeval does not read ({describe(obj)}): not a framework prediction or "
+                                    "info pickle fpeval knows, nor a checkpoint")
+    return _generic(path, "checkpoint")
 
 
 def sniff(path: str | os.PathLike[str]) -> Sniffed:
