@@ -26,8 +26,9 @@ KINDS = {
     "mmdet3d_infos_v1": "mmdetection3d v1 info pickle (0.x create_data): {'infos', 'metadata'}",
     "mmdet3d_infos_v2": "mmdetection3d v2 info pickle (1.x create_data / update_infos_to_v2): {'metainfo', 'data_list'}",
     "det3d_infos": "Det3D / FastPillars info pickle (tools/create_data.py): list of {'lidar_path', 'token', 'sweeps', ...}",
+    "kitti_annos": "KITTI results pickle (OpenPCDet / mmdetection3d KITTI annos dicts): read against a KITTI GT",
 }
-PREDICTION_KINDS = ("det3d_predictions", "openpcdet_results", "mmdet3d_results_0.x", "mmdet3d_results_1.x")
+PREDICTION_KINDS = ("det3d_predictions", "openpcdet_results", "mmdet3d_results_0.x", "mmdet3d_results_1.x", "kitti_annos")
 INFO_KINDS = ("mmdet3d_infos_v1", "mmdet3d_infos_v2", "det3d_infos")
 
 
@@ -45,6 +46,10 @@ def kind_of(obj: object) -> str | None:
         return "det3d_infos"
     if isinstance(obj, list) and obj and openpcdet_results.is_result_pkl(obj):
         return "openpcdet_results"
+    from fpeval.converters.kitti_annos import is_annos_pkl
+
+    if is_annos_pkl(obj):
+        return "kitti_annos"
     return None
 
 
