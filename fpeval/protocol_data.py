@@ -54,3 +54,8 @@ def nuscenes_tracking() -> dict:
 def nuscenes_tracking_names() -> tuple[str, ...]:
     """The seven tracking classes in the config's order (also the official tracker's list)."""
     return tuple(nuscenes_tracking()["tracking_names"])
+
+
+def kitti_detection() -> dict:
+    """The KITTI detection data: ``type_names`` (every label type, DontCare included), evaluated classes, rules."""
+    return load("kitti_detection")

@@ -40,6 +40,7 @@ REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
     "nuscenes_tracking": "fpeval.protocols.nuscenes_tracking:NuScenesTrackingProtocol",
+    "kitti": "fpeval.protocols.kitti:KittiProtocol",
 }
 
 
