@@ -1,0 +1,218 @@
+"""Waymo tracking inputs: two fpeval datasets -> :class:`TrackingInputs` (what the op receives).
+
+GT: the evaluated classes, 0-point boxes dropped (the community rule of the detection metric and
+FastPillars' GT export); predictions: the evaluated classes. Frames are grouped into sequences
+by context name and ordered by timestamp (the op: ``std::set`` of sequence ids, then ascending
+frame ids); inside a frame boxes are grouped by class, input order kept. Track ids become dense
+integers per sequence and side (the op keys its maps by the id string; a bijection keeps every
+decision).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+from fpeval.metrics.waymo_tracking.config import TYPE_NAMES, TrackingConfig, load_config
+
+DIFFICULTY_RULES = ("op", "official")
+
+
+@dataclass
+class TrackingInputs:
+    """Arrays grouped by (frame, class): block ``b = frame * C + class`` holds GT rows
+    ``g_off[b]:g_off[b+1]`` and prediction rows ``p_off[b]:p_off[b+1]``. Frames are in sequence
+    order then timestamp order; sequence ``s`` has frames ``seq_off[s]:seq_off[s+1]``.
+
+    Boxes (N, 7) float32 [x, y, z, l, w, h, heading]; ``g_oid`` / ``p_oid`` dense per-sequence
+    track ids (0 .. ``seq_gids[s]`` - 1); ``g_level`` (G,) int8 the tracking difficulty (0 =
+    unset, as the op has it: a miss at every level).
+    """
+
+    n_classes: int
+    seq_names: list[str]
+    seq_off: np.ndarray
+    seq_gids: np.ndarray
+    seq_pids: np.ndarray
+    frame_ids: list[str]
+    g_box: np.ndarray
+    g_type: np.ndarray
+    g_oid: np.ndarray
+    g_level: np.ndarray
+    g_off: np.ndarray
+    p_box: np.ndarray
+    p_type: np.ndarray
+    p_score: np.ndarray
+    p_nlz: np.ndarray
+    p_oid: np.ndarray
+    p_off: np.ndarray
+    counts: dict[str, object] = field(default_factory=dict)
+    g_rows: np.ndarray | None = None
+    p_rows: np.ndarray | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return (len(self.g_off) - 1) // self.n_classes
+
+
+def frame_keys(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(context name (F,) str, timestamp (F,) int64) per frame: the frame columns, else the id."""
+    ids = ds.frame_id.tolist()
+    ctx = ds.frames["context_name"].tolist() if "context_name" in ds.frames else [""] * len(ids)
+    ts = ds.frames["timestamp_us"].astype(np.int64).copy()
+    for f, fid in enumerate(ids):
+        if ctx[f] and ts[f]:
+            continue
+        head, sep, tail = fid.rpartition("_")
+        if sep and tail.isdigit():
+            ctx[f] = ctx[f] or head
+            ts[f] = ts[f] or int(tail)
+        else:
+            ctx[f] = ctx[f] or fid
+    return np.array(ctx, dtype=str) if ctx else np.zeros(0, dtype="<U1"), ts
+
+
+def _types(ds: Dataset, path: str | None) -> np.ndarray:
+    upper = [n.upper() for n in ds.meta.class_names]
+    bad = [n for n in upper if n not in TYPE_NAMES[1:]]
+    if bad:
+        raise InputError(path, f"class '{bad[0]}' is not a Waymo type", field="meta.class_names")
+    lut = np.array([TYPE_NAMES.index(n) for n in upper] or [0], dtype=np.int8)
+    return lut[ds.label.astype(np.int64)] if ds.num_boxes else np.zeros(0, dtype=np.int8)
+
+
+def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+    out = np.empty((len(rows), 7), dtype=np.float32)
+    out[:, 0:3] = ds.center[rows]
+    out[:, 3:6] = ds.size[rows]
+    out[:, 6] = ds.yaw[rows]
+    return out
+
+
+def has_track_ids(ds: Dataset) -> bool:
+    """Whether a predictions dataset carries track ids (every box a non-empty ``track_id``)."""
+    ids = ds.boxes.get("track_id")
+    return ids is not None and ds.num_boxes > 0 and bool((ids != "").all())
+
+
+def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, difficulty_rule: str = "op",
+            gt_path: str | None = None, pred_path: str | None = None) -> TrackingInputs:
+    """Check two fpeval datasets and turn them into :class:`TrackingInputs` (InputError if bad)."""
+    cfg = config or load_config()
+    if difficulty_rule not in DIFFICULTY_RULES:
+        raise ValueError(f"difficulty_rule must be one of {DIFFICULTY_RULES}")
+    if gt.meta.kind != "gt":
+        raise InputError(gt_path, f"expected ground truth (kind 'gt'), got kind '{gt.meta.kind}'", field="meta.kind")
+    if pred.meta.kind != "pred":
+        raise InputError(pred_path, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}'", field="meta.kind")
+    reported = cfg.reported_type_ids()
+    n_cls = len(reported)
+    cls_of_type = np.full(len(TYPE_NAMES), -1, dtype=np.int64)
+    cls_of_type[reported] = np.arange(n_cls)
+
+    g_type = _types(gt, gt_path)
+    p_type = _types(pred, pred_path)
+    pts = gt.boxes["num_points"].astype(np.int64)
+    g_rep = cls_of_type[g_type] >= 0
+    if (g_rep & (pts < 0)).any():
+        row = int(np.flatnonzero(g_rep & (pts < 0))[0])
+        raise InputError(gt_path, "num_points is unknown (-1): needed to drop 0-point GT", field="num_points", row=row)
+    g_keep = g_rep & (pts > cfg.drop_num_points_at_most)
+    p_keep = cls_of_type[p_type] >= 0
+    score = pred.score
+    bad = ~np.isfinite(score) | (score < 0) | (score > 1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(pred_path, f"score {score[row]} is outside [0, 1]", field="score", row=row)
+    for ds, keep, path, what in ((gt, g_keep, gt_path, "ground truth"), (pred, p_keep, pred_path, "predictions")):
+        ids = ds.boxes["track_id"]
+        empty = keep & (ids == "")
+        if empty.any():
+            hint = " (run `fpeval track` on the detections first)" if what == "predictions" else ""
+            raise InputError(path, f"{what} box without a track id (object.id){hint}", field="track_id",
+                             row=int(np.flatnonzero(empty)[0]))
+
+    # Frames: the union, by frame id; sequences by context name (sorted, as the op's std::set).
+    g_ctx, g_ts = frame_keys(gt)
+    p_ctx, p_ts = frame_keys(pred)
+    index: dict[str, int] = {}
+    ctx_l: list[str] = []
+    ts_l: list[int] = []
+    for ids, ctx, ts in ((gt.frame_id.tolist(), g_ctx, g_ts), (pred.frame_id.tolist(), p_ctx, p_ts)):
+        for f, fid in enumerate(ids):
+            if fid not in index:
+                index[fid] = len(index)
+                ctx_l.append(str(ctx[f]))
+                ts_l.append(int(ts[f]))
+    n_frames = len(index)
+    seq_names = sorted(set(ctx_l))
+    seq_of = {s: i for i, s in enumerate(seq_names)}
+    f_seq = np.array([seq_of[c] for c in ctx_l], dtype=np.int64)
+    f_ts = np.array(ts_l, dtype=np.int64)
+    order = np.lexsort((f_ts, f_seq))  # frame position -> union index
+    pos = np.empty(n_frames, dtype=np.int64)
+    pos[order] = np.arange(n_frames)
+    seq_off = np.concatenate([[0], np.cumsum(np.bincount(f_seq, minlength=len(seq_names)))]).astype(np.int64)
+    frame_ids = [None] * n_frames
+    for fid, u in index.items():
+        frame_ids[pos[u]] = fid
+
+    def side(ds: Dataset, keep: np.ndarray, types: np.ndarray):
+        fpos = pos[np.array([index[f] for f in ds.frame_id.tolist()], dtype=np.int64)] if ds.num_frames else np.zeros(0, np.int64)
+        box_pos = np.repeat(fpos, np.diff(ds.frame_offsets))
+        rows = np.flatnonzero(keep)
+        block = box_pos[rows] * n_cls + cls_of_type[types[rows]]
+        rows = rows[np.argsort(block, kind="stable")]
+        block = np.sort(block, kind="stable")
+        off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
+        seq = f_seq[order][box_pos[rows]] if len(rows) else np.zeros(0, np.int64)
+        # Dense ids per sequence: (sequence, id string) -> 0.. in first-seen order.
+        oid = np.empty(len(rows), dtype=np.int64)
+        n_ids = np.zeros(len(seq_names), dtype=np.int64)
+        seen: dict[tuple[int, str], int] = {}
+        for i, (s, t) in enumerate(zip(seq.tolist(), ds.boxes["track_id"][rows].tolist(), strict=True)):
+            key = (s, t)
+            v = seen.get(key)
+            if v is None:
+                v = int(n_ids[s])
+                seen[key] = v
+                n_ids[s] += 1
+            oid[i] = v
+        return rows, off, oid, n_ids, block
+
+    g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type)
+    p_rows, p_off, p_oid, seq_pids, _ = side(pred, p_keep, p_type)
+    # The op refuses (LOG(FATAL)) two GT with one id in a frame's class shard.
+    if len(g_rows) > 1:
+        key = g_block * (int(g_oid.max()) + 1) + g_oid
+        srt = np.argsort(key, kind="stable")
+        dup = np.flatnonzero(key[srt][1:] == key[srt][:-1])
+        if len(dup):
+            row = int(g_rows[srt[dup[0] + 1]])
+            raise InputError(gt_path, f"track id '{gt.boxes['track_id'][row]}' twice in one frame", field="track_id", row=row)
+    if difficulty_rule == "op":
+        g_level = np.zeros(len(g_rows), dtype=np.int8)
+    else:
+        raw = gt.boxes["difficulty"].astype(np.int64)[g_rows]
+        g_level = np.where(raw != 0, raw, np.where(pts[g_rows] <= 5, 2, 1)).astype(np.int8)
+    nlz = pred.boxes.get("overlap_nlz")
+    per_class = {}
+    for c, name in enumerate(cfg.reported_types):
+        t = TYPE_NAMES.index(name)
+        per_class[name] = {"gt": int((g_keep & (g_type == t)).sum()), "predictions": int((p_keep & (p_type == t)).sum())}
+    counts = {
+        "sequences": len(seq_names), "frames": n_frames, "gt_boxes": int(g_keep.sum()), "predictions": int(p_keep.sum()),
+        "gt_dropped_zero_points": int((g_rep & (pts <= cfg.drop_num_points_at_most)).sum()),
+        "gt_not_evaluated_type": int((~g_rep).sum()), "predictions_not_evaluated_type": int((~p_keep).sum()),
+        "per_class": per_class,
+    }
+    return TrackingInputs(
+        n_classes=n_cls, seq_names=seq_names, seq_off=seq_off, seq_gids=seq_gids, seq_pids=seq_pids, frame_ids=frame_ids,
+        g_box=_boxes32(gt, g_rows), g_type=g_type[g_rows], g_oid=g_oid, g_level=g_level, g_off=g_off,
+        p_box=_boxes32(pred, p_rows), p_type=p_type[p_rows], p_score=score[p_rows].astype(np.float32),
+        p_nlz=(np.zeros(len(p_rows), bool) if nlz is None else nlz[p_rows].astype(bool)), p_oid=p_oid, p_off=p_off,
+        counts=counts, g_rows=g_rows, p_rows=p_rows,
+    )
