@@ -704,3 +704,29 @@ def _write_fast(ds: Dataset, path: str | os.PathLike[str], max_bytes: float, pro
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         raise
+
+
+def objects_have_ids(path: str | os.PathLike[str], limit: int = 64, max_bytes: int = 1 << 20) -> bool:
+    """Whether one of the first ``limit`` objects of an Objects ``.bin`` has an ``object.id``
+    (a tracking submission), read from the wire without protobuf (at most ``max_bytes``)."""
+    try:
+        with open(path, "rb") as handle:
+            buf = handle.read(max_bytes)
+    except OSError:
+        return False
+    seen = 0
+    try:
+        for field, wire, start, stop in scan_fields(buf, 0):
+            if field != OBJECTS_FIELD_OBJECTS or wire != _WIRE_LEN:
+                continue
+            for f2, w2, s2, e2 in scan_fields(buf, payload_start(buf, start), stop):
+                if f2 == 1 and w2 == _WIRE_LEN:  # Object.object (Label)
+                    for f3, w3, s3, e3 in scan_fields(buf, payload_start(buf, s2), e2):
+                        if f3 == 4 and w3 == _WIRE_LEN and e3 > payload_start(buf, s3):  # Label.id, non-empty
+                            return True
+            seen += 1
+            if seen >= limit:
+                break
+    except (ValueError, _Incomplete):
+        return False
+    return False

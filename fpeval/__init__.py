@@ -22,7 +22,7 @@ cache.configure_numba_cache()
 # From a checkout, ``fpeval.converters`` / ``fpeval.metrics`` are the sibling folders.
 _layout.install(__path__[0])
 
-_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "ScoreResult")
+_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "track", "ScoreResult")
 __all__ = ["__version__", *_API]
 
 if TYPE_CHECKING:

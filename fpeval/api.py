@@ -27,7 +27,7 @@ from fpeval.protocols.base import Progress, Source
 PathLike = str | os.PathLike[str]
 
 __all__ = ["InferRun", "ScoreResult", "convert", "diff", "export", "infer", "infer_run", "plot_curves", "read", "report",
-           "score", "view"]
+           "score", "track", "view"]
 
 #: The default score cutoff of the pictures: predictions below it are left out of a frame view.
 DEFAULT_SCORE_MIN = 0.3
@@ -107,6 +107,7 @@ def score(
     protocol: str | None = None,
     *,
     progress: Progress | None = None,
+    task: str | None = None,
     **options: Any,
 ) -> ScoreResult:
     """Score ``preds`` against ``gt`` with the official metrics of their dataset.
@@ -118,11 +119,12 @@ def score(
     ``options`` are the protocol's own (the CLI's flags with underscores: ``breakdown="range"``,
     ``legacy_ap=True``, ``pr_out="pr.npz"``, ``details_out=...``, ``config=...``, ``workers=2``);
     an option of another protocol is a ``TypeError``. The result's ``metrics`` is the CLI's
-    ``--json`` document.
+    ``--json`` document. ``task``: ``"detection"`` or ``"tracking"`` for a file that can be
+    both (default: predictions with track ids are scored as tracking).
     """
     from fpeval import protocols
 
-    return protocols.score(preds, gt, protocol, progress, **options)
+    return protocols.score(preds, gt, protocol, progress, task, **options)
 
 
 def convert(source: PathLike | Sequence[PathLike], output: PathLike, kind: str | None = None,
@@ -625,3 +627,23 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
     return {"output": str(output), "protocol": proto.name, "images": len(pictures), "tables": len(tables),
             "pictures": [] if pictures_dir is None else [{"path": str(p.path), "title": p.title} for p in pictures],
             "worst_frames": worst, "metrics": result.to_json()}
+
+
+def track(preds: Dataset | PathLike, gt: Dataset | PathLike | None = None, *, notes: list[str] | None = None,
+          **options: Any) -> Dataset:
+    """Give predictions track ids with the tracker of their dataset (:mod:`fpeval.tracking`).
+
+    ``preds``: a path (fpeval .npz, Waymo Objects .bin) or a predictions :class:`Dataset`.
+    ``gt``: optional ground truth whose frames give the vehicle poses and the frames the
+    predictions lack (Waymo). ``options``: the tracker's (Waymo: ``max_age=3``,
+    ``score_thresh=0.75``, ``max_dist={"VEHICLE": 0.8, ...}``). ``notes`` collects remarks.
+    Returns the tracked predictions (``track_id`` per box); write them with
+    :func:`fpeval.dataset.save` or :func:`export`.
+    """
+    from fpeval import tracking
+
+    pred_ds = preds if isinstance(preds, Dataset) else read(preds, kind="pred")
+    gt_ds = None
+    if gt is not None:
+        gt_ds = gt if isinstance(gt, Dataset) else read(gt, kind="gt")
+    return tracking.track(pred_ds, gt=gt_ds, notes=notes, **options)

@@ -54,6 +54,7 @@ COMMAND_MODULES = (
     "pkl_convert",
     "plots",
     "score",
+    "track",
     "warmup",
     "waymo_convert",
 )

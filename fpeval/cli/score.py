@@ -28,9 +28,10 @@ Examples:
   fpeval score preds.bin gt.npz --breakdown range
   fpeval score results_nusc.json gt.npz --details-out details.json
   fpeval score preds.npz gt.npz --breakdown range --plots plots/
+  fpeval score tracks.bin gt.bin                 # object.id present: Waymo tracking (MOTA / MOTP)
 """
 
-_TITLES = {"waymo": "Waymo", "nuscenes": "nuScenes"}
+_TITLES = {"waymo": "Waymo", "nuscenes": "nuScenes", "waymo_tracking": "Waymo tracking"}
 
 
 def _declared() -> dict[str, tuple[OptionSpec, list[str]]]:
@@ -78,6 +79,9 @@ def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspe
             None, "--plots", metavar="DIR", help="Also draw the PR / TP-error curves as PNGs into DIR (needs fpeval[plot]).")),
         inspect.Parameter("protocol", kw, annotation=str | None, default=typer.Option(
             None, "--protocol", metavar="NAME", help=f"Force the protocol ({', '.join(protocols.names())}) instead of detecting it.")),
+        inspect.Parameter("task", kw, annotation=str | None, default=typer.Option(
+            None, "--task", metavar="TASK", help="detection or tracking, for files that can be both (default: predictions with "
+                                                 "track ids, e.g. object.id in a Waymo .bin, are scored as tracking).")),
     ]
     for name, (spec, _owners) in declared.items():
         default = spec.default
@@ -96,6 +100,9 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
     gt: Path = kwargs.pop("gt")
     out = Output(kwargs.pop("json_out"), kwargs.pop("quiet"))
     forced = kwargs.pop("protocol")
+    task = kwargs.pop("task")
+    if task is not None and task not in ("detection", "tracking"):
+        raise typer.BadParameter(f"must be detection or tracking, got '{task}'", param_hint="--task")
     plots: Path | None = kwargs.pop("plots")
     if plots is not None:
         from fpeval.plots.canvas import require_matplotlib
@@ -103,7 +110,7 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
         require_matplotlib("--plots")
     if forced is not None and forced not in protocols.names():
         raise typer.BadParameter(f"unknown protocol '{forced}' (known: {', '.join(protocols.names())})", param_hint="--protocol")
-    proto = protocols.detect(preds, gt, forced)
+    proto = protocols.detect(preds, gt, forced, task)
     given = {name: value for name, value in kwargs.items() if ctx.get_parameter_source(name).name != "DEFAULT"}
     for name in given:
         spec, owners = _DECLARED[name]

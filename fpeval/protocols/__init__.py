@@ -30,12 +30,13 @@ from fpeval.protocols.base import (
 
 __all__ = [
     "COMMON_OPTIONS", "REGISTRY", "OptionSpec", "ReportTable", "ScoreResult", "ScoringProtocol",
-    "detect", "get", "names",
+    "detect", "get", "names", "tasks",
 ]
 
 REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
+    "waymo_tracking": "fpeval.protocols.waymo_tracking:WaymoTrackingProtocol",
 }
 
 
@@ -98,8 +99,8 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
         claimants = [get(name) for name in names() if get(name).claims(Path(source), role)]
-        if len(claimants) == 1:
-            return claimants[0]
+        if claimants and all(set(c.datasets) == set(claimants[0].datasets) for c in claimants):
+            return claimants[0]  # one dataset (its tasks' protocols all read the format): the first
         # several (a framework's prediction pickle): the ground truth's protocol decides
     return None
 
@@ -110,14 +111,43 @@ def _label(source: Source, role: str) -> str:
     return "<predictions>" if role == "pred" else "<ground truth>"
 
 
-def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
-    """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name)."""
+def tasks() -> list[str]:
+    """Every task some protocol scores (``detection``, ``tracking``)."""
+    return sorted({get(name).task for name in names()})
+
+
+def _for_task(proto: ScoringProtocol, preds: Source, task: str | None, label: str) -> ScoringProtocol:
+    """The protocol of ``proto``'s datasets for ``task`` (None: the one the predictions prefer)."""
+    siblings = [get(n) for n in names() if set(get(n).datasets) & set(proto.datasets)]
+    if task is None:
+        for other in siblings:
+            if other is not proto and other.task != proto.task and other.prefers(preds):
+                return other
+        return proto
+    for other in siblings:
+        if other.task == task:
+            return other
+    raise InputError(label, f"no {task} protocol for {', '.join(proto.datasets)} files "
+                            f"(tasks: {', '.join(sorted({s.task for s in siblings}))})")
+
+
+def detect(preds: Source, gt: Source, protocol: str | None = None, task: str | None = None) -> ScoringProtocol:
+    """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name;
+    ``task`` picks the task of the files' dataset, else the predictions decide, e.g. track ids
+    make a Waymo file a tracking submission)."""
+    found = _detect(preds, gt, protocol)
+    if protocol is not None:
+        return found
+    return _for_task(found, preds, task, _label(preds, "pred"))
+
+
+def _detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
     gt_proto = _for_source(gt, "gt")
     pred_proto = _for_source(preds, "pred")
     if protocol is not None:
         forced = get(protocol)
         for side, found, role in ((gt, gt_proto, "gt"), (preds, pred_proto, "pred")):
-            if found is not None and found is not forced:
+            if found is not None and not set(found.datasets) & set(forced.datasets):
                 raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
@@ -134,9 +164,9 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
 
 
 def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
-          **options: Any) -> ScoreResult:
+          task: str | None = None, **options: Any) -> ScoreResult:
     """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`."""
-    proto = detect(preds, gt, protocol)
+    proto = detect(preds, gt, protocol, task)
     try:
         opts = proto.resolve_options(options)
     except ValueError as exc:

@@ -166,6 +166,13 @@ class ScoringProtocol:
     title: ClassVar[str]
     datasets: ClassVar[tuple[str, ...]]
     options: ClassVar[tuple[OptionSpec, ...]] = ()
+    #: what is scored: protocols of one dataset differ by task (``detection``, ``tracking``).
+    task: ClassVar[str] = "detection"
+
+    def prefers(self, preds: Source) -> bool:
+        """Whether predictions of this protocol's datasets are for this task rather than the
+        dataset's first protocol's (e.g. tracking: they carry track ids)."""
+        return False
 
     # ---- inputs -------------------------------------------------------------------------
     def claims(self, path: Path, role: str) -> bool:
