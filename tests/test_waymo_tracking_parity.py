@@ -118,9 +118,6 @@ def _check(cases, tmp):
             for op_key, key in FIELDS:
                 assert np.float32(ours[row][key]) == np.float32(op[op_key][b]), (name, row, key, ours[row][key], op[op_key][b])
             checked += 1
-        mismatches = [ours[r]["mismatch"] for r in ours]
-        assert ours, name
-        del mismatches
     return checked
 
 

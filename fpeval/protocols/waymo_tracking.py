@@ -13,7 +13,14 @@ from typing import Any
 import numpy as np
 
 from fpeval.dataset import Dataset
-from fpeval.protocols.base import OptionSpec, Progress, ReportTable, ScoreResult, Source, per_frame_counts
+from fpeval.protocols.base import (
+    OptionSpec,
+    Progress,
+    ReportTable,
+    ScoreResult,
+    Source,
+    per_frame_counts,
+)
 from fpeval.protocols.waymo import WaymoProtocol
 
 

@@ -8,8 +8,18 @@ Hungarian matcher and config rules (:mod:`fpeval.metrics.waymo`, :mod:`fpeval.me
 """
 
 from fpeval.metrics.waymo_tracking.config import TrackingConfig, load_config
-from fpeval.metrics.waymo_tracking.data import DIFFICULTY_RULES, TrackingInputs, has_track_ids, prepare
-from fpeval.metrics.waymo_tracking.evaluate import TrackingResult, evaluate, evaluate_inputs, to_metrics
+from fpeval.metrics.waymo_tracking.data import (
+           DIFFICULTY_RULES,
+           TrackingInputs,
+           has_track_ids,
+           prepare,
+)
+from fpeval.metrics.waymo_tracking.evaluate import (
+           TrackingResult,
+           evaluate,
+           evaluate_inputs,
+           to_metrics,
+)
 
 __all__ = ["DIFFICULTY_RULES", "TrackingConfig", "TrackingInputs", "TrackingResult", "evaluate", "evaluate_inputs",
            "has_track_ids", "load_config", "prepare", "to_metrics"]

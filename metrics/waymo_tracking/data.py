@@ -200,7 +200,7 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
         g_level = np.where(raw != 0, raw, np.where(pts[g_rows] <= 5, 2, 1)).astype(np.int8)
     nlz = pred.boxes.get("overlap_nlz")
     per_class = {}
-    for c, name in enumerate(cfg.reported_types):
+    for name in cfg.reported_types:
         t = TYPE_NAMES.index(name)
         per_class[name] = {"gt": int((g_keep & (g_type == t)).sum()), "predictions": int((p_keep & (p_type == t)).sum())}
     counts = {

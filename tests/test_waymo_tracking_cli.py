@@ -1,0 +1,88 @@
+"""``fpeval track`` and ``fpeval score`` on Waymo tracks: the object.id round trip and task detection."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fpeval import dataset
+from fpeval.converters.waymo_objects import objects_have_ids, read_objects
+from fpeval.metrics.waymo_tracking import evaluate
+from fpeval.synthetic_tracks import SegmentSpec, synthetic_segments
+from fpeval.tracking import track
+from tests.fuzz_inputs import run
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("waymo-track")
+    gt, det = synthetic_segments(SegmentSpec(segments=2, frames=15, objects=8, seed=5))
+    dataset.save(gt, tmp / "gt.npz")
+    dataset.save(det, tmp / "det.npz")
+    return tmp, gt, det
+
+
+def test_track_to_bin_keeps_ids_and_scores_as_tracking(files, capsys):
+    tmp, gt, det = files
+    code, out, err = run(capsys, "track", tmp / "det.npz", "--gt", tmp / "gt.npz", "-o", tmp / "tracks.bin", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["boxes"] > 0 and doc["tracks"] > 0
+    assert objects_have_ids(tmp / "tracks.bin")
+    back = read_objects([tmp / "tracks.bin"], kind="pred")
+    ours = track(det, gt=gt)
+    assert sorted(back.boxes["track_id"].tolist()) == sorted(ours.boxes["track_id"].tolist())
+    code, out, err = run(capsys, "export", "waymo", tmp / "gt.npz", "-o", tmp / "gt.bin", "-q")
+    assert code == 0, err
+    gt_back = read_objects([tmp / "gt.bin"], kind="gt")
+    assert gt_back.boxes["track_id"].tolist() == gt.boxes["track_id"].tolist()  # GT object.id kept
+    code, out, err = run(capsys, "score", tmp / "tracks.bin", tmp / "gt.bin", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["protocol"] == "waymo_tracking"
+    expected = evaluate(gt, ours).metrics
+    assert doc["metrics"]["VEHICLE"]["LEVEL_2"]["MOTA"] == pytest.approx(expected["VEHICLE"]["LEVEL_2"]["MOTA"], abs=0)
+    code, out, err = run(capsys, "score", tmp / "tracks.bin", tmp / "gt.bin", "--task", "detection", "--json")
+    assert code == 0, err
+    assert json.loads(out)["protocol"] == "waymo"
+
+
+def test_detections_scored_as_detection_unless_asked(files, capsys):
+    tmp, _gt, _det = files
+    code, out, err = run(capsys, "score", tmp / "det.npz", tmp / "gt.npz", "--json")
+    assert code == 0 and json.loads(out)["protocol"] == "waymo"
+    code, out, err = run(capsys, "score", tmp / "det.npz", tmp / "gt.npz", "--task", "tracking")
+    assert code == 1 and "without a track id" in err and "fpeval track" in err
+    code, out, err = run(capsys, "score", tmp / "det.npz", tmp / "gt.npz", "--task", "segmentation")
+    assert code == 2
+
+
+def test_track_report_table(files, capsys, tmp_path):
+    tmp, _gt, _det = files
+    code, _out, err = run(capsys, "track", tmp / "det.npz", "-o", tmp_path / "t.npz")
+    assert code == 0, err
+    t = dataset.load(tmp_path / "t.npz")
+    assert (t.boxes["track_id"] != "").all() and t.meta.extra["tracking"]["tracker"] == "fastpillars_waymo"
+    code, _out, err = run(capsys, "score", tmp_path / "t.npz", tmp / "gt.npz")
+    assert code == 0, err
+    assert "MOTA" in err and "LEVEL_1 = LEVEL_2" in err
+
+
+def test_duplicate_gt_ids_in_a_frame_are_refused(files):
+    _tmp, gt, det = files
+    ids = gt.boxes["track_id"].copy()
+    f = gt.box_frame_index()
+    rows = np.flatnonzero(f == 3)
+    same = rows[gt.label[rows] == gt.label[rows[0]]]
+    if len(same) < 2:
+        pytest.skip("no two boxes of one class in frame 3")
+    ids[same[1]] = ids[same[0]]
+    from dataclasses import replace
+
+    from fpeval.errors import InputError
+
+    bad = replace(gt, boxes={**gt.boxes, "track_id": ids, "num_points": np.full(gt.num_boxes, 50, np.int32)})
+    with pytest.raises(InputError, match="twice in one frame"):
+        evaluate(bad, track(det))
