@@ -28,7 +28,7 @@ Examples:
   fpeval score preds.bin gt.npz --breakdown range
   fpeval score results_nusc.json gt.npz --details-out details.json
   fpeval score preds.npz gt.npz --breakdown range --plots plots/
-  fpeval score tracks.bin gt.bin                 # object.id present: Waymo tracking (MOTA / MOTP)
+  fpeval score tracks.bin gt.bin     # object.id set: Waymo tracking, MOTA / MOTP
 """
 
 _TITLES = {"waymo": "Waymo", "nuscenes": "nuScenes", "waymo_tracking": "Waymo tracking"}

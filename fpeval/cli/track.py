@@ -17,7 +17,7 @@ Waymo Objects .bin (a tracking submission: object.id set).
 
 Examples:
   fpeval track preds.npz --gt gt.npz -o tracks.npz
-  fpeval track preds.bin --gt gt.npz -o tracks.bin --max-age 3 --score-thresh 0.75
+  fpeval track preds.bin --gt gt.npz -o tracks.bin --score-thresh 0.6
   fpeval score tracks.bin gt.bin
 """
 
