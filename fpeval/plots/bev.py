@@ -37,7 +37,8 @@ class FrameScene:
     """What one BEV picture shows, in the ego frame.
 
     gt_boxes: (G, 7) float64 [x, y, z, l, w, h, yaw]; gt_status / gt_level / gt_names (G,);
-    pred_boxes: (P, 7); pred_score / pred_status (P,); points: (N, 3) float64 x, y, z or None.
+    pred_boxes: (P, 7); pred_score / pred_status (P,); points: (N, 3) float64 x, y, z or None;
+    pred_track: (P,) str track ids (drawn beside the boxes) or None.
     """
 
     frame_id: str
@@ -53,6 +54,7 @@ class FrameScene:
     pred_status: np.ndarray
     points: np.ndarray | None
     with_predictions: bool = True
+    pred_track: np.ndarray | None = None  # (P,) str track ids, when the predictions carry them
 
     @property
     def counts(self) -> dict[str, int]:
@@ -93,7 +95,16 @@ def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: 
     return FrameScene(frame_id=match.frame_id, protocol=protocol, cutoff=match.cutoff, rule=match.rule,
                       gt_boxes=_to_ego(gt, match.gt_rows, to_box), gt_status=match.gt_status,
                       gt_level=match.gt_level, gt_names=names, pred_boxes=pred_boxes, pred_score=pred_score,
-                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None)
+                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None,
+                      pred_track=_track_ids(pred, match.pred_rows))
+
+
+def _track_ids(pred: Dataset | None, rows: np.ndarray) -> np.ndarray | None:
+    """(P,) str track ids of ``rows``, or None when the predictions carry none."""
+    if pred is None or "track_id" not in pred.boxes or not len(rows):
+        return None
+    ids = pred.boxes["track_id"][rows]
+    return ids if (ids != "").any() else None
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -181,6 +192,10 @@ def draw_scene(ax: Any, scene: FrameScene, extent: float | None = None, compact:
                 ax.add_collection(PolyCollection(corners[sel], facecolors="none", edgecolors=colours[sel], linewidths=lw,
                                                  linestyles=style, zorder=5))
         ax.add_collection(LineCollection(_heading_ticks(boxes), colors=colours, linewidths=lw, zorder=5))
+        if scene.pred_track is not None and not compact:
+            for (x, y), tid in zip(boxes[:, :2].tolist(), scene.pred_track[shown].tolist(), strict=True):
+                if tid and abs(x) <= extent and abs(y) <= extent:
+                    ax.text(x, y + 1.2 * e, tid, fontsize=7, color="#0d1b2a", ha="center", va="bottom", zorder=7, clip_on=True)
     ax.tick_params(labelsize=7 if compact else 9)
     return extent
 

@@ -248,4 +248,6 @@ def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
         return [nuscenes_pr(details, summary, out / "nuscenes_pr.png"),
                 nuscenes_tp(details, summary, out / "nuscenes_tp.png"),
                 nuscenes_summary(summary, out / "nuscenes_summary.png")]
+    if result.protocol == "waymo_tracking":
+        return []  # one number per class and level: the report's table says it all
     raise ValueError(f"no curve pictures for the {result.protocol} protocol")

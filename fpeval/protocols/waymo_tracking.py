@@ -106,8 +106,11 @@ class WaymoTrackingProtocol(WaymoProtocol):
         title = f"Waymo 3D tracking, OBJECT_TYPE (percent; best-MOTA score cutoff), difficulty '{result.options['tracking_difficulty']}'"
         return [ReportTable(title, columns, tuple(rows))]
 
-    def frame_errors(self, pred, gt, cutoff, options):
-        raise NotImplementedError("the waymo_tracking protocol has no per-frame matching")
+    # ---- per-frame matching (pictures): the detection protocol's, at its default rules ----
+    def frame_errors(self, pred: Dataset, gt: Dataset, cutoff: float, options: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        """Per-frame TP / FP / FN of the boxes as detections (the pictures mark boxes, not tracks)."""
+        return super().frame_errors(pred, gt, cutoff, {"workers": options.get("workers", 0)})
 
-    def match_frames(self, pred, gt, frame_ids, cutoff, options):
-        raise NotImplementedError("the waymo_tracking protocol has no per-frame matching")
+    def match_frames(self, pred: Dataset, gt: Dataset, frame_ids: list[str], cutoff: float,
+                     options: Mapping[str, Any]) -> list:
+        return super().match_frames(pred, gt, frame_ids, cutoff, {"workers": options.get("workers", 0)})

@@ -169,18 +169,18 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
         block = np.sort(block, kind="stable")
         off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
         seq = f_seq[order][box_pos[rows]] if len(rows) else np.zeros(0, np.int64)
-        # Dense ids per sequence: (sequence, id string) -> 0.. in first-seen order.
-        oid = np.empty(len(rows), dtype=np.int64)
+        # Dense ids per sequence: (sequence, id string) -> 0 .. n - 1 (sorted order; any bijection).
         n_ids = np.zeros(len(seq_names), dtype=np.int64)
-        seen: dict[tuple[int, str], int] = {}
-        for i, (s, t) in enumerate(zip(seq.tolist(), ds.boxes["track_id"][rows].tolist(), strict=True)):
-            key = (s, t)
-            v = seen.get(key)
-            if v is None:
-                v = int(n_ids[s])
-                seen[key] = v
-                n_ids[s] += 1
-            oid[i] = v
+        if len(rows):
+            width = len(str(max(len(seq_names) - 1, 0)))
+            keys = np.char.add(np.char.add(np.char.zfill(seq.astype(str), width), "|"), ds.boxes["track_id"][rows].astype(str))
+            uniq, inverse = np.unique(keys, return_inverse=True)
+            first_seq = np.array([int(u[:width]) for u in uniq.tolist()], dtype=np.int64) if len(uniq) else np.zeros(0, np.int64)
+            n_ids = np.bincount(first_seq, minlength=len(seq_names)).astype(np.int64)
+            base = np.concatenate([[0], np.cumsum(n_ids)])[:-1]
+            oid = inverse.reshape(-1).astype(np.int64) - base[seq]
+        else:
+            oid = np.zeros(0, dtype=np.int64)
         return rows, off, oid, n_ids, block
 
     g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type)
