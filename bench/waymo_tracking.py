@@ -34,11 +34,11 @@ ORACLE = Path(os.environ.get("FPEVAL_ORACLE_HOME", Path.home() / ".cache" / "fpe
 FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()"]
 
 
-def write_split(segments: int, frames: int, folder: Path, seed: int = 0) -> tuple[Path, Path]:
+def write_split(segments: int, frames: int, folder: Path, seed: int = 0, objects: int = 12) -> tuple[Path, Path]:
     from fpeval import dataset
     from fpeval.synthetic_tracks import SegmentSpec, synthetic_segments, tracked_predictions
 
-    gt, _det = synthetic_segments(SegmentSpec(segments=segments, frames=frames, objects=12, seed=seed))
+    gt, _det = synthetic_segments(SegmentSpec(segments=segments, frames=frames, objects=objects, seed=seed))
     tracks = tracked_predictions(gt, seed=seed, switch_rate=0.02, fragment_rate=0.02, false_tracks=1.0)
     gt_path, tr_path = folder / f"gt_{segments}x{frames}.npz", folder / f"tracks_{segments}x{frames}.npz"
     dataset.save(gt, gt_path)
@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=200)
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--objects", type=int, default=60, help="objects per segment (about 1/3 alive in a frame)")
     args = ap.parse_args()
     from fpeval import dataset
     from tests.test_waymo_tracking_parity import FIELDS, _op_arrays
@@ -68,9 +69,10 @@ def main() -> None:
         folder = Path(tmp)
         small_gt, small_tr = write_split(2, 10, folder, seed=1)
         run_fpeval(small_tr, small_gt)  # warm-up: numba cache
-        gt_path, tr_path = write_split(args.segments, args.frames, folder)
+        gt_path, tr_path = write_split(args.segments, args.frames, folder, objects=args.objects)
         gt, tr = dataset.load(gt_path), dataset.load(tr_path)
-        print(f"split: {args.segments} segments x {args.frames} frames, {gt.num_boxes} GT, {tr.num_boxes} predictions",
+        print(f"split: {args.segments} segments x {args.frames} frames, {gt.num_boxes} GT ({gt.num_boxes / gt.num_frames:.1f} "
+              f"a frame), {tr.num_boxes} predictions",
               file=sys.stderr)
         times, doc = [], None
         for _ in range(args.repeat):

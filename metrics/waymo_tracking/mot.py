@@ -40,6 +40,64 @@ def _find(parent, a):
 
 
 @njit(cache=True)
+def _components(pa, pb, ga, n_p, n_g, in_sub, used_p, used_g, ep_off, e_g, e_iou, e_w, deg, parent, head, nxt,
+                comp_p, comp_g, pair_g, pair_p, n_pairs, cost, c):
+    """Step 2 for the components with more than one pair: the op's Hungarian per component.
+    Returns the new number of pairs (appended to pair_g / pair_p)."""
+    nn = n_p + n_g
+    for i in range(nn):
+        parent[i] = i
+        head[i] = -1
+    for p in range(pa, pb):
+        if in_sub[p - pa] and not used_p[p - pa]:
+            for e in range(ep_off[p], ep_off[p + 1]):
+                gl = e_g[e] - ga
+                if not used_g[gl]:
+                    ra, rb = _find(parent, p - pa), _find(parent, n_p + gl)
+                    if ra != rb:
+                        parent[ra] = rb
+    for i in range(nn - 1, -1, -1):  # bucket the nodes with edges by component root
+        if deg[i] > 0:
+            r = _find(parent, i)
+            nxt[i] = head[r]
+            head[r] = i
+    for r in range(nn):
+        if head[r] < 0:
+            continue
+        cp, cg = 0, 0
+        i = head[r]
+        while i >= 0:
+            if i < n_p:
+                comp_p[cp] = pa + i
+                cp += 1
+            else:
+                comp_g[cg] = ga + i - n_p
+                cg += 1
+            i = nxt[i]
+        w = np.zeros((cp, cg), dtype=np.int64)
+        iou = np.zeros((cp, cg), dtype=np.float32)
+        for a in range(cp):
+            p = comp_p[a]
+            for e in range(ep_off[p], ep_off[p + 1]):
+                for j in range(cg):
+                    if comp_g[j] == e_g[e]:
+                        w[a, j] = e_w[e]
+                        iou[a, j] = e_iou[e]
+        match = max_weight_matching(w)
+        for a in range(cp):
+            j = match[a]
+            if j >= 0 and w[a, j] > 0:
+                p, g = comp_p[a], comp_g[j]
+                used_p[p - pa] = True
+                used_g[g - ga] = True
+                pair_g[n_pairs] = g
+                pair_p[n_pairs] = p
+                n_pairs += 1
+                cost[c] = cost[c] + 1.0 - np.float64(iou[a, j])
+    return n_pairs
+
+
+@njit(cache=True)
 def _sequence_mot(s, k, n_cls, seq_off, n_gid, n_pid, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz,
                   ep_off, e_g, e_iou, e_w, levels, counts, cost, max_p, max_g):
     """One (sequence, cutoff): counts[c, :] and cost[c] for every class c (buffers sized by the
@@ -56,7 +114,7 @@ def _sequence_mot(s, k, n_cls, seq_off, n_gid, n_pid, g_off, g_oid, g_level, p_o
     used_p = np.zeros(max_p, dtype=np.bool_)
     used_g = np.zeros(max_g, dtype=np.bool_)
     deg = np.zeros(n_nodes, dtype=np.int64)
-    only = np.zeros(n_nodes, dtype=np.int64)
+    only = np.zeros(max_p, dtype=np.int64)
     parent = np.zeros(n_nodes, dtype=np.int64)
     head = np.zeros(n_nodes, dtype=np.int64)
     nxt = np.zeros(n_nodes, dtype=np.int64)
@@ -65,6 +123,8 @@ def _sequence_mot(s, k, n_cls, seq_off, n_gid, n_pid, g_off, g_oid, g_level, p_o
     pair_p = np.empty(cap, dtype=np.int64)
     comp_p = np.empty(max_p + 1, dtype=np.int64)
     comp_g = np.empty(max_g + 1, dtype=np.int64)
+    miss = np.zeros(n_lv, dtype=np.int64)
+    above = np.zeros(n_lv, dtype=np.int64)
     for c in range(n_cls):
         gt_pd[:] = -1
         pd_gt[:] = -1
@@ -77,24 +137,25 @@ def _sequence_mot(s, k, n_cls, seq_off, n_gid, n_pid, g_off, g_oid, g_level, p_o
             n_p, n_g = pb - pa, gb - ga
             if n_p == 0 and n_g == 0:
                 continue
-            for i in range(n_p):
-                in_sub[i] = False
+            n_sub = 0
+            for p in range(pa, pb):  # the subset: score >= cutoff, first of each id
+                i = p - pa
                 used_p[i] = False
-            for j in range(n_g):
-                used_g[j] = False
-            for p in range(pa, pb):
+                in_sub[i] = False
                 if p_kmax[p] >= k:
                     pid = p_oid[p]
                     if pd_stamp[pid] != f:
                         pd_stamp[pid] = f
                         pd_local[pid] = p
-                        in_sub[p - pa] = True
-            for g in range(ga, gb):
-                g_stamp[g_oid[g]] = f
+                        in_sub[i] = True
+                        n_sub += 1
             n_pairs = 0
-            # 1. Mappings of M_{t-1} still valid.
-            for g in range(ga, gb):
-                pid = gt_pd[g_oid[g]]
+            for g in range(ga, gb):  # 1. mappings of M_{t-1} still valid
+                gid = g_oid[g]
+                g_stamp[gid] = f
+                used_g[g - ga] = False
+                deg[n_p + g - ga] = 0
+                pid = gt_pd[gid]
                 if pid >= 0 and pd_stamp[pid] == f:
                     p = pd_local[pid]
                     for e in range(ep_off[p], ep_off[p + 1]):
@@ -107,89 +168,60 @@ def _sequence_mot(s, k, n_cls, seq_off, n_gid, n_pid, g_off, g_oid, g_level, p_o
                             cost[c] = cost[c] + 1.0 - np.float64(e_iou[e])
                             break
             n_kept = n_pairs
-            # 2. The rest: maximum-weight matching per connected component of the can-match graph.
-            nn = n_p + n_g
-            for i in range(nn):
-                deg[i] = 0
-                parent[i] = i
-                head[i] = -1
-            for p in range(pa, pb):
-                if not in_sub[p - pa] or used_p[p - pa]:
-                    continue
-                for e in range(ep_off[p], ep_off[p + 1]):
-                    gl = e_g[e] - ga
-                    if not used_g[gl]:
-                        deg[p - pa] += 1
-                        deg[n_p + gl] += 1
-                        only[p - pa] = e
-                        ra, rb = _find(parent, p - pa), _find(parent, n_p + gl)
-                        if ra != rb:
-                            parent[ra] = rb
-            for i in range(n_p):  # components of one pair: matched directly
-                if deg[i] == 1:
-                    e = only[i]
-                    gl = e_g[e] - ga
-                    if deg[n_p + gl] == 1:
-                        used_p[i] = True
-                        used_g[gl] = True
-                        deg[i] = 0
-                        deg[n_p + gl] = 0
-                        pair_g[n_pairs] = ga + gl
-                        pair_p[n_pairs] = pa + i
-                        n_pairs += 1
-                        cost[c] = cost[c] + 1.0 - np.float64(e_iou[e])
-            for i in range(nn - 1, -1, -1):  # bucket the other nodes by component root
-                if deg[i] > 0:
-                    r = _find(parent, i)
-                    nxt[i] = head[r]
-                    head[r] = i
-            for r in range(nn):
-                if head[r] < 0:
-                    continue
-                cp, cg = 0, 0
-                i = head[r]
-                while i >= 0:
-                    if i < n_p:
-                        comp_p[cp] = pa + i
-                        cp += 1
-                    else:
-                        comp_g[cg] = ga + i - n_p
-                        cg += 1
-                    i = nxt[i]
-                w = np.zeros((cp, cg), dtype=np.int64)
-                iou = np.zeros((cp, cg), dtype=np.float32)
-                for a in range(cp):
-                    p = comp_p[a]
-                    for e in range(ep_off[p], ep_off[p + 1]):
-                        for j in range(cg):
-                            if comp_g[j] == e_g[e]:
-                                w[a, j] = e_w[e]
-                                iou[a, j] = e_iou[e]
-                match = max_weight_matching(w)
-                for a in range(cp):
-                    j = match[a]
-                    if j >= 0 and w[a, j] > 0:
-                        p, g = comp_p[a], comp_g[j]
-                        used_p[p - pa] = True
-                        used_g[g - ga] = True
-                        pair_g[n_pairs] = g
-                        pair_p[n_pairs] = p
-                        n_pairs += 1
-                        cost[c] = cost[c] + 1.0 - np.float64(iou[a, j])
-            # 3. Counts.
-            for p in range(pa, pb):
-                if in_sub[p - pa] and not used_p[p - pa] and not p_nlz[p]:
-                    counts[c, FP] += 1
-            for li in range(n_lv):
-                above = 0
-                for g in range(ga, gb):
-                    if not used_g[g - ga]:
-                        if g_level[g] <= levels[li]:
-                            counts[c, N_FIXED + li] += 1
+            if n_sub > n_kept and n_g > n_kept:  # 2. the rest: maximum-weight matching
+                for p in range(pa, pb):
+                    i = p - pa
+                    deg[i] = 0
+                    if in_sub[i] and not used_p[i]:
+                        for e in range(ep_off[p], ep_off[p + 1]):
+                            gl = e_g[e] - ga
+                            if not used_g[gl]:
+                                deg[i] += 1
+                                deg[n_p + gl] += 1
+                                only[i] = e
+                complex_left = False
+                for i in range(n_p):  # components of one pair: matched directly
+                    if deg[i] == 1:
+                        e = only[i]
+                        gl = e_g[e] - ga
+                        if deg[n_p + gl] == 1:
+                            used_p[i] = True
+                            used_g[gl] = True
+                            deg[i] = 0
+                            deg[n_p + gl] = 0
+                            pair_g[n_pairs] = ga + gl
+                            pair_p[n_pairs] = pa + i
+                            n_pairs += 1
+                            cost[c] = cost[c] + 1.0 - np.float64(e_iou[e])
                         else:
-                            above += 1
-                counts[c, N_FIXED + n_lv + li] += n_g - above
+                            complex_left = True
+                    elif deg[i] > 1:
+                        complex_left = True
+                if complex_left:
+                    n_pairs = _components(pa, pb, ga, n_p, n_g, in_sub, used_p, used_g, ep_off, e_g, e_iou, e_w, deg,
+                                          parent, head, nxt, comp_p, comp_g, pair_g, pair_p, n_pairs, cost, c)
+            # 3. Counts.
+            fp = 0
+            for i in range(n_p):
+                if in_sub[i] and not used_p[i] and not p_nlz[pa + i]:
+                    fp += 1
+            counts[c, FP] += fp
+            for li in range(n_lv):
+                miss[li] = 0
+                above[li] = 0
+            for g in range(ga, gb):
+                if not used_g[g - ga]:
+                    for li in range(n_lv):
+                        if g_level[g] <= levels[li]:
+                            miss[li] += 1
+                        else:
+                            above[li] += 1
+            for li in range(n_lv):
+                counts[c, N_FIXED + li] += miss[li]
+                counts[c, N_FIXED + n_lv + li] += n_g - above[li]
             counts[c, MATCH] += n_pairs
+            if n_pairs == n_kept:
+                continue  # M_t = M_{t-1} on these pairs: nothing changes
             for q in range(n_kept, n_pairs):
                 gid, pid = g_oid[pair_g[q]], p_oid[pair_p[q]]
                 if gt_pd[gid] >= 0 and gt_pd[gid] != pid:
