@@ -92,6 +92,48 @@ def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
     return out
 
 
+def _string_hash(strings: np.ndarray) -> np.ndarray:
+    """(N,) uint64 polynomial hash of fixed-width unicode strings (vectorised over characters)."""
+    arr = np.ascontiguousarray(strings.astype(str) if strings.dtype.kind != "U" else strings)
+    width = arr.dtype.itemsize // 4
+    h = np.zeros(len(arr), dtype=np.uint64)
+    if width == 0 or not len(arr):
+        return h
+    codes = arr.view(np.uint32).reshape(len(arr), width)
+    mult = np.uint64(1_000_003)
+    with np.errstate(over="ignore"):
+        for j in range(width):
+            h = h * mult + codes[:, j].astype(np.uint64)
+    return h
+
+
+def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dense integer ids per sequence: ``(oid (N,) int64 in 0 .. n_ids[s] - 1, n_ids (S,))``.
+
+    Equal (sequence, id string) pairs get equal numbers, different ones different numbers (the
+    strings are hashed, then checked: on a hash collision the strings are sorted instead)."""
+    n = len(ids)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(n_seq, dtype=np.int64)
+    h = _string_hash(ids)
+    order = np.lexsort((h, seq))
+    hs, ss, idv = h[order], seq[order], ids[order]
+    new = np.ones(n, dtype=bool)
+    new[1:] = (hs[1:] != hs[:-1]) | (ss[1:] != ss[:-1])
+    same_key = ~new[1:]
+    if (same_key & (idv[1:] != idv[:-1])).any():  # a collision: fall back to the strings themselves
+        order = np.lexsort((ids.astype(str), seq))
+        ss, idv = seq[order], ids[order]
+        new = np.ones(n, dtype=bool)
+        new[1:] = (idv[1:] != idv[:-1]) | (ss[1:] != ss[:-1])
+    rank = np.cumsum(new) - 1  # global dense number in (sequence, key) order
+    n_ids = np.bincount(ss[new], minlength=n_seq).astype(np.int64)
+    base = np.concatenate([[0], np.cumsum(n_ids)])[:-1]
+    oid = np.empty(n, dtype=np.int64)
+    oid[order] = rank - base[ss]
+    return oid, n_ids
+
+
 def has_track_ids(ds: Dataset) -> bool:
     """Whether a predictions dataset carries track ids (every box a non-empty ``track_id``)."""
     ids = ds.boxes.get("track_id")
@@ -169,18 +211,7 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
         block = np.sort(block, kind="stable")
         off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
         seq = f_seq[order][box_pos[rows]] if len(rows) else np.zeros(0, np.int64)
-        # Dense ids per sequence: (sequence, id string) -> 0 .. n - 1 (sorted order; any bijection).
-        n_ids = np.zeros(len(seq_names), dtype=np.int64)
-        if len(rows):
-            width = len(str(max(len(seq_names) - 1, 0)))
-            keys = np.char.add(np.char.add(np.char.zfill(seq.astype(str), width), "|"), ds.boxes["track_id"][rows].astype(str))
-            uniq, inverse = np.unique(keys, return_inverse=True)
-            first_seq = np.array([int(u[:width]) for u in uniq.tolist()], dtype=np.int64) if len(uniq) else np.zeros(0, np.int64)
-            n_ids = np.bincount(first_seq, minlength=len(seq_names)).astype(np.int64)
-            base = np.concatenate([[0], np.cumsum(n_ids)])[:-1]
-            oid = inverse.reshape(-1).astype(np.int64) - base[seq]
-        else:
-            oid = np.zeros(0, dtype=np.int64)
+        oid, n_ids = dense_ids(seq, ds.boxes["track_id"][rows], len(seq_names))
         return rows, off, oid, n_ids, block
 
     g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type)
