@@ -1,0 +1,103 @@
+"""The Waymo tracking metric's kernel against its plain-Python twin, and the metric's own rules.
+
+The twin (tests/waymo_mot_twin.py, written from mot.cc) runs one MOT per sequence, class, cutoff
+and level on the prepared inputs; every per-cutoff measurement must equal the numba kernel's.
+Small frames keep the twin's exhaustive matching cheap; both difficulty rules are exercised (the
+'detection' one is beyond the op: only the twin checks it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fpeval.metrics.waymo_tracking import evaluate_inputs, load_config, prepare, to_metrics
+from fpeval.metrics.waymo_tracking.data import dense_ids
+from fpeval.metrics.waymo_tracking.evaluate import _edges
+from fpeval.synthetic_tracks import SegmentSpec, synthetic_segments, tracked_predictions
+from tests.waymo_mot_twin import mot_sequence
+
+
+def _twin_measurements(inputs, cfg):
+    ep_off, e_g, e_iou, e_w = _edges(inputs, cfg, 0)
+    edge = {}
+    for p in range(len(inputs.p_box)):
+        for e in range(ep_off[p], ep_off[p + 1]):
+            edge[(p, int(e_g[e]))] = (int(e_w[e]), float(e_iou[e]))
+    cutoffs = cfg.score_cutoffs()
+    n_cls = inputs.n_classes
+    out = {}
+    for c, name in enumerate(cfg.reported_types):
+        for level in cfg.levels:
+            fields = {k: np.zeros(len(cutoffs), dtype=np.float64) for k in
+                      ("num_misses", "num_fps", "num_mismatches", "num_matches", "num_objects_gt", "matching_cost")}
+            for k, cut in enumerate(cutoffs):
+                for s in range(len(inputs.seq_names)):
+                    frames = []
+                    for f in range(inputs.seq_off[s], inputs.seq_off[s + 1]):
+                        b = f * n_cls + c
+                        gts = [(g, f"g{inputs.g_oid[g]}", int(inputs.g_level[g])) for g in range(inputs.g_off[b], inputs.g_off[b + 1])]
+                        pds = [(p, f"p{inputs.p_oid[p]}", bool(inputs.p_nlz[p])) for p in range(inputs.p_off[b], inputs.p_off[b + 1])
+                               if inputs.p_score[p] >= cut]
+                        frames.append((gts, pds))
+                    m = mot_sequence(frames, level, lambda p, g: (p, g) in edge, lambda p, g: edge[(p, g)][0],
+                                     lambda p, g: edge[(p, g)][1])
+                    for key, v in m.items():
+                        fields[key][k] += v
+            out[(name, level)] = fields
+    return out
+
+
+@pytest.mark.parametrize("seed,rule", [(0, "op"), (1, "official"), (2, "official")])
+def test_kernel_equals_the_twin(seed, rule):
+    gt, _ = synthetic_segments(SegmentSpec(segments=2, frames=12, objects=5, zero_point_rate=0.1, seed=seed))
+    diff = gt.boxes["difficulty"].copy()
+    diff[::3] = 2
+    from dataclasses import replace
+
+    gt = replace(gt, boxes={**gt.boxes, "difficulty": diff})
+    tp = tracked_predictions(gt, seed=seed, switch_rate=0.2, fragment_rate=0.1, false_tracks=1.0, noise=0.2)
+    ids = tp.boxes["track_id"].copy()
+    ids[::7] = ids[0]  # duplicate ids in some frames: the first one of the subset counts
+    nlz = np.zeros(tp.num_boxes, bool)
+    nlz[::6] = True
+    tp = replace(tp, boxes={**tp.boxes, "track_id": ids, "overlap_nlz": nlz})
+    cfg = load_config()
+    inputs = prepare(gt, tp, cfg, difficulty_rule=rule)
+    ours = evaluate_inputs(inputs, cfg).measurements
+    twin = _twin_measurements(inputs, cfg)
+    levels_differ = False
+    for (name, level), fields in twin.items():
+        mine = ours[name][f"LEVEL_{level}"]
+        for key, values in fields.items():
+            np.testing.assert_array_equal(np.asarray(mine[key], dtype=np.float64), values, err_msg=f"{name} L{level} {key}")
+        levels_differ |= rule == "official" and not np.array_equal(ours[name]["LEVEL_1"]["num_misses"], ours[name]["LEVEL_2"]["num_misses"])
+    assert rule == "op" or levels_differ
+    assert sum(f["num_mismatches"].sum() for f in twin.values()) > 0
+
+
+def test_to_metrics_rules():
+    cut = np.array([0.0, 0.5, 1.0], dtype=np.float32)
+    base = {"num_misses": np.array([2, 2, 10]), "num_fps": np.array([3, 1, 0]), "num_mismatches": np.array([0, 0, 0]),
+            "num_matches": np.array([8, 8, 0]), "num_objects_gt": np.array([10, 10, 10]),
+            "matching_cost": np.array([1.0, 2.0, 0.0])}
+    m = to_metrics(base, cut)
+    assert m["score_cutoff"] == 0.5 and m["MOTA"] == pytest.approx(0.7, abs=1e-7) and m["MOTP"] == 0.25
+    tie = dict(base, num_fps=np.array([1, 1, 0]))
+    assert to_metrics(tie, cut)["score_cutoff"] == 0.0  # the lower cutoff wins a tie
+    bad = dict(base, num_fps=np.array([30, 30, 30]))
+    assert to_metrics(bad, cut) == {"MOTA": 0.0, "MOTP": 0.0, "miss": 0.0, "mismatch": 0.0, "fp": 0.0, "score_cutoff": 0.0}
+    none = dict(base, num_objects_gt=np.array([0, 0, 0]))
+    assert to_metrics(none, cut)["MOTA"] == 0.0
+
+
+def test_dense_ids_survive_a_hash_collision(monkeypatch):
+    from fpeval.metrics.waymo_tracking import data
+
+    seq = np.array([0, 0, 1, 1, 0])
+    ids = np.array(["a", "b", "a", "a", "a"])
+    oid, n = dense_ids(seq, ids, 2)
+    assert n.tolist() == [2, 1] and oid[0] == oid[4] != oid[1] and oid[2] == oid[3]
+    monkeypatch.setattr(data, "_string_hash", lambda s: np.zeros(len(s), dtype=np.uint64))
+    oid2, n2 = dense_ids(seq, ids, 2)
+    assert n2.tolist() == [2, 1] and oid2[0] == oid2[4] != oid2[1] and oid2[2] == oid2[3]
