@@ -155,6 +155,43 @@ def export(preds: Dataset | PathLike, output: PathLike, *, gt: Dataset | PathLik
     raise InputError(name, f"no official format for dataset '{ds.meta.dataset}'", field="meta.dataset")
 
 
+def track(
+    preds: Dataset | PathLike,
+    *,
+    gt: Dataset | PathLike | None = None,
+    output: PathLike | None = None,
+    notes: list[str] | None = None,
+    **options: Any,
+) -> Dataset:
+    """Give every prediction a ``track_id`` with the official tracker of its dataset.
+
+    ``preds``: a predictions :class:`Dataset` or a file :func:`read` reads (an fpeval .npz, a
+    Waymo Objects .bin). ``gt``: the split's ground truth: Waymo vehicle poses and the frames the
+    predictions lack. ``options`` are the tracker's (Waymo: ``max_age=3``, ``score_thresh=0.75``,
+    ``max_dist={"VEHICLE": 0.8, ...}``); one it does not take is a ``TypeError``. ``output``: also
+    write the tracks (.npz, or a Waymo .bin: a tracking submission). ``notes`` collects remarks.
+    """
+    from fpeval import tracking
+
+    gt_ds = None
+    if gt is not None:
+        gt_ds = gt if isinstance(gt, Dataset) else read(gt, kind="gt")
+    if isinstance(preds, Dataset):
+        ds, name = preds, preds.meta.source or "<predictions>"
+    else:
+        ds, name = read(preds, kind="pred"), str(preds)
+    run = tracking.TrackingRun()
+    out = tracking.run(ds, source=name, gt=gt_ds, run=run, **options)
+    if notes is not None:
+        notes.extend(run.notes)
+    if output is not None:
+        if Path(output).suffix.lower() == ".bin":
+            export(out, output)
+        else:
+            dataset.save(out, output)
+    return out
+
+
 def infer(
     weights: PathLike,
     *,
@@ -627,23 +664,3 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
     return {"output": str(output), "protocol": proto.name, "images": len(pictures), "tables": len(tables),
             "pictures": [] if pictures_dir is None else [{"path": str(p.path), "title": p.title} for p in pictures],
             "worst_frames": worst, "metrics": result.to_json()}
-
-
-def track(preds: Dataset | PathLike, gt: Dataset | PathLike | None = None, *, notes: list[str] | None = None,
-          **options: Any) -> Dataset:
-    """Give predictions track ids with the tracker of their dataset (:mod:`fpeval.tracking`).
-
-    ``preds``: a path (fpeval .npz, Waymo Objects .bin) or a predictions :class:`Dataset`.
-    ``gt``: optional ground truth whose frames give the vehicle poses and the frames the
-    predictions lack (Waymo). ``options``: the tracker's (Waymo: ``max_age=3``,
-    ``score_thresh=0.75``, ``max_dist={"VEHICLE": 0.8, ...}``). ``notes`` collects remarks.
-    Returns the tracked predictions (``track_id`` per box); write them with
-    :func:`fpeval.dataset.save` or :func:`export`.
-    """
-    from fpeval import tracking
-
-    pred_ds = preds if isinstance(preds, Dataset) else read(preds, kind="pred")
-    gt_ds = None
-    if gt is not None:
-        gt_ds = gt if isinstance(gt, Dataset) else read(gt, kind="gt")
-    return tracking.track(pred_ds, gt=gt_ds, notes=notes, **options)

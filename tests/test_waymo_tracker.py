@@ -13,7 +13,8 @@ import pytest
 from fpeval.dataset import Meta, make_dataset
 from fpeval.errors import InputError
 from fpeval.synthetic_tracks import WAYMO_CLASS_NAMES, SegmentSpec, synthetic_segments
-from fpeval.tracking import track
+from fpeval.tracking import TrackingRun
+from fpeval.tracking.waymo import track
 from tests.waymo_tracker_twin import twin_track
 
 V, P, C = 0, 1, 3  # label indices of VEHICLE, PEDESTRIAN, CYCLIST in Waymo files
@@ -216,18 +217,29 @@ def test_poses_come_from_the_ground_truth_when_the_predictions_have_none():
     bare = replace(det, frames={**det.frames, "ego_pose": np.broadcast_to(np.eye(4), (det.num_frames, 4, 4)).copy()})
     got, _ = _ours(bare, gt=gt)
     assert got == _twin(bare, poses=poses)
-    notes: list[str] = []
-    track(bare, notes=notes)
-    assert any("no vehicle poses" in n for n in notes)
+    run = TrackingRun()
+    track(bare, run=run)
+    assert any("no vehicle poses" in n for n in run.notes)
 
 
 def test_unknown_velocity_is_zero_and_said():
     ds = _frames([[(0, 0, np.nan, np.nan, V, 0.9)], [(0.1, 0, np.nan, np.nan, V, 0.9)]])
-    notes: list[str] = []
-    out = track(ds, notes=notes)
+    run = TrackingRun()
+    out = track(ds, run=run)
     assert out.boxes["track_id"].tolist() == ["1", "1"]
-    assert any("without a velocity" in n for n in notes)
-    assert out.meta.extra["tracking"]["notes"] == notes
+    assert any("without a velocity" in n for n in run.notes)
+    assert out.meta.extra["tracking"]["notes"] == run.notes
+    assert (run.scenes, run.frames, run.tracks) == (1, 2, 1)
+
+
+def test_dispatch_through_the_registry():
+    from fpeval import tracking
+
+    ds = _frames([[(0, 0, 0, 0, V, 0.9)], [(0.1, 0, 0, 0, V, 0.9)]])
+    out = tracking.run(ds, max_age=2)
+    assert out.boxes["track_id"].tolist() == ["1", "1"]
+    with pytest.raises(TypeError, match="hungarian"):
+        tracking.run(ds, hungarian=True)
 
 
 def test_bad_options_and_inputs():

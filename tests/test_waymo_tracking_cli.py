@@ -11,7 +11,7 @@ from fpeval import dataset
 from fpeval.converters.waymo_objects import objects_have_ids, read_objects
 from fpeval.metrics.waymo_tracking import evaluate
 from fpeval.synthetic_tracks import SegmentSpec, synthetic_segments
-from fpeval.tracking import track
+from fpeval.tracking.waymo import track
 from tests.fuzz_inputs import run
 
 

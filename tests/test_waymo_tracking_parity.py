@@ -19,7 +19,7 @@ import pytest
 from fpeval.dataset import concatenate
 from fpeval.metrics.waymo_tracking import evaluate
 from fpeval.synthetic_tracks import SegmentSpec, synthetic_segments, tracked_predictions
-from fpeval.tracking import track
+from fpeval.tracking.waymo import track
 from tests.oracles import run_oracle
 
 pytestmark = pytest.mark.oracle

@@ -1,4 +1,8 @@
-"""``fpeval track PREDS -o TRACKS``: give detections track ids with their dataset's tracker."""
+"""``fpeval track PREDS -o TRACKS``: give detections track ids with their dataset's tracker.
+
+The tracker is the one of the predictions' dataset (:data:`fpeval.tracking.TRACKERS`); a flag the
+tracker does not take is a usage error naming it.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +11,13 @@ from pathlib import Path
 import typer
 
 from fpeval.cli.app import app
-from fpeval.cli.common import Output, require_output
+from fpeval.cli.common import Output
 
-HELP = """Track PREDS (detections) with the official tracker of their dataset; write them with track ids.
+HELP = """Give every prediction a track id with the official tracker of its dataset.
 
-Waymo: the FastPillars / CenterPoint tracker (greedy centre distance in the global frame,
-velocity-compensated; ids per segment). The output's suffix decides its format: .npz, or a
-Waymo Objects .bin (a tracking submission: object.id set).
+Waymo: FastPillars' / CenterPoint's tools/waymo_tracking (greedy centre distance in the global
+frame, velocity-compensated; ids per segment). The output's suffix decides its format: .npz, or
+a Waymo Objects .bin (a tracking submission: object.id set).
 
 Examples:
   fpeval track preds.npz --gt gt.npz -o tracks.npz
@@ -35,36 +39,39 @@ def _max_dist(values: list[str]) -> dict[str, float]:
     return out
 
 
-@app.command("track", help=HELP)
-def track_cmd(
-    preds: Path = typer.Argument(..., help="Detections: fpeval .npz or Waymo Objects .bin."),
-    output: Path | None = typer.Option(None, "--output", "-o", help="Where to write the tracks (.npz or Waymo .bin)."),
-    gt: Path | None = typer.Option(None, "--gt", help="Ground truth (.npz from the segments): vehicle poses and the frames the detections lack."),
-    max_age: int = typer.Option(3, "--max-age", min=0, help="Frames a track survives unseen (official test.py default)."),
-    score_thresh: float = typer.Option(0.75, "--score-thresh", help="A detection opens a new track above this score."),
+def track(
+    ctx: typer.Context,
+    preds: Path = typer.Argument(..., help="Predictions: fpeval .npz or Waymo Objects .bin."),
+    output: Path = typer.Option(..., "--output", "-o", help="Where to write the tracks (.npz, or a Waymo .bin)."),
+    gt: Path | None = typer.Option(None, "--gt", help="The split's ground truth (Waymo: vehicle poses, frames the predictions lack)."),
+    max_age: int = typer.Option(3, "--max-age", metavar="N", help="Frames an unmatched track is kept (test.py: 3)."),
+    score_thresh: float = typer.Option(0.75, "--score-thresh", metavar="S", help="Waymo: a detection opens a track above this score."),
     max_dist: list[str] = typer.Option([], "--max-dist", metavar="CLASS=M",
-                                       help="Per-class gate in metres (default VEHICLE=0.8 PEDESTRIAN=0.4 CYCLIST=0.6); repeatable."),
+                                       help="Waymo: gate in metres (VEHICLE=0.8 PEDESTRIAN=0.4 CYCLIST=0.6); repeatable."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No summary on stderr."),
 ) -> None:
-    from fpeval import dataset
-    from fpeval.api import track
+    from fpeval import api
 
-    out_path = require_output(output, None)
     out = Output(json_out, quiet)
+    options: dict[str, object] = {}
+    for name, value in (("max_age", max_age), ("score_thresh", score_thresh), ("max_dist", max_dist)):
+        if ctx.get_parameter_source(name).name != "DEFAULT":
+            options[name] = _max_dist(value) if name == "max_dist" else value
     notes: list[str] = []
-    tracks = track(preds, gt, notes=notes, max_age=max_age, score_thresh=score_thresh, max_dist=_max_dist(max_dist))
-    if out_path.suffix.lower() == ".bin":
-        from fpeval.converters.waymo_objects import write_objects
-
-        files = [str(f) for f in write_objects(tracks, out_path, source=str(preds))]
-    else:
-        dataset.save(tracks, out_path)
-        files = [str(out_path)]
-    info = tracks.meta.extra.get("tracking", {})
+    try:
+        tracks = api.track(preds, gt=gt, output=output, notes=notes, **options)
+    except TypeError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    info = tracks.meta.extra.get("tracking", {}) if isinstance(tracks.meta.extra, dict) else {}
     for note in notes:
         out.info(note)
-    out.info(f"{tracks.num_boxes} tracked boxes, {info.get('tracks', 0)} tracks in {tracks.num_frames} frames -> {', '.join(files)}")
+    out.info(f"{tracks.num_boxes} tracked boxes, {info.get('tracks', 0)} tracks in {tracks.num_frames} frames -> {output}")
     if json_out:
-        out.json({"input": str(preds), "files": files, "boxes": tracks.num_boxes, "tracks": info.get("tracks", 0),
-                  "frames": tracks.num_frames, "options": info.get("options", {}), "notes": notes})
+        out.json({"output": str(output), "frames": tracks.num_frames, "boxes": tracks.num_boxes,
+                  "tracker": info.get("tracker"), "tracks": info.get("tracks", 0), "options": info.get("options", {}),
+                  "notes": notes})
+
+
+track.__doc__ = HELP
+app.command(name="track", help=HELP)(track)

@@ -236,22 +236,24 @@ def _poses(preds: Dataset, gt: Dataset | None, source: str | None, notes: list[s
 def track(
     preds: Dataset,
     *,
+    source: str | None = None,
     gt: Dataset | None = None,
+    run: Any = None,
     max_age: int = DEFAULT_MAX_AGE,
     score_thresh: float = DEFAULT_SCORE_THRESH,
     max_dist: dict[str, float] | None = None,
-    notes: list[str] | None = None,
 ) -> Dataset:
     """Track Waymo predictions as the official FastPillars / CenterPoint tracker does.
 
     ``gt``: a ground truth whose frames give the vehicle poses (a ``.bin`` has none) and the
     frames of each segment the predictions lack (empty frames: they end every track).
     ``max_dist``: per-class gate in metres (default VEHICLE 0.8, PEDESTRIAN 0.4, CYCLIST 0.6).
-    ``notes``: remarks for a person are appended to it (also kept in ``meta.extra.tracking``).
+    ``run``: a :class:`fpeval.tracking.TrackingRun` to fill (scenes, frames, tracks, ``notes`` for
+    a person; the notes are also kept in ``meta.extra.tracking``). ``source``: the name for messages.
     Returns the predictions of the tracked classes that the tracker outputs, in its order per
     frame, with ``track_id`` set; frames are those of ``preds``, unchanged.
     """
-    source = preds.meta.source or None
+    source = source or preds.meta.source or None
     if preds.meta.kind != "pred":
         raise InputError(source, f"expected predictions (kind 'pred'), got kind '{preds.meta.kind}'", field="meta.kind")
     if isinstance(max_age, bool) or not isinstance(max_age, (int, np.integer)) or max_age < 0:
@@ -269,7 +271,7 @@ def track(
     if gt is not None and gt.meta.dataset != preds.meta.dataset:
         raise InputError(gt.meta.source or None, f"dataset is '{gt.meta.dataset}', the predictions are '{preds.meta.dataset}'",
                          field="meta.dataset")
-    notes = [] if notes is None else notes
+    notes: list[str] = []
     names = [n.upper() for n in preds.meta.class_names]
     lut = np.array([TRACKED.index(n) if n in TRACKED else -1 for n in names] or [-1], dtype=np.int64)
     cls = lut[preds.label.astype(np.int64)] if preds.num_boxes else np.zeros(0, dtype=np.int64)
@@ -348,8 +350,13 @@ def track(
     boxes["track_id"] = ids_out if len(ids_out) else np.zeros(0, dtype="<U1")
     offsets = np.concatenate([[0], np.cumsum(np.bincount(frame_of, minlength=preds.num_frames))]).astype(np.int64)
     options: dict[str, Any] = {"max_age": int(max_age), "score_thresh": float(score_thresh), "max_dist": dist}
+    n_tracks = len(set(zip(np.asarray(ctx)[:preds.num_frames][frame_of].tolist(), out_id[kept].tolist(), strict=True)))
     extra = dict(preds.meta.extra)
-    extra["tracking"] = {"tracker": "fastpillars_waymo", "options": options, "notes": list(notes),
-                         "tracks": int(len(set(zip(np.asarray(ctx)[:preds.num_frames][frame_of].tolist(), out_id[kept].tolist(), strict=True))))}
+    extra["tracking"] = {"tracker": "fastpillars_waymo", "options": options, "notes": list(notes), "tracks": n_tracks}
+    if run is not None:
+        run.scenes = len(set(ctx))
+        run.frames = preds.num_frames
+        run.tracks = n_tracks
+        run.notes.extend(notes)
     meta = replace(preds.meta, extra=extra)
     return replace(preds, meta=meta, boxes=boxes, frame_offsets=offsets)
