@@ -86,3 +86,37 @@ def test_duplicate_gt_ids_in_a_frame_are_refused(files):
     bad = replace(gt, boxes={**gt.boxes, "track_id": ids, "num_points": np.full(gt.num_boxes, 50, np.int32)})
     with pytest.raises(InputError, match="twice in one frame"):
         evaluate(bad, track(det))
+
+
+@pytest.mark.slow
+def test_infer_track_score_on_a_generated_segment(tmp_path):
+    """The whole chain on generated .tfrecord segments: convert -> infer -> track -> score."""
+    from fpeval.model.config import load_config
+    from fpeval.model.weights_npz import export_fused
+    from tests.test_model_forward import random_fused, run_cli
+    from tests.waymo_lidar_data import make_frame, write_segment
+
+    rng = np.random.default_rng(5)
+    segs = tmp_path / "segs"
+    segs.mkdir()
+    write_segment(segs / "segment-a.tfrecord", [make_frame(rng, "ctx_a", i) for i in range(4)])
+    write_segment(segs / "segment-b.tfrecord", [make_frame(rng, "ctx_b", i) for i in range(3)])
+    cfg = load_config("tiny_waymo")
+    export_fused(tmp_path / "model.npz", random_fused(cfg, seed=3), cfg)
+    steps = [
+        ("convert", "waymo", segs, "-o", tmp_path / "gt.npz", "-q"),
+        ("infer", "--numpy", "--weights", tmp_path / "model.npz", "--dataset", tmp_path / "gt.npz", "--dataroot", segs,
+         "-o", tmp_path / "preds.npz", "-q"),
+        ("track", tmp_path / "preds.npz", "--gt", tmp_path / "gt.npz", "-o", tmp_path / "tracks.bin", "--score-thresh", "0.1", "-q"),
+        ("export", "waymo", tmp_path / "gt.npz", "-o", tmp_path / "gt.bin", "-q"),
+    ]
+    for args in steps:
+        r = run_cli(*args)
+        assert r.returncode == 0, (args[0], r.stderr)
+    gt = dataset.load(tmp_path / "gt.npz")
+    assert (gt.boxes["track_id"] != "").all()  # Label.id kept from the segments
+    r = run_cli("score", tmp_path / "tracks.bin", tmp_path / "gt.bin", "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["protocol"] == "waymo_tracking" and doc["counts"]["sequences"] == 2
+    assert doc["counts"]["predictions"] > 0
