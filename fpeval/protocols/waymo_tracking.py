@@ -64,7 +64,8 @@ class WaymoTrackingProtocol(WaymoProtocol):
         return source_has_track_ids(preds)
 
     def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
-        return []
+        bins = any(isinstance(s, (str, Path)) and Path(s).suffix.lower() == ".bin" for s in (preds, gt))
+        return ["waymo", "waymo_tracking", "waymo_read"] if bins else ["waymo", "waymo_tracking"]
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
         gt_ds = self.load_gt(gt, options)

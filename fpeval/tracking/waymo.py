@@ -44,7 +44,7 @@ DEFAULT_MAX_AGE = 3
 DEFAULT_SCORE_THRESH = 0.75
 
 __all__ = ["DEFAULT_MAX_AGE", "DEFAULT_MAX_DIST", "DEFAULT_SCORE_THRESH", "TRACKED", "frame_order", "greedy_tracks",
-           "global_motion", "track"]
+           "global_motion", "track", "warm_up"]
 
 
 @njit(cache=True)
@@ -147,6 +147,13 @@ def greedy_tracks(det_off: np.ndarray, reset: np.ndarray, det32: np.ndarray, ct:
         cur = nxt
         m = k
     return out_id, rank
+
+
+def warm_up() -> None:
+    """Compile (or load) :func:`greedy_tracks` with the argument types of a real call."""
+    two = np.zeros((1, 2))
+    greedy_tracks(np.array([0, 1], dtype=np.int64), np.ones(1, dtype=bool), two.astype(np.float32), two, two.copy(),
+                  np.zeros(1, dtype=np.int64), np.ones(1), np.ones(1, dtype=np.float32), 3, 0.5)
 
 
 def _frame_keys(ds: Dataset, source: str | None) -> tuple[list[str], np.ndarray]:
