@@ -50,7 +50,7 @@ def _op_arrays(gt, pred):
         "pred_bbox": pred.boxes7().astype(np.float32), "pred_type": (pred.label + 1).astype(np.uint8),
         "pred_score": pred.score.astype(np.float32), "pred_frame_id": p_ts, "pred_sequence_id": p_ctx,
         "pred_object_id": ids(seq_p), "pred_overlap_nlz": pred.boxes.get("overlap_nlz", np.zeros(pred.num_boxes, bool)),
-        "range": np.array(0),
+        "range": np.array(1),
     }
 
 
@@ -111,7 +111,7 @@ def _check(cases, tmp):
     official = json.loads((tmp / "out.json").read_text())
     checked = 0
     for (name, gt, pred), op in zip(cases, official, strict=True):
-        ours = evaluate(gt, pred).op_rows()
+        ours = evaluate(gt, pred, breakdown="range").op_rows()
         for b, row in enumerate(op["names"]):
             if "SIGN" in row:
                 continue
@@ -121,14 +121,31 @@ def _check(cases, tmp):
     return checked
 
 
+def test_the_ops_own_fake_data(tmp_path):
+    """The op's tools/fake_ground_truths.bin and fake_predictions.bin (not shipped: point
+    WAYMO_OD_TOOLS at waymo_open_dataset/metrics/tools of a 1.6.7 source tree). Predictions there
+    reuse GT ids, several in one frame: the duplicate rule is exercised."""
+    import os
+    from pathlib import Path
+
+    from fpeval.converters.waymo_objects import read_objects
+
+    tools = Path(os.environ.get("WAYMO_OD_TOOLS", "/nonexistent"))
+    if not (tools / "fake_predictions.bin").is_file():
+        pytest.skip("WAYMO_OD_TOOLS does not point at the op's metrics/tools folder")
+    gt = read_objects([tools / "fake_ground_truths.bin"], kind="gt")
+    pred = read_objects([tools / "fake_predictions.bin"], kind="pred")
+    assert _check([("op fake data", gt, pred)], tmp_path) == 24
+
+
 def test_quick_parity_with_the_op(tmp_path):
-    assert _check(quick_cases(), tmp_path) == 12
+    assert _check(quick_cases(), tmp_path) == 2 * 24  # 3 classes x 2 levels, OBJECT_TYPE and 3 RANGE shards
 
 
 @pytest.mark.slow
 def test_parity_sweep_with_the_op(tmp_path):
     cases = sweep_cases()
-    assert _check(cases, tmp_path) == 6 * len(cases)
+    assert _check(cases, tmp_path) == 24 * len(cases)
     # The sweep really exercises the rules: mismatches, misses and FPs are not all zero.
     results = [evaluate(gt, pred).metrics for _n, gt, pred in cases]
     assert any(r[c]["LEVEL_2"]["mismatch"] > 0 for r in results for c in r)

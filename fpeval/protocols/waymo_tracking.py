@@ -52,6 +52,8 @@ class WaymoTrackingProtocol(WaymoProtocol):
     task = "tracking"
     datasets = ("waymo",)
     options = (
+        OptionSpec("breakdown", str, "none", "Also report the official range shards [0,30), [30,50), [50,inf).",
+                   choices=("none", "range")),
         OptionSpec("tracking_difficulty", str, "op",
                    "'op': no tracking difficulty, as the op sets none (every GT counts at LEVEL_1 and LEVEL_2); "
                    "'detection': the GT's detection level (label, else <= 5 points is LEVEL_2) as its tracking level "
@@ -78,8 +80,8 @@ class WaymoTrackingProtocol(WaymoProtocol):
         cfg = load_config(options["config"])
         rule = "op" if options["tracking_difficulty"] == "op" else "official"
         result = evaluate(gt, pred, cfg, difficulty_rule=rule, workers=options["workers"],
-                          gt_path=sources[1], pred_path=sources[0])
-        result.options = {"tracking_difficulty": options["tracking_difficulty"]}
+                          gt_path=sources[1], pred_path=sources[0], breakdown=options["breakdown"])
+        result.options = {"tracking_difficulty": options["tracking_difficulty"], "breakdown": options["breakdown"]}
         notes = []
         if options["tracking_difficulty"] == "op":
             notes.append("LEVEL_1 = LEVEL_2: the op sets no tracking difficulty, so every GT box counts at both levels "
@@ -94,18 +96,23 @@ class WaymoTrackingProtocol(WaymoProtocol):
         return []
 
     def report(self, result: ScoreResult) -> list[ReportTable]:
-        doc = result.metrics["metrics"]
         columns = ("class", "level", "MOTA", "MOTP", "miss", "mismatch", "FP", "cutoff")
-        rows = []
-        for cls, levels in doc.items():
-            for lv, m in levels.items():
-                rows.append((cls, lv, *(f"{100 * m[k]:.2f}" for k in ("MOTA", "MOTP", "miss", "mismatch", "fp")),
-                             f"{m['score_cutoff']:.2f}"))
+
+        def table(title: str, doc: Mapping[str, Any]) -> ReportTable:
+            rows = []
+            for cls, levels in doc.items():
+                for lv, m in levels.items():
+                    rows.append((cls, lv, *(f"{100 * m[k]:.2f}" for k in ("MOTA", "MOTP", "miss", "mismatch", "fp")),
+                                 f"{m['score_cutoff']:.2f}"))
+            return ReportTable(title, columns, tuple(rows))
+
         c = result.metrics["counts"]
         result.notes.append(f"{c['sequences']} sequences, {c['frames']} frames, {c['gt_boxes']} GT boxes, "
                             f"{c['predictions']} predictions")
         title = f"Waymo 3D tracking, OBJECT_TYPE (percent; best-MOTA score cutoff), difficulty '{result.options['tracking_difficulty']}'"
-        return [ReportTable(title, columns, tuple(rows))]
+        tables = [table(title, result.metrics["metrics"])]
+        tables += [table(f"Waymo 3D tracking, {name}", t) for name, t in result.metrics["breakdowns"].items()]
+        return tables
 
     # ---- per-frame matching (pictures): the detection protocol's, at its default rules ----
     def frame_errors(self, pred: Dataset, gt: Dataset, cutoff: float, options: Mapping[str, Any]) -> dict[str, np.ndarray]:

@@ -19,6 +19,9 @@ from fpeval.errors import InputError
 from fpeval.metrics.waymo_tracking.config import TYPE_NAMES, TrackingConfig, load_config
 
 DIFFICULTY_RULES = ("op", "official")
+BREAKDOWNS = ("none", "range")
+RANGE_EDGES_M = (30.0, 50.0)  # the op's BreakdownGeneratorRange (3D distance of the box centre)
+RANGE_SHARDS = ("[0, 30)", "[30, 50)", "[50, +inf)")
 
 
 @dataclass
@@ -140,20 +143,34 @@ def has_track_ids(ds: Dataset) -> bool:
     return ids is not None and ds.num_boxes > 0 and bool((ids != "").all())
 
 
+def _range_bin(ds: Dataset) -> np.ndarray:
+    """(N,) int64 range shard of every box: 0 below 30 m, 1 below 50 m, else 2 (double, as Hypot3)."""
+    c = ds.center.astype(np.float32).astype(np.float64)
+    r = np.sqrt(c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2])
+    return np.where(r < RANGE_EDGES_M[0], 0, np.where(r < RANGE_EDGES_M[1], 1, 2)).astype(np.int64)
+
+
 def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, difficulty_rule: str = "op",
-            gt_path: str | None = None, pred_path: str | None = None) -> TrackingInputs:
-    """Check two fpeval datasets and turn them into :class:`TrackingInputs` (InputError if bad)."""
+            gt_path: str | None = None, pred_path: str | None = None, breakdown: str = "none") -> TrackingInputs:
+    """Check two fpeval datasets and turn them into :class:`TrackingInputs` (InputError if bad).
+
+    ``breakdown="range"``: the shards are (class, range) pairs, ``3 * class + range bin``, each
+    box in the shard of its own centre's distance (the op's RANGE generator), GT and predictions
+    independently."""
     cfg = config or load_config()
     if difficulty_rule not in DIFFICULTY_RULES:
         raise ValueError(f"difficulty_rule must be one of {DIFFICULTY_RULES}")
+    if breakdown not in BREAKDOWNS:
+        raise ValueError(f"breakdown must be one of {BREAKDOWNS}")
     if gt.meta.kind != "gt":
         raise InputError(gt_path, f"expected ground truth (kind 'gt'), got kind '{gt.meta.kind}'", field="meta.kind")
     if pred.meta.kind != "pred":
         raise InputError(pred_path, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}'", field="meta.kind")
     reported = cfg.reported_type_ids()
-    n_cls = len(reported)
+    n_types = len(reported)
+    n_cls = n_types * (3 if breakdown == "range" else 1)
     cls_of_type = np.full(len(TYPE_NAMES), -1, dtype=np.int64)
-    cls_of_type[reported] = np.arange(n_cls)
+    cls_of_type[reported] = np.arange(n_types)
 
     g_type = _types(gt, gt_path)
     p_type = _types(pred, pred_path)
@@ -206,7 +223,10 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
         fpos = pos[np.array([index[f] for f in ds.frame_id.tolist()], dtype=np.int64)] if ds.num_frames else np.zeros(0, np.int64)
         box_pos = np.repeat(fpos, np.diff(ds.frame_offsets))
         rows = np.flatnonzero(keep)
-        block = box_pos[rows] * n_cls + cls_of_type[types[rows]]
+        shard = cls_of_type[types[rows]]
+        if breakdown == "range":
+            shard = 3 * shard + _range_bin(ds)[rows]
+        block = box_pos[rows] * n_cls + shard
         rows = rows[np.argsort(block, kind="stable")]
         block = np.sort(block, kind="stable")
         off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)

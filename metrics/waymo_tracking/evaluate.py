@@ -16,7 +16,7 @@ import numpy as np
 
 from fpeval.dataset import Dataset
 from fpeval.metrics.waymo_tracking.config import TYPE_NAMES, TrackingConfig, load_config
-from fpeval.metrics.waymo_tracking.data import TrackingInputs, prepare
+from fpeval.metrics.waymo_tracking.data import RANGE_SHARDS, TrackingInputs, prepare
 from fpeval.metrics.waymo_tracking.mot import FP, MATCH, MISMATCH, N_FIXED, mot_counts
 
 METRICS = ("MOTA", "MOTP", "miss", "mismatch", "fp", "score_cutoff")
@@ -37,13 +37,20 @@ class TrackingResult:
     score_cutoffs: np.ndarray
     counts: dict[str, Any] = field(default_factory=dict)
     options: dict[str, Any] = field(default_factory=dict)
+    breakdowns: dict[str, dict[str, dict[str, dict[str, float]]]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return {"protocol": "waymo_tracking", "metrics": self.metrics, "counts": self.counts}
+        return {"protocol": "waymo_tracking", "metrics": self.metrics, "breakdowns": self.breakdowns, "counts": self.counts}
 
     def op_rows(self) -> dict[str, dict[str, float]]:
-        """``{OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1: {...}, ...}``: the op's breakdown names."""
-        return {f"OBJECT_TYPE_TYPE_{cls}_{lv}": v for cls, levels in self.metrics.items() for lv, v in levels.items()}
+        """``{OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1: {...}, RANGE_TYPE_VEHICLE_[0, 30)_LEVEL_1: ...}``:
+        the op's breakdown names."""
+        rows = {f"OBJECT_TYPE_TYPE_{cls}_{lv}": v for cls, levels in self.metrics.items() for lv, v in levels.items()}
+        for shard, table in self.breakdowns.items():
+            for cls, levels in table.items():
+                for lv, v in levels.items():
+                    rows[f"RANGE_TYPE_{cls}_{shard.removeprefix('RANGE_')}_{lv}"] = v
+        return rows
 
 
 def to_metrics(m: dict[str, np.ndarray], cutoffs: np.ndarray) -> dict[str, float]:
@@ -117,27 +124,40 @@ def evaluate_inputs(inputs: TrackingInputs, config: TrackingConfig | None = None
     for s in range(cost.shape[0]):  # merged in sequence order, as the op (exact with thresholds >= 0.5)
         cost_total += cost[s]
     n_lv = len(levels)
+    per_range = inputs.n_classes != len(cfg.reported_types)
     metrics: dict[str, dict[str, dict[str, float]]] = {}
     measurements: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-    for c, name in enumerate(cfg.reported_types):
-        metrics[name] = {}
-        measurements[name] = {}
+    for c in range(inputs.n_classes):
+        name = cfg.reported_types[c // 3] if per_range else cfg.reported_types[c]
+        key = f"{name}|{RANGE_SHARDS[c % 3]}" if per_range else name
+        metrics[key] = {}
+        measurements[key] = {}
         for li, lv in enumerate(cfg.levels):
             m = {"num_misses": total[c, :, N_FIXED + li], "num_fps": total[c, :, FP],
                  "num_mismatches": total[c, :, MISMATCH], "num_matches": total[c, :, MATCH],
                  "num_objects_gt": total[c, :, N_FIXED + n_lv + li], "matching_cost": cost_total[c]}
-            measurements[name][f"LEVEL_{lv}"] = m
-            metrics[name][f"LEVEL_{lv}"] = to_metrics(m, cutoffs)
+            measurements[key][f"LEVEL_{lv}"] = m
+            metrics[key][f"LEVEL_{lv}"] = to_metrics(m, cutoffs)
     return TrackingResult(metrics=metrics, measurements=measurements, score_cutoffs=cutoffs, counts=dict(inputs.counts))
 
 
 def evaluate(gt: Dataset, pred: Dataset, config: TrackingConfig | str | None = None, difficulty_rule: str = "op",
-             workers: int = 0, gt_path: str | None = None, pred_path: str | None = None) -> TrackingResult:
-    """Waymo tracking metrics of ``pred`` (with ``track_id``) against ``gt`` (with ``track_id``)."""
+             workers: int = 0, gt_path: str | None = None, pred_path: str | None = None,
+             breakdown: str = "none") -> TrackingResult:
+    """Waymo tracking metrics of ``pred`` (with ``track_id``) against ``gt`` (with ``track_id``).
+
+    ``breakdown="range"`` adds the op's RANGE shards (``result.breakdowns``: ``RANGE_[0, 30)`` ->
+    class -> level -> metrics), each a MOT of its own over the boxes of that distance."""
     cfg = config if isinstance(config, TrackingConfig) else load_config(config)
     inputs = prepare(gt, pred, cfg, difficulty_rule, gt_path=gt_path, pred_path=pred_path)
     result = evaluate_inputs(inputs, cfg, workers)
-    result.options = {"difficulty_rule": difficulty_rule}
+    result.options = {"difficulty_rule": difficulty_rule, "breakdown": breakdown}
+    if breakdown == "range":
+        ranged = evaluate_inputs(prepare(gt, pred, cfg, difficulty_rule, gt_path=gt_path, pred_path=pred_path,
+                                         breakdown="range"), cfg, workers)
+        for key, levels in ranged.metrics.items():
+            name, shard = key.split("|")
+            result.breakdowns.setdefault(f"RANGE_{shard}", {})[name] = levels
     return result
 
 
