@@ -120,3 +120,23 @@ def test_infer_track_score_on_a_generated_segment(tmp_path):
     doc = json.loads(r.stdout)
     assert doc["protocol"] == "waymo_tracking" and doc["counts"]["sequences"] == 2
     assert doc["counts"]["predictions"] > 0
+
+
+def test_tracking_difficulty_and_range_options(files, capsys, tmp_path):
+    from dataclasses import replace
+
+    tmp, gt, det = files
+    dataset.save(track(det, gt=gt), tmp_path / "t.npz")
+    diff = gt.boxes["difficulty"].copy()
+    diff[::2] = 2  # labelled LEVEL_2
+    dataset.save(replace(gt, boxes={**gt.boxes, "difficulty": diff}), tmp_path / "gt2.npz")
+    code, out, err = run(capsys, "score", tmp_path / "t.npz", tmp_path / "gt2.npz", "--json", "--tracking-difficulty", "detection",
+                         "--breakdown", "range")
+    assert code == 0, err
+    doc = json.loads(out)
+    lv = doc["metrics"]["VEHICLE"]
+    assert lv["LEVEL_1"] != lv["LEVEL_2"]  # LEVEL_2 GT (<= 5 points) leave LEVEL_1
+    assert set(doc["breakdowns"]) == {"RANGE_[0, 30)", "RANGE_[30, 50)", "RANGE_[50, +inf)"}
+    code, out, err = run(capsys, "score", tmp_path / "t.npz", tmp_path / "gt2.npz", "--json")
+    same = json.loads(out)["metrics"]["VEHICLE"]
+    assert same["LEVEL_1"] == same["LEVEL_2"] and same["LEVEL_2"] == lv["LEVEL_2"]
