@@ -123,6 +123,9 @@ RULES = [
     ("fpeval.engine", "fpeval.protocols", "the engine never imports protocols"),
     ("fpeval.engine", "fpeval.api", "the engine sits below the API"),
     ("fpeval.engine", "fpeval.cli", "the engine sits below the CLI"),
+    *[("fpeval.tracking", t, "trackers are leaf-level: fpeval.dataset and leaves only")
+      for t in ("fpeval.metrics", "fpeval.converters", "fpeval.protocols", "fpeval.model", "fpeval.engine",
+                "fpeval.api", "fpeval.cli", "fpeval.plots")],
 ]
 
 #: Heavy optional packages: imported inside functions only, never at module level.
