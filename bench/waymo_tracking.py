@@ -47,9 +47,15 @@ def write_split(segments: int, frames: int, folder: Path, seed: int = 0, objects
 
 
 def run_fpeval(tracks: Path, gt: Path) -> tuple[float, dict]:
+    """(wall seconds, JSON document) of one ``fpeval score`` process; ``run_fpeval.cpu`` its CPU seconds."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run([*FPEVAL, "score", str(tracks), str(gt), "--json", "--quiet"], capture_output=True, text=True)
     seconds = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    run_fpeval.cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     if proc.returncode:
         raise SystemExit(proc.stderr)
     return seconds, json.loads(proc.stdout)
@@ -74,10 +80,11 @@ def main() -> None:
         print(f"split: {args.segments} segments x {args.frames} frames, {gt.num_boxes} GT ({gt.num_boxes / gt.num_frames:.1f} "
               f"a frame), {tr.num_boxes} predictions",
               file=sys.stderr)
-        times, doc = [], None
+        times, cpus, doc = [], [], None
         for _ in range(args.repeat):
             seconds, doc = run_fpeval(tr_path, gt_path)
             times.append(seconds)
+            cpus.append(run_fpeval.cpu)
         arrays = {"n_cases": np.array(1)} | {f"c0__{k}": v for k, v in _op_arrays(gt, tr).items()}
         np.savez(folder / "cases.npz", **arrays)
         del gt, tr
@@ -89,10 +96,10 @@ def main() -> None:
     agree = all(np.float32(rows[n][key]) == np.float32(op[k][b]) for b, n in enumerate(op["names"]) if n in rows for k, key in FIELDS)
     load = os.getloadavg()
     print(f"fpeval score (whole process): min {min(times):.2f} s, median {statistics.median(times):.2f} s, max {max(times):.2f} s "
-          f"({len(times)} runs)")
+          f"({len(times)} runs); CPU median {statistics.median(cpus):.2f} s")
     print(f"official op tracking_metrics call: {op['op_seconds']:.2f} s wall, {op['op_cpu_seconds']:.2f} s CPU")
     print(f"ratio (op / fpeval median): {op['op_seconds'] / statistics.median(times):.1f}x; "
-          f"(op / fpeval max): {op['op_seconds'] / max(times):.1f}x")
+          f"(op / fpeval max): {op['op_seconds'] / max(times):.1f}x; CPU {op['op_cpu_seconds'] / statistics.median(cpus):.1f}x")
     print(f"outputs identical: {agree}")
     print(f"load average: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
 
