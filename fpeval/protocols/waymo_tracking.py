@@ -70,8 +70,19 @@ class WaymoTrackingProtocol(WaymoProtocol):
         return ["waymo", "waymo_tracking", "waymo_read"] if bins else ["waymo", "waymo_tracking"]
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
-        gt_ds = self.load_gt(gt, options)
-        return self.load_pred(preds, gt_ds, options), gt_ds
+        """Both files at once in threads (decompression releases the GIL) while numba loads the kernels."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from fpeval.metrics.waymo_tracking.evaluate import warm_up
+
+        if not isinstance(preds, (str, Path)) or not isinstance(gt, (str, Path)):
+            gt_ds = self.load_gt(gt, options)
+            return self.load_pred(preds, gt_ds, options), gt_ds
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            gt_future = pool.submit(self.load_gt, gt, options)
+            pred_future = pool.submit(self.load_pred, preds, None, options)
+            warm_up()
+            return pred_future.result(), gt_future.result()
 
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:

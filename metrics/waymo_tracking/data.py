@@ -63,9 +63,11 @@ class TrackingInputs:
 
 def frame_keys(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
     """(context name (F,) str, timestamp (F,) int64) per frame: the frame columns, else the id."""
+    ts = ds.frames["timestamp_us"].astype(np.int64).copy()
+    if "context_name" in ds.frames and bool((ds.frames["context_name"] != "").all()) and bool((ts != 0).all()):
+        return ds.frames["context_name"].astype(str), ts
     ids = ds.frame_id.tolist()
     ctx = ds.frames["context_name"].tolist() if "context_name" in ds.frames else [""] * len(ids)
-    ts = ds.frames["timestamp_us"].astype(np.int64).copy()
     for f, fid in enumerate(ids):
         if ctx[f] and ts[f]:
             continue
@@ -197,30 +199,24 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
     # Frames: the union, by frame id; sequences by context name (sorted, as the op's std::set).
     g_ctx, g_ts = frame_keys(gt)
     p_ctx, p_ts = frame_keys(pred)
-    index: dict[str, int] = {}
-    ctx_l: list[str] = []
-    ts_l: list[int] = []
-    for ids, ctx, ts in ((gt.frame_id.tolist(), g_ctx, g_ts), (pred.frame_id.tolist(), p_ctx, p_ts)):
-        for f, fid in enumerate(ids):
-            if fid not in index:
-                index[fid] = len(index)
-                ctx_l.append(str(ctx[f]))
-                ts_l.append(int(ts[f]))
-    n_frames = len(index)
-    seq_names = sorted(set(ctx_l))
-    seq_of = {s: i for i, s in enumerate(seq_names)}
-    f_seq = np.array([seq_of[c] for c in ctx_l], dtype=np.int64)
-    f_ts = np.array(ts_l, dtype=np.int64)
-    order = np.lexsort((f_ts, f_seq))  # frame position -> union index
+    all_ids = np.concatenate([gt.frame_id.astype(str), pred.frame_id.astype(str)])
+    u_ids, first, inverse = np.unique(all_ids, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    u_ctx = np.concatenate([g_ctx.astype(str), p_ctx.astype(str)])[first] if len(first) else np.zeros(0, dtype="<U1")
+    u_ts = np.concatenate([g_ts, p_ts])[first]
+    n_frames = len(u_ids)
+    seq_names_arr, f_seq = np.unique(u_ctx, return_inverse=True)
+    seq_names = seq_names_arr.tolist()
+    f_seq = f_seq.reshape(-1).astype(np.int64)
+    order = np.lexsort((u_ts, f_seq))  # frame position -> union index
     pos = np.empty(n_frames, dtype=np.int64)
     pos[order] = np.arange(n_frames)
     seq_off = np.concatenate([[0], np.cumsum(np.bincount(f_seq, minlength=len(seq_names)))]).astype(np.int64)
-    frame_ids = [None] * n_frames
-    for fid, u in index.items():
-        frame_ids[pos[u]] = fid
+    frame_ids = u_ids[order].tolist()
+    frame_union = {"gt": inverse[:gt.num_frames], "pred": inverse[gt.num_frames:]}
 
-    def side(ds: Dataset, keep: np.ndarray, types: np.ndarray):
-        fpos = pos[np.array([index[f] for f in ds.frame_id.tolist()], dtype=np.int64)] if ds.num_frames else np.zeros(0, np.int64)
+    def side(ds: Dataset, keep: np.ndarray, types: np.ndarray, role: str):
+        fpos = pos[frame_union[role]]
         box_pos = np.repeat(fpos, np.diff(ds.frame_offsets))
         rows = np.flatnonzero(keep)
         shard = cls_of_type[types[rows]]
@@ -234,8 +230,8 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
         oid, n_ids = dense_ids(seq, ds.boxes["track_id"][rows], len(seq_names))
         return rows, off, oid, n_ids, block
 
-    g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type)
-    p_rows, p_off, p_oid, seq_pids, _ = side(pred, p_keep, p_type)
+    g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type, "gt")
+    p_rows, p_off, p_oid, seq_pids, _ = side(pred, p_keep, p_type, "pred")
     # The op refuses (LOG(FATAL)) two GT with one id in a frame's class shard.
     if len(g_rows) > 1:
         key = g_block * (int(g_oid.max()) + 1) + g_oid

@@ -163,8 +163,14 @@ def evaluate(gt: Dataset, pred: Dataset, config: TrackingConfig | str | None = N
 
 def warm_up() -> None:
     """Load (or compile) the kernels, e.g. in a thread while files are read."""
+    from fpeval.metrics.iou import iou_3d_aligned
+    from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
     from fpeval.metrics.waymo_tracking import mot
 
+    box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]], dtype=np.float32)
+    one = np.zeros(1, dtype=np.int64)
+    candidate_pairs(box.astype(np.float64), one, np.array([0, 1]), box.astype(np.float64), one, np.array([0, 1]), 1)
+    quantized_weight(np.asarray(iou_3d_aligned(box, box), dtype=np.float64).astype(np.float32), 1000000)
     empty = np.zeros(0, dtype=np.int64)
     mot.mot_counts(1, 1, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64),
                    empty, empty, np.zeros(0, bool), np.zeros(1, np.int64), empty, np.zeros(0, np.float32), empty,
