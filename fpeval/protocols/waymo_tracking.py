@@ -63,7 +63,7 @@ class WaymoTrackingProtocol(WaymoProtocol):
     datasets = ("waymo",)  # a bare name: the detection protocol declares the dataset
     file_kinds = ()
     export_options = ()
-    cli_modules = ()
+    cli_modules = ("fpeval.cli.track",)  # its verb is `fpeval track`; `export waymo` writes tracks (object.id)
     pictures = "fpeval.protocols.waymo_tracking:tracking_pictures"
     report_options = {}
     kernels = (
