@@ -27,7 +27,7 @@ from fpeval.protocols.base import BoxStatus, Progress, Source
 PathLike = str | os.PathLike[str]
 
 __all__ = ["Evaluator", "InferRun", "ScoreResult", "convert", "diff", "export", "infer", "infer_run", "plot_curves", "read", "report",
-           "score", "view"]
+           "score", "track", "view"]
 
 #: The default score cutoff of the pictures: predictions below it are left out of a frame view.
 DEFAULT_SCORE_MIN = 0.3
@@ -131,6 +131,7 @@ def score(
     protocol: str | None = None,
     *,
     progress: Progress | None = None,
+    task: str | None = None,
     **options: Any,
 ) -> ScoreResult:
     """Score ``preds`` against ``gt`` with the official metrics of their dataset.
@@ -142,11 +143,12 @@ def score(
     ``options`` are the protocol's own (the CLI's flags with underscores: ``breakdown="range"``,
     ``legacy_ap=True``, ``pr_out="pr.npz"``, ``details_out=...``, ``config=...``, ``workers=2``);
     an option of another protocol is a ``TypeError``. The result's ``metrics`` is the CLI's
-    ``--json`` document.
+    ``--json`` document. ``task``: ``"detection"`` or ``"tracking"`` for a file that can be
+    both (default: predictions with track ids are scored as tracking).
     """
     from fpeval import protocols
 
-    return protocols.score(preds, gt, protocol, progress, **options)
+    return protocols.score(preds, gt, protocol, progress, task, **options)
 
 
 class Evaluator:
@@ -266,25 +268,33 @@ def track(
     """Give every prediction a ``track_id`` with the official tracker of its dataset.
 
     ``preds``: a predictions :class:`Dataset` or anything :func:`read` reads (an fpeval .npz, a
-    nuScenes results .json, a Det3D ``prediction.pkl``; the last two need ``gt``). ``gt`` also
-    gives each frame's scene and timestamp when the predictions lack them. ``options`` are the
-    tracker's (nuScenes: ``hungarian=False``, ``max_age=3``); one it does not take is a
-    ``TypeError``. ``output``: also write the tracks .npz (atomically). ``notes`` collects
-    remarks (e.g. frames the official tracker would crash on). Returns the tracks dataset.
+    Waymo Objects .bin, a nuScenes results .json, a Det3D ``prediction.pkl``; the last two need
+    ``gt``). ``gt``: the split's ground truth: each frame's scene and timestamp when the
+    predictions lack them, Waymo vehicle poses. ``options`` are the tracker's (nuScenes:
+    ``hungarian=False``, ``max_age=3``; Waymo: ``max_age=3``, ``score_thresh=0.75``,
+    ``max_dist={"VEHICLE": 0.8, ...}``); one it does not take is a ``TypeError``. ``output``: also
+    write the tracks (.npz, or the dataset's official format by its suffix, e.g. a Waymo .bin),
+    atomically. ``notes`` collects remarks (e.g. frames the official tracker would crash on).
+    Returns the tracks dataset.
     """
     from fpeval import tracking
 
-    gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
+    gt_ds = None
+    if gt is not None:
+        gt_ds = gt if isinstance(gt, Dataset) else read(gt, kind="gt")
     if isinstance(preds, Dataset):
         ds, name = preds, preds.meta.source or "<predictions>"
     else:
-        ds, name = read(preds, gt=gt_ds if gt_ds is not None else None), str(preds)
+        ds, name = read(preds, kind="pred", gt=gt_ds), str(preds)
     run = tracking.TrackingRun()
     out = tracking.run(ds, source=name, gt=gt_ds, run=run, **options)
     if notes is not None:
         notes.extend(run.notes)
     if output is not None:
-        dataset.save(out, output)
+        if Path(output).suffix.lower() == ".npz":
+            dataset.save(out, output)
+        else:
+            export(out, output)
     return out
 
 

@@ -235,9 +235,13 @@ CASES: dict[tuple[str, ...], Case] = {
                               slots=[(["export", "waymo", "{bad}", "-o", "{out}"], ()),
                                      (["export", "waymo", "{nus_pred}", "-o", "{out}"], ())],
                               usage=[["export", "waymo", "{pred}"]]),
+    # nuScenes detections as the ok case; the Waymo slots (an Objects .bin is valid Waymo input) and usage too
     ("track",): Case(ok=["track", "{nus_pred}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
                      slots=[(["track", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
-                            (["track", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], ())]),
+                            (["track", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], ()),
+                            (["track", "{bad}", "-o", "{out}"], ("objects_bin",)),
+                            (["track", "{pred}", "--gt", "{bad}", "-o", "{out}"], ("objects_bin",))],
+                     usage=[["track", "{pred}", "-o", "{out}", "--max-dist", "TRUCK"]]),
     ("export", "nuscenes-tracking"): Case(
         ok=["export", "nuscenes-tracking", "{nus_tracks}", "--gt", "{nus_gt}", "-o", "{out}", "--json"], out_suffix=".json",
         slots=[(["export", "nuscenes-tracking", "{bad}", "-o", "{out}"], ()),

@@ -111,7 +111,7 @@ def test_score_cli_flags_come_from_the_toy_options(capsys, files):
     code, out, _ = run(capsys, "score", files["pred"], files["gt"], "--json", "--max-dist", "0.45")
     assert code == 0 and json.loads(out)["classes"]["car"]["precision"] == pytest.approx(CAR_TIGHT["precision"])
     code, _, err = run(capsys, "score", files["pred"], files["gt"], "--breakdown", "range")
-    assert code == 2 and "applies to waymo only" in err
+    assert code == 2 and "applies to waymo" in err and "these files are toy" in err
     code, _, err = run(capsys, "score", "--help")
     assert code == 0 and "--max-dist" in err + _ and "Toy:" in err + _
 

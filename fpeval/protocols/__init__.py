@@ -40,6 +40,7 @@ REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
     "nuscenes_tracking": "fpeval.protocols.nuscenes_tracking:NuScenesTrackingProtocol",
+    "waymo_tracking": "fpeval.protocols.waymo_tracking:WaymoTrackingProtocol",
     "kitti": "fpeval.protocols.kitti:KittiProtocol",
 }
 
@@ -220,8 +221,32 @@ def _kinds_text(role: str) -> str:
     return ", ".join(kinds) or "no other file"
 
 
-def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
-    """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name)."""
+def _for_task(proto: ScoringProtocol, preds: Source, task: str | None, label: str) -> ScoringProtocol:
+    """The protocol of ``proto``'s datasets for ``task`` (None: the one the predictions prefer)."""
+    siblings = [p for p in all_protocols() if set(p.dataset_names()) & set(proto.dataset_names())]
+    if task is None:
+        for other in siblings:
+            if other is not proto and other.task != proto.task and other.prefers(preds):
+                return other
+        return proto
+    for other in siblings:
+        if other.task == task:
+            return other
+    raise InputError(label, f"no {task} protocol for {', '.join(proto.dataset_names())} files "
+                            f"(tasks: {', '.join(sorted({s.task for s in siblings}))})")
+
+
+def detect(preds: Source, gt: Source, protocol: str | None = None, task: str | None = None) -> ScoringProtocol:
+    """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name;
+    ``task`` picks the task of the files' dataset, else the predictions decide: e.g. track ids
+    make a Waymo file a tracking submission)."""
+    found = _detect(preds, gt, protocol)
+    if protocol is not None:
+        return found
+    return _for_task(found, preds, task, _label(preds, "pred"))
+
+
+def _detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
     gt_proto = _for_source(gt, "gt")
     pred_proto = _for_source(preds, "pred")
     if protocol is not None:
@@ -229,8 +254,11 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
         for side, found, role in ((gt, gt_proto, "gt"), (preds, pred_proto, "pred")):
             if found is None or found is forced:
                 continue
-            if role == "gt" and set(found.dataset_names()) & set(forced.dataset_names()):
-                continue  # a task protocol on the GT's dataset (e.g. tracking on a nuScenes GT)
+            if set(found.dataset_names()) & set(forced.dataset_names()):
+                if role == "gt":
+                    continue  # a task protocol on the GT's dataset (e.g. tracking on a nuScenes GT)
+                if forced.prefers(side):
+                    continue  # predictions of the dataset that carry what the forced task needs (Waymo track ids)
             where = found.locate(Path(side)) if isinstance(side, (str, Path)) else None
             raise InputError(_label(side, role), f"{where + ': ' if where else ''}holds {found.name} data, not {forced.name}")
         return forced
@@ -253,9 +281,9 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
 
 
 def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
-          **options: Any) -> ScoreResult:
+          task: str | None = None, **options: Any) -> ScoreResult:
     """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`."""
-    proto = detect(preds, gt, protocol)
+    proto = detect(preds, gt, protocol, task)
     try:
         opts = proto.resolve_options(options)
     except ValueError as exc:

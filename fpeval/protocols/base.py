@@ -280,6 +280,13 @@ class ScoringProtocol:
     pictures: ClassVar[str | None] = None
     report_options: ClassVar[Mapping[str, Any]] = {}
     cli_modules: ClassVar[tuple[str, ...]] = ()
+    #: what is scored: protocols of one dataset differ by task (``detection``, ``tracking``).
+    task: ClassVar[str] = "detection"
+
+    def prefers(self, preds: Source) -> bool:
+        """Whether predictions of this protocol's datasets are for this task rather than the
+        dataset's first protocol's (e.g. tracking: they carry track ids)."""
+        return False
 
     # ---- identity and the .npz format -----------------------------------------------------
     @property

@@ -36,6 +36,7 @@ class TrackingRun:
 
 TRACKERS: dict[str, str] = {
     "nuscenes": "fpeval.tracking.nuscenes:track",
+    "waymo": "fpeval.tracking.waymo:track",
 }
 
 

@@ -1,0 +1,265 @@
+"""Waymo tracking inputs: two fpeval datasets -> :class:`TrackingInputs` (what the op receives).
+
+GT: the evaluated classes, 0-point boxes dropped (the community rule of the detection metric and
+FastPillars' GT export); predictions: the evaluated classes. Frames are grouped into sequences
+by context name and ordered by timestamp (the op: ``std::set`` of sequence ids, then ascending
+frame ids); inside a frame boxes are grouped by class, input order kept. Track ids become dense
+integers per sequence and side (the op keys its maps by the id string; a bijection keeps every
+decision).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fpeval.dataset import Dataset
+from fpeval.errors import InputError
+from fpeval.metrics.waymo_tracking.config import TYPE_NAMES, TrackingConfig, load_config
+
+DIFFICULTY_RULES = ("op", "official")
+BREAKDOWNS = ("none", "range")
+RANGE_EDGES_M = (30.0, 50.0)  # the op's BreakdownGeneratorRange (3D distance of the box centre)
+RANGE_SHARDS = ("[0, 30)", "[30, 50)", "[50, +inf)")
+
+
+@dataclass
+class TrackingInputs:
+    """Arrays grouped by (frame, class): block ``b = frame * C + class`` holds GT rows
+    ``g_off[b]:g_off[b+1]`` and prediction rows ``p_off[b]:p_off[b+1]``. Frames are in sequence
+    order then timestamp order; sequence ``s`` has frames ``seq_off[s]:seq_off[s+1]``.
+
+    Boxes (N, 7) float32 [x, y, z, l, w, h, heading]; ``g_oid`` / ``p_oid`` dense per-sequence
+    track ids (0 .. ``seq_gids[s]`` - 1); ``g_level`` (G,) int8 the tracking difficulty (0 =
+    unset, as the op has it: a miss at every level).
+    """
+
+    n_classes: int
+    seq_names: list[str]
+    seq_off: np.ndarray
+    seq_gids: np.ndarray
+    seq_pids: np.ndarray
+    frame_ids: list[str]
+    g_box: np.ndarray
+    g_type: np.ndarray
+    g_oid: np.ndarray
+    g_level: np.ndarray
+    g_off: np.ndarray
+    p_box: np.ndarray
+    p_type: np.ndarray
+    p_score: np.ndarray
+    p_nlz: np.ndarray
+    p_oid: np.ndarray
+    p_off: np.ndarray
+    counts: dict[str, object] = field(default_factory=dict)
+    g_rows: np.ndarray | None = None
+    p_rows: np.ndarray | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return (len(self.g_off) - 1) // self.n_classes
+
+
+def frame_keys(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(context name (F,) str, timestamp (F,) int64) per frame: the frame columns, else the id."""
+    ts = ds.frames["timestamp_us"].astype(np.int64).copy()
+    if "context_name" in ds.frames and bool((ds.frames["context_name"] != "").all()) and bool((ts != 0).all()):
+        return ds.frames["context_name"].astype(str), ts
+    ids = ds.frame_id.tolist()
+    ctx = ds.frames["context_name"].tolist() if "context_name" in ds.frames else [""] * len(ids)
+    for f, fid in enumerate(ids):
+        if ctx[f] and ts[f]:
+            continue
+        head, sep, tail = fid.rpartition("_")
+        if sep and tail.isdigit():
+            ctx[f] = ctx[f] or head
+            ts[f] = ts[f] or int(tail)
+        else:
+            ctx[f] = ctx[f] or fid
+    return np.array(ctx, dtype=str) if ctx else np.zeros(0, dtype="<U1"), ts
+
+
+def _types(ds: Dataset, path: str | None) -> np.ndarray:
+    upper = [n.upper() for n in ds.meta.class_names]
+    bad = [n for n in upper if n not in TYPE_NAMES[1:]]
+    if bad:
+        raise InputError(path, f"class '{bad[0]}' is not a Waymo type", field="meta.class_names")
+    lut = np.array([TYPE_NAMES.index(n) for n in upper] or [0], dtype=np.int8)
+    return lut[ds.label.astype(np.int64)] if ds.num_boxes else np.zeros(0, dtype=np.int8)
+
+
+def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+    out = np.empty((len(rows), 7), dtype=np.float32)
+    out[:, 0:3] = ds.center[rows]
+    out[:, 3:6] = ds.size[rows]
+    out[:, 6] = ds.yaw[rows]
+    return out
+
+
+def _string_hash(strings: np.ndarray) -> np.ndarray:
+    """(N,) uint64 polynomial hash of fixed-width unicode strings (vectorised over characters)."""
+    arr = np.ascontiguousarray(strings.astype(str) if strings.dtype.kind != "U" else strings)
+    width = arr.dtype.itemsize // 4
+    h = np.zeros(len(arr), dtype=np.uint64)
+    if width == 0 or not len(arr):
+        return h
+    codes = arr.view(np.uint32).reshape(len(arr), width)
+    mult = np.uint64(1_000_003)
+    with np.errstate(over="ignore"):
+        for j in range(width):
+            h = h * mult + codes[:, j].astype(np.uint64)
+    return h
+
+
+def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dense integer ids per sequence: ``(oid (N,) int64 in 0 .. n_ids[s] - 1, n_ids (S,))``.
+
+    Equal (sequence, id string) pairs get equal numbers, different ones different numbers (the
+    strings are hashed, then checked: on a hash collision the strings are sorted instead)."""
+    n = len(ids)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(n_seq, dtype=np.int64)
+    h = _string_hash(ids)
+    order = np.lexsort((h, seq))
+    hs, ss, idv = h[order], seq[order], ids[order]
+    new = np.ones(n, dtype=bool)
+    new[1:] = (hs[1:] != hs[:-1]) | (ss[1:] != ss[:-1])
+    same_key = ~new[1:]
+    if (same_key & (idv[1:] != idv[:-1])).any():  # a collision: fall back to the strings themselves
+        order = np.lexsort((ids.astype(str), seq))
+        ss, idv = seq[order], ids[order]
+        new = np.ones(n, dtype=bool)
+        new[1:] = (idv[1:] != idv[:-1]) | (ss[1:] != ss[:-1])
+    rank = np.cumsum(new) - 1  # global dense number in (sequence, key) order
+    n_ids = np.bincount(ss[new], minlength=n_seq).astype(np.int64)
+    base = np.concatenate([[0], np.cumsum(n_ids)])[:-1]
+    oid = np.empty(n, dtype=np.int64)
+    oid[order] = rank - base[ss]
+    return oid, n_ids
+
+
+def has_track_ids(ds: Dataset) -> bool:
+    """Whether a predictions dataset carries track ids (every box a non-empty ``track_id``)."""
+    ids = ds.boxes.get("track_id")
+    return ids is not None and ds.num_boxes > 0 and bool((ids != "").all())
+
+
+def _range_bin(ds: Dataset) -> np.ndarray:
+    """(N,) int64 range shard of every box: 0 below 30 m, 1 below 50 m, else 2 (double, as Hypot3)."""
+    c = ds.center.astype(np.float32).astype(np.float64)
+    r = np.sqrt(c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2])
+    return np.where(r < RANGE_EDGES_M[0], 0, np.where(r < RANGE_EDGES_M[1], 1, 2)).astype(np.int64)
+
+
+def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, difficulty_rule: str = "op",
+            gt_path: str | None = None, pred_path: str | None = None, breakdown: str = "none") -> TrackingInputs:
+    """Check two fpeval datasets and turn them into :class:`TrackingInputs` (InputError if bad).
+
+    ``breakdown="range"``: the shards are (class, range) pairs, ``3 * class + range bin``, each
+    box in the shard of its own centre's distance (the op's RANGE generator), GT and predictions
+    independently."""
+    cfg = config or load_config()
+    if difficulty_rule not in DIFFICULTY_RULES:
+        raise ValueError(f"difficulty_rule must be one of {DIFFICULTY_RULES}")
+    if breakdown not in BREAKDOWNS:
+        raise ValueError(f"breakdown must be one of {BREAKDOWNS}")
+    if gt.meta.kind != "gt":
+        raise InputError(gt_path, f"expected ground truth (kind 'gt'), got kind '{gt.meta.kind}'", field="meta.kind")
+    if pred.meta.kind != "pred":
+        raise InputError(pred_path, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}'", field="meta.kind")
+    reported = cfg.reported_type_ids()
+    n_types = len(reported)
+    n_cls = n_types * (3 if breakdown == "range" else 1)
+    cls_of_type = np.full(len(TYPE_NAMES), -1, dtype=np.int64)
+    cls_of_type[reported] = np.arange(n_types)
+
+    g_type = _types(gt, gt_path)
+    p_type = _types(pred, pred_path)
+    pts = gt.boxes["num_points"].astype(np.int64)
+    g_rep = cls_of_type[g_type] >= 0
+    if (g_rep & (pts < 0)).any():
+        row = int(np.flatnonzero(g_rep & (pts < 0))[0])
+        raise InputError(gt_path, "num_points is unknown (-1): needed to drop 0-point GT", field="num_points", row=row)
+    g_keep = g_rep & (pts > cfg.drop_num_points_at_most)
+    p_keep = cls_of_type[p_type] >= 0
+    score = pred.score
+    bad = ~np.isfinite(score) | (score < 0) | (score > 1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(pred_path, f"score {score[row]} is outside [0, 1]", field="score", row=row)
+    for ds, keep, path, what in ((gt, g_keep, gt_path, "ground truth"), (pred, p_keep, pred_path, "predictions")):
+        ids = ds.boxes["track_id"]
+        empty = keep & (ids == "")
+        if empty.any():
+            hint = " (run `fpeval track` on the detections first)" if what == "predictions" else ""
+            raise InputError(path, f"{what} box without a track id (object.id){hint}", field="track_id",
+                             row=int(np.flatnonzero(empty)[0]))
+
+    # Frames: the union, by frame id; sequences by context name (sorted, as the op's std::set).
+    g_ctx, g_ts = frame_keys(gt)
+    p_ctx, p_ts = frame_keys(pred)
+    all_ids = np.concatenate([gt.frame_id.astype(str), pred.frame_id.astype(str)])
+    u_ids, first, inverse = np.unique(all_ids, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    u_ctx = np.concatenate([g_ctx.astype(str), p_ctx.astype(str)])[first] if len(first) else np.zeros(0, dtype="<U1")
+    u_ts = np.concatenate([g_ts, p_ts])[first]
+    n_frames = len(u_ids)
+    seq_names_arr, f_seq = np.unique(u_ctx, return_inverse=True)
+    seq_names = seq_names_arr.tolist()
+    f_seq = f_seq.reshape(-1).astype(np.int64)
+    order = np.lexsort((u_ts, f_seq))  # frame position -> union index
+    pos = np.empty(n_frames, dtype=np.int64)
+    pos[order] = np.arange(n_frames)
+    seq_off = np.concatenate([[0], np.cumsum(np.bincount(f_seq, minlength=len(seq_names)))]).astype(np.int64)
+    frame_ids = u_ids[order].tolist()
+    frame_union = {"gt": inverse[:gt.num_frames], "pred": inverse[gt.num_frames:]}
+
+    def side(ds: Dataset, keep: np.ndarray, types: np.ndarray, role: str):
+        fpos = pos[frame_union[role]]
+        box_pos = np.repeat(fpos, np.diff(ds.frame_offsets))
+        rows = np.flatnonzero(keep)
+        shard = cls_of_type[types[rows]]
+        if breakdown == "range":
+            shard = 3 * shard + _range_bin(ds)[rows]
+        block = box_pos[rows] * n_cls + shard
+        rows = rows[np.argsort(block, kind="stable")]
+        block = np.sort(block, kind="stable")
+        off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
+        seq = f_seq[order][box_pos[rows]] if len(rows) else np.zeros(0, np.int64)
+        oid, n_ids = dense_ids(seq, ds.boxes["track_id"][rows], len(seq_names))
+        return rows, off, oid, n_ids, block
+
+    g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type, "gt")
+    p_rows, p_off, p_oid, seq_pids, _ = side(pred, p_keep, p_type, "pred")
+    # The op refuses (LOG(FATAL)) two GT with one id in a frame's class shard.
+    if len(g_rows) > 1:
+        key = g_block * (int(g_oid.max()) + 1) + g_oid
+        srt = np.argsort(key, kind="stable")
+        dup = np.flatnonzero(key[srt][1:] == key[srt][:-1])
+        if len(dup):
+            row = int(g_rows[srt[dup[0] + 1]])
+            raise InputError(gt_path, f"track id '{gt.boxes['track_id'][row]}' twice in one frame", field="track_id", row=row)
+    if difficulty_rule == "op":
+        g_level = np.zeros(len(g_rows), dtype=np.int8)
+    else:
+        raw = gt.boxes["difficulty"].astype(np.int64)[g_rows]
+        g_level = np.where(raw != 0, raw, np.where(pts[g_rows] <= 5, 2, 1)).astype(np.int8)
+    nlz = pred.boxes.get("overlap_nlz")
+    per_class = {}
+    for name in cfg.reported_types:
+        t = TYPE_NAMES.index(name)
+        per_class[name] = {"gt": int((g_keep & (g_type == t)).sum()), "predictions": int((p_keep & (p_type == t)).sum())}
+    counts = {
+        "sequences": len(seq_names), "frames": n_frames, "gt_boxes": int(g_keep.sum()), "predictions": int(p_keep.sum()),
+        "gt_dropped_zero_points": int((g_rep & (pts <= cfg.drop_num_points_at_most)).sum()),
+        "gt_not_evaluated_type": int((~g_rep).sum()), "predictions_not_evaluated_type": int((~p_keep).sum()),
+        "per_class": per_class,
+    }
+    return TrackingInputs(
+        n_classes=n_cls, seq_names=seq_names, seq_off=seq_off, seq_gids=seq_gids, seq_pids=seq_pids, frame_ids=frame_ids,
+        g_box=_boxes32(gt, g_rows), g_type=g_type[g_rows], g_oid=g_oid, g_level=g_level, g_off=g_off,
+        p_box=_boxes32(pred, p_rows), p_type=p_type[p_rows], p_score=score[p_rows].astype(np.float32),
+        p_nlz=(np.zeros(len(p_rows), bool) if nlz is None else nlz[p_rows].astype(bool)), p_oid=p_oid, p_off=p_off,
+        counts=counts, g_rows=g_rows, p_rows=p_rows,
+    )
