@@ -4,33 +4,15 @@ and the helpers the fuzz tests share: the in-process CLI runner and the one-line
 from __future__ import annotations
 
 import pickle
-import traceback
 from pathlib import Path
 
 import numpy as np
 
 from fpeval import dataset
+from tests.cli import run  # noqa: F401 - the in-process runner, imported from here by the fuzz tests
 from tests.waymo_lidar_data import dbl as f64  # the protobuf writers, shared
 from tests.waymo_lidar_data import ld
 from tests.waymo_lidar_data import vint as vi
-
-
-def run(capsys, *args: object) -> tuple[int, str, str]:
-    """``fpeval ARGS`` in-process; an exception escaping the entry point is returned as exit
-    code -1 with its traceback on stderr (a crash, never a valid outcome)."""
-    from fpeval.cli import main
-
-    capsys.readouterr()
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    except BaseException:  # noqa: BLE001 - a crash is what the fuzzers look for
-        out, err = capsys.readouterr()
-        return -1, out, err + traceback.format_exc()
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def make_frame(ctx: str = "seg", ts: int = 5, n_labels: int = 1, pose: np.ndarray | None = None) -> bytes:

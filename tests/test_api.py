@@ -4,8 +4,6 @@ Datasets and dicts of arrays; options of another protocol refused."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +20,13 @@ from fpeval.synthetic_nuscenes import (
     write_dataroot,
     write_results,
 )
+from tests.cli import CliResult, invoke
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fpeval", *args], capture_output=True, text=True, cwd=ROOT)
+def _cli(*args: str) -> CliResult:
+    return invoke(*args, cwd=ROOT)
 
 
 @pytest.fixture(scope="module")

@@ -22,22 +22,10 @@ import numpy as np
 import pytest
 
 from fpeval import dataset
-from fpeval.cli import main
 from fpeval.cli.app import build_command, iter_verbs
+from tests.cli import run
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def run(capsys, *args: object) -> tuple[int, str, str]:
-    """``fpeval ARGS`` in-process through the real entry point (its error guard included)."""
-    capsys.readouterr()
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 # ---- inputs -----------------------------------------------------------------------------------

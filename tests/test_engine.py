@@ -20,6 +20,7 @@ from fpeval import dataset as fds
 from fpeval.engine.base import plan_chunks
 from fpeval.engine.workdir import WorkDir
 from fpeval.model.weights_npz import export_fused
+from tests.cli import invoke
 from tests.fuzz_inputs import run as cli
 from tests.test_model_forward import TINY, nuscenes_like_split, random_fused
 
@@ -39,7 +40,8 @@ def split(tmp_path_factory):
     gt, root = nuscenes_like_split(d, n_frames=N_FRAMES)
     common = ["infer", "--numpy", "--weights", weights, "--dataset", gt, "--dataroot", root, "--nsweeps", 3]
     ref = d / "local.npz"
-    subprocess.run([sys.executable, "-m", "fpeval", *map(str, common), "-o", str(ref), "-q"], cwd=ROOT, check=True)
+    res = invoke(*common, "-o", ref, "-q")
+    assert res.returncode == 0, res.stderr
     return {"dir": d, "weights": weights, "gt": gt, "root": root, "common": common, "ref": ref}
 
 

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +26,7 @@ from fpeval.model.network import FastPillarsNet
 from fpeval.model.nms import iou_bev, iou_bev_matrix, nms_sorted
 from fpeval.model.pillars import mape, pillarize, scatter_to_canvas
 from fpeval.model.weights_npz import export_fused
+from tests.cli import CliResult, invoke
 from tests.model_twins import (
     bev_iou_shapely,
     conv3x3_twin,
@@ -395,11 +393,9 @@ def test_multi_sweep_cloud_follows_the_official_loader(tmp_path):
 
 
 # ---- CLI --------------------------------------------------------------------------------------
-def run_cli(*args, cwd=None):
-    cmd = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()", *map(str, args)]
-    # this checkout's fpeval even from another cwd (where an installed fpeval would be imported)
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
+def run_cli(*args, cwd=None) -> CliResult:
+    """``fpeval ARGS`` in-process (:func:`tests.cli.invoke`); ``cwd``: where relative paths resolve."""
+    return invoke(*args, cwd=cwd)
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
@@ -26,6 +24,7 @@ from fpeval.model.fusion import (
     source_key_shapes,
 )
 from fpeval.model.weights_npz import export_fused, is_fused_npz, load_fused_npz, load_model_weights
+from tests.cli import CliResult, invoke
 from tests.oracles import run_oracle
 
 KEYS_FILE = Path(__file__).parent / "data" / "fastpillars_state_dict_keys.txt"
@@ -453,9 +452,8 @@ def test_model_npz_wrong_shapes_refused(tmp_path):
 # --------------------------------------------------------------------------------------------
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+def _cli(*args: str) -> CliResult:
+    return invoke(*args)
 
 
 def test_cli_export_weights_errors_are_one_line(tmp_path):

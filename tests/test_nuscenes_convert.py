@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,16 +20,15 @@ from fpeval.synthetic_nuscenes import (
     write_dataroot,
     write_results,
 )
+from tests.cli import CliResult, invoke
 from tests.oracles import run_oracle
 
-CLI = [sys.executable, "-c", "from fpeval.cli import main; main()"]
+
+def run_cli(*args: object) -> CliResult:
+    return invoke(*args)
 
 
-def run_cli(*args: object) -> subprocess.CompletedProcess:
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300)
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
+def assert_one_line_error(proc: CliResult, *fragments: str) -> None:
     assert proc.returncode == 1, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fpeval: error: "), proc.stderr

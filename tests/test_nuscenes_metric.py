@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -23,6 +21,7 @@ from fpeval.metrics.nuscenes.algo import (
 )
 from fpeval.metrics.nuscenes.config import DEFAULT_CONFIG, DetectionConfig
 from fpeval.metrics.nuscenes.data import quaternion_yaw, rotation_matrices
+from tests.cli import CliResult, invoke
 from tests.nuscenes_helpers import (
     copy_as_prediction,
     drop_frame,
@@ -36,8 +35,8 @@ from tests.nuscenes_twin import greedy_match_twin
 CAR, PED, MOTO, BIKE, CONE, BARRIER = 0, 5, 6, 7, 8, 9
 
 
-def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from fpeval.cli import main; main()", *args], capture_output=True, text=True)
+def run_cli(*args: str) -> CliResult:
+    return invoke(*args)
 
 
 @pytest.fixture(scope="module")

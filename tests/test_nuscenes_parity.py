@@ -326,14 +326,12 @@ def test_parity_covers_enough_cases():
 
 
 def test_cli_scores_results_json_like_the_devkit(parity, tmp_path):
-    import subprocess
-    import sys
+    from tests.cli import invoke
 
     case = parity["cases"]["informative"]
     gt_path = tmp_path / "gt.npz"
     dataset.save(parity["gts"]["val"], gt_path)
-    proc = subprocess.run([sys.executable, "-c", "from fpeval.cli import main; main()", "score", case["result_path"], str(gt_path), "--json", "-q"],
-                          capture_output=True, text=True)
+    proc = invoke("score", case["result_path"], gt_path, "--json", "-q")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     theirs = parity["oracle"]["informative"]["summary"]

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +12,7 @@ from fpeval import dataset
 from fpeval.errors import InputError
 from fpeval.metrics.waymo.config import CONFIG_PATH, load_config
 from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+from tests.cli import invoke
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,11 +66,9 @@ def test_a_custom_config_changes_the_numbers_through_api_and_cli(tmp_path):
     base = fpeval.score(tmp_path / "pred.npz", tmp_path / "gt.npz").metrics["metrics"]
     harder = fpeval.score(tmp_path / "pred.npz", tmp_path / "gt.npz", config=strict).metrics["metrics"]
     assert harder["VEHICLE"]["LEVEL_1"]["AP"] < base["VEHICLE"]["LEVEL_1"]["AP"]
-    cli = subprocess.run([sys.executable, "-m", "fpeval", "score", str(tmp_path / "pred.npz"), str(tmp_path / "gt.npz"),
-                          "--config", str(strict), "--json", "-q"], capture_output=True, text=True, cwd=ROOT)
+    cli = invoke("score", tmp_path / "pred.npz", tmp_path / "gt.npz", "--config", strict, "--json", "-q")
     assert cli.returncode == 0, cli.stderr
     assert json.loads(cli.stdout)["metrics"] == json.loads(json.dumps(harder))
     doc["box_type"] = "TYPE_2D"
-    bad = subprocess.run([sys.executable, "-m", "fpeval", "score", str(tmp_path / "pred.npz"), str(tmp_path / "gt.npz"),
-                          "--config", str(_write(tmp_path, doc))], capture_output=True, text=True, cwd=ROOT)
+    bad = invoke("score", tmp_path / "pred.npz", tmp_path / "gt.npz", "--config", _write(tmp_path, doc))
     assert bad.returncode == 1 and bad.stderr.count("\n") == 1 and "box_type: fpeval implements only" in bad.stderr

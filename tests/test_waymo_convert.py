@@ -6,7 +6,6 @@ import builtins
 import io
 import json
 import struct
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from fpeval.converters import waymo_tfrecord as wt
 from fpeval.converters.waymo_sources import classify
 from fpeval.errors import InputError, MissingExtraError
 from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+from tests.cli import run as run_cli
 from tests.oracles import run_oracle
 from tests.waymo_lidar_data import varint
 from tests.waymo_v2_data import write_v2_folder
@@ -28,24 +28,6 @@ RUNNER = "waymo_protos_runner.py"
 
 
 # ---- helpers --------------------------------------------------------------------------------
-def run_cli(capsys, *args: str) -> tuple[int, str, str]:
-    """Run ``fpeval ARGS`` in-process through the real entry point (with its error guard)."""
-    from fpeval.cli import main
-
-    old = sys.argv
-    sys.argv = ["fpeval", *map(str, args)]
-    capsys.readouterr()
-    try:
-        main()
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 def assert_one_line_error(code: int, err: str, *needles: str) -> str:
     assert code == 1, err
     lines = [line for line in err.splitlines() if line.strip()]

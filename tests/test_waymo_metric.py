@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ from fpeval.metrics.waymo import evaluate, evaluate_arrays, resolve_difficulty
 from fpeval.metrics.waymo.ap import average_precision, legacy_average_precision, precision_recall
 from fpeval.metrics.waymo.config import load_config
 from fpeval.metrics.waymo.measurements import heading_accuracy, quantized_weight
+from tests.cli import CliResult, invoke
 from tests.waymo_cases import box, crowd, duplicates, gt_dataset, pred_dataset
 from tests.waymo_twins import brute_force_matchings, hungarian_py, match_py, reference_counts
 
@@ -336,9 +335,8 @@ def test_arrays_interface_matches_dataset_interface():
 
 
 # ---- CLI -------------------------------------------------------------------------------------
-def _cli(*args):
-    cmd = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()"]
-    return subprocess.run([*cmd, "score", *map(str, args)], capture_output=True, text=True)
+def _cli(*args) -> CliResult:
+    return invoke("score", *args)
 
 
 @pytest.fixture
