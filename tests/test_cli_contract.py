@@ -329,3 +329,58 @@ def test_demo_files_and_printed_commands_work(capsys, tmp_path, monkeypatch):
     proc = subprocess.run([sys.executable, "-m", "fpeval", *shlex.split(score)[1:], "-q"], cwd=tmp_path,
                           capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode == 0, proc.stderr
+
+
+def test_verb_modules_table_matches_the_registered_verbs():
+    """``fpeval VERB`` imports only VERB's module (app.VERB_MODULES): each listed verb must be
+    registered by exactly that module, so a verb moved to another module fails here."""
+    import fpeval.cli.app as a
+
+    a.load_commands()
+    owner = {(info.name or info.callback.__name__).replace("_", "-"): info.callback.__module__.rsplit(".", 1)[-1]
+             for info in a.app.registered_commands}
+    for verb, module in a.VERB_MODULES.items():
+        assert owner.get(verb) == module, (verb, module, owner.get(verb))
+    groups = {g.name for g in a.app.registered_groups}
+    assert not groups & set(a.VERB_MODULES)  # 'convert' / 'export' always load every module
+
+
+def test_one_verb_imports_only_its_module_and_no_pydantic(tmp_path):
+    # A fresh process is the point: what `fpeval score` imports on its way to a result.
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+
+    spec = SceneSpec(frames=1, gt_per_frame=5, pred_per_frame=8, seed=1)
+    gt = synthetic_ground_truth(spec)
+    dataset.save(gt, tmp_path / "gt.npz")
+    dataset.save(synthetic_predictions(gt, spec), tmp_path / "pred.npz")
+    code = ("import sys; sys.argv = ['fpeval', 'score', sys.argv[1], sys.argv[2], '--json', '-q']\n"
+            "from fpeval.cli import main\n"
+            "try:\n    main()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
+            "print(sorted(m for m in sys.modules if m.startswith('fpeval.cli.') or m.split('.')[0] == 'pydantic'))")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "pred.npz"), str(tmp_path / "gt.npz")],
+                          cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr
+    loaded = json.loads(proc.stdout.strip().splitlines()[-1].replace("'", '"'))
+    assert loaded == ["fpeval.cli.app", "fpeval.cli.coerce", "fpeval.cli.common", "fpeval.cli.score", "fpeval.cli.warmup"]
+
+
+@pytest.mark.parametrize("annotation", [int, float])
+def test_plain_numbers_convert_as_typer_does(annotation):
+    """fpeval.cli.coerce takes only the spellings it is sure of; for those its number equals
+    typer's (pydantic's); every other spelling goes to typer itself."""
+    from typer._coercion import build_runtime_param
+
+    from fpeval.cli.coerce import _MISS, _leaf
+
+    words = ["0", "7", "-3", "12345678901234567890", "1.5", "-0.25", "3e2", "1E-3", "2.5e+10", "007", "+1", "1_000",
+             " 4", "4 ", "", "x", "1.", ".5", "nan", "inf", "1e400", "0x10", "١٢"]
+    cmd = build_command()
+    param = next(p for p in cmd.commands["warmup"].params if p.name == "jobs")  # an int option
+    desc = param.type_descriptor
+    for word in words:
+        ours = _leaf(word, annotation, desc.parameter_info, param, None)
+        if ours is _MISS:
+            continue
+        typed = type(desc)(annotation=annotation, parameter_info=desc.parameter_info, file_annotation=None)
+        theirs = build_runtime_param(typed).coerce(word, param=param, ctx=None)
+        assert type(ours) is type(theirs) and ours == theirs, (word, ours, theirs)

@@ -1,10 +1,11 @@
-"""First run: ``fpeval warmup``, the compile notice (terminal only), lazy imports, thread-count independence."""
+"""First run: ``fpeval warmup``, the compile notice (terminal and logs), lazy imports, thread-count independence."""
 
 from __future__ import annotations
 
 import json
 import os
 import pty
+import re
 import select
 import subprocess
 import sys
@@ -86,12 +87,20 @@ def test_warmup_rejects_an_unknown_group(tmp_path):
     assert proc.returncode == 2 and "Usage:" in proc.stderr and "nope" in proc.stderr  # a usage error
 
 
-def test_compile_notice_only_on_a_terminal(tmp_path, nusc_files):
+def test_compile_notice_on_a_terminal_and_in_logs(tmp_path, nusc_files):
     pred, gt = nusc_files
-    # A pipe: results only, no notice (a cold cache all the same).
-    piped = _run(["score", pred, gt], tmp_path / "cold-pipe")
+    # A pipe (a CI log), cold cache: the notice as one plain line, then the seconds it took;
+    # stdout holds the results only.
+    piped = _run(["score", pred, gt, "--json"], tmp_path / "cold-pipe")
     assert piped.returncode == 0, piped.stderr
-    assert NOTICE not in piped.stderr
+    lines = piped.stderr.splitlines()
+    assert lines[0].startswith("fpeval: " + NOTICE) and re.search(r"about \d+ s", lines[0]), piped.stderr
+    assert sum(NOTICE in line for line in lines) == 1
+    assert any(re.fullmatch(r"fpeval: numba kernels compiled in \d+ s \(cached for later runs\)", line) for line in lines)
+    assert json.loads(piped.stdout)["nd_score"] > 0.9  # predictions copied from the GT
+    # Warm now: no notice in the log.
+    again = _run(["score", pred, gt, "--json"], tmp_path / "cold-pipe")
+    assert again.returncode == 0 and "numba" not in again.stderr, again.stderr
     # A terminal, cold cache: the notice, once.
     code, text = _run_stderr_on_terminal(["score", pred, gt], tmp_path / "cold-tty")
     assert code == 0, text
@@ -100,9 +109,21 @@ def test_compile_notice_only_on_a_terminal(tmp_path, nusc_files):
     code, text = _run_stderr_on_terminal(["score", pred, gt], tmp_path / "cold-tty")
     assert code == 0, text
     assert NOTICE not in text
-    # --quiet: nothing on a cold cache either.
+    # --quiet: nothing on a cold cache either, on a terminal or in a log.
     code, text = _run_stderr_on_terminal(["score", pred, gt, "--quiet"], tmp_path / "cold-quiet")
     assert code == 0 and NOTICE not in text
+    quiet = _run(["score", pred, gt, "--quiet"], tmp_path / "cold-quiet-pipe")
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+
+
+def test_compile_estimate_scales_with_the_load(monkeypatch):
+    from fpeval.cli import warmup as cli_warmup
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert cli_warmup._load_factor() == 1.0  # idle: the measured figure
+    monkeypatch.setattr(os, "getloadavg", lambda: (8.0, 6.0, 3.0))
+    assert cli_warmup._load_factor() == 5.0  # 8 runnable + our 2 compilers on 2 cores
 
 
 def test_cold_detection_follows_the_cache_folder(tmp_path, monkeypatch):

@@ -7,6 +7,8 @@ parses its arguments, calls library functions and prints. Library errors of type
 
 from __future__ import annotations
 
+import sys
+
 __all__ = ["main"]
 
 
@@ -16,8 +18,9 @@ def main(argv: list[str] | None = None) -> None:
     from fpeval.cli.common import fail
     from fpeval.errors import FpevalError
 
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
-        build_command()(args=argv, prog_name="fpeval")
+        build_command(args)(args=args, prog_name="fpeval")
     except FpevalError as exc:
         fail(str(exc))
     except KeyboardInterrupt:

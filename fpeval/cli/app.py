@@ -10,12 +10,14 @@ from __future__ import annotations
 import importlib
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import typer
 
 from fpeval import __version__
+from fpeval.cli.coerce import install as install_plain_coercion
 
 app = typer.Typer(
     name="fpeval",
@@ -115,6 +117,7 @@ def _polish(cmd: Any) -> None:
         if not cmd.short_help:  # the whole first sentence in command lists, not 45 characters + "..."
             first = cmd.help.split("\n\n")[0].replace("\n", " ")
             cmd.short_help = re.split(r"(?<=\.)\s", first)[0]
+    install_plain_coercion(cmd)
     for param in getattr(cmd, "params", ()):
         if getattr(param, "is_flag", False):
             param.show_default = False  # "[default: no-...]" says nothing the flag name does not
@@ -129,9 +132,33 @@ def _polish(cmd: Any) -> None:
         _polish(sub)
 
 
-def build_command() -> Any:
-    """The whole CLI as a click command (every verb registered, metavars set)."""
-    cmd = typer.main.get_command(load_commands())
+#: Top-level verbs registered by one command module alone: ``fpeval VERB ...`` imports only that
+#: module (a verb's start-up cost is then its own). Any other first word, an option among them,
+#: builds the whole app; tests/test_cli_contract.py checks this table against the registered verbs.
+VERB_MODULES = {
+    "demo": "demo",
+    "diff": "diff",
+    "export-onnx": "model_weights",
+    "export-weights": "model_weights",
+    "infer": "model_infer",
+    "inspect": "inspect",
+    "merge": "model_infer",
+    "report": "plots",
+    "score": "score",
+    "view": "plots",
+    "warmup": "warmup",
+}
+
+
+def build_command(args: Sequence[str] | None = None) -> Any:
+    """The CLI as a click command (metavars set): every verb, or, given the command line
+    ``args`` whose first word :data:`VERB_MODULES` lists, the verbs of that module only."""
+    module = VERB_MODULES.get(args[0]) if args else None
+    if module is not None:
+        importlib.import_module(f"fpeval.cli.{module}")
+        cmd = typer.main.get_command(app)
+    else:
+        cmd = typer.main.get_command(load_commands())
     _polish(cmd)
     return cmd
 

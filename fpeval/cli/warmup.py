@@ -8,27 +8,54 @@ from fpeval.cli.app import app
 from fpeval.cli.common import Output, stderr
 
 
+def _load_factor() -> float:
+    """How much slower than on an idle machine a compile runs now: the run queue (1-minute load
+    average, plus the compiling processes themselves) over the cores, at least 1."""
+    import os
+
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return 1.0
+    cores = os.cpu_count() or 1
+    return max(1.0, (load + min(cores, 2)) / cores)
+
+
 def compile_notice(groups: list[str], quiet: bool = False) -> None:
-    """Compile the still-cold kernel groups first, behind one spinner line on stderr:
-    "compiling numba kernels (first run only, about N s)...". Only on a terminal (never in
-    logs or pipes) and not with --quiet; a warm cache costs a few stat() calls and shows nothing."""
+    """Compile the still-cold kernel groups first, behind one notice on stderr: "compiling numba
+    kernels (first run only, about N s)...", N scaled by the machine's current load. On a
+    terminal a spinner line (erased afterwards); in logs and pipes one plain line, then one
+    with the seconds it took (a CI log shows why it paused). Not with --quiet; a warm cache costs
+    a few stat() calls and shows nothing."""
+    import time
+
     from fpeval.warmup import prepare
 
     status = None
+    started: list[float] = []
 
     def on_compile(seconds: float) -> None:
         nonlocal status
-        if quiet or not stderr.is_terminal:
+        if quiet:
             return
-        status = stderr.status(f"compiling numba kernels (first run only, about {max(1, round(seconds))} s)...",
-                               spinner="dots")
-        status.start()
+        factor = _load_factor()
+        busy = f", the machine is busy: load {factor:.1f}x its cores" if factor >= 1.5 else ""
+        text = f"compiling numba kernels (first run only, about {max(1, round(seconds * factor))} s{busy})..."
+        started.append(time.perf_counter())
+        if stderr.is_terminal:
+            status = stderr.status(text, spinner="dots")
+            status.start()
+        else:
+            stderr.print(f"fpeval: {text}", markup=False, highlight=False, soft_wrap=True)
 
     try:
         prepare(groups, on_compile)
     finally:
         if status is not None:
             status.stop()
+    if started and status is None:
+        stderr.print(f"fpeval: numba kernels compiled in {time.perf_counter() - started[0]:.0f} s (cached for later runs)",
+                         markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()
