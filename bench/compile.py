@@ -20,6 +20,16 @@ Cases: ``fpeval score preds.bin gt.bin`` on ``--frames`` synthetic Waymo frames 
 ~60 GT and ~200 predictions per frame), ``fpeval score results.json gt.npz`` on a synthetic
 nuScenes val-like split, and ``fpeval demo``. The CPU is shared: the load average is printed
 next to the figures.
+
+Also, in the same run: the nuScenes 500 x 400 results-JSON case against the devkit
+(``bench/nuscenes_score.py --scenes 25 --samples 20``, the devkit in its oracle venv; skipped
+without it or with ``--skip-devkit``), whether pydantic is imported on the way, and with
+``--tiers`` the wall time of the two test tiers (``pytest -m "not slow"`` and the whole suite).
+The closing table sets each figure against its goal (issue 19).
+
+The processes run with bytecode caching on (``PYTHONDONTWRITEBYTECODE`` removed from their
+environment), as an installed package has its ``.pyc`` files: otherwise every run would compile
+fpeval's sources first.
 """
 
 from __future__ import annotations
@@ -43,10 +53,11 @@ sys.path.insert(0, str(ROOT))
 RUNNER = r"""
 import atexit, json, os, sys, time
 events_path = os.environ.pop("FPEVAL_BENCH_EVENTS", None)
-record = {"compiles": [], "numba_imported": False}
+record = {"compiles": [], "numba_imported": False, "pydantic_imported": False}
 if events_path:
     def _dump():
         record["numba_imported"] = "numba" in sys.modules
+        record["pydantic_imported"] = "pydantic" in sys.modules
         with open(events_path, "w") as fh:
             json.dump(record, fh)
     atexit.register(_dump)
@@ -75,7 +86,7 @@ main()
 
 
 def _env(cache: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "PYTHONDONTWRITEBYTECODE")}
     env["FPEVAL_CACHE_DIR"] = str(cache)
     env["PYTHONPATH"] = str(ROOT)
     return env
@@ -170,6 +181,9 @@ def main() -> None:
     ap.add_argument("--skip-demo", action="store_true")
     ap.add_argument("--skip-warmup", action="store_true", help="no serial 'fpeval warmup' case")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
+    ap.add_argument("--fixed-repeat", type=int, default=5, help="warm one-frame runs for the fixed cost (min reported)")
+    ap.add_argument("--skip-devkit", action="store_true", help="no nuScenes 500 x 400 case against the devkit")
+    ap.add_argument("--tiers", action="store_true", help="also time the default test tier and the full suite (long)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="fpeval-bench-compile-") as tmp:
         folder = args.workdir or Path(tmp)
@@ -190,14 +204,17 @@ def main() -> None:
         # Fixed cost: warm score of one frame (the Waymo case's cache is warm now), and --help.
         waymo_cache = folder / "cache-waymo"
         tiny = ["score", str(folder / "tiny_pred.npz"), str(folder / "tiny_gt.npz"), "--json", "--quiet"]
-        run(tiny, waymo_cache)
-        fixed = sorted(run(tiny, waymo_cache)[0] for _ in range(args.repeat))
+        _, _, score_rec = run(tiny, waymo_cache, folder / "events-tiny.json")
+        fixed = sorted(run(tiny, waymo_cache)[0] for _ in range(args.fixed_repeat))
         helps = []
         for _ in range(args.repeat):
             wall, _, rec = run(["--help"], waymo_cache, folder / "events-help.json")
             helps.append(wall)
         fixed_doc = {"score_1_frame_min": fixed[0], "score_1_frame_median": statistics.median(fixed),
+                     "score_1_frame_runs": len(fixed), "score_imports_pydantic": score_rec.get("pydantic_imported"),
                      "help_min": min(helps), "help_imports_numba": rec.get("numba_imported"), "load": os.getloadavg()}
+        nusc = None if args.skip_devkit else nuscenes_vs_devkit(folder)
+        tiers = run_tiers() if args.tiers else None
 
         names = sorted({k for r in results for k in r["kernels"]},
                        key=lambda k: -max(r["kernels"].get(k, (0, 0.0))[1] for r in results))
@@ -222,13 +239,88 @@ def main() -> None:
         print()
         print(f"fixed cost, warm 'fpeval score' of 1 Waymo frame: min {fixed_doc['score_1_frame_min']:.2f} s, "
               f"median {fixed_doc['score_1_frame_median']:.2f} s")
-        print(f"'fpeval --help': min {fixed_doc['help_min']:.2f} s, imports numba: {fixed_doc['help_imports_numba']}")
+        print(f"'fpeval --help': min {fixed_doc['help_min']:.2f} s, imports numba: {fixed_doc['help_imports_numba']}; "
+              f"'fpeval score' imports pydantic: {fixed_doc['score_imports_pydantic']}")
         for r in results:
             if "demo_waymo_note" in r:
                 print(f"demo Waymo section (cold run): {r['demo_waymo_note']}")
         print(f"loadavg at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())} (2 cores shared: other jobs slow every figure)")
+        goals(results, fixed_doc, nusc, tiers, args.frames)
         if args.json is not None:
-            args.json.write_text(json.dumps({"cases": results, "fixed": fixed_doc}, indent=2))
+            args.json.write_text(json.dumps({"cases": results, "fixed": fixed_doc, "nuscenes_500x400": nusc,
+                                             "tiers": tiers}, indent=2))
+
+
+def nuscenes_vs_devkit(folder: Path) -> dict | None:
+    """The 500 x 400 results-JSON case of bench/nuscenes_score.py (25 val scenes x 20 samples,
+    400 predictions per sample), fpeval and the devkit in the same run. None without the devkit."""
+    script = ROOT / "bench" / "nuscenes_score.py"
+    cmd = [sys.executable, str(script), "--cache", str(folder / "nusc-bench"), "--scenes", "25", "--samples", "20",
+           "--repeat", "2", "--json-repeat", "3"]
+    print("\nnuScenes 500 x 400 against the devkit: " + " ".join(cmd[1:]), flush=True)
+    load0 = os.getloadavg()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+    text = proc.stdout
+    if proc.returncode != 0:
+        print(f"  skipped: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
+        return None
+    doc: dict = {"load_start": load0, "load_end": os.getloadavg()}
+    for line in text.splitlines():
+        if line.startswith(("fpeval score", "devkit NuScenes")):  # the closing table's rows
+            parts = line.split()
+            try:
+                doc[line[:34].strip()] = float(parts[-5])
+            except (ValueError, IndexError):
+                pass
+        if line.startswith("ratio devkit / fpeval score results.json"):
+            doc["ratio_json"] = float(line.split(":")[1].split("x")[0])
+        if line.startswith("ratio devkit / fpeval score preds.npz"):
+            doc["ratio_npz"] = float(line.split(":")[1].split("x")[0])
+        if line.startswith("numbers vs devkit (fpeval score results.json)"):
+            doc["numbers"] = line.split(": ", 1)[1]
+    for line in text.splitlines()[-12:]:
+        print("  " + line)
+    return doc
+
+
+def run_tiers() -> dict:
+    """Wall seconds of the default tier and of the whole suite (pytest in this interpreter)."""
+    out = {}
+    for name, marker in (("default tier (-m 'not slow')", ["-m", "not slow"]), ("full suite", [])):
+        load0 = os.getloadavg()
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *marker], cwd=ROOT,
+                              capture_output=True, text=True)
+        out[name] = {"seconds": time.perf_counter() - t0, "rc": proc.returncode, "load_start": load0,
+                     "load_end": os.getloadavg(), "summary": proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""}
+        print(f"  {name}: {out[name]['seconds']:.0f} s ({out[name]['summary']})", flush=True)
+    return out
+
+
+def goals(results: list[dict], fixed: dict, nusc: dict | None, tiers: dict | None, frames: int) -> None:
+    """Each figure against its goal (issue 19), with the load average it was taken at."""
+    by = {r["case"]: r for r in results}
+    rows = [(f"warm 'fpeval score', 1 Waymo frame (min of {fixed['score_1_frame_runs']})",
+             f"{fixed['score_1_frame_min']:.2f} s", "<= 0.6 s", fixed["score_1_frame_min"] <= 0.6, fixed["load"][0])]
+    if nusc and "ratio_json" in nusc:
+        rows.append(("nuScenes 500 x 400 results JSON, devkit / fpeval", f"{nusc['ratio_json']:.1f}x", ">= 20x",
+                     nusc["ratio_json"] >= 20, nusc["load_end"][0]))
+    if "waymo" in by:
+        r = by["waymo"]
+        rows.append((f"cold 'fpeval score', Waymo {frames} frames (.bin)", f"{r['cold']:.1f} s", "<= 15 s (idle)",
+                     r["cold"] <= 15, r["load_cold"][0]))
+    if "demo" in by:
+        r = by["demo"]
+        rows.append(("cold 'fpeval demo'", f"{r['cold']:.1f} s", "<= 40 s", r["cold"] <= 40, r["load_cold"][0]))
+    for name, t in (tiers or {}).items():
+        goal = 300 if name.startswith("default") else 1200
+        rows.append((name, f"{t['seconds']:.0f} s", f"<= {goal} s", t["seconds"] <= goal and t["rc"] == 0, t["load_end"][0]))
+    print()
+    print(f"{'goal (issue 19)':<56}{'measured':>12}{'goal':>16}{'met':>6}{'load 1 min':>12}")
+    for name, got, goal, ok, load in rows:
+        print(f"{name:<56}{got:>12}{goal:>16}{'yes' if ok else 'no':>6}{load:12.2f}")
+    print(f"({os.cpu_count()} cores; a load above that many means every figure here is slower than on an idle machine)")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,11 @@ point, another working directory, a fresh numba cache); those tests say so.
 
 An exception escaping the entry point is a crash, never a valid outcome: it is returned as exit
 code -1 with its traceback on stderr, so the test's own assertion on the code shows it.
+
+The first-run compile notice (:func:`fpeval.cli.warmup.compile_notice`: two lines on a cold numba
+cache) is taken out of ``stderr``: whether it shows depends on the cache, not on the command,
+and the tests check the command's own lines. tests/test_compile.py checks the notice, in fresh
+processes with empty caches.
 """
 
 from __future__ import annotations
@@ -85,7 +90,14 @@ def invoke(*args: object, env: Mapping[str, str | None] | None = None, cwd: str 
     finally:
         sys.argv, sys.stdin = old_argv, old_stdin
         os.chdir(old_cwd)
-    return CliResult(code, out.getvalue(), err.getvalue())
+    return CliResult(code, out.getvalue(), _without_notice(err.getvalue()))
+
+
+_NOTICE = ("fpeval: compiling numba kernels (first run only", "fpeval: numba kernels compiled in ")
+
+
+def _without_notice(text: str) -> str:
+    return "".join(line for line in text.splitlines(keepends=True) if not line.startswith(_NOTICE))
 
 
 def run(capsys, *args: object) -> tuple[int, str, str]:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from fpeval import dataset
+from tests.cli import _without_notice
 from tests.nuscenes_helpers import copy_as_prediction, random_scene
 from tests.waymo_cases import crowd, duplicates
 
@@ -98,6 +99,7 @@ def test_compile_notice_on_a_terminal_and_in_logs(tmp_path, nusc_files):
     assert sum(NOTICE in line for line in lines) == 1
     assert any(re.fullmatch(r"fpeval: numba kernels compiled in \d+ s \(cached for later runs\)", line) for line in lines)
     assert json.loads(piped.stdout)["nd_score"] > 0.9  # predictions copied from the GT
+    assert "numba" not in _without_notice(piped.stderr)  # the in-process test runner drops exactly these lines
     # Warm now: no notice in the log.
     again = _run(["score", pred, gt, "--json"], tmp_path / "cold-pipe")
     assert again.returncode == 0 and "numba" not in again.stderr, again.stderr

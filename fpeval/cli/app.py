@@ -156,11 +156,25 @@ def build_command(args: Sequence[str] | None = None) -> Any:
     module = VERB_MODULES.get(args[0]) if args else None
     if module is not None:
         importlib.import_module(f"fpeval.cli.{module}")
-        cmd = typer.main.get_command(app)
     else:
-        cmd = typer.main.get_command(load_commands())
-    _polish(cmd)
+        load_commands()
+    key = _registered(app)
+    cmd = _BUILT.get(key)
+    if cmd is None:  # built once per set of registered verbs (a process calling main() again reuses it)
+        cmd = typer.main.get_command(app)
+        _polish(cmd)
+        _BUILT.clear()
+        _BUILT[key] = cmd
     return cmd
+
+
+_BUILT: dict[tuple, Any] = {}
+
+
+def _registered(t: typer.Typer) -> tuple:
+    """What is registered on a typer app: its commands' callbacks, its sub-apps, recursively."""
+    return (tuple(id(c.callback) for c in t.registered_commands),
+            tuple((g.name, _registered(g.typer_instance)) for g in t.registered_groups))
 
 
 def iter_verbs(cmd: Any | None = None, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
