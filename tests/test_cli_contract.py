@@ -306,6 +306,7 @@ def test_wrong_input_is_one_line_naming_the_file(capsys, files, tmp_path, verb, 
 
 
 # ---- the demo keeps what it tells the user to use ------------------------------------------------------
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_demo_files_and_printed_commands_work(capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     code, out, err = run(capsys, "demo", "--json")

@@ -105,6 +105,7 @@ def test_cluster_stays_on_loopback(cluster):
                for v in env.values())
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_killed_worker_is_retried_and_output_identical(split, cluster, tmp_path):
     client = cluster[1]
     killed: list[int] = []
@@ -133,6 +134,7 @@ def _cli_source(split) -> str:
     return fds.load(split["ref"]).meta.source
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_ctrl_c_then_resume_recomputes_only_missing_chunks(split, cluster, tmp_path, capsys):
     work, out = tmp_path / "work", tmp_path / "out.npz"
     args = [*split["common"], "--engine", "dask", "--chunk-frames", 1, "--workdir", work, "-o", out]
@@ -173,6 +175,7 @@ def test_workdir_of_another_run_is_refused(split, tmp_path, capsys):
     assert code == 0 and json.loads(doc)["chunks_computed"] == 0, err
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_unreachable_scheduler_is_one_line_exit_1(split, tmp_path, capsys):
     with socket.socket() as s:  # a free port nobody listens on
         s.bind(("127.0.0.1", 0))

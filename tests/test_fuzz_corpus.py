@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from tests.fuzz_inputs import (
-    build_inputs,
     evil_pickle,
     ld,
     make_frame,
@@ -31,8 +30,8 @@ from tests.fuzz_inputs import (
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory) -> dict[str, Path]:
-    return build_inputs(tmp_path_factory.mktemp("good"))
+def good(fuzz_good_inputs) -> dict[str, Path]:
+    return fuzz_good_inputs  # built once per session (conftest.py)
 
 
 @dataclass

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from fpeval import dataset
-from tests.fuzz_inputs import build_inputs, run
+from tests.fuzz_inputs import run
 
 CASES_PER_TARGET = 62
 FEWER = {"points-npy": 20}  # each of these runs the model forward (~0.3 s): fewer cases
@@ -61,10 +61,11 @@ def mutate(data: bytes, rng: random.Random) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory) -> dict[str, Path]:
-    return build_inputs(tmp_path_factory.mktemp("good"))
+def good(fuzz_good_inputs) -> dict[str, Path]:
+    return fuzz_good_inputs  # built once per session (conftest.py)
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_mutation_fuzzer(capsys, good, tmp_path):
     rng = random.Random(20240611)
     start = time.perf_counter()
