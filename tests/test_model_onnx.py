@@ -213,8 +213,8 @@ def test_onnx_graph_matches_the_torch_reference_forward(tmp_path):
     pts = cloud(TINY, 30000, 3)
     np.save(tmp_path / "points.npy", pts)
     ck = tmp_path / "train.pth"
-    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "train", "--seed", "5")
-    run_oracle("torch", "torch_runner.py", "forward", tmp_path / "cfg.json", ck, tmp_path / "points.npy", tmp_path / "ref.npz")
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "train", "--seed", "5",
+               "--forward", tmp_path / "points.npy", tmp_path / "ref.npz")
     ref = np.load(tmp_path / "ref.npz")
     r = run_cli("export-onnx", ck, "--config", "tiny", "-o", tmp_path / "m.onnx", "-q")
     assert r.returncode == 0, r.stderr

@@ -141,8 +141,8 @@ def test_parity_tiny_waymo_class_specific(tmp_path):
     pts = cloud(cfg, 20000, 5)[:, : cfg.input.num_point_features]
     np.save(tmp_path / "points.npy", pts)
     ck = tmp_path / "deploy.pth"
-    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "deploy", "--seed", "4")
-    run_oracle("torch", "torch_runner.py", "forward", tmp_path / "cfg.json", ck, tmp_path / "points.npy", tmp_path / "ref.npz")
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "deploy", "--seed", "4",
+               "--forward", tmp_path / "points.npy", tmp_path / "ref.npz")
     ref = np.load(tmp_path / "ref.npz")
     fused = load_model_weights(ck, cfg)
     for algo in CONV_ALGOS:
@@ -196,8 +196,8 @@ def run_full_parity(cfg, tmp_path, min_match):
     pts = cloud(cfg, 250_000, 7)[:, : cfg.input.num_point_features]
     np.save(tmp_path / "points.npy", pts)
     ck = tmp_path / "train.pth"
-    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "train", "--seed", "2", "--threads", "2")
-    run_oracle("torch", "torch_runner.py", "forward", tmp_path / "cfg.json", ck, tmp_path / "points.npy", tmp_path / "ref.npz", "--threads", "2")
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "train", "--seed", "2", "--threads", "2",
+               "--forward", tmp_path / "points.npy", tmp_path / "ref.npz")
     ref = np.load(tmp_path / "ref.npz")
     fused = load_model_weights(ck, cfg)
     stage = {"x_conv4": f"x_{cfg.backbone.stages[-2].name}", "x_conv5": f"x_{cfg.backbone.stages[-1].name}"}

@@ -929,6 +929,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--canvas", default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--forward", nargs=2, metavar=("POINTS", "OUT"), default=None,
+                    help="make-checkpoint: then run 'forward' on the checkpoint just written (read back "
+                         "from its file), in this process: one torch start instead of two")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -942,6 +945,8 @@ def main(argv: list[str] | None = None) -> None:
         cfg = Cfg(json.load(f))
     if a.mode == "make-checkpoint":
         make_checkpoint(cfg, a.args[1], a.form, a.format, a.seed, a.points, a.module_prefix, a.dump_npz, a.also)
+        if a.forward:
+            forward_mode(cfg, a.args[1], a.forward[0], a.forward[1])
     elif a.mode == "keys":
         keys_mode(cfg, a.args[1], a.form, a.deploy_out)
     elif a.mode == "forward":
