@@ -47,7 +47,7 @@ fi
 bash scripts/setup_oracles.sh
 "$venv/bin/ruff" check .
 if [ -n "${FPEVAL_TEST_JOBS:-}" ] && "$venv/bin/python" -c "import xdist" 2>/dev/null; then
-  args=(-n "$FPEVAL_TEST_JOBS" "${args[@]}")
+  args=(-n "$FPEVAL_TEST_JOBS" --dist loadfile "${args[@]}")  # a module stays on one worker: its oracle run is made once
 fi
 set +e
 "$venv/bin/python" -m pytest "${args[@]}"

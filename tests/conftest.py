@@ -10,3 +10,10 @@ def fuzz_good_inputs(tmp_path_factory):
     from tests.fuzz_inputs import build_inputs
 
     return build_inputs(tmp_path_factory.mktemp("fuzz-good"))
+
+
+def full_tier(request) -> bool:
+    """True when the session runs ``slow`` tests too (``bash scripts/test.sh --full``, plain
+    ``pytest``): a parity fixture then sends its whole sweep to the oracle; in the default tier
+    (``-m "not slow"``) only its quick cases, checked by the same assertions (docs/testing.md)."""
+    return any(item.get_closest_marker("slow") for item in request.session.items)

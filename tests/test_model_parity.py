@@ -131,6 +131,7 @@ def run_parity(cfg, tmp_path, n_points, seed=3):
     return results
 
 
+@pytest.mark.slow  # ~12 torch starts; the default tier keeps test_parity_tiny_waymo_class_specific
 def test_parity_tiny_config_all_checkpoint_forms(tmp_path):
     run_parity(load_config("tiny"), tmp_path, 30000)
 

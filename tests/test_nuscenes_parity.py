@@ -206,7 +206,7 @@ EXPECT = {"all_empty": "empty", "missing_sample": "error", "too_many_boxes": "er
 
 
 @pytest.fixture(scope="module")
-def parity(tmp_path_factory):
+def parity(request, tmp_path_factory):
     oracle_python("nuscenes")  # skip early when the venv is absent
     tmp = tmp_path_factory.mktemp("nusc_parity")
     trainval, mini = tmp / "trainval", tmp / "mini"
@@ -224,8 +224,14 @@ def parity(tmp_path_factory):
     # results for the custom split also carry samples outside it (the devkit ignores them)
     results_gt = dict(gts, custom=gts["val"])
 
+    # only the cases this session's tests read go to the devkit (the quick ones in the default tier)
+    wanted = {item.callspec.params["name"] for item in request.session.items
+              if getattr(item, "originalname", None) == "test_parity" and getattr(item, "module", None) is request.module}
+    wanted |= {"informative"}  # test_cli_scores_results_json_like_the_devkit
     cases, docs = [], {}
     for name, (key, spec, edits, cfg) in CASES.items():
+        if name not in wanted:
+            continue
         src = gts[key] if key != "custom" else dataset.concatenate([gts["custom"], _others(gts["val"], gts["custom"])])
         doc = synthetic_results(src, spec)
         rng = np.random.default_rng(abs(hash(name)) % 2**32)
@@ -273,7 +279,11 @@ def _assert_close(ours, theirs, where):
         assert not math.isnan(ours) and abs(ours - theirs) <= TP_TOL, f"{where}: fpeval {ours!r} devkit {theirs!r}"
 
 
-@pytest.mark.parametrize("name", list(CASES))
+#: The cases of the default tier: an ordinary one and an error path; the full tier runs all.
+QUICK = ("informative", "missing_sample")
+
+
+@pytest.mark.parametrize("name", [n if n in QUICK else pytest.param(n, marks=pytest.mark.slow) for n in CASES])
 def test_parity(parity, name):
     oracle = parity["oracle"][name]
     expect = EXPECT.get(name, "ok")

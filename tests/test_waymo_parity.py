@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from fpeval.metrics.waymo import evaluate
+from tests.conftest import full_tier
 from tests.oracles import run_oracle
 from tests.waymo_cases import parity_cases
 
@@ -65,9 +66,17 @@ def _op_arrays(rule, gt, pred):
     }
 
 
+#: The cases of the default tier (both difficulty rules, crowds, duplicates, score ties, the
+#: range shards, signs); the full tier sends every case (tests/conftest.full_tier).
+QUICK = ("realistic-0", "realistic-1", "crowd-small", "duplicates-0", "score-ties-coarse", "range-straddle-0", "signs")
+
+
 @pytest.fixture(scope="module")
-def parity(tmp_path_factory):
+def parity(request, tmp_path_factory):
     cases = parity_cases()
+    if not full_tier(request):
+        cases = [c for c in cases if c[0] in QUICK]
+        assert len(cases) == len(QUICK)
     arrays = {"n_cases": np.array(len(cases))}
     for i, (_name, rule, gt, pred) in enumerate(cases):
         for key, value in _op_arrays(rule, gt, pred).items():
@@ -81,6 +90,7 @@ def parity(tmp_path_factory):
     return cases, official, ours, legacy
 
 
+@pytest.mark.slow  # a property of the whole sweep (full tier)
 def test_there_are_at_least_30_cases(parity):
     cases, official, _, _ = parity
     assert len(cases) >= 30 and len(official) == len(cases)
@@ -113,6 +123,7 @@ def test_ap_aph_and_curves_within_1e6(parity):
     print(f"max |dAP|, |dAPH| over {len(cases)} cases x 24 entries: {worst:.3g}")
 
 
+@pytest.mark.slow  # a property of the whole sweep (full tier)
 def test_cases_are_not_trivial(parity):
     """The suite must exercise real curves: many entries with AP strictly between 0 and 1."""
     _, official, _, _ = parity
