@@ -172,9 +172,10 @@ _BUILT: dict[tuple, Any] = {}
 
 
 def _registered(t: typer.Typer) -> tuple:
-    """What is registered on a typer app: its commands' callbacks, its sub-apps, recursively."""
-    return (tuple(id(c.callback) for c in t.registered_commands),
-            tuple((g.name, _registered(g.typer_instance)) for g in t.registered_groups))
+    """What is registered on a typer app: its command infos (by identity: a verb registered
+    again, e.g. ``score`` with a new protocol's flags, is a new one), its sub-apps, recursively."""
+    return (tuple(t.registered_commands),
+            tuple((g.name, g, _registered(g.typer_instance)) for g in t.registered_groups))
 
 
 def iter_verbs(cmd: Any | None = None, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
