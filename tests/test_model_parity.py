@@ -178,6 +178,7 @@ def _conv_plan(net) -> list[tuple[str, int]]:
     return found
 
 
+@pytest.mark.slow  # builds the full-size configs (44 s at load 12.5)
 def test_auto_is_winograd_on_the_full_size_configs_and_mixed_on_tiny():
     from tests.test_model_forward import random_fused
 

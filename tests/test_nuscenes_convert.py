@@ -72,8 +72,8 @@ def val_gt(roots) -> dataset.Dataset:
 
 # ---- GT against the devkit -----------------------------------------------------------------
 @pytest.mark.oracle
-@pytest.mark.parametrize("case", list(CASES))
-def test_gt_equals_devkit_load_gt(case, roots, tmp_path):
+@pytest.mark.parametrize("case", [c if c == "trainval-val" else pytest.param(c, marks=pytest.mark.slow) for c in CASES])
+def test_gt_equals_devkit_load_gt(case, roots, tmp_path):  # one devkit start per case: one in the default tier
     spec, split = CASES[case]
     root = roots[case]
     ref_path = tmp_path / "devkit.npz"
