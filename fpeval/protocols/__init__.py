@@ -1,9 +1,12 @@
-"""The scoring protocols and how an input is matched to one.
+"""The protocols and how an input is matched to one.
 
 :data:`REGISTRY` names each protocol's class as ``"module:Class"``, imported on first use (so
 ``fpeval --help`` does not import every metric). Adding a protocol is one module with one
-:class:`~fpeval.protocols.base.ScoringProtocol` subclass and one entry here; third-party
-packages can add theirs through the ``fpeval.protocols`` entry-point group instead.
+:class:`~fpeval.protocols.base.ScoringProtocol` subclass and one entry here; a third-party
+package adds its own through the ``fpeval.protocols`` entry-point group, and a script or test
+through :func:`register`. Everything else (the .npz format's dataset names and columns, the
+sniffer, ``read`` / ``convert`` / ``export``, the CLI verbs and flags, warm-up, pictures) asks
+the registered protocols.
 """
 
 from __future__ import annotations
@@ -30,13 +33,17 @@ from fpeval.protocols.base import (
 
 __all__ = [
     "COMMON_OPTIONS", "REGISTRY", "OptionSpec", "ReportTable", "ScoreResult", "ScoringProtocol",
-    "detect", "get", "names",
+    "all_protocols", "detect", "for_dataset", "get", "names", "register", "register_datasets", "unregister",
 ]
 
 REGISTRY: dict[str, str] = {
     "waymo": "fpeval.protocols.waymo:WaymoProtocol",
     "nuscenes": "fpeval.protocols.nuscenes:NuScenesProtocol",
 }
+
+
+#: Protocols added at run time by :func:`register` (after the built-in ones and plug-ins).
+_ADDED: dict[str, str] = {}
 
 
 @cache
@@ -47,18 +54,76 @@ def _entry_points() -> dict[str, str]:
 
 
 def names() -> list[str]:
-    """Every protocol name: the built-in ones, then those of installed plug-ins."""
-    return [*REGISTRY, *_entry_points()]
+    """Every protocol name: the built-in ones, those of installed plug-ins, then registered ones."""
+    return list(dict.fromkeys([*REGISTRY, *_entry_points(), *_ADDED]))
+
+
+def _target(name: str) -> str | None:
+    return REGISTRY.get(name) or _entry_points().get(name) or _ADDED.get(name)
 
 
 @cache
 def get(name: str) -> ScoringProtocol:
     """The protocol called ``name``; ``InputError`` listing the known ones otherwise."""
-    target = REGISTRY.get(name) or _entry_points().get(name)
+    target = _target(name)
     if target is None:
         raise InputError(None, f"unknown protocol '{name}' (known: {', '.join(names())})")
     module, _, attr = target.partition(":")
     return getattr(importlib.import_module(module), attr)()
+
+
+def all_protocols() -> list[ScoringProtocol]:
+    """Every registered protocol, imported (their modules are light: metric code loads lazily)."""
+    return [get(name) for name in names()]
+
+
+def register(name: str, target: str) -> ScoringProtocol:
+    """Add the protocol ``"module:Class"`` as ``name`` at run time (the registry line, for a
+    script or a test); its datasets are registered into :mod:`fpeval.dataset` at once."""
+    if _target(name) not in (None, target):
+        raise ValueError(f"protocol '{name}' is already registered as {_target(name)}")
+    _ADDED[name] = target
+    proto = get(name)
+    if proto.name != name:
+        raise ValueError(f"{target} calls itself '{proto.name}', registered as '{name}'")
+    _register_specs(proto)
+    from fpeval.protocols import sniff
+
+    sniff.forget()
+    return proto
+
+
+def unregister(name: str) -> None:
+    """Undo :func:`register` (a test's protocol): the protocol, its datasets and their columns."""
+    target = _ADDED.pop(name, None)
+    if target is None:
+        raise ValueError(f"protocol '{name}' was not registered with register()")
+    proto_cls = getattr(importlib.import_module(target.partition(":")[0]), target.partition(":")[2])
+    for spec in proto_cls.dataset_specs():
+        dataset.unregister_dataset(spec.name)
+    get.cache_clear()
+    from fpeval.protocols import sniff
+
+    sniff.forget()
+
+
+def _register_specs(proto: ScoringProtocol) -> None:
+    for spec in proto.dataset_specs():
+        dataset.register_dataset(spec)
+
+
+def register_datasets() -> None:
+    """Every protocol's :class:`~fpeval.dataset.DatasetSpec` into :mod:`fpeval.dataset`."""
+    for proto in all_protocols():
+        _register_specs(proto)
+
+
+def for_dataset(name: str, source: str | None = None) -> ScoringProtocol:
+    """The protocol whose :attr:`~ScoringProtocol.datasets` hold ``meta.dataset`` ``name``."""
+    for proto in all_protocols():
+        if name in proto.dataset_names():
+            return proto
+    raise InputError(source, f"no protocol for dataset '{name}' (known: {', '.join(names())})", field="meta.dataset")
 
 
 def _dataset_name(source: Source) -> str | None:
@@ -83,24 +148,35 @@ def _dataset_name(source: Source) -> str | None:
         return dataset.load(path).meta.dataset  # raises the precise FormatError
 
 
+def dataset_name_of(path: str | Path) -> str | None:
+    """``meta.dataset`` of an fpeval .npz (only its meta is read); None for other files."""
+    return _dataset_name(Path(path))
+
+
 def _for_source(source: Source, role: str) -> ScoringProtocol | None:
-    label = "predictions" if role == "pred" else "ground truth"
     if isinstance(source, (str, Path)) and not Path(source).exists():
         raise InputError(str(source), "no such file")
-    if isinstance(source, (str, Path)) and Path(source).is_dir():
-        raise InputError(str(source), f"is a directory, expected a {label} file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
-        for name in names():
-            if ds_name in get(name).datasets:
-                return get(name)
+        for proto in all_protocols():
+            if ds_name in proto.dataset_names():
+                return proto
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
-        claimants = [get(name) for name in names() if get(name).claims(Path(source), role)]
-        if len(claimants) == 1:
-            return claimants[0]
-        # several (a framework's prediction pickle): the ground truth's protocol decides
+        from fpeval.protocols.sniff import sniff
+
+        found = sniff(Path(source))
+        if found.kind == "info_pickle" and role == "gt":
+            from fpeval.converters.framework_infos import load_split
+
+            return for_dataset(load_split(source).meta.dataset, str(source))  # read once: the reader keeps it
+        if found.protocol is not None:
+            if role not in found.roles:
+                what = "predictions" if role == "gt" else "ground truth"
+                raise InputError(str(source), f"is {found.description}: it holds {what} only")
+            return get(found.protocol)
+        # a generic kind (a framework's prediction pickle): the ground truth's protocol decides
     return None
 
 
@@ -108,6 +184,20 @@ def _label(source: Source, role: str) -> str:
     if isinstance(source, (str, Path)):
         return str(source)
     return "<predictions>" if role == "pred" else "<ground truth>"
+
+
+def for_ground_truth(gt: Source) -> ScoringProtocol:
+    """The protocol of a ground-truth side (a path, Dataset or dict of .npz members)."""
+    found = _for_source(gt, "gt")
+    if found is None:
+        raise InputError(_label(gt, "gt"), f"cannot tell the dataset: expected an fpeval .npz or {_kinds_text('gt')}")
+    return found
+
+
+def _kinds_text(role: str) -> str:
+    """The protocols' own file kinds holding ``role``, for messages."""
+    kinds = [k.description for p in all_protocols() for k in p.file_kinds if role in k.roles]
+    return ", ".join(kinds) or "no other file"
 
 
 def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
@@ -121,13 +211,16 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
                 raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
-        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin")
+        raise InputError(_label(gt, "gt"), f"cannot tell the dataset: expected an fpeval .npz or {_kinds_text('gt')}")
     if pred_proto is None:
         if isinstance(preds, Mapping):
             return gt_proto  # per-box predictions are scored by the GT's protocol
-        if isinstance(preds, (str, Path)) and gt_proto.claims(Path(preds), "pred"):
-            return gt_proto  # a format several protocols read (Det3D / OpenPCDet pickles)
-        raise InputError(_label(preds, "pred"), "cannot tell the dataset: expected .npz, Waymo .bin, nuScenes results .json or a Det3D / OpenPCDet .pkl")
+        if isinstance(preds, (str, Path)):
+            from fpeval.protocols.sniff import PICKLE_KINDS, sniff
+
+            if sniff(Path(preds)).kind in PICKLE_KINDS:
+                return gt_proto  # read against the GT by every protocol (Det3D / OpenPCDet pickles; else the reader says why not)
+        raise InputError(_label(preds, "pred"), f"cannot tell the dataset: expected .npz, {_kinds_text('pred')} or a Det3D / OpenPCDet .pkl")
     if gt_proto is not pred_proto:
         raise InputError(_label(preds, "pred"), f"predictions are {pred_proto.name} but the ground truth is {gt_proto.name}")
     return gt_proto
@@ -143,5 +236,13 @@ def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any 
         raise TypeError(str(exc)) from None
     pred_ds, gt_ds = proto.load(preds, gt, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (_label(preds, "pred"), _label(gt, "gt")), progress)
+    result.notes.extend(reader_notes(pred_ds, gt_ds))
     proto.write_outputs(result, opts)
     return result
+
+
+def reader_notes(pred: Dataset, gt: Dataset) -> list[str]:
+    """What the readers of the two sides noted (``meta.extra["notes"]``: an official rule a
+    framework-file reader followed, what an info pickle lacks), each named by its side."""
+    return [f"{side}: {n}" for side, ds in (("predictions", pred), ("ground truth", gt))
+            for n in ds.meta.extra.get("notes", []) if isinstance(n, str)]
