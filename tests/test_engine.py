@@ -20,6 +20,7 @@ from fpeval import dataset as fds
 from fpeval.engine.base import plan_chunks
 from fpeval.engine.workdir import WorkDir
 from fpeval.model.weights_npz import export_fused
+from tests.cli import invoke
 from tests.fuzz_inputs import run as cli
 from tests.test_model_forward import TINY, nuscenes_like_split, random_fused
 
@@ -39,7 +40,8 @@ def split(tmp_path_factory):
     gt, root = nuscenes_like_split(d, n_frames=N_FRAMES)
     common = ["infer", "--numpy", "--weights", weights, "--dataset", gt, "--dataroot", root, "--nsweeps", 3]
     ref = d / "local.npz"
-    subprocess.run([sys.executable, "-m", "fpeval", *map(str, common), "-o", str(ref), "-q"], cwd=ROOT, check=True)
+    res = invoke(*common, "-o", ref, "-q")
+    assert res.returncode == 0, res.stderr
     return {"dir": d, "weights": weights, "gt": gt, "root": root, "common": common, "ref": ref}
 
 
@@ -103,6 +105,7 @@ def test_cluster_stays_on_loopback(cluster):
                for v in env.values())
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_killed_worker_is_retried_and_output_identical(split, cluster, tmp_path):
     client = cluster[1]
     killed: list[int] = []
@@ -131,6 +134,7 @@ def _cli_source(split) -> str:
     return fds.load(split["ref"]).meta.source
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_ctrl_c_then_resume_recomputes_only_missing_chunks(split, cluster, tmp_path, capsys):
     work, out = tmp_path / "work", tmp_path / "out.npz"
     args = [*split["common"], "--engine", "dask", "--chunk-frames", 1, "--workdir", work, "-o", out]
@@ -171,6 +175,7 @@ def test_workdir_of_another_run_is_refused(split, tmp_path, capsys):
     assert code == 0 and json.loads(doc)["chunks_computed"] == 0, err
 
 
+@pytest.mark.slow  # full tier: docs/testing.md
 def test_unreachable_scheduler_is_one_line_exit_1(split, tmp_path, capsys):
     with socket.socket() as s:  # a free port nobody listens on
         s.bind(("127.0.0.1", 0))

@@ -131,6 +131,7 @@ def run_parity(cfg, tmp_path, n_points, seed=3):
     return results
 
 
+@pytest.mark.slow  # ~12 torch starts; the default tier keeps test_parity_tiny_waymo_class_specific
 def test_parity_tiny_config_all_checkpoint_forms(tmp_path):
     run_parity(load_config("tiny"), tmp_path, 30000)
 
@@ -141,8 +142,8 @@ def test_parity_tiny_waymo_class_specific(tmp_path):
     pts = cloud(cfg, 20000, 5)[:, : cfg.input.num_point_features]
     np.save(tmp_path / "points.npy", pts)
     ck = tmp_path / "deploy.pth"
-    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "deploy", "--seed", "4")
-    run_oracle("torch", "torch_runner.py", "forward", tmp_path / "cfg.json", ck, tmp_path / "points.npy", tmp_path / "ref.npz")
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "deploy", "--seed", "4",
+               "--forward", tmp_path / "points.npy", tmp_path / "ref.npz")
     ref = np.load(tmp_path / "ref.npz")
     fused = load_model_weights(ck, cfg)
     for algo in CONV_ALGOS:
@@ -177,6 +178,7 @@ def _conv_plan(net) -> list[tuple[str, int]]:
     return found
 
 
+@pytest.mark.slow  # builds the full-size configs (44 s at load 12.5)
 def test_auto_is_winograd_on_the_full_size_configs_and_mixed_on_tiny():
     from tests.test_model_forward import random_fused
 
@@ -196,8 +198,8 @@ def run_full_parity(cfg, tmp_path, min_match):
     pts = cloud(cfg, 250_000, 7)[:, : cfg.input.num_point_features]
     np.save(tmp_path / "points.npy", pts)
     ck = tmp_path / "train.pth"
-    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "train", "--seed", "2", "--threads", "2")
-    run_oracle("torch", "torch_runner.py", "forward", tmp_path / "cfg.json", ck, tmp_path / "points.npy", tmp_path / "ref.npz", "--threads", "2")
+    run_oracle("torch", "torch_runner.py", "make-checkpoint", tmp_path / "cfg.json", ck, "--form", "train", "--seed", "2", "--threads", "2",
+               "--forward", tmp_path / "points.npy", tmp_path / "ref.npz")
     ref = np.load(tmp_path / "ref.npz")
     fused = load_model_weights(ck, cfg)
     stage = {"x_conv4": f"x_{cfg.backbone.stages[-2].name}", "x_conv5": f"x_{cfg.backbone.stages[-1].name}"}
