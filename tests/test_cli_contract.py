@@ -225,7 +225,7 @@ CASES: dict[tuple[str, ...], Case] = {
                               usage=[["export", "waymo", "{pred}"]]),
     # nuScenes detections as the ok case; the Waymo slots (an Objects .bin is valid Waymo input) and usage too
     ("track",): Case(ok=["track", "{nus_pred}", "--gt", "{nus_gt}", "-o", "{out}", "--json"],
-                     slots=[(["track", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ()),
+                     slots=[(["track", "{bad}", "--gt", "{nus_gt}", "-o", "{out}"], ("objects_bin",)),
                             (["track", "{nus_pred}", "--gt", "{bad}", "-o", "{out}"], ()),
                             (["track", "{bad}", "-o", "{out}"], ("objects_bin",)),
                             (["track", "{pred}", "--gt", "{bad}", "-o", "{out}"], ("objects_bin",))],
