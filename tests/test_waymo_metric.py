@@ -355,7 +355,8 @@ def test_cli_json_shape_and_pr_out(files):
     proc = _cli(tmp / "pred.npz", tmp / "gt.npz", "--json", "--breakdown", "range", "--pr-out", tmp / "pr.npz")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
-    assert set(doc) == {"protocol", "metrics", "breakdowns", "counts"} and doc["protocol"] == "waymo"
+    assert set(doc) == {"protocol", "metrics", "breakdowns", "entries", "counts"} and doc["protocol"] == "waymo"
+    assert len(doc["entries"]) == 24 and doc["entries"]["RANGE_TYPE_CYCLIST_[50, +inf)_LEVEL_2"].keys() == {"AP", "APH"}
     assert list(doc["metrics"]) == ["VEHICLE", "PEDESTRIAN", "CYCLIST", "ALL_NS"]
     assert set(doc["metrics"]["VEHICLE"]) == {"LEVEL_1", "LEVEL_2"}
     assert doc["metrics"]["VEHICLE"]["LEVEL_1"]["AP"] == pytest.approx(1.0, abs=1e-6)

@@ -36,6 +36,10 @@ class WaymoConfig:
     range_edges: tuple[float, ...]
     range_shard_names: tuple[str, ...]
     all_ns: tuple[str, ...]
+    size_edges: tuple[float, ...] = (7.0,)
+    size_shard_names: tuple[str, ...] = ("small", "large")
+    velocity_edges: tuple[float, ...] = (0.2, 1.0, 3.0, 10.0)
+    velocity_shard_names: tuple[str, ...] = ("STATIONARY", "SLOW", "MEDIUM", "FAST", "VERY_FAST")
 
     def score_cutoffs(self) -> np.ndarray:
         """(K,) float32: float32(i * step) for i < count (the product in double), then last."""
@@ -88,7 +92,9 @@ _KEYS: dict[str, object] = {
     "type_names": ("fixed", ["UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST"]),
     "reported_types": "types",
     "breakdown_generator_ids": ("fixed", ["OBJECT_TYPE"]),
-    "optional_breakdowns": ("fixed", {"range": "RANGE"}),
+    "optional_breakdowns": ("fixed", {"range": "RANGE", "velocity": "VELOCITY", "size": "SIZE", "one_shard": "ONE_SHARD",
+                                      "all_but_sign": "ALL_BUT_SIGN", "time_of_day": "TIME_OF_DAY",
+                                      "location": "LOCATION", "weather": "WEATHER"}),
     "difficulty_levels": "levels",
     "matcher_type": ("fixed", "TYPE_HUNGARIAN"),
     "box_type": ("fixed", "TYPE_3D"),
@@ -102,6 +108,8 @@ _KEYS: dict[str, object] = {
     "ground_truth": {"drop_num_points_at_most": "int", "level2_max_points": "non_negative_int",
                      "difficulty_rules": _DOC},
     "range_breakdown": {"edges_m": "edges", "shard_names": "names", "distance": _DOC},
+    "size_breakdown": {"edges_m": "edges", "shard_names": "names", "size": _DOC},
+    "velocity_breakdown": {"edges_m_per_s": "edges", "shard_names": "names", "speed": _DOC},
     "all_ns": "types",
 }
 
@@ -171,8 +179,9 @@ def parse_config(doc: object, source: str | None = None) -> WaymoConfig:
     if any(t not in doc["reported_types"] for t in doc["all_ns"]):
         raise InputError(source, "every ALL_NS type must be a reported type", field="all_ns")
     rng = doc["range_breakdown"]
-    if len(rng["shard_names"]) != len(rng["edges_m"]) + 1:
-        raise InputError(source, "needs one name more than there are edges", field="range_breakdown.shard_names")
+    for key, edges in (("range_breakdown", "edges_m"), ("size_breakdown", "edges_m"), ("velocity_breakdown", "edges_m_per_s")):
+        if len(doc[key]["shard_names"]) != len(doc[key][edges]) + 1:
+            raise InputError(source, "needs one name more than there are edges", field=f"{key}.shard_names")
     cut = doc["score_cutoffs"]
     gt = doc["ground_truth"]
     return WaymoConfig(
@@ -191,4 +200,8 @@ def parse_config(doc: object, source: str | None = None) -> WaymoConfig:
         range_edges=tuple(float(v) for v in rng["edges_m"]),
         range_shard_names=tuple(rng["shard_names"]),
         all_ns=tuple(doc["all_ns"]),
+        size_edges=tuple(float(v) for v in doc["size_breakdown"]["edges_m"]),
+        size_shard_names=tuple(doc["size_breakdown"]["shard_names"]),
+        velocity_edges=tuple(float(v) for v in doc["velocity_breakdown"]["edges_m_per_s"]),
+        velocity_shard_names=tuple(doc["velocity_breakdown"]["shard_names"]),
     )

@@ -25,6 +25,10 @@ class ScoringInputs:
     ``p_off[f]:p_off[f+1]``; frames are in the op's merge order (ascending frame id).
 
     Boxes are float32 (N, 7) [x, y, z, l, w, h, heading], the precision the op receives.
+    ``g_speed``: (M, 2) float32 [speed_x, speed_y] of the GT (the op's ``ground_truth_speed``;
+    0 where unknown), or None (all 0, as the op's Python entry passes without speeds).
+    ``frame_context``: per frame position, (F,) str context values (``time_of_day``,
+    ``location``, ``weather``; '' = unknown) when the GT has them.
     """
 
     g_box: np.ndarray
@@ -37,6 +41,8 @@ class ScoringInputs:
     p_nlz: np.ndarray
     p_off: np.ndarray
     counts: dict[str, object] = field(default_factory=dict)
+    g_speed: np.ndarray | None = None
+    frame_context: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
@@ -54,10 +60,13 @@ def prepare_arrays(
     pred_score: np.ndarray,
     pred_overlap_nlz: np.ndarray | None = None,
     config: WaymoConfig | None = None,
+    gt_speed: np.ndarray | None = None,
+    include_sign: bool = False,
 ) -> ScoringInputs:
-    """Group op-style arrays by frame and keep the evaluated classes (see :func:`evaluate_arrays`)."""
+    """Group op-style arrays by frame and keep the evaluated classes (see :func:`evaluate_arrays`);
+    SIGN too with ``include_sign`` (ONE_SHARD holds it)."""
     cfg = config or load_config()
-    reported = cfg.reported_type_ids()
+    reported = kept_type_ids(cfg, include_sign)
 
     def side(bbox, types, frame_id):
         bbox = np.asarray(bbox, dtype=np.float32).reshape(-1, 7)
@@ -98,10 +107,27 @@ def prepare_arrays(
         offs = np.concatenate([[0], np.cumsum(np.bincount(pos, minlength=len(frames)))]).astype(np.int64)
         return (offs, *cols)
 
-    g_off, g_box, g_type, g_level = by_frame(g_keep, g_fid, g_box, g_type, g_level)
+    speed = None
+    if gt_speed is not None:  # the op: speed (0, 0) unless both speed_x and speed_y are known
+        speed = np.asarray(gt_speed, dtype=np.float32).reshape(-1, 2)
+        speed = np.where(np.isnan(speed).any(axis=1, keepdims=True), np.float32(0), speed)
+    if speed is None:
+        g_off, g_box, g_type, g_level = by_frame(g_keep, g_fid, g_box, g_type, g_level)
+    else:
+        g_off, g_box, g_type, g_level, speed = by_frame(g_keep, g_fid, g_box, g_type, g_level, speed)
     p_off, p_box, p_type, score, nlz = by_frame(p_keep, p_fid, p_box, p_type, score, nlz)
     return ScoringInputs(g_box=g_box, g_type=g_type.astype(np.int8), g_level=g_level, g_off=g_off,
-                         p_box=p_box, p_type=p_type.astype(np.int8), p_score=score, p_nlz=nlz, p_off=p_off)
+                         p_box=p_box, p_type=p_type.astype(np.int8), p_score=score, p_nlz=nlz, p_off=p_off,
+                         g_speed=speed)
+
+
+def kept_type_ids(cfg: WaymoConfig, include_sign: bool = False) -> np.ndarray:
+    """(T,) int64 Waymo types the inputs keep: the reported classes, then SIGN if asked."""
+    ids = cfg.reported_type_ids()
+    sign = cfg.type_id("SIGN")
+    if include_sign and sign not in ids:
+        ids = np.concatenate([ids, [sign]]).astype(np.int64)
+    return ids
 
 
 WAYMO_TYPES = {name: i for i, name in enumerate(load_config().type_names)}  # Label.Type ids
@@ -131,14 +157,16 @@ def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "off
 
 
 # Box columns :func:`prepare` reads; a caller may drop the others first (see slim()).
-SCORING_COLUMNS = ("center", "size", "yaw", "label", "score", "num_points", "difficulty", "overlap_nlz")
+SCORING_COLUMNS = ("center", "size", "yaw", "label", "score", "num_points", "difficulty", "overlap_nlz", "velocity")
+#: Per-frame context columns (``context.stats`` of v1 / v2 Waymo GT) the frame-context breakdowns read.
+CONTEXT_COLUMNS = ("time_of_day", "location", "weather")
 
 
 
 def slim(ds: Dataset) -> Dataset:
     """The same dataset with only the box columns scoring reads (the rest can be freed)."""
     return replace(ds, boxes={k: v for k, v in ds.boxes.items() if k in SCORING_COLUMNS},
-                   frames={"frame_id": ds.frames["frame_id"]})
+                   frames={k: v for k, v in ds.frames.items() if k == "frame_id" or k in CONTEXT_COLUMNS})
 
 
 def _boxes32(ds: Dataset, keep: np.ndarray) -> np.ndarray:
@@ -183,10 +211,13 @@ def prepare(
     config: WaymoConfig | None = None,
     gt_path: str | None = None,
     pred_path: str | None = None,
+    include_sign: bool = False,
 ) -> ScoringInputs:
     """Check two fpeval datasets and turn them into :class:`ScoringInputs` (InputError if bad).
 
-    GT: the community rule (0-point GT dropped, difficulty by ``difficulty_rule``), SIGN dropped.
+    GT: the community rule (0-point GT dropped, difficulty by ``difficulty_rule``), SIGN dropped
+    unless ``include_sign`` (ONE_SHARD). GT speed from the ``velocity`` column (NaN -> 0, the
+    op's rule for an object without speed); frame context from the GT's context columns.
     Frames are joined by frame id: GT frames in file order, then frames only predictions have.
     The result no longer refers to the datasets, so a caller may free them before scoring.
     """
@@ -196,6 +227,9 @@ def prepare(
     if pred.meta.kind != "pred":
         raise InputError(pred_path, f"expected predictions (kind 'pred'), got kind '{pred.meta.kind}': a ground-truth file given as predictions?", field="meta.kind")
     g_type, level, reported, g_keep = evaluated_gt(gt, difficulty_rule, cfg, gt_path)
+    kept = kept_type_ids(cfg, include_sign)
+    if include_sign:
+        g_keep = np.isin(g_type, kept) & (gt.boxes["num_points"].astype(np.int64) > cfg.drop_num_points_at_most)
     p_type = _types(pred, pred_path)
     pts = gt.boxes["num_points"].astype(np.int64)
 
@@ -204,7 +238,8 @@ def prepare(
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise InputError(pred_path, f"score {score[row]} is outside [0, 1]", field="score", row=row)
-    p_keep = np.isin(p_type, cfg.reported_type_ids())
+    p_keep = np.isin(p_type, kept)
+    p_reported = np.isin(p_type, cfg.reported_type_ids())
 
     # Frames: GT frames in file order, then frames only predictions have; ids are positions.
     index = {fid: i for i, fid in enumerate(gt.frame_id.tolist())}
@@ -215,12 +250,20 @@ def prepare(
     g_frame = np.repeat(np.arange(gt.num_frames, dtype=np.int32), np.diff(gt.frame_offsets))
     p_frame = np.repeat(pred_frame_pos, np.diff(pred.frame_offsets))
     nlz = pred.boxes.get("overlap_nlz")
+    velocity = gt.boxes.get("velocity")
 
     inputs = prepare_arrays(
         _boxes32(gt, g_keep), g_type[g_keep], g_frame[g_keep], level[g_keep],
         _boxes32(pred, p_keep), p_type[p_keep], p_frame[p_keep], score[p_keep],
         None if nlz is None else nlz[p_keep], config=cfg,
+        gt_speed=None if velocity is None else velocity[g_keep], include_sign=include_sign,
     )
+    n_all = len(index)
+    for name in CONTEXT_COLUMNS:
+        if name in gt.frames:
+            col = np.full(n_all, "", dtype=object)
+            col[:gt.num_frames] = np.asarray(gt.frames[name]).astype(str)
+            inputs.frame_context[name] = col.astype(str)
     # Frames without any evaluated box add nothing; the op-style arrays only know frames with
     # boxes, so pad the offsets to every frame of the union (harmless, and counts stay honest).
     inputs = _pad_frames(inputs, g_frame[g_keep], p_frame[p_keep], len(index))
@@ -231,14 +274,14 @@ def prepare(
         per_class[name] = {
             "gt_level_1": int((g & (level <= 1)).sum()),
             "gt_level_2": int(g.sum()),
-            "predictions": int((p_keep & (p_type == t)).sum()),
+            "predictions": int((p_reported & (p_type == t)).sum()),
         }
     inputs.counts = {
         "frames_ground_truth": int(gt.num_frames),
         "frames_only_in_predictions": int(len(extra)),
         "gt_dropped_zero_points": int((reported & (pts <= cfg.drop_num_points_at_most)).sum()),
         "gt_not_evaluated_type": int((~reported).sum()),
-        "predictions_not_evaluated_type": int((~p_keep).sum()),
+        "predictions_not_evaluated_type": int((~p_reported).sum()),
         "per_class": per_class,
     }
     return inputs

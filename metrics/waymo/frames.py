@@ -58,7 +58,7 @@ def frame_errors(inputs: ScoringInputs, cutoff: float, config: WaymoConfig | Non
         e_p, e_g, e_w, e_ha, e_off = can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg, workers)
         counts, _ = frame_measurements(0, f1 - f0, n_cls, 1, p_off, p_cls, kmax, inputs.p_nlz[pa:pb], g_off, g_cls,
                                        inputs.g_level[ga:gb].astype(np.int64), e_off, e_p, e_g, e_w, e_ha, workers=workers)
-        out[f0:f1] = counts[:, :, 0, :].sum(axis=1)
+        out[f0:f1] = counts[:, :, 0, 0, :].sum(axis=1)
     return out
 
 

@@ -281,8 +281,10 @@ def _find(parent, a):
 
 
 @njit(cache=True)
-def _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k, ha_row_of, ha_mat):
-    """The op at one cutoff: Hungarian on the whole subset x GT matrix. Returns (tp, tp_nlz, tp_l1)."""
+def _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k, ha_row_of, ha_mat, m_g, track):
+    """The op at one cutoff: Hungarian on the whole subset x GT matrix. Returns (tp, tp_nlz, tp_l1).
+
+    With ``track``, ``m_g[row, k]`` gets the matched GT of each prediction row (-1: none)."""
     rows = np.empty(n_p, dtype=np.int64)
     row_of = np.full(n_p, -1, dtype=np.int64)
     n_rows = 0
@@ -293,6 +295,8 @@ def _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k, ha_row_of,
             n_rows += 1
     for r in range(ha_mat.shape[0]):
         ha_mat[r, k] = 0.0
+        if track:
+            m_g[r, k] = -1
     if n_rows == 0 or n_g == 0:
         return 0, 0, 0
     w = np.zeros((n_rows, n_g), dtype=np.int64)
@@ -316,17 +320,26 @@ def _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k, ha_row_of,
             if g_level[g] <= 1:
                 tp_l1 += 1
             ha_mat[ha_row_of[p], k] = hw[r, g]
+            if track:
+                m_g[ha_row_of[p], k] = g
     return tp, tp_nlz, tp_l1
 
 
 @njit(cache=True)
-def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_out, sha_out):
-    """One (frame, shard). kmax: (P,) number of cutoffs each prediction passes; nlz: (P,) bool;
-    g_level: (G,) 1 or 2; edges e_*: local pred / gt index, weight, heading accuracy.
-    Adds TP/FP/FN1/FN2 into counts_out (K, 4) and writes sum_ha into sha_out (K,)."""
+def _shard_measurements(kmax, nlz, g_level, g_sub, p_ov, n_sub, e_p, e_g, e_w, e_ha, n_cut, counts_out, sha_out):
+    """One (frame, matching shard). kmax: (P,) number of cutoffs each prediction passes; nlz: (P,)
+    bool; g_level: (G,) 1 or 2; edges e_*: local pred / gt index, weight, heading accuracy.
+
+    Channel 0 of counts_out (1 + n_sub, K, 4) / sha_out (1 + n_sub, K) is the shard itself: TP /
+    FP / FN1 / FN2 are added, sum_ha written. Channels 1 + s are the ground-truth-only sub-shards
+    (VELOCITY) that share this shard's matching (``ComputeDetectionMeasurementFromMatchingResult``):
+    g_sub (G,) is each GT's sub-shard; a TP or FN counts in its GT's sub-shard only; an unmatched
+    prediction not in a no-label zone is an FP in every sub-shard when p_ov (P,) is -1 (no GT with
+    IoU >= 0.01), else only in sub-shard p_ov (that of its largest-IoU GT)."""
     n_p = kmax.shape[0]
     n_g = g_level.shape[0]
     n_e = e_p.shape[0]
+    track = n_sub > 0
     tp = np.zeros(n_cut, dtype=np.int64)
     tp_nlz = np.zeros(n_cut, dtype=np.int64)
     tp_l1 = np.zeros(n_cut, dtype=np.int64)
@@ -336,11 +349,14 @@ def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_o
     has_edge = np.zeros(n_p, dtype=np.bool_)
     for e in range(n_e):
         has_edge[e_p[e]] = True
+    row_pred = np.empty(n_p, dtype=np.int64)
     for p in range(n_p):
         if has_edge[p]:
             ha_row_of[p] = n_rows
+            row_pred[n_rows] = p
             n_rows += 1
     ha_mat = np.zeros((n_rows, n_cut), dtype=np.float32)
+    m_g = np.full((n_rows if track else 0, n_cut if track else 0), -1, dtype=np.int64)
     tied = np.zeros(n_cut, dtype=np.bool_)
 
     if n_e > 0:
@@ -378,14 +394,16 @@ def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_o
                     if g_level[g] <= 1:
                         tp_l1[k] += 1
                     ha_mat[r, k] = e_ha[e]
+                    if track:
+                        m_g[r, k] = g
             else:
                 _solve_component(order[s:t], kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
-                                 tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied)
+                                 tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied, m_g, track)
             s = t
         for k in range(n_cut):
             if tied[k]:
                 a, b, c = _solve_full(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_p, n_g, k,
-                                      ha_row_of, ha_mat)
+                                      ha_row_of, ha_mat, m_g, track)
                 tp[k] = a
                 tp_nlz[k] = b
                 tp_l1[k] = c
@@ -402,19 +420,72 @@ def _shard_measurements(kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut, counts_o
     above = 0
     for k in range(n_cut - 1, -1, -1):
         above += passing[k + 1]
-        counts_out[k, TP] += tp[k]
-        counts_out[k, FP] += above - (tp[k] - tp_nlz[k])
-        counts_out[k, FN1] += n_g1 - tp_l1[k]
-        counts_out[k, FN2] += n_g - tp[k]
+        counts_out[0, k, TP] += tp[k]
+        counts_out[0, k, FP] += above - (tp[k] - tp_nlz[k])
+        counts_out[0, k, FN1] += n_g1 - tp_l1[k]
+        counts_out[0, k, FN2] += n_g - tp[k]
         acc = np.float32(0.0)
         for r in range(n_rows):
             acc += ha_mat[r, k]
-        sha_out[k] = acc
+        sha_out[0, k] = acc
+    if track:
+        _sub_shard_counts(kmax, nlz, g_level, g_sub, p_ov, n_sub, n_cut, row_pred[:n_rows], ha_mat, m_g,
+                          counts_out, sha_out)
+
+
+@njit(cache=True)
+def _sub_shard_counts(kmax, nlz, g_level, g_sub, p_ov, n_sub, n_cut, row_pred, ha_mat, m_g, counts_out, sha_out):
+    """Channels 1..n_sub of :func:`_shard_measurements` from the matches ``m_g`` (rows, K)."""
+    n_p = kmax.shape[0]
+    n_g = g_level.shape[0]
+    n_rows = row_pred.shape[0]
+    # Non-NLZ predictions passing each cutoff, by overlap code (0: none, 1 + s: sub-shard s).
+    passing = np.zeros((n_sub + 1, n_cut + 1), dtype=np.int64)
+    for p in range(n_p):
+        if not nlz[p]:
+            passing[p_ov[p] + 1, kmax[p]] += 1
+    n_gs = np.zeros(n_sub, dtype=np.int64)
+    n_gs1 = np.zeros(n_sub, dtype=np.int64)
+    for g in range(n_g):
+        n_gs[g_sub[g]] += 1
+        if g_level[g] <= 1:
+            n_gs1[g_sub[g]] += 1
+    above = np.zeros(n_sub + 1, dtype=np.int64)
+    tp = np.zeros(n_sub, dtype=np.int64)
+    tp_l1 = np.zeros(n_sub, dtype=np.int64)
+    matched = np.zeros(n_sub + 1, dtype=np.int64)
+    acc = np.zeros(n_sub, dtype=np.float32)
+    for k in range(n_cut - 1, -1, -1):
+        for o in range(n_sub + 1):
+            above[o] += passing[o, k + 1]
+            matched[o] = 0
+        for s in range(n_sub):
+            tp[s] = 0
+            tp_l1[s] = 0
+            acc[s] = np.float32(0.0)
+        for r in range(n_rows):
+            g = m_g[r, k]
+            if g < 0:
+                continue
+            s = g_sub[g]
+            tp[s] += 1
+            if g_level[g] <= 1:
+                tp_l1[s] += 1
+            acc[s] += ha_mat[r, k]
+            p = row_pred[r]
+            if not nlz[p]:
+                matched[p_ov[p] + 1] += 1
+        for s in range(n_sub):
+            counts_out[1 + s, k, TP] += tp[s]
+            counts_out[1 + s, k, FP] += above[0] + above[1 + s] - matched[0] - matched[1 + s]
+            counts_out[1 + s, k, FN1] += n_gs1[s] - tp_l1[s]
+            counts_out[1 + s, k, FN2] += n_gs[s] - tp[s]
+            sha_out[1 + s, k] = acc[s]
 
 
 @njit(cache=True)
 def _solve_component(edges, kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
-                     tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied):
+                     tp, tp_nlz, tp_l1, ha_row_of, ha_mat, tied, m_g, track):
     """Solve one CAN component at each distinct prediction subset; write its matches."""
     n_ce = edges.shape[0]
     # Local ids of the component's predictions and GT, ascending (= input order).
@@ -494,15 +565,19 @@ def _solve_component(edges, kmax, nlz, g_level, e_p, e_g, e_w, e_ha, n_cut,
                     if g_level[g] <= 1:
                         tp_l1[k] += 1
                     ha_mat[r, k] = ha_full[rows[a], j]
+                    if track:
+                        m_g[r, k] = g
         lo = hi
 
 
 @njit(cache=True, nogil=True)
-def _frame_measurements_block(f0, fa, fb, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
-                              g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, counts, sha):
-    """:func:`frame_measurements` of frames fa..fb-1 into rows fa-f0..fb-f0-1 of counts / sha."""
+def _frame_measurements_block(f0, fa, fb, n_shards, n_sub, n_cut, per_frame, p_off, p_shard, p_kmax, p_nlz, p_ov,
+                              g_off, g_shard, g_level, g_sub, e_off, e_p, e_g, e_w, e_ha, counts, sha):
+    """:func:`frame_measurements` of frames fa..fb-1: sha rows fa-f0..fb-f0-1; counts the same
+    rows when ``per_frame``, else all added into row 0 (a block's own slice)."""
     for f in range(fa, fb):
         fi = f - f0
+        ci = fi if per_frame else 0
         pa, pb = p_off[f], p_off[f + 1]
         ga, gb = g_off[f], g_off[f + 1]
         ea, eb = e_off[f], e_off[f + 1]
@@ -531,14 +606,20 @@ def _frame_measurements_block(f0, fa, fb, n_shards, n_cut, p_off, p_shard, p_kma
                 continue
             kmax = np.empty(n_p_sh[s], dtype=np.int64)
             nlz = np.empty(n_p_sh[s], dtype=np.bool_)
+            ov = np.full(n_p_sh[s], -1, dtype=np.int64)
             for i in range(pa, pb):
                 if p_shard[i] == s:
                     kmax[p_local[i - pa]] = p_kmax[i]
                     nlz[p_local[i - pa]] = p_nlz[i]
+                    if n_sub > 0:
+                        ov[p_local[i - pa]] = p_ov[i]
             lev = np.empty(n_g_sh[s], dtype=np.int64)
+            sub = np.zeros(n_g_sh[s], dtype=np.int64)
             for j in range(ga, gb):
                 if g_shard[j] == s:
                     lev[g_local[j - ga]] = g_level[j]
+                    if n_sub > 0:
+                        sub[g_local[j - ga]] = g_sub[j]
             m = n_e_sh[s]
             le_p = np.empty(m, dtype=np.int64)
             le_g = np.empty(m, dtype=np.int64)
@@ -552,45 +633,62 @@ def _frame_measurements_block(f0, fa, fb, n_shards, n_cut, p_off, p_shard, p_kma
                     le_w[c] = e_w[e]
                     le_ha[c] = e_ha[e]
                     c += 1
-            _shard_measurements(kmax, nlz, lev, le_p, le_g, le_w, le_ha, n_cut,
-                                counts[fi, s], sha[fi, s])
+            _shard_measurements(kmax, nlz, lev, sub, ov, n_sub, le_p, le_g, le_w, le_ha, n_cut,
+                                counts[ci, s], sha[fi, s])
 
 
 def frame_measurements(f0, f1, n_shards, n_cut, p_off, p_shard, p_kmax, p_nlz,
-                       g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, workers: int = 0):
-    """Measurements of frames f0..f1-1 for one breakdown generator.
+                       g_off, g_shard, g_level, e_off, e_p, e_g, e_w, e_ha, workers: int = 0,
+                       g_sub=None, p_ov=None, n_sub: int = 0, per_frame: bool = True):
+    """Measurements of frames f0..f1-1 for one breakdown generator (one matching pass).
 
     p_off / g_off / e_off: CSR over frames of predictions, GT and CAN pairs (pairs hold global
-    pred / gt indices). p_shard / g_shard: (N,) shard id, -1 = not evaluated. Returns counts
-    (f1-f0, n_shards, n_cut, 4) int64 and sum_ha (f1-f0, n_shards, n_cut) float32. Blocks of
-    frames run on ``workers`` threads (0 = one per core); frames are independent, so the
-    result does not depend on it.
+    pred / gt indices). p_shard / g_shard: (N,) matching shard id, -1 = not evaluated.
+    ``n_sub`` > 0 adds ground-truth-only sub-shards sharing each shard's matching (VELOCITY):
+    g_sub (G,) the sub-shard of each GT, p_ov (P,) that of each prediction's largest-IoU GT
+    (-1: none), see :func:`_shard_measurements`.
+
+    Returns counts (F, n_shards, 1 + n_sub, n_cut, 4) int64 (F = f1-f0 when ``per_frame``, else
+    one row per block of frames, to be summed) and sum_ha (f1-f0, n_shards, 1 + n_sub, n_cut)
+    float32 (per frame, for the ordered float32 merge). Blocks of frames run on ``workers``
+    threads (0 = one per core); frames are independent, so the result does not depend on it.
     """
-    f0, f1, n_shards, n_cut = int(f0), int(f1), int(n_shards), int(n_cut)
+    f0, f1, n_shards, n_cut, n_sub = int(f0), int(f1), int(n_shards), int(n_cut), int(n_sub)
     n_f = f1 - f0
-    counts = np.zeros((n_f, n_shards, n_cut, 4), dtype=np.int64)
-    sha = np.zeros((n_f, n_shards, n_cut), dtype=np.float32)
-    i64 = (p_off, p_shard, p_kmax)
-    arrays = (*(np.ascontiguousarray(a, dtype=np.int64) for a in i64), np.ascontiguousarray(p_nlz, dtype=np.bool_),
-              *(np.ascontiguousarray(a, dtype=np.int64) for a in (g_off, g_shard, g_level, e_off, e_p, e_g, e_w)),
+    n_ch = 1 + n_sub
+    blocks = _frame_blocks(n_f, _threads(workers))
+    counts = np.zeros((n_f if per_frame else len(blocks), n_shards, n_ch, n_cut, 4), dtype=np.int64)
+    sha = np.zeros((n_f, n_shards, n_ch, n_cut), dtype=np.float32)
+    if g_sub is None:
+        g_sub = np.zeros(len(g_shard), dtype=np.int64)
+    if p_ov is None:
+        p_ov = np.full(len(p_shard), -1, dtype=np.int64)
+
+    def i64(a):
+        return np.ascontiguousarray(a, dtype=np.int64)
+
+    arrays = (i64(p_off), i64(p_shard), i64(p_kmax), np.ascontiguousarray(p_nlz, dtype=np.bool_), i64(p_ov),
+              i64(g_off), i64(g_shard), i64(g_level), i64(g_sub), i64(e_off), i64(e_p), i64(e_g), i64(e_w),
               np.ascontiguousarray(e_ha, dtype=np.float32))
 
-    def run(block: tuple[int, int]) -> None:
-        _frame_measurements_block(f0, f0 + block[0], f0 + block[1], n_shards, n_cut, *arrays, counts, sha)
+    def run(b: int) -> None:
+        lo, hi = blocks[b]
+        out = counts if per_frame else counts[b:b + 1]
+        _frame_measurements_block(f0, f0 + lo, f0 + hi, n_shards, n_sub, n_cut, per_frame, *arrays, out, sha)
 
-    blocks = _frame_blocks(n_f, _threads(workers))
     if len(blocks) == 1:
-        run(blocks[0])
+        run(0)
     else:
         with ThreadPoolExecutor(max_workers=_threads(workers)) as pool:
-            list(pool.map(run, blocks))
+            list(pool.map(run, range(len(blocks))))
     return counts, sha
 
 
 @njit(cache=True)
 def ordered_sum_ha(total: np.ndarray, sha: np.ndarray) -> None:
-    """total (S, K) float32 += sha (F, S, K) frame by frame, in frame order (as the op merges)."""
+    """total (S, C, K) float32 += sha (F, S, C, K) frame by frame, in frame order (as the op merges)."""
     for f in range(sha.shape[0]):
         for s in range(sha.shape[1]):
-            for k in range(sha.shape[2]):
-                total[s, k] = np.float32(total[s, k] + sha[f, s, k])
+            for c in range(sha.shape[2]):
+                for k in range(sha.shape[3]):
+                    total[s, c, k] = np.float32(total[s, c, k] + sha[f, s, c, k])

@@ -5,7 +5,9 @@ Usage (oracle venv python): waymo_runner.py CASES.npz OUT.json
 CASES.npz holds ``n_cases`` and, per case i, arrays ``c{i}__{name}`` with name in gt_bbox (M, 7)
 float32, gt_type uint8, gt_frame_id int64, gt_difficulty uint8 (already resolved), pred_bbox,
 pred_type, pred_frame_id, pred_score float32, pred_overlap_nlz bool, and ``c{i}__range`` (0/1):
-whether to add the RANGE breakdown. OUT.json: a list with, per case, the breakdown names, AP,
+whether to add the RANGE breakdown, or ``c{i}__generators`` (a str: comma list of the op's
+``Breakdown.GeneratorId`` names, in order, replacing OBJECT_TYPE [+ RANGE]); optional
+``c{i}__gt_speed`` (M, 2) float32, the op's ``ground_truth_speed``. OUT.json: a list with, per case, the breakdown names, AP,
 APH, precision_recall [B, K, 5] and precision_recall_ha_weighted [B, K, 2], plus the op's
 wall and CPU time (all threads) in seconds.
 """
@@ -25,9 +27,8 @@ from waymo_open_dataset.metrics.python import config_util_py  # noqa: E402
 from waymo_open_dataset.protos import metrics_pb2  # noqa: E402
 
 
-def build_config(with_range):
+def build_config(gens):
     config = metrics_pb2.Config()
-    gens = ["OBJECT_TYPE"] + (["RANGE"] if with_range else [])
     text = "".join(f"breakdown_generator_ids: {g}\ndifficulties {{ levels: 1 levels: 2 }}\n" for g in gens)
     text += (
         "matcher_type: TYPE_HUNGARIAN\n"
@@ -45,7 +46,14 @@ def run_case(arrays, prefix):
     def get(name):
         return arrays[f"{prefix}__{name}"]
 
-    config = build_config(bool(get("range")))
+    if f"{prefix}__generators" in arrays:
+        gens = str(get("generators")).split(",")
+    else:
+        gens = ["OBJECT_TYPE"] + (["RANGE"] if bool(get("range")) else [])
+    config = build_config(gens)
+    speed = {}
+    if f"{prefix}__gt_speed" in arrays:
+        speed["ground_truth_speed"] = tf.convert_to_tensor(get("gt_speed").astype(np.float32).reshape(-1, 2))
     t0 = time.perf_counter()
     c0 = time.process_time()
     out = py_metrics_ops.detection_metrics(
@@ -59,6 +67,7 @@ def run_case(arrays, prefix):
         ground_truth_frame_id=tf.convert_to_tensor(get("gt_frame_id").astype(np.int64)),
         ground_truth_difficulty=tf.convert_to_tensor(get("gt_difficulty").astype(np.uint8)),
         config=config.SerializeToString(),
+        **speed,
     )
     seconds = time.perf_counter() - t0
     cpu_seconds = time.process_time() - c0  # all threads of the op
