@@ -600,6 +600,10 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
     pred_ds = proto.load_pred(preds, gt_ds, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (str(preds) if isinstance(preds, (str, os.PathLike)) else "<predictions>", gt_name))
     tables = proto.report(result)
+    if opts.get("frames") == "with-predictions":  # the worst frames of the scored (non-official) subset
+        from fpeval.protocols.frame_filter import frames_with_predictions
+
+        gt_ds, pred_ds, _ = frames_with_predictions(gt_ds, pred_ds)
     errors = proto.frame_errors(pred_ds, gt_ds, score_min, opts)
     order = np.lexsort((np.arange(len(errors["frame_id"])), -(errors["fn"] + errors["fp"])))[:max(0, int(frames))]
     worst = [{"frame_id": str(errors["frame_id"][i]), "tp": int(errors["tp"][i]), "fp": int(errors["fp"][i]),

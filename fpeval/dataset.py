@@ -67,6 +67,9 @@ FRAME_COLUMNS: dict[str, Column] = {
     "scene_name": Column("U", (), "", "nuScenes scene name", required=False),
     "source_file": Column("U", (), "", "Waymo .tfrecord: file name of the segment holding the frame's record (relative to --dataroot)", required=False),
     "record_offset": Column("int64", (), -1, "Waymo .tfrecord: byte offset of the frame's record (its TFRecord header) in source_file; -1 = unknown", required=False),
+    "time_of_day": Column("U", (), "", "Waymo context.stats.time_of_day (Day, Dawn/Dusk, Night); '' = unknown", required=False),
+    "location": Column("U", (), "", "Waymo context.stats.location (location_phx, location_sf, location_other...); '' = unknown", required=False),
+    "weather": Column("U", (), "", "Waymo context.stats.weather (sunny, rain...); '' = unknown", required=False),
 }
 
 SWEEP_COLUMNS: dict[str, Column] = {
@@ -269,6 +272,22 @@ class Dataset:
         kept_before = np.concatenate([[0], np.cumsum(keep, dtype=np.int64)])
         offsets = kept_before[self.frame_offsets]
         return replace(self, boxes={k: v[keep] for k, v in self.boxes.items()}, frame_offsets=offsets)
+
+    def select_frames(self, keep: np.ndarray) -> Dataset:
+        """A copy keeping the frames where ``keep`` ((F,) bool) is true, with their boxes,
+        sweeps and racks (order kept)."""
+        keep = np.asarray(keep, dtype=bool)
+
+        def table(cols: dict[str, np.ndarray], offsets: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+            rows = np.repeat(keep, np.diff(offsets))
+            return {k: v[rows] for k, v in cols.items()}, np.concatenate([[0], np.cumsum(np.diff(offsets)[keep])]).astype(np.int64)
+
+        boxes, frame_offsets = table(self.boxes, self.frame_offsets)
+        sweeps, sweep_offsets = table(self.sweeps, self.sweep_offsets)
+        racks, rack_offsets = table(self.racks, self.rack_offsets)
+        return replace(self, frames={k: v[keep] for k, v in self.frames.items()}, boxes=boxes,
+                       frame_offsets=frame_offsets, sweeps=sweeps, sweep_offsets=sweep_offsets, racks=racks,
+                       rack_offsets=rack_offsets)
 
     def with_meta(self, **changes: object) -> Dataset:
         return replace(self, meta=replace(self.meta, **changes))

@@ -41,7 +41,8 @@ def _declared() -> dict[str, tuple[OptionSpec, list[str]]]:
     for name in protocols.names():
         for spec in protocols.get(name).all_options():
             if spec.name in out:
-                if (spec.type, spec.choices) != (out[spec.name][0].type, out[spec.name][0].choices):
+                if (spec.type, spec.choices, spec.multiple) != (out[spec.name][0].type, out[spec.name][0].choices,
+                                                                out[spec.name][0].multiple):
                     raise TypeError(f"option '{spec.name}' is declared with different types by two protocols")
                 out[spec.name][1].append(name)
             else:
@@ -50,11 +51,14 @@ def _declared() -> dict[str, tuple[OptionSpec, list[str]]]:
                 helps.setdefault(spec.name, []).append(f"{_TITLES.get(name, name)}: {spec.help[0].lower()}{spec.help[1:]}")
     for key, texts in helps.items():
         spec, owners = out[key]
-        out[key] = (OptionSpec(spec.name, spec.type, spec.default, " ".join(texts), spec.choices, spec.metavar, spec.output), owners)
+        out[key] = (OptionSpec(spec.name, spec.type, spec.default, " ".join(texts), spec.choices, spec.metavar, spec.output,
+                               spec.multiple), owners)
     return out
 
 
 def _annotation(spec: OptionSpec) -> Any:
+    if spec.multiple:
+        return str  # a comma list, checked item by item by the protocol's OptionSpec
     if spec.choices:
         return Enum(spec.name.title().replace("_", ""), {c: c for c in spec.choices}, type=str)
     if spec.type is Path:
@@ -81,7 +85,7 @@ def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspe
     ]
     for name, (spec, _owners) in declared.items():
         default = spec.default
-        if spec.choices:
+        if spec.choices and not spec.multiple:
             default = _annotation(spec)(spec.default)
         params.append(inspect.Parameter(name, kw, annotation=_annotation(spec), default=typer.Option(
             default, spec.flag, help=spec.help, metavar=spec.metavar, show_default=spec.type is not bool and default is not None)))
@@ -110,7 +114,10 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
         if proto.name not in owners:
             raise typer.BadParameter(
                 f"applies to {', '.join(owners)} only; these files are {proto.name}", param_hint=spec.flag)
-    options = proto.resolve_options({k: getattr(v, "value", v) for k, v in given.items()})
+    try:
+        options = proto.resolve_options({k: getattr(v, "value", v) for k, v in given.items()})
+    except ValueError as exc:  # e.g. an unknown item of a comma-list option
+        raise typer.BadParameter(str(exc)) from None
     from fpeval.cli.warmup import compile_notice
 
     compile_notice(proto.kernel_groups(preds, gt), out.quiet)

@@ -25,7 +25,10 @@ from fpeval.plots.canvas import PlotFile, new_figure, save
 TICKS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 LEVEL_COLOURS = {1: "#1f77b4", 2: "#d95f02"}
 _OBJECT = re.compile(r"^OBJECT_TYPE_TYPE_(?P<cls>.+)_LEVEL_(?P<level>\d)$")
-_RANGE = re.compile(r"^RANGE_TYPE_(?P<cls>.+?)_(?P<shard>\[.*\))_LEVEL_(?P<level>\d)$")
+# Per-class breakdown entries: RANGE_TYPE_VEHICLE_[0, 30)_LEVEL_1, VELOCITY_TYPE_CYCLIST_SLOW_LEVEL_2, ...
+_SHARDED = re.compile(r"^(?P<gen>[A-Z_]+?)_TYPE_(?P<cls>VEHICLE|PEDESTRIAN|SIGN|CYCLIST)_(?P<shard>.+)_LEVEL_(?P<level>\d)$")
+# Breakdowns that are not per class: ONE_SHARD_LEVEL_1, ALL_BUT_SIGN_LEVEL_2.
+_WHOLE = re.compile(r"^(?P<gen>ONE_SHARD|ALL_BUT_SIGN)_LEVEL_(?P<level>\d)$")
 
 
 def _pr_axes(ax: Any, title: str) -> None:
@@ -40,13 +43,18 @@ def _pr_axes(ax: Any, title: str) -> None:
 
 
 def _waymo_entries(pr: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
+    """The entries of the ``--pr-out`` arrays: name, row, generator, class, shard, level."""
     out = []
     for i, name in enumerate(np.asarray(pr["names"]).tolist()):
-        m = _OBJECT.match(name) or _RANGE.match(name)
-        if m is None:
+        m = _OBJECT.match(name)
+        if m is not None:
+            out.append({"name": name, "row": i, "gen": "OBJECT_TYPE", "cls": m["cls"], "shard": "", "level": int(m["level"])})
             continue
-        out.append({"name": name, "row": i, "cls": m["cls"], "shard": m.groupdict().get("shard") or "",
-                    "level": int(m["level"])})
+        m = _SHARDED.match(name) or _WHOLE.match(name)
+        if m is not None:
+            g = m.groupdict()
+            out.append({"name": name, "row": i, "gen": g["gen"], "cls": g.get("cls") or g["gen"],
+                        "shard": g.get("shard") or g["gen"], "level": int(g["level"])})
     return out
 
 
@@ -64,7 +72,7 @@ def _waymo_curve(ax: Any, pr: Mapping[str, np.ndarray], e: dict[str, Any], label
 def waymo_pr(pr: Mapping[str, np.ndarray], path: str | Path) -> PlotFile:
     """Precision (solid) and heading-weighted precision (dashed) against recall, one panel per
     class (rows) and level (columns). ``pr``: the ``--pr-out`` arrays."""
-    entries = [e for e in _waymo_entries(pr) if not e["shard"]]
+    entries = [e for e in _waymo_entries(pr) if e["gen"] == "OBJECT_TYPE"]
     classes = list(dict.fromkeys(e["cls"] for e in entries))
     levels = sorted({e["level"] for e in entries})
     fig = new_figure(4.6 * len(levels), 3.7 * len(classes) + 0.6)
@@ -78,25 +86,37 @@ def waymo_pr(pr: Mapping[str, np.ndarray], path: str | Path) -> PlotFile:
     return save(fig, path, "Waymo precision / recall per class and level")
 
 
-def waymo_pr_range(pr: Mapping[str, np.ndarray], path: str | Path) -> PlotFile | None:
-    """The range breakdown: one panel per class (rows) and range shard (columns), both levels in
-    each (blue LEVEL_1, orange LEVEL_2; dashed heading-weighted). None without range entries."""
-    entries = [e for e in _waymo_entries(pr) if e["shard"]]
+_SHARD_TITLES = {"RANGE": "range {} m", "SIZE": "size {}", "VELOCITY": "speed {}"}
+
+
+def waymo_pr_breakdown(pr: Mapping[str, np.ndarray], path: str | Path, generator: str = "RANGE") -> PlotFile | None:
+    """One breakdown generator's shards: a panel per class (rows) and shard (columns), both
+    levels in each (blue LEVEL_1, orange LEVEL_2; dashed heading-weighted); ONE_SHARD and
+    ALL_BUT_SIGN (``generator`` "whole") share one row of panels. None without such entries."""
+    whole = generator == "whole"
+    entries = [e for e in _waymo_entries(pr) if (e["gen"] in ("ONE_SHARD", "ALL_BUT_SIGN") if whole else e["gen"] == generator)]
     if not entries:
         return None
-    classes = list(dict.fromkeys(e["cls"] for e in entries))
+    classes = ["all"] if whole else list(dict.fromkeys(e["cls"] for e in entries))
     shards = list(dict.fromkeys(e["shard"] for e in entries))
     fig = new_figure(4.4 * len(shards), 3.7 * len(classes) + 0.6)
     axes = _subplots(fig, len(classes), len(shards))
+    fmt = _SHARD_TITLES.get(generator, "{}")
     for e in entries:
-        ax = axes[classes.index(e["cls"])][shards.index(e["shard"])]
+        ax = axes[0 if whole else classes.index(e["cls"])][shards.index(e["shard"])]
         _waymo_curve(ax, pr, e, f"L{e['level']} ", "")
-        _pr_axes(ax, f"{e['cls']}  range {e['shard']} m")
+        _pr_axes(ax, e["shard"] if whole else f"{e['cls']}  {fmt.format(e['shard'])}")
     for row in axes:
         for ax in row:
             ax.legend(loc="lower left", fontsize=8)
-    fig.suptitle("Waymo PR curves by range (blue LEVEL_1, orange LEVEL_2; dashed: heading-weighted)", fontsize=13)
-    return save(fig, path, "Waymo precision / recall per class and range shard")
+    label = "ONE_SHARD / ALL_BUT_SIGN" if whole else generator
+    fig.suptitle(f"Waymo PR curves by {label} (blue LEVEL_1, orange LEVEL_2; dashed: heading-weighted)", fontsize=13)
+    return save(fig, path, f"Waymo precision / recall per {label} shard")
+
+
+def waymo_pr_range(pr: Mapping[str, np.ndarray], path: str | Path) -> PlotFile | None:
+    """The range breakdown (:func:`waymo_pr_breakdown` of RANGE)."""
+    return waymo_pr_breakdown(pr, path, "RANGE")
 
 
 # ---- nuScenes ---------------------------------------------------------------------------------
@@ -232,7 +252,9 @@ def nuscenes_summary(summary: Mapping[str, Any], path: str | Path) -> PlotFile:
 def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
     """Every curve picture of a :class:`~fpeval.protocols.ScoreResult` into ``directory``.
 
-    Waymo: ``waymo_pr.png`` (+ ``waymo_pr_range.png`` with the range breakdown); nuScenes:
+    Waymo: ``waymo_pr.png``, plus ``waymo_pr_<generator>.png`` per breakdown generator scored
+    (``waymo_pr_range.png``, ``waymo_pr_velocity.png``, ..., ``waymo_pr_one_shard.png`` for
+    ONE_SHARD / ALL_BUT_SIGN); nuScenes:
     ``nuscenes_pr.png``, ``nuscenes_tp.png``, ``nuscenes_summary.png``.
     """
     out = Path(directory)
@@ -240,8 +262,14 @@ def plot_result(result: Any, directory: str | Path) -> list[PlotFile]:
     if result.protocol == "waymo":
         pr = result.raw.pr_arrays()  # exactly what --pr-out writes
         files = [waymo_pr(pr, out / "waymo_pr.png")]
-        ranged = waymo_pr_range(pr, out / "waymo_pr_range.png")
-        return files + ([ranged] if ranged is not None else [])
+        gens = list(dict.fromkeys(e["gen"] for e in _waymo_entries(pr) if e["gen"] != "OBJECT_TYPE"))
+        whole = [g for g in gens if g in ("ONE_SHARD", "ALL_BUT_SIGN")]
+        for gen in [g for g in gens if g not in whole] + (["whole"] if whole else []):
+            name = "one_shard" if gen == "whole" else gen.lower()
+            picture = waymo_pr_breakdown(pr, out / f"waymo_pr_{name}.png", gen)
+            if picture is not None:
+                files.append(picture)
+        return files
     if result.protocol == "nuscenes":
         details = result.raw.details()  # exactly what --details-out writes
         summary = result.metrics

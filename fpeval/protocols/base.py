@@ -38,7 +38,9 @@ class OptionSpec:
     """One option of a protocol, declared once: the CLI flag and the API keyword come from it.
 
     ``type`` is one of ``bool``, ``int``, ``str`` (with ``choices``) or ``Path``; ``metavar`` is
-    what ``--help`` shows for a value; ``output`` marks a file the option makes fpeval write.
+    what ``--help`` shows for a value; ``output`` marks a file the option makes fpeval write;
+    ``multiple``: a ``str`` option with ``choices`` that takes several of them, as a comma list
+    (``"range,velocity"``) or, from Python, a list; the value is the canonical comma string.
     """
 
     name: str
@@ -48,6 +50,7 @@ class OptionSpec:
     choices: tuple[str, ...] = ()
     metavar: str | None = None
     output: bool = False
+    multiple: bool = False
 
     @property
     def flag(self) -> str:
@@ -72,6 +75,18 @@ class OptionSpec:
                 raise ValueError(f"{protocol} option '{self.name}' must be a path, got {value!r}")
             return Path(value)
         value = getattr(value, "value", value)  # an Enum member
+        if self.multiple:
+            items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, (list, tuple)) else None
+            if items is None:
+                raise ValueError(f"{protocol} option '{self.name}' must be a comma list or a list, got {value!r}")
+            out: list[str] = []
+            for item in (str(getattr(i, "value", i)).strip() for i in items):
+                if self.choices and item not in self.choices:
+                    raise ValueError(f"{protocol} option '{self.name}': unknown value {item!r} "
+                                     f"(choose from {', '.join(self.choices)}, comma-separated)")
+                if item not in out:
+                    out.append(item)
+            return ",".join(out)
         if self.choices and value not in self.choices:
             raise ValueError(f"{protocol} option '{self.name}' must be one of {', '.join(self.choices)}, got {value!r}")
         return str(value)

@@ -26,7 +26,17 @@ from fpeval.protocols.base import (
     per_frame_counts,
     read_framework_pickle,
 )
+from fpeval.protocols.frame_filter import (
+    FRAMES_CHOICES,
+    FRAMES_HELP,
+    frames_note,
+    frames_with_predictions,
+)
 from fpeval.protocols.sources import dataset_from_source
+
+# --breakdown values: the generator keys of fpeval.metrics.waymo.breakdowns (and 'none').
+_BREAKDOWNS = ("none", "object_type", "range", "velocity", "size", "one_shard", "all_but_sign", "time_of_day",
+               "location", "weather")
 
 
 def _check_side(ds: Dataset, source: str, expected_kind: str) -> Dataset:
@@ -69,8 +79,12 @@ class WaymoProtocol(ScoringProtocol):
     title = "Waymo Open Dataset 3D detection (AP / APH, LEVEL_1 / LEVEL_2)"
     datasets = ("waymo",)
     options = (
-        OptionSpec("breakdown", str, "none", "Also report the official range shards [0,30), [30,50), [50,inf).",
-                   choices=("none", "range")),
+        OptionSpec("breakdown", str, "object_type",
+                   "Breakdown generators, comma-separated as the op's breakdown_generator_ids: object_type (always), "
+                   "range, velocity, size, one_shard, all_but_sign; time_of_day, location, weather (non-official, "
+                   "from the GT's context.stats).",
+                   choices=_BREAKDOWNS, metavar="LIST", multiple=True),
+        OptionSpec("frames", str, "all", FRAMES_HELP, choices=FRAMES_CHOICES),
         OptionSpec("difficulty_rule", str, "official",
                    "'official' keeps labelled LEVEL_2; 'centerpoint' applies the points rule to every box, as det3d's GT export does.",
                    choices=("official", "centerpoint")),
@@ -124,23 +138,37 @@ class WaymoProtocol(ScoringProtocol):
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
         from fpeval.metrics.waymo import evaluate_inputs, load_config, prepare
+        from fpeval.metrics.waymo.breakdowns import needs_sign, parse_breakdown
 
         cfg = load_config(options["config"])
+        keys = parse_breakdown(options["breakdown"])
+        notes = []
+        subset = None
+        if options["frames"] == "with-predictions":
+            gt, pred, subset = frames_with_predictions(gt, pred)
+            notes.append(frames_note(subset))
         per_frame = per_frame_counts(gt, pred)
         inputs = prepare(gt, pred, difficulty_rule=options["difficulty_rule"], config=cfg,
-                         gt_path=sources[1], pred_path=sources[0])
+                         gt_path=sources[1], pred_path=sources[0], include_sign=needs_sign(keys))
+        notes += _breakdown_notes(keys, gt, inputs)
         if progress is not None:
             progress.start("scoring", inputs.n_frames, "frames")
-        result = evaluate_inputs(inputs, breakdown=options["breakdown"], legacy_ap=options["legacy_ap"],
+        result = evaluate_inputs(inputs, breakdown=keys, legacy_ap=options["legacy_ap"],
                                  config=cfg, progress=advance_of(progress), workers=options["workers"])
-        result.options = {k: options[k] for k in ("breakdown", "difficulty_rule", "legacy_ap")}
+        result.options = {k: options[k] for k in ("difficulty_rule", "legacy_ap", "frames")} | {"breakdown": ",".join(keys)}
         arrays = result.pr_arrays()
         pr = {
             str(name): {key: arrays[key][i] for key in ("precision", "recall", "precision_ha", "tp", "fp", "fn")}
             | {"score_cutoffs": arrays["score_cutoffs"]}
             for i, name in enumerate(arrays["names"].tolist())
         }
-        return ScoreResult("waymo", result.to_json(), pr, per_frame, dict(options), raw=result)
+        doc = result.to_json()
+        if subset is not None:
+            doc["frames"] = {"rule": "with-predictions", "official": False, **subset}
+            doc["non_official"] = [*doc.get("non_official", []), "frames with-predictions"]
+        out = ScoreResult("waymo", doc, pr, per_frame, dict(options), raw=result)
+        out.notes.extend(notes)
+        return out
 
     def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
         if options["pr_out"] is None:
@@ -153,11 +181,12 @@ class WaymoProtocol(ScoringProtocol):
         opts = result.options
         integration = "packages <= 1.3 (--legacy-ap)" if opts["legacy_ap"] else "packages >= 1.4"
         doc = result.metrics
+        subset = " [NON-OFFICIAL: only the GT frames with predictions]" if opts.get("frames") == "with-predictions" else ""
         tables = [_percent_table(
-            f"Waymo 3D detection, OBJECT_TYPE, difficulty rule '{opts['difficulty_rule']}', AP integration of {integration}",
+            f"Waymo 3D detection, OBJECT_TYPE, difficulty rule '{opts['difficulty_rule']}', AP integration of {integration}{subset}",
             doc["metrics"],
         )]
-        tables += [_percent_table(name, table) for name, table in doc["breakdowns"].items()]
+        tables += _breakdown_tables(result.raw, subset)
         c = doc["counts"]
         result.notes.append(
             f"{c['frames']} frames ({c['frames_only_in_predictions']} only in predictions), "
@@ -210,3 +239,63 @@ class WaymoProtocol(ScoringProtocol):
             out.append(frame_match_of(gt, pred, fid, cutoff, f"3D IoU >= {thresholds}; Hungarian per class",
                                       gt_status, gt_match, level, pred_status, pred_match))
         return out
+
+
+def _breakdown_tables(raw: Any, subset: str) -> list[ReportTable]:
+    """One table per generator beyond OBJECT_TYPE; a row is the op's shard name without the
+    generator's prefix (``TYPE_VEHICLE_[0, 30)`` of ``RANGE_TYPE_VEHICLE_[0, 30)``)."""
+    levels = ("LEVEL_1", "LEVEL_2")
+    columns = ("shard", *(f"{lv} {m}" for lv in levels for m in ("AP", "APH")))
+    rows: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    official: dict[str, bool] = {}
+    stripped: set[str] = set()
+    for e in raw.entries:
+        if e.generator == "OBJECT_TYPE":
+            continue
+        row = e.shard_name[len(e.generator) + 1:] or e.shard_name
+        if row != e.shard_name:
+            stripped.add(e.generator)
+        rows.setdefault(e.generator, {}).setdefault(row, {})[f"LEVEL_{e.level}"] = {"AP": e.ap, "APH": e.aph}
+        official[e.generator] = e.official
+    tables = []
+    for gen, shards in rows.items():
+        label = "" if official[gen] else " [NON-OFFICIAL: the op declares it but does not implement it; fpeval shards by the frame's context.stats]"
+        named = f" (entries {gen}_<shard>_LEVEL_k)" if gen in stripped else ""
+        tables.append(ReportTable(f"Waymo {gen} breakdown{named}{label}{subset}", columns, tuple(
+            (name, *(f"{100 * v[lv][m]:.2f}" if lv in v else "-" for lv in levels for m in ("AP", "APH")))
+            for name, v in shards.items())))
+    return tables
+
+
+def _breakdown_notes(keys: tuple[str, ...], gt: Dataset, inputs: Any) -> list[str]:
+    """What a person should know about the breakdowns asked for (surprising official rules)."""
+    from fpeval.metrics.waymo.breakdowns import GENERATORS
+
+    notes = []
+    if "velocity" in keys:
+        vel = gt.boxes.get("velocity")
+        unknown = 0 if vel is None else int(np.isnan(vel).any(axis=1).sum())
+        notes.append(
+            "VELOCITY is a ground-truth-only breakdown (the op's rule): predictions take part in every speed "
+            "shard of their type and are never sharded by their own speed; an unmatched prediction is an FP in "
+            "a shard unless its largest-IoU (>= 0.01) GT is in another shard")
+        if vel is None or unknown:
+            notes.append(f"VELOCITY: {'all' if vel is None else unknown} GT boxes have no speed and count as "
+                         "speed 0 (STATIONARY), as the op does for an object without metadata.speed_x/y")
+    if "one_shard" in keys:
+        notes.append("ONE_SHARD holds SIGN boxes too, as in the op")
+    for key in keys:
+        gen = GENERATORS[key]
+        if gen.frame_field is None:
+            continue
+        col = inputs.frame_context.get(gen.frame_field)
+        if col is None:
+            notes.append(f"{gen.op_name}: the GT has no per-frame '{gen.frame_field}' (convert from .tfrecord / "
+                         "v2 parquet to keep context.stats); no shards")
+        else:
+            missing = int((col == "").sum())
+            notes.append(f"{gen.op_name} is non-official (declared in breakdown.proto, not implemented by the op): "
+                         f"every box of a frame takes the frame's context.stats.{gen.frame_field}"
+                         + (f"; {missing} frames without a value (frames only in predictions among them) are in "
+                            "no shard" if missing else ""))
+    return notes
