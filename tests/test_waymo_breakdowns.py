@@ -124,3 +124,189 @@ def test_sweep_every_generator_and_combination_equals_the_op(tmp_path):
         _assert_equal(label, res, op)
     aps = np.array([a for op in official for a in op["ap"]])
     assert ((aps > 0.05) & (aps < 0.99)).sum() > 200
+
+
+# ---- the rules on hand-made cases (no oracle) ------------------------------------------------
+def _two_gt_case(speed_b=(5.0, 0.0), pred_x=2.25, far=True):
+    """GT a (stationary) at x=10 and b (speed_b) right behind it; one prediction at pred_x
+    between them (IoU with each < 0.7: unmatched), and optionally one far from both."""
+    from tests.waymo_cases import box, gt_dataset, pred_dataset
+
+    g = [box(10.0, 0, 1, 4.5, 2, 1.5, points=50), box(14.5, 0, 1, 4.5, 2, 1.5, points=50)]
+    p = [box(10.0 + pred_x, 0, 1, 4.5, 2, 1.5, score=0.9)]
+    if far:
+        p.append(box(60.0, 30, 1, 4.5, 2, 1.5, score=0.8))
+    gt = gt_dataset([g])
+    from tests.waymo_cases import _with_boxes
+
+    return _with_boxes(gt, velocity=np.array([[0.0, 0.0], list(speed_b)])), pred_dataset([p])
+
+
+def _fp(res, name):
+    return int(res.entry(name).fp[0])
+
+
+def test_velocity_unmatched_prediction_is_fp_only_in_the_shard_of_its_largest_iou_gt():
+    gt, pred = _two_gt_case()
+    res = evaluate(gt, pred, breakdown="velocity")
+    # Equal IoU with both GT (exactly between): the later GT (b, FAST) wins, as FindGTWithLargestIoU.
+    assert _fp(res, "VELOCITY_TYPE_VEHICLE_FAST_LEVEL_2") == 2  # the straddling one + the far one
+    assert _fp(res, "VELOCITY_TYPE_VEHICLE_STATIONARY_LEVEL_2") == 1  # only the far one
+    for shard in ("SLOW", "MEDIUM", "VERY_FAST"):
+        assert _fp(res, f"VELOCITY_TYPE_VEHICLE_{shard}_LEVEL_2") == 1
+    assert int(res.entry("VELOCITY_TYPE_VEHICLE_FAST_LEVEL_2").fn[0]) == 1
+    assert int(res.entry("VELOCITY_TYPE_VEHICLE_STATIONARY_LEVEL_2").fn[0]) == 1
+    assert int(res.entry("VELOCITY_TYPE_VEHICLE_SLOW_LEVEL_2").fn[0]) == 0
+    # Closer to a: its FP moves to STATIONARY.
+    gt, pred = _two_gt_case(pred_x=1.5)
+    res = evaluate(gt, pred, breakdown="velocity")
+    assert _fp(res, "VELOCITY_TYPE_VEHICLE_STATIONARY_LEVEL_2") == 2
+    assert _fp(res, "VELOCITY_TYPE_VEHICLE_FAST_LEVEL_2") == 1
+
+
+def test_velocity_matched_prediction_counts_only_in_its_gt_shard():
+    gt, pred = _two_gt_case(pred_x=0.05, far=False)  # matches a (IoU ~0.98)
+    res = evaluate(gt, pred, breakdown="velocity")
+    assert int(res.entry("VELOCITY_TYPE_VEHICLE_STATIONARY_LEVEL_2").tp[0]) == 1
+    for shard in ("SLOW", "MEDIUM", "FAST", "VERY_FAST"):
+        e = res.entry(f"VELOCITY_TYPE_VEHICLE_{shard}_LEVEL_2")
+        assert int(e.tp[0]) == 0 and int(e.fp[0]) == 0  # neither TP nor FP elsewhere
+
+
+def test_velocity_edges_and_unknown_speed():
+    from fpeval.metrics.waymo.breakdowns import velocity_bin
+    from fpeval.metrics.waymo.config import load_config
+
+    cfg = load_config()
+    f = np.float32
+    speeds = np.array([[0.0, 0.0], [np.nextafter(f(0.2), f(0)), 0], [f(0.2), 0], [0, f(1.0)], [f(3.0), 0],
+                       [np.nextafter(f(10), f(0)), 0], [f(10), 0], [0.12, 0.16]], dtype=np.float32)
+    # 0.2 as a float constant is 0.200000003 in double: float32(0.2) itself is not below it.
+    # (0.12, 0.16) as float32 is 0.19999999 m/s: STATIONARY.
+    assert velocity_bin(speeds, len(speeds), cfg).tolist() == [0, 0, 1, 2, 3, 3, 4, 0]
+    assert velocity_bin(None, 3, cfg).tolist() == [0, 0, 0]
+    gt, pred = _two_gt_case(speed_b=(np.nan, 4.0))  # one component unknown: speed 0, as the op
+    res = evaluate(gt, pred, breakdown="velocity")
+    assert int(res.entry("VELOCITY_TYPE_VEHICLE_STATIONARY_LEVEL_2").fn[0]) == 2
+
+
+def test_size_edge_is_7m_on_any_axis():
+    from fpeval.metrics.waymo.breakdowns import size_bin
+    from fpeval.metrics.waymo.config import load_config
+
+    seven = np.float32(7.0)
+    below = np.nextafter(seven, np.float32(0))
+    b = np.array([[0, 0, 0, below, 2, 2, 0], [0, 0, 0, 7, 2, 2, 0], [0, 0, 0, 2, 7, 2, 0], [0, 0, 0, 2, 2, 7, 0],
+                  [0, 0, 0, 2, 2, below, 0]], dtype=np.float32).astype(np.float64)
+    assert size_bin(b, load_config()).tolist() == [0, 1, 1, 1, 0]
+
+
+def test_one_shard_holds_signs_and_all_but_sign_does_not():
+    from tests.waymo_cases import box, gt_dataset, pred_dataset
+
+    gt = gt_dataset([[box(10, 0, 1, cls="VEHICLE"), box(20, 5, 1, 0.6, 0.1, 0.8, cls="SIGN")]])
+    pred = pred_dataset([[box(10, 0, 1, cls="VEHICLE", score=0.9), box(40, 5, 1, 0.6, 0.1, 0.8, cls="SIGN", score=0.5)]])
+    res = evaluate(gt, pred, breakdown="one_shard,all_but_sign")
+    one, abs_ = res.entry("ONE_SHARD_LEVEL_2"), res.entry("ALL_BUT_SIGN_LEVEL_2")
+    assert (int(one.tp[0]), int(one.fp[0]), int(one.fn[0])) == (1, 1, 1)
+    assert (int(abs_.tp[0]), int(abs_.fp[0]), int(abs_.fn[0])) == (1, 0, 0)
+    assert res.counts["gt_boxes"] == 1 and res.counts["one_shard_sign_gt"] == 1
+    assert res.to_json()["breakdowns"]["ONE_SHARD"]["ONE_SHARD"]["LEVEL_2"]["AP"] == one.ap
+
+
+def test_frame_context_shard_equals_object_type_on_those_frames():
+    from tests.waymo_breakdown_cases import velocity_edges, with_context
+
+    gt, pred = velocity_edges(3000)
+    gt = with_context(gt, 1)
+    res = evaluate(gt, pred, breakdown="time_of_day,weather")
+    for field, gen in (("time_of_day", "TIME_OF_DAY"), ("weather", "WEATHER")):
+        for value in sorted(set(gt.frames[field].tolist()) - {""}):
+            keep = gt.frames[field] == value
+            ids = set(gt.frame_id[keep].tolist())
+            sub = evaluate(gt.select_frames(keep), pred.select_frames(np.isin(pred.frame_id, list(ids))))
+            for cls in ("VEHICLE", "PEDESTRIAN", "CYCLIST"):
+                for level in (1, 2):
+                    ours = res.entry(f"{gen}_TYPE_{cls}_{value}_LEVEL_{level}")
+                    ref = sub.entry(f"OBJECT_TYPE_TYPE_{cls}_LEVEL_{level}")
+                    assert not ours.official
+                    np.testing.assert_array_equal(ours.tp, ref.tp)
+                    np.testing.assert_array_equal(ours.fp, ref.fp)
+                    np.testing.assert_array_equal(ours.fn, ref.fn)
+                    assert (ours.ap, ours.aph) == (ref.ap, ref.aph)
+    assert res.to_json()["non_official"] == ["TIME_OF_DAY", "WEATHER"]
+
+
+def test_parse_breakdown_and_the_option():
+    from fpeval.protocols.waymo import _BREAKDOWNS, WaymoProtocol
+    from fpeval.metrics.waymo.breakdowns import BREAKDOWN_CHOICES
+
+    assert _BREAKDOWNS == BREAKDOWN_CHOICES
+    assert parse_breakdown("size, range,size") == ("object_type", "size", "range")
+    assert parse_breakdown(["velocity"]) == parse_breakdown("velocity") == ("object_type", "velocity")
+    assert parse_breakdown("none") == ("object_type",)
+    with pytest.raises(ValueError, match="unknown breakdown 'camera'"):
+        parse_breakdown("range,camera")
+    spec = {o.name: o for o in WaymoProtocol.all_options()}["breakdown"]
+    assert spec.coerce(["range", "velocity"], "waymo") == spec.coerce("range,velocity", "waymo") == "range,velocity"
+    with pytest.raises(ValueError, match="unknown value 'speed'"):
+        spec.coerce("range,speed", "waymo")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    from fpeval.dataset import save
+    from tests.waymo_breakdown_cases import cross_shard_overlaps
+
+    tmp = tmp_path_factory.mktemp("breakdowns")
+    gt, pred = cross_shard_overlaps(3100)
+    save(gt, tmp / "gt.npz")
+    save(pred.select_frames(np.arange(pred.num_frames) < 10), tmp / "pred.npz")
+    return tmp, gt, pred
+
+
+def test_cli_breakdown_list_json_keys_are_the_op_names(files, capsys):
+    from tests.fuzz_inputs import run
+
+    tmp, _, _ = files
+    code, out, err = run(capsys, "score", tmp / "pred.npz", tmp / "gt.npz", "--breakdown", "range,velocity,size", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert len(doc["entries"]) == 2 * (3 + 9 + 15 + 6)
+    assert "VELOCITY_TYPE_PEDESTRIAN_VERY_FAST_LEVEL_2" in doc["entries"] and "SIZE_TYPE_CYCLIST_large_LEVEL_1" in doc["entries"]
+    assert list(doc["breakdowns"])[3:8] == [f"VELOCITY_{s}" for s in ("STATIONARY", "SLOW", "MEDIUM", "FAST", "VERY_FAST")]
+    assert "TYPE_VEHICLE_SLOW" in err and "ground-truth-only" in err and "non_official" not in doc
+    code, _, err = run(capsys, "score", tmp / "pred.npz", tmp / "gt.npz", "--breakdown", "range,camera")
+    assert code == 2 and "unknown value 'camera'" in err
+
+
+def test_frames_with_predictions_is_labelled_and_scores_the_subset(files, capsys):
+    from fpeval import api
+    from tests.fuzz_inputs import run
+
+    tmp, gt, pred = files
+    code, out, err = run(capsys, "score", tmp / "pred.npz", tmp / "gt.npz", "--frames", "with-predictions", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["frames"] == {"rule": "with-predictions", "official": False, "gt_frames": 16, "gt_frames_kept": 10,
+                             "gt_boxes_dropped": int(gt.num_boxes - gt.frame_offsets[10])}
+    assert doc["non_official"] == ["frames with-predictions"] and "NON-OFFICIAL" in err
+    keep = np.arange(gt.num_frames) < 10
+    ref = api.score(pred.select_frames(keep), gt.select_frames(keep))
+    assert doc["metrics"] == json.loads(json.dumps(ref.metrics["metrics"]))
+    full = api.score(tmp / "pred.npz", tmp / "gt.npz")
+    assert full.metrics["metrics"]["VEHICLE"]["LEVEL_2"]["AP"] < doc["metrics"]["VEHICLE"]["LEVEL_2"]["AP"]
+
+
+def test_pictures_per_breakdown_generator(files, tmp_path):
+    pytest.importorskip("matplotlib")
+    from fpeval import api
+    from fpeval.plots.curves import plot_result
+
+    tmp, _, _ = files
+    result = api.score(tmp / "pred.npz", tmp / "gt.npz", breakdown=["velocity", "size", "one_shard", "all_but_sign"])
+    pictures = plot_result(result, tmp_path)
+    assert [p.path.name for p in pictures] == ["waymo_pr.png", "waymo_pr_velocity.png", "waymo_pr_size.png",
+                                               "waymo_pr_one_shard.png"]
+    drawn = {k for p in pictures for k in p.drawn}
+    assert {f"{e.name}|precision" for e in result.raw.entries} <= drawn  # every entry has its curve
