@@ -1,7 +1,8 @@
 """Waymo v2 dataset folder (Apache Parquet components) -> fpeval ground truth.
 
 Reads ``lidar_box/*.parquet`` (one file per segment) and, when present, the matching
-``vehicle_pose/*.parquet`` for ego poses, through pyarrow (extra ``fpeval[waymo]``), reading
+``vehicle_pose/*.parquet`` for ego poses and ``stats/*.parquet`` for each frame's
+time_of_day / location / weather (frame columns of those names, '' where a frame has no row), through pyarrow (extra ``fpeval[waymo]``), reading
 only the columns below. Column names are the v2 schema's (waymo-open-dataset
 ``src/waymo_open_dataset/v2/perception/box.py : LiDARBoxComponent``, ``pose.py :
 VehiclePoseComponent``, ``base.py`` keys, ``column_types.py : Box3d`` with size x/y/z = length /
@@ -25,6 +26,7 @@ from fpeval.converters.waymo_labels import _ROW_FIELDS, Progress, frame_columns,
 from fpeval.converters.waymo_protos import TYPE_UNKNOWN
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError, MissingExtraError
+from fpeval.protocol_data import WAYMO_CONTEXT_STATS
 
 KEY_SEGMENT = "key.segment_context_name"
 KEY_TIMESTAMP = "key.frame_timestamp_micros"
@@ -47,6 +49,8 @@ LIDAR_BOX_COLUMNS = {
 }
 REQUIRED_BOX_COLUMNS = ("center_x", "center_y", "center_z", "length", "width", "height", "heading", "type")
 POSE_COLUMN = "[VehiclePoseComponent].world_from_vehicle.transform"
+# v2 ``context.py : StatsComponent`` (folder stats/, one row per frame) -> fpeval frame column
+STATS_COLUMNS = {name: f"[StatsComponent].{name}" for name in WAYMO_CONTEXT_STATS}
 # label field names as messages show them (the v1 proto's) -> v2 column
 _MESSAGE_FIELD = {
     "box": f"{_B}.box", "type": LIDAR_BOX_COLUMNS["type"],
@@ -172,11 +176,37 @@ def read_v2(
 
     frame_cols = frame_columns(frames.contexts, frames.stamps)
     frame_cols["ego_pose"] = np.stack(frames.poses) if frames.poses else np.zeros((0, 4, 4))
+    frame_cols.update(_read_stats(pq, base / "stats", files, frames))
     notes = [f"{frames.no_pose} frame(s) have no vehicle_pose/ component: identity ego_pose"] if frames.no_pose else []
     return labels_to_dataset(
         arr, frame_cols, "gt", where, source=str(base), source_format="waymo_v2_parquet",
         dropped_unknown=dropped, warnings=warnings, notes=notes,
     )
+
+
+def _read_stats(pq, stats_dir: Path, box_files: list[Path], frames: _V2Frames) -> dict[str, np.ndarray]:
+    """The frames' context stats from ``stats/<segment file>`` (same names as lidar_box/), as
+    (F,) str columns; {} without a stats/ folder."""
+    if not stats_dir.is_dir():
+        return {}
+    index = {key: f for f, key in enumerate(zip(frames.contexts, frames.stamps, strict=True))}
+    out = {name: np.full(len(frames.contexts), "", dtype=object) for name in STATS_COLUMNS}
+    for path in box_files:
+        stats_path = stats_dir / path.name
+        if not stats_path.exists():
+            continue
+        table = _read_columns(pq, stats_path, [KEY_SEGMENT, KEY_TIMESTAMP, *STATS_COLUMNS.values()], [KEY_SEGMENT, KEY_TIMESTAMP])
+        seg = _column(table, KEY_SEGMENT, object, "", stats_path, True).astype(str)
+        ts = _column(table, KEY_TIMESTAMP, np.int64, 0, stats_path, True)
+        rows = [index.get(key, -1) for key in zip(seg.tolist(), ts.tolist(), strict=True)]
+        for name, column in STATS_COLUMNS.items():
+            if column not in table.column_names:
+                continue
+            values = _column(table, column, object, "", stats_path, False).astype(str)
+            for r, f in enumerate(rows):
+                if f >= 0:
+                    out[name][f] = values[r]
+    return {name: col.astype(str) for name, col in out.items()}
 
 
 def _v2_box_files(root: str | os.PathLike[str]) -> tuple[Path, list[Path]]:

@@ -6,7 +6,8 @@ generated ``*_pb2`` modules by ``tests/test_waymo_convert.py``):
 
 * ``src/waymo_open_dataset/protos/metrics.proto``: ``Object``, ``Objects``.
 * ``src/waymo_open_dataset/label.proto``: ``Label``, ``Label.Box``, ``Label.Metadata``.
-* ``src/waymo_open_dataset/dataset.proto``: ``Frame`` (REDUCED), ``Context`` (reduced),
+* ``src/waymo_open_dataset/dataset.proto``: ``Frame`` (REDUCED), ``Context`` (reduced; its
+  ``Stats`` without the object counts),
   ``LaserCalibration`` (reduced), ``Transform``.
 
 Only what fpeval reads is declared, and nothing more (so the runtime and the numba decoder of
@@ -91,10 +92,17 @@ LASER_CALIBRATION_FIELDS: list[_Field] = [
     # 2 beam_inclinations, 3/4 beam_inclination_min/max: not declared
     ("extrinsic", 5, "message", "optional", ".fpeval.waymo.Transform", None),  # lidar -> vehicle
 ]
+CONTEXT_STATS_FIELDS: list[_Field] = [
+    # 1 laser_object_counts, 5 camera_object_counts: not declared
+    ("time_of_day", 2, "string", "optional", None, None),
+    ("location", 3, "string", "optional", None, None),
+    ("weather", 4, "string", "optional", None, None),
+]
 CONTEXT_FIELDS: list[_Field] = [
     ("name", 1, "string", "optional", None, None),
-    # 2 camera_calibrations, 4 stats: not declared
+    # 2 camera_calibrations: not declared
     ("laser_calibrations", 3, "message", "repeated", ".fpeval.waymo.LaserCalibration", None),
+    ("stats", 4, "message", "optional", ".fpeval.waymo.Context.Stats", None),
 ]
 FRAME_FIELDS: list[_Field] = [
     ("context", 1, "message", "optional", ".fpeval.waymo.Context", None),
@@ -131,7 +139,7 @@ _MESSAGES: list[tuple[str, list[_Field], list[tuple[str, list[_Field]]]]] = [
     ("Objects", OBJECTS_FIELDS, []),
     ("Transform", TRANSFORM_FIELDS, []),
     ("LaserCalibration", LASER_CALIBRATION_FIELDS, []),
-    ("Context", CONTEXT_FIELDS, []),
+    ("Context", CONTEXT_FIELDS, [("Stats", CONTEXT_STATS_FIELDS)]),
     ("Frame", FRAME_FIELDS, []),
 ]
 

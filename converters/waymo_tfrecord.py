@@ -21,6 +21,7 @@ dropped and counted). Ground truth only.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -42,6 +43,7 @@ from fpeval.converters.waymo_protos import (
 )
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
+from fpeval.protocol_data import WAYMO_CONTEXT_STATS as CONTEXT_STATS
 
 _CRC32C_POLY = 0x82F63B78  # Castagnoli, reflected
 _MASK_DELTA = 0xA282EAD8
@@ -222,6 +224,7 @@ class SegmentScan:
     poses: list[np.ndarray]
     lidar_to_ego: list[np.ndarray]
     rows: dict[str, np.ndarray] | None
+    stats: list[tuple[str, str, str]] = dataclasses.field(default_factory=list)  # context.stats (time_of_day, location, weather)
     dropped_unknown: int = 0
     error: tuple | None = None
     error_key: tuple[str, int] | None = None
@@ -277,6 +280,8 @@ def scan_segment(files: list[str], file_index: int, verify_crc: bool = True, pro
             scan.offsets.append(record_offset)
             scan.poses.append(pose)
             scan.lidar_to_ego.append(calib)
+            st = frame.context.stats
+            scan.stats.append((st.time_of_day, st.location, st.weather))
     except InputError as exc:
         scan.error = (exc.path, exc.problem, exc.field, exc.row)
         scan.error_key = key if key is not None and key not in scan.keys else None
@@ -298,6 +303,7 @@ def join_segments(files: list[str], scans: list[SegmentScan], warnings: list[str
     lidar_to_ego: list[np.ndarray] = []
     record_files: list[str] = []
     record_offsets: list[int] = []
+    stats: list[tuple[str, str, str]] = []
     dropped = 0
     for file_index, scan in enumerate(scans):
         name = files[file_index]
@@ -322,6 +328,7 @@ def join_segments(files: list[str], scans: list[SegmentScan], warnings: list[str
         lidar_to_ego.extend(scan.lidar_to_ego)
         record_files.extend([Path(name).name] * len(scan.keys))
         record_offsets.extend(scan.offsets)
+        stats.extend(scan.stats)
         dropped += scan.dropped_unknown
     if not contexts:
         raise InputError(files[0], "no frames in the input (empty .tfrecord)", field="record")
@@ -335,6 +342,8 @@ def join_segments(files: list[str], scans: list[SegmentScan], warnings: list[str
     frames["lidar_to_ego"] = np.stack(lidar_to_ego)
     frames["source_file"] = np.array(record_files)  # where each frame's record is: points are read from there
     frames["record_offset"] = np.array(record_offsets, dtype=np.int64)
+    for i, name in enumerate(CONTEXT_STATS):  # the frame's context.stats ('' when unset)
+        frames[name] = np.array([s[i] for s in stats], dtype=str)
     return labels_to_dataset(
         arr, frames, "gt", where, source=", ".join(files), source_format="waymo_v1_tfrecord",
         dropped_unknown=dropped, warnings=warnings,

@@ -30,6 +30,11 @@ def load(name: str) -> dict:
     return json.loads((config_dir() / f"{name}.json").read_text())
 
 
+#: The per-frame ``context.stats`` fields of Waymo ground truth fpeval keeps (frame columns of the
+#: same names; v1 ``Frame.context.stats``, v2 ``stats/`` component): TIME_OF_DAY / LOCATION / WEATHER.
+WAYMO_CONTEXT_STATS: tuple[str, ...] = ("time_of_day", "location", "weather")
+
+
 def waymo_type_names() -> tuple[str, ...]:
     """``Label.Type`` names in enum order: ``("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")``."""
     return tuple(load("waymo_detection")["type_names"])

@@ -93,6 +93,7 @@ class FrameSpec:
     lasers: list[LaserSpec]
     boxes: list[tuple[tuple[float, ...], int]] = field(default_factory=list)
     calibrations: list[int] | None = None  # names to write calibrations for (default: every laser)
+    stats: tuple[str, str, str] | None = None  # context.stats time_of_day, location, weather
 
 
 def frame_bytes(f: FrameSpec) -> bytes:
@@ -106,6 +107,8 @@ def frame_bytes(f: FrameSpec) -> bytes:
             c += b"".join(dbl(2, float(v)) for v in laser.inclinations)
         c += dbl(3, laser.incl_range[0]) + dbl(4, laser.incl_range[1]) + ld(5, transform_msg(laser.extrinsic))
         context += ld(3, c)
+    if f.stats is not None:
+        context += ld(4, b"".join(ld(n, v.encode()) for n, v in zip((2, 3, 4), f.stats, strict=True)))
     out = ld(1, context) + vint(2, f.timestamp) + ld(3, transform_msg(f.pose))
     out += ld(4, b"\x08\x01" + ld(2, b"\xff\xd8" + bytes(3000)))  # a camera image fpeval must skip
     for laser in f.lasers:

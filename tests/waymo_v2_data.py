@@ -17,8 +17,11 @@ def rigid_from(v: np.ndarray) -> np.ndarray:
     m[:3, 3] = 100 * np.asarray(v)[[3, 7, 11]]
     return m.ravel()
 
-def write_v2_folder(root: Path, seed: int = 0, segments: int = 2, frames: int = 3, with_pose: bool = True) -> dict[str, np.ndarray]:
-    """Write ``root/lidar_box/*.parquet`` (+ ``vehicle_pose``); return the values written, in order."""
+def write_v2_folder(root: Path, seed: int = 0, segments: int = 2, frames: int = 3, with_pose: bool = True,
+                    with_stats: bool = False) -> dict[str, np.ndarray]:
+    """Write ``root/lidar_box/*.parquet`` (+ ``vehicle_pose``, + ``stats`` whose rows skip each
+    segment's last frame); return the values written, in order (``time_of_day``... per frame,
+    '' for the skipped)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -26,7 +29,10 @@ def write_v2_folder(root: Path, seed: int = 0, segments: int = 2, frames: int = 
     (root / "lidar_box").mkdir(parents=True, exist_ok=True)
     if with_pose:
         (root / "vehicle_pose").mkdir(parents=True, exist_ok=True)
-    out: dict[str, list] = {k: [] for k in ("segment", "timestamp", "id", "box", "type", "num_points", "difficulty", "speed", "frame_segment", "frame_timestamp", "pose")}
+    out: dict[str, list] = {k: [] for k in ("segment", "timestamp", "id", "box", "type", "num_points", "difficulty", "speed",
+                                            "frame_segment", "frame_timestamp", "pose", "time_of_day", "location", "weather")}
+    if with_stats:
+        (root / "stats").mkdir(parents=True, exist_ok=True)
     b = "[LiDARBoxComponent]"
     for s in range(segments):
         name = f"{1000 + s * 7}_{s:03d}_seg"
@@ -65,6 +71,19 @@ def write_v2_folder(root: Path, seed: int = 0, segments: int = 2, frames: int = 
                 "[VehiclePoseComponent].world_from_vehicle.transform": pa.array(list(poses), pa.list_(pa.float64(), 16)),
             })
             pq.write_table(ptable, root / "vehicle_pose" / f"{name}.parquet")
+        if with_stats:
+            tod = rng.choice(["Day", "Dawn/Dusk", "Night"], frames - 1).tolist()
+            loc = [f"location_{s}"] * (frames - 1)
+            wea = rng.choice(["sunny", "rain"], frames - 1).tolist()
+            stable = pa.table({
+                "key.segment_context_name": pa.array([name] * (frames - 1), pa.string()),
+                "key.frame_timestamp_micros": pa.array(stamps[::-1][1:][::-1], pa.int64()),
+                "[StatsComponent].time_of_day": tod, "[StatsComponent].location": loc, "[StatsComponent].weather": wea,
+            })
+            pq.write_table(stable, root / "stats" / f"{name}.parquet")
+            out["time_of_day"] += tod + [""]
+            out["location"] += loc + [""]
+            out["weather"] += wea + [""]
         out["segment"] += [name] * n
         out["timestamp"] += ts.tolist()
         out["id"] += ids

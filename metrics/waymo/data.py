@@ -13,6 +13,7 @@ import numpy as np
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
 from fpeval.metrics.waymo.config import WaymoConfig, load_config
+from fpeval.protocol_data import WAYMO_CONTEXT_STATS
 
 DIFFICULTY_RULES = ("official", "centerpoint")
 
@@ -159,7 +160,7 @@ def resolve_difficulty(raw: np.ndarray, num_points: np.ndarray, rule: str = "off
 # Box columns :func:`prepare` reads; a caller may drop the others first (see slim()).
 SCORING_COLUMNS = ("center", "size", "yaw", "label", "score", "num_points", "difficulty", "overlap_nlz", "velocity")
 #: Per-frame context columns (``context.stats`` of v1 / v2 Waymo GT) the frame-context breakdowns read.
-CONTEXT_COLUMNS = ("time_of_day", "location", "weather")
+CONTEXT_COLUMNS = WAYMO_CONTEXT_STATS
 
 
 
