@@ -2,6 +2,7 @@
 
     python bench/waymo_score.py                       # 4000 frames, fpeval vs op, ratio + agreement
     python bench/waymo_score.py --frames 40000 --fpeval-only   # val-set size: wall time, peak RSS
+    python bench/waymo_score.py --breakdowns range,velocity,size   # cost of breakdowns vs object_type only
 
 One synthetic set (fpeval.synthetic, ~60 GT and ~200 predictions per frame) is written as fpeval
 .npz files. fpeval is timed as a subprocess ``fpeval score PRED GT --json`` (import, load, score,
@@ -9,6 +10,11 @@ print: everything), after one untimed warm-up run on a small set so numba's cach
 The official op (package 1.6.7, oracle venv ~/.cache/fpeval-oracles/waymo) gets the same boxes
 as arrays (0-point GT dropped, difficulty resolved); only its ``detection_metrics`` call is
 timed. The script checks that the AP / APH agree within 1e-6 and TP/FP/FN at all cutoffs exactly.
+
+``--breakdowns LIST`` times ``fpeval score`` with ``--breakdown LIST`` against the same command
+with OBJECT_TYPE only, ``--repeat`` times each (interleaved), and prints min / median / max of
+both and the ratio; ``--check-op`` then also runs the op with those generators and checks every
+entry (TP / FP / FN at all cutoffs, AP, APH) is identical.
 """
 
 from __future__ import annotations
@@ -69,7 +75,7 @@ def run_fpeval(pred: Path, gt: Path, extra: list[str]) -> tuple[float, float, di
         return wall, usage.ru_maxrss / 1024 / 1024, json.loads(out.read())
 
 
-def op_inputs(gt_path: Path, pred_path: Path, folder: Path) -> Path:
+def op_inputs(gt_path: Path, pred_path: Path, folder: Path, generators: str | None = None) -> Path:
     gt, pred = dataset.load(gt_path), dataset.load(pred_path)
     ids = {f: i for i, f in enumerate(gt.frame_id.tolist())}
     g_frame = np.array([ids[f] for f in gt.frame_id.tolist()])[gt.box_frame_index()]
@@ -85,6 +91,11 @@ def op_inputs(gt_path: Path, pred_path: Path, folder: Path) -> Path:
         "c0__pred_frame_id": p_frame, "c0__pred_score": pred.score.astype(np.float32),
         "c0__pred_overlap_nlz": np.zeros(pred.num_boxes, dtype=bool),
     }
+    if generators is not None:
+        speed = gt.boxes["velocity"].astype(np.float32)
+        speed[np.isnan(speed).any(axis=1)] = 0.0
+        arrays["c0__generators"] = np.array(generators)
+        arrays["c0__gt_speed"] = speed[keep]
     path = folder / "op_inputs.npz"
     np.savez(path, **arrays)
     return path
@@ -115,6 +126,51 @@ def compare(doc: dict, op: dict, pr: dict) -> float:
     return worst
 
 
+def _stats(values: list[float]) -> str:
+    return f"min {min(values):.2f} / median {float(np.median(values)):.2f} / max {max(values):.2f} s"
+
+
+def bench_breakdowns(args: argparse.Namespace, folder: Path, gt_path: Path, pred_path: Path) -> None:
+    """--breakdowns: fpeval with the breakdowns against fpeval with OBJECT_TYPE only."""
+    base: list[float] = []
+    more: list[float] = []
+    cpu_base: list[float] = []
+    cpu_more: list[float] = []
+    doc: dict = {}
+    for _ in range(args.repeat):
+        wall, _, _ = run_fpeval(pred_path, gt_path, [])
+        base.append(wall)
+        cpu_base.append(run_fpeval.cpu)
+        wall, _, doc = run_fpeval(pred_path, gt_path, ["--breakdown", args.breakdowns, "--pr-out", str(folder / "pr_bd.npz")])
+        more.append(wall)
+        cpu_more.append(run_fpeval.cpu)
+    print(f"fpeval score, OBJECT_TYPE only:         wall {_stats(base)}, CPU {_stats(cpu_base)}")
+    print(f"fpeval score --breakdown {args.breakdowns}: wall {_stats(more)}, CPU {_stats(cpu_more)}")
+    print(f"ratio (breakdowns / OBJECT_TYPE only): median {np.median(more) / np.median(base):.2f}x wall, "
+          f"min {min(more) / min(base):.2f}x wall, median {np.median(cpu_more) / np.median(cpu_base):.2f}x CPU "
+          f"({len(doc['entries'])} entries vs 6)")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} (2 cores shared with other jobs)")
+    if not args.check_op:
+        return
+    sys.path.insert(0, str(ROOT / "tests"))
+    from fpeval.metrics.waymo.breakdowns import GENERATORS, parse_breakdown
+
+    gens = ",".join(GENERATORS[k].op_name for k in parse_breakdown(args.breakdowns))
+    op = run_op(op_inputs(gt_path, pred_path, folder, gens), folder)
+    with np.load(folder / "pr_bd.npz") as npz:
+        pr = {k: npz[k] for k in npz.files}
+    for j, name in enumerate(pr["names"].tolist()):
+        i = op["names"].index(name)
+        op_pr = np.asarray(op["precision_recall"][i])
+        for col, key in ((2, "tp"), (3, "fp"), (4, "fn")):
+            if not np.array_equal(pr[key][j], op_pr[:, col].astype(np.int64)):
+                raise SystemExit(f"count mismatch: {name} {key}")
+        if float(pr["ap"][j]) != op["ap"][i] or float(pr["aph"][j]) != op["aph"][i]:
+            raise SystemExit(f"AP / APH mismatch: {name}")
+    print(f"official op with {gens}: {op['op_seconds']:.1f} s wall; all {len(pr['names'])} entries identical "
+          "(TP / FP / FN at 101 cutoffs, AP, APH)")
+
+
 def main() -> None:
     if len(sys.argv) == 5 and sys.argv[1] == "--make-set":
         _write_set(int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]))
@@ -124,6 +180,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--fpeval-only", action="store_true", help="skip the official op (e.g. at 40,000 frames)")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the generated files here")
+    ap.add_argument("--breakdowns", default=None, metavar="LIST", help="time --breakdown LIST against OBJECT_TYPE only")
+    ap.add_argument("--repeat", type=int, default=5, help="runs of each command with --breakdowns")
+    ap.add_argument("--check-op", action="store_true", help="with --breakdowns: also check every entry against the op")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="fpeval-bench-") as tmp:
         folder = args.workdir or Path(tmp)
@@ -136,6 +195,10 @@ def main() -> None:
         with np.load(pred_path) as z:
             n_pred = int(z["frame_offsets"][-1])
         print(f"set: {args.frames} frames, {n_gt} GT, {n_pred} predictions ({n_gt / args.frames:.1f} / {n_pred / args.frames:.1f} per frame)")
+        if args.breakdowns:
+            run_fpeval(warm_pred, warm_gt, ["--breakdown", args.breakdowns])  # compile / load those kernels
+            bench_breakdowns(args, folder, gt_path, pred_path)
+            return
         pr_path = folder / "pr.npz"
         wall, rss, doc = run_fpeval(pred_path, gt_path, ["--pr-out", str(pr_path)])
         print(f"fpeval score (whole process): {wall:.2f} s wall, {run_fpeval.cpu:.2f} s CPU, peak RSS {rss:.2f} GiB, {1000 * wall / args.frames:.3f} ms/frame")

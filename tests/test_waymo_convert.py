@@ -150,7 +150,7 @@ def test_field_numbers_and_types_match_the_official_protos(tmp_path):
             # enums are declared int32 on purpose (same varint wire format)
             assert type_ == o_type or (type_ == "int32" and o_type == "enum"), (message, name, type_, o_type)
             checked += 1
-    assert checked == sum(len(f) for f in ours.values()) == 30
+    assert checked == sum(len(f) for f in ours.values()) == 34  # 30 + Context.stats and its 3 strings
 
 
 def _expected_objects(e, kind: str):
@@ -203,6 +203,8 @@ def test_reads_official_tfrecords_exactly_and_skips_images(official, capsys):
     np.testing.assert_array_equal(ds.frames["timestamp_us"], e["frame_timestamp"])
     np.testing.assert_array_equal(ds.frames["ego_pose"], e["frame_pose"])
     np.testing.assert_array_equal(ds.frames["lidar_to_ego"], e["frame_top_extrinsic"])
+    for name in ("time_of_day", "location", "weather"):  # context.stats, '' where unset
+        assert ds.frames[name].tolist() == e[f"frame_{name}"].tolist()
     keep = e["label_type"] != 0
     per_frame = [int(k.sum()) for k in np.split(keep, np.cumsum(e["frame_labels"])[:-1])]
     np.testing.assert_array_equal(np.diff(ds.frame_offsets), per_frame)

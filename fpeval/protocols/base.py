@@ -81,6 +81,8 @@ class OptionSpec:
                 raise ValueError(f"{protocol} option '{self.name}' must be a comma list or a list, got {value!r}")
             out: list[str] = []
             for item in (str(getattr(i, "value", i)).strip() for i in items):
+                if not item:
+                    continue
                 if self.choices and item not in self.choices:
                     raise ValueError(f"{protocol} option '{self.name}': unknown value {item!r} "
                                      f"(choose from {', '.join(self.choices)}, comma-separated)")

@@ -28,7 +28,16 @@ from fpeval.protocols.base import (
     per_frame_counts,
     read_framework_pickle,
 )
+from fpeval.protocols.frame_filter import (
+    FRAMES_CHOICES,
+    FRAMES_HELP,
+    frames_note,
+    frames_with_predictions,
+)
 from fpeval.protocols.sources import dataset_from_source
+
+_SHORT = {"construction_vehicle": "c.veh", "traffic_cone": "cone", "motorcycle": "moto", "pedestrian": "ped",
+          "bicycle": "bike", "barrier": "barr", "trailer": "trail"}
 
 
 def _fmt(value: float, digits: int) -> str:
@@ -45,6 +54,11 @@ class NuScenesProtocol(ScoringProtocol):
         OptionSpec("details_out", Path, None, "Write the per-class PR and TP curves (metrics_details.json).",
                    metavar="PATH", output=True),
         OptionSpec("allow_missing_samples", bool, False, "Score only the samples present in the results."),
+        OptionSpec("frames", str, "all", FRAMES_HELP, choices=FRAMES_CHOICES),
+        OptionSpec("diagnostics", str, "", "Non-official: the devkit's metric again per distance bin "
+                   "(0-20, 20-30, 30-40, 40-50, 50+ m) and / or per size bin (largest side 0-1, 1-2, 2-4, 4-7, 7+ m) "
+                   "on inputs filtered by it (comma list: distance,size).",
+                   choices=("distance", "size"), metavar="LIST", multiple=True),
     )
 
     def kernel_groups(self, preds: Source, gt: Source) -> list[str]:
@@ -96,18 +110,21 @@ class NuScenesProtocol(ScoringProtocol):
         from fpeval.metrics.nuscenes import evaluate, load_config
 
         cfg = load_config(options["config"])
+        notes = []
+        subset = None
+        if options["frames"] == "with-predictions":
+            gt, pred, subset = frames_with_predictions(gt, pred)
+            notes.append(frames_note(subset))
         if progress is not None:
             progress.start("scoring", len(cfg.class_names), "classes")
-        result = evaluate(
-            gt, pred, cfg, allow_missing_samples=options["allow_missing_samples"],
-            gt_source=sources[1], pred_source=sources[0], workers=options["workers"], progress=advance_of(progress),
-        )
+        kw = {"allow_missing_samples": options["allow_missing_samples"], "gt_source": sources[1],
+              "pred_source": sources[0], "workers": options["workers"]}
+        result = evaluate(gt, pred, cfg, progress=advance_of(progress), **kw)
         pr = {
             f"{c}:{th}": {"precision": np.asarray(md.precision), "recall": np.asarray(md.recall),
                           "confidence": np.asarray(md.confidence)}
             for (c, th), md in result.metric_data.items()
         }
-        notes = []
         outside = _scores_outside_unit(pred)
         if outside:
             notes.append(outside)
@@ -115,7 +132,23 @@ class NuScenesProtocol(ScoringProtocol):
             side = "predictions" if result.counts["pred"]["total"] == 0 else "ground truth"
             notes.append(f"warning: no boxes at all in the {side} (the devkit raises 'Invalid box type: None' "
                          "here; fpeval reports mAP 0, NDS 0)")
-        return ScoreResult("nuscenes", result.summary(), pr, per_frame_counts(gt, pred), dict(options),
+        doc = result.summary()
+        if subset is not None:
+            doc["frames"] = {"rule": "with-predictions", "official": False, **subset}
+            doc["non_official"] = ["frames with-predictions"]
+        kinds = [k for k in options["diagnostics"].split(",") if k]
+        if kinds:
+            from fpeval.metrics.nuscenes.diagnostics import FILTERS, diagnostics
+
+            doc["diagnostics"] = {}
+            for kind in kinds:
+                bins = diagnostics(gt, pred, kind, evaluate, cfg, **kw)
+                doc["diagnostics"][kind] = {"official": False, "filter": FILTERS[kind],
+                                            "bins": [b.to_json() for b in bins]}
+                notes.append(f"non-official {kind} diagnostics: the devkit's metric per bin; {FILTERS[kind]} "
+                             "(each side independently), then the devkit's own filters")
+            doc["non_official"] = [*doc.get("non_official", []), *(f"diagnostics {k}" for k in kinds)]
+        return ScoreResult("nuscenes", doc, pr, per_frame_counts(gt, pred), dict(options),
                            raw=result, notes=notes)
 
     def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
@@ -142,10 +175,21 @@ class NuScenesProtocol(ScoringProtocol):
             f"GT boxes {c['gt']['kept']} of {c['gt']['total']} kept by the filters; "
             f"predictions {c['pred']['kept']} of {c['pred']['total']}"
         )
-        return [
-            ReportTable("nuScenes detection (devkit 1.2.0 rules)", ("metric", "value"), tuple(head), show_header=False),
-            ReportTable("Per-class results", ("Object Class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE"), per),
+        subset = " [NON-OFFICIAL: only the samples with predictions]" if result.options.get("frames") == "with-predictions" else ""
+        tables = [
+            ReportTable(f"nuScenes detection (devkit 1.2.0 rules){subset}", ("metric", "value"), tuple(head), show_header=False),
+            ReportTable(f"Per-class results{subset}", ("Object Class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE"), per),
         ]
+        for kind, diag in result.metrics.get("diagnostics", {}).items():
+            classes = list(raw.cfg.class_names)
+            rows = tuple((b["bin"], str(b["gt_boxes"]), str(b["pred_boxes"]), _fmt(b["mAP"], 4), _fmt(b["NDS"], 4),
+                          *(_fmt(b["AP"][c], 3) if b["gt_per_class"][c] else "-" for c in classes))
+                         for b in diag["bins"])
+            tables.append(ReportTable(
+                f"nuScenes per-{kind} diagnostics [NON-OFFICIAL: the devkit's metric on inputs filtered by {kind}; "
+                f"'-': no GT of the class in the bin]{subset}",
+                ("bin", "GT", "pred", "mAP", "NDS", *(_SHORT.get(c, c) for c in classes)), rows))
+        return tables
 
     # ---- per-frame matching (pictures) --------------------------------------------------
     def _statuses(self, pred: Dataset, gt: Dataset, cutoff: float, options: Mapping[str, Any]):

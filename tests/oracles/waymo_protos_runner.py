@@ -37,6 +37,7 @@ MIRRORED = {
     "Transform": dataset_pb2.Transform.DESCRIPTOR,
     "LaserCalibration": dataset_pb2.LaserCalibration.DESCRIPTOR,
     "Context": dataset_pb2.Context.DESCRIPTOR,
+    "Context.Stats": dataset_pb2.Context.Stats.DESCRIPTOR,
     "Frame": dataset_pb2.Frame.DESCRIPTOR,
 }
 TYPE_NAMES = {1: "double", 2: "float", 3: "int64", 5: "int32", 8: "bool", 9: "string", 11: "message", 12: "bytes", 14: "enum"}
@@ -133,7 +134,8 @@ def write(out_dir: str, seed: str) -> None:
             expected["pred_score_f32"] = v["score"].astype(np.float32).astype(np.float64)
     np.savez(out / "expected.npz", **expected)
 
-    tf_expected: dict[str, list] = {k: [] for k in ("frame_context", "frame_timestamp", "frame_pose", "frame_top_extrinsic", "frame_labels")}
+    tf_expected: dict[str, list] = {k: [] for k in ("frame_context", "frame_timestamp", "frame_pose", "frame_top_extrinsic", "frame_labels",
+                                                    "frame_time_of_day", "frame_location", "frame_weather")}
     labels_all: list[dict[str, np.ndarray]] = []
     for seg in range(2):
         name = f"segment-{1000 + seg}_0000_with_camera_labels"
@@ -153,6 +155,11 @@ def write(out_dir: str, seed: str) -> None:
                 side.name = dataset_pb2.LaserName.FRONT
                 side.extrinsic.transform.extend(rng.normal(size=16).tolist())
                 f.timestamp_micros = 1_560_000_000_000_000 + seg * 10_000_000 + k * 100_000
+                stats = ("", "", "") if k == 2 else (["Day", "Dawn/Dusk"][k], f"location_{seg}", ["sunny", "rain"][seg])
+                if k != 2:  # the last frame of a segment has no stats
+                    f.context.stats.time_of_day, f.context.stats.location, f.context.stats.weather = stats
+                    count = f.context.stats.laser_object_counts.add()  # not read by fpeval
+                    count.type, count.count = 1, 7
                 pose = rigid_from(rng.normal(size=16))
                 f.pose.transform.extend(pose.tolist())
                 img = f.images.add()
@@ -179,6 +186,8 @@ def write(out_dir: str, seed: str) -> None:
                 tf_expected["frame_pose"].append(pose.reshape(4, 4))
                 tf_expected["frame_top_extrinsic"].append(ext.reshape(4, 4))
                 tf_expected["frame_labels"].append(n)
+                for key, value in zip(("frame_time_of_day", "frame_location", "frame_weather"), stats):
+                    tf_expected[key].append(value)
                 labels_all.append(v)
     keys = labels_all[0].keys()
     flat = {f"label_{k}": np.concatenate([v[k] for v in labels_all]) for k in keys}
