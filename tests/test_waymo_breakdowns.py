@@ -310,3 +310,24 @@ def test_pictures_per_breakdown_generator(files, tmp_path):
                                                "waymo_pr_one_shard.png"]
     drawn = {k for p in pictures for k in p.drawn}
     assert {f"{e.name}|precision" for e in result.raw.entries} <= drawn  # every entry has its curve
+
+
+@pytest.mark.oracle
+@pytest.mark.slow
+def test_velocity_on_the_ops_own_fake_files_equals_the_op(tmp_path):
+    """waymo-open-dataset's metrics/tools/fake_ground_truths.bin and fake_predictions.bin (not
+    shipped here: point FPEVAL_WAYMO_FAKES at a folder holding them)."""
+    import os
+    from pathlib import Path
+
+    folder = os.environ.get("FPEVAL_WAYMO_FAKES")
+    if not folder or not (Path(folder) / "fake_predictions.bin").exists():
+        pytest.skip("FPEVAL_WAYMO_FAKES: a folder with the op's fake_ground_truths.bin / fake_predictions.bin")
+    gt_bin, pred_bin = Path(folder) / "fake_ground_truths.bin", Path(folder) / "fake_predictions.bin"
+    run_oracle("waymo", "waymo_objects_runner.py", gt_bin, pred_bin, "OBJECT_TYPE,VELOCITY", tmp_path / "out.json")
+    op = json.loads((tmp_path / "out.json").read_text())[0]
+    from fpeval import api
+
+    res = api.score(pred_bin, gt_bin, breakdown="velocity").raw
+    assert len(res.entries) == 36
+    _assert_equal("fake files", res, op)
