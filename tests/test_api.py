@@ -127,7 +127,7 @@ def test_options_of_another_protocol_are_refused(waymo_files, nuscenes_files):
         fpeval.score(*waymo_files, details_out="x.json")
     with pytest.raises(TypeError, match="breakdown.*does not apply to the nuscenes protocol"):
         fpeval.score(*nuscenes_files, breakdown="range")
-    with pytest.raises(TypeError, match="must be one of none, range"):
+    with pytest.raises(TypeError, match=r"breakdown.: unknown value .distance. \(choose from none, object_type, range"):
         fpeval.score(*waymo_files, breakdown="distance")
     cli = _cli("score", *map(str, waymo_files), "--details-out", "x.json")
     text = " ".join(cli.stderr.replace("│", " ").split())

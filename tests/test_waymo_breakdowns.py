@@ -238,8 +238,8 @@ def test_frame_context_shard_equals_object_type_on_those_frames():
 
 
 def test_parse_breakdown_and_the_option():
-    from fpeval.protocols.waymo import _BREAKDOWNS, WaymoProtocol
     from fpeval.metrics.waymo.breakdowns import BREAKDOWN_CHOICES
+    from fpeval.protocols.waymo import _BREAKDOWNS, WaymoProtocol
 
     assert _BREAKDOWNS == BREAKDOWN_CHOICES
     assert parse_breakdown("size, range,size") == ("object_type", "size", "range")
@@ -331,3 +331,44 @@ def test_velocity_on_the_ops_own_fake_files_equals_the_op(tmp_path):
     res = api.score(pred_bin, gt_bin, breakdown="velocity").raw
     assert len(res.entries) == 36
     _assert_equal("fake files", res, op)
+
+
+def test_velocity_counts_equal_the_literal_twin():
+    """The fused OBJECT_TYPE + VELOCITY kernel against the op's per-shard loop taken literally."""
+    from fpeval.metrics.iou import iou_3d_aligned
+    from fpeval.metrics.waymo.breakdowns import velocity_bin
+    from fpeval.metrics.waymo.config import load_config
+    from tests.test_waymo_metric import _reference_frames
+    from tests.waymo_breakdown_cases import cross_shard_overlaps
+    from tests.waymo_twins import reference_gt_only_counts
+
+    cfg = load_config()
+    gt, pred = cross_shard_overlaps(3200)
+    gt, pred = gt.select_frames(np.arange(gt.num_frames) < 6), pred.select_frames(np.arange(pred.num_frames) < 6)
+    res = evaluate(gt, pred, breakdown="velocity")
+    names = cfg.velocity_shard_names
+    for cname in ("VEHICLE", "PEDESTRIAN", "CYCLIST"):
+        frames = _reference_frames(gt, pred, cname, cfg)
+        t = cfg.type_id(cname)
+        for f, fr in enumerate(frames):
+            gs, ps = gt.frame_boxes(f), pred.frame_boxes(f)
+            gsel = (gt.label[gs] + 1 == t) & (gt.boxes["num_points"][gs] > 0)
+            psel = pred.label[ps] + 1 == t
+            g7 = gt.boxes7()[gs][gsel].astype(np.float32).astype(np.float64)
+            p7 = pred.boxes7()[ps][psel].astype(np.float32).astype(np.float64)
+            fr["sub"] = velocity_bin(gt.boxes["velocity"][gs][gsel].astype(np.float32), len(g7), cfg)
+            pi, gi = np.meshgrid(np.arange(len(p7)), np.arange(len(g7)), indexing="ij")
+            iou = np.asarray(iou_3d_aligned(p7[pi.ravel()], g7[gi.ravel()])) if len(p7) and len(g7) else np.zeros(0)
+            fr["iou"] = iou.astype(np.float32).reshape(len(p7), len(g7))
+        counts, sha = reference_gt_only_counts(frames, 101, len(names))
+        assert counts[:, :, 0].sum() > 0 and counts[:, :, 1].sum() > 0
+        for s, shard in enumerate(names):
+            for level in (1, 2):
+                e = res.entry(f"VELOCITY_TYPE_{cname}_{shard}_LEVEL_{level}")
+                np.testing.assert_array_equal(e.tp, counts[s, :, 0])
+                np.testing.assert_array_equal(e.fp, counts[s, :, 1])
+                np.testing.assert_array_equal(e.fn, counts[s, :, 2 if level == 1 else 3])
+                from fpeval.metrics.waymo.ap import precision_recall
+
+                fn = counts[s, :, 2 if level == 1 else 3]
+                np.testing.assert_array_equal(e.precision_ha, precision_recall(counts[s, :, 0], counts[s, :, 1], fn, sha[s])[2])

@@ -129,3 +129,48 @@ def reference_counts(frames, n_cut: int, use_numba_km: bool = False):
             counts[k] += (tp, fp, fn1, fn2)
             sha[k] = np.float32(sha[k] + acc)
     return counts, sha
+
+
+def reference_gt_only_counts(frames, n_cut: int, n_sub: int):
+    """A ground-truth-only breakdown (VELOCITY) taken literally from
+    ``ComputeDetectionMeasurementFromMatchingResult``: per frame and cutoff, the whole
+    prediction-subset x GT matching of the type, then per sub-shard s: TP = matched with the GT in
+    s; FN = unmatched GT of s; FP = unmatched prediction (not NLZ) whose largest-IoU GT
+    (IoU >= 0.01 over every GT of the type, the last on ties) is none or in s. ``frames``: as
+    :func:`reference_counts` plus ``sub`` (G,) and ``iou`` (P, G) float32. Returns counts
+    (n_sub, K, 4) and sum_ha (n_sub, K)."""
+    counts = np.zeros((n_sub, n_cut, 4), dtype=np.int64)
+    sha = np.zeros((n_sub, n_cut), dtype=np.float32)
+    for fr in frames:
+        kmax, nlz, level, sub, iou = fr["kmax"], fr["nlz"], fr["level"], fr["sub"], fr["iou"]
+        w_all = np.zeros((len(kmax), len(level)), dtype=np.int64)
+        ha_all = np.zeros((len(kmax), len(level)), dtype=np.float32)
+        w_all[fr["e_p"], fr["e_g"]] = fr["e_w"]
+        ha_all[fr["e_p"], fr["e_g"]] = fr["e_ha"]
+        largest = []
+        for p in range(len(kmax)):
+            best, best_iou = -1, 0.01
+            for g in range(len(level)):
+                if float(iou[p, g]) >= best_iou:
+                    best, best_iou = g, float(iou[p, g])
+            largest.append(best)
+        for k in range(n_cut):
+            rows = np.flatnonzero(kmax > k)
+            match = match_py(w_all[rows])
+            matched = {j for j in match if j >= 0}
+            for s in range(n_sub):
+                tp = fp = 0
+                acc = np.float32(0.0)
+                for a, j in enumerate(match):
+                    p = rows[a]
+                    if j >= 0:
+                        if sub[j] == s:
+                            tp += 1
+                            acc = np.float32(acc + ha_all[p, j])
+                    elif not nlz[p] and (largest[p] < 0 or sub[largest[p]] == s):
+                        fp += 1
+                fn1 = sum(1 for g in range(len(level)) if g not in matched and sub[g] == s and level[g] <= 1)
+                fn2 = sum(1 for g in range(len(level)) if g not in matched and sub[g] == s)
+                counts[s, k] += (tp, fp, fn1, fn2)
+                sha[s, k] = np.float32(sha[s, k] + acc)
+    return counts, sha

@@ -186,7 +186,7 @@ def write(out_dir: str, seed: str) -> None:
                 tf_expected["frame_pose"].append(pose.reshape(4, 4))
                 tf_expected["frame_top_extrinsic"].append(ext.reshape(4, 4))
                 tf_expected["frame_labels"].append(n)
-                for key, value in zip(("frame_time_of_day", "frame_location", "frame_weather"), stats):
+                for key, value in zip(("frame_time_of_day", "frame_location", "frame_weather"), stats, strict=True):
                     tf_expected[key].append(value)
                 labels_all.append(v)
     keys = labels_all[0].keys()
