@@ -576,11 +576,12 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
 
 def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: int = 6,
            score_min: float = DEFAULT_SCORE_MIN, dataroot: PathLike | None = None, protocol: str | None = None,
-           pictures_dir: PathLike | None = None, **options: Any) -> dict[str, Any]:
+           pictures_dir: PathLike | None = None, score_frames: str = "all", **options: Any) -> dict[str, Any]:
     """One self-contained HTML file at ``output``: the metric tables, the curve pictures, the
     ``frames`` worst frames (most FN + FP at ``score_min``) as a table and a contact sheet, all
     images embedded. ``options``: the protocol's scoring options (Waymo defaults to
-    ``breakdown="range"`` here). ``pictures_dir``: also keep the PNGs there (else they are drawn
+    ``breakdown="range"`` here); ``score_frames``: the scoring option ``frames``
+    (``"with-predictions"``: non-official, only the GT frames with predictions). ``pictures_dir``: also keep the PNGs there (else they are drawn
     in a temporary folder). Returns the ``fpeval report --json`` document.
     """
     import tempfile
@@ -595,7 +596,12 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
     proto = _protocol_of(gt_ds, preds, protocol)
     if proto.name == "waymo":
         options.setdefault("breakdown", "range")
-    opts = proto.resolve_options(options)
+    if score_frames != "all":
+        options["frames"] = score_frames
+    try:
+        opts = proto.resolve_options(options)
+    except ValueError as exc:
+        raise TypeError(str(exc)) from None
     gt_ds = proto.load_gt(gt_ds, opts)
     pred_ds = proto.load_pred(preds, gt_ds, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (str(preds) if isinstance(preds, (str, os.PathLike)) else "<predictions>", gt_name))

@@ -372,3 +372,19 @@ def test_velocity_counts_equal_the_literal_twin():
 
                 fn = counts[s, :, 2 if level == 1 else 3]
                 np.testing.assert_array_equal(e.precision_ha, precision_recall(counts[s, :, 0], counts[s, :, 1], fn, sha[s])[2])
+
+
+def test_report_has_the_breakdown_pictures_and_the_non_official_label(files, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from tests.fuzz_inputs import run
+
+    tmp, _, _ = files
+    code, out, err = run(capsys, "report", tmp / "pred.npz", tmp / "gt.npz", "-o", tmp_path / "r.html", "--breakdown",
+                         "velocity,size", "--score-frames", "with-predictions", "--frames", "2", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    html = (tmp_path / "r.html").read_text()
+    assert "NON-OFFICIAL" in html and "VELOCITY" in html and doc["metrics"]["non_official"] == ["frames with-predictions"]
+    assert doc["images"] == 4  # OBJECT_TYPE, VELOCITY, SIZE curves + the worst frames
+    code, _, err = run(capsys, "report", tmp / "pred.npz", tmp / "gt.npz", "-o", tmp_path / "r2.html", "--breakdown", "speed")
+    assert code == 2 and "unknown value 'speed'" in err and not (tmp_path / "r2.html").exists()

@@ -71,6 +71,10 @@ def report(
     output: Path | None = typer.Option(None, "-o", "--output", help="The HTML file to write."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary (output, worst frames, metrics) as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No messages on stderr."),
+    breakdown: str | None = typer.Option(None, "--breakdown", metavar="LIST",
+                                         help="Waymo breakdown generators (as score --breakdown; default: range)."),
+    score_frames: str = typer.Option("all", "--score-frames", metavar="all|with-predictions",
+                                     help="'with-predictions': score only the GT frames with predictions (non-official, labelled so)."),
 ) -> None:
     """Write one self-contained HTML report: metric tables, curves, the worst frames.
 
@@ -87,7 +91,12 @@ def report(
     from fpeval.plots.canvas import require_matplotlib
 
     require_matplotlib("fpeval report")
-    doc = api.report(preds, gt, target, frames=frames, score_min=score_min, dataroot=dataroot)
+    options = {} if breakdown is None else {"breakdown": breakdown}
+    try:
+        doc = api.report(preds, gt, target, frames=frames, score_min=score_min, dataroot=dataroot,
+                         score_frames=score_frames, **options)
+    except TypeError as exc:  # an option the protocol does not take, or a bad value
+        raise typer.BadParameter(str(exc)) from None
     out.info(f"wrote {target} ({doc['images']} images, {doc['tables']} tables, {len(doc['worst_frames'])} worst frames)",
              verbatim=True)
     if json_out:
