@@ -56,9 +56,16 @@ def _walk(rp: dict, last: np.float32, delta: np.float32, tol: np.float32) -> lis
 
 
 def _recall_map(precision: np.ndarray, recall: np.ndarray, rp: dict) -> dict:
-    for p, r in zip(np.asarray(precision, F32).tolist(), np.asarray(recall, F32).tolist(), strict=True):
-        key = F32(r)
-        rp[key] = max(rp.get(key, F32(0.0)), F32(p))
+    """``recall_precision[r] = max(recall_precision[r], p)`` over the cutoffs, on top of the
+    initial entries ``rp`` (a new key starts at 0, as ``std::map::operator[]``). Vectorised: the
+    largest float32 precision of each distinct float32 recall."""
+    r = np.asarray(recall, F32)
+    keys, inverse = np.unique(r, return_inverse=True)
+    best = np.zeros(len(keys), dtype=F32)  # precisions are >= 0
+    np.maximum.at(best, inverse.reshape(-1), np.asarray(precision, F32))
+    for key, value in zip(keys.tolist(), best.tolist(), strict=True):
+        k, v = F32(key), F32(value)
+        rp[k] = max(rp.get(k, F32(0.0)), v)
     return rp
 
 

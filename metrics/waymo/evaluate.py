@@ -231,7 +231,7 @@ def warm_up() -> None:
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
     two = np.repeat(box, 2, axis=0)
     evaluate_arrays(two, [1, 1], [0, 0], [1, 2], np.repeat(box, 3, axis=0), [1, 1, 2], [0, 0, 1],
-                    [0.9, 0.5, 0.3], breakdown="range,velocity")
+                    [0.9, 0.5, 0.3], breakdown="range")  # VELOCITY runs the same kernels
 
 
 def evaluate(
