@@ -388,3 +388,34 @@ def test_report_has_the_breakdown_pictures_and_the_non_official_label(files, tmp
     assert doc["images"] == 4  # OBJECT_TYPE, VELOCITY, SIZE curves + the worst frames
     code, _, err = run(capsys, "report", tmp / "pred.npz", tmp / "gt.npz", "-o", tmp_path / "r2.html", "--breakdown", "speed")
     assert code == 2 and "unknown value 'speed'" in err and not (tmp_path / "r2.html").exists()
+
+
+@pytest.mark.oracle
+@pytest.mark.slow
+def test_frame_context_shards_equal_the_op_on_those_frames(tmp_path):
+    """TIME_OF_DAY / WEATHER have no rule in the op (BreakdownGenerator::Create aborts on them);
+    fpeval's rule puts a whole frame in the shard of its value, so each shard must equal the
+    op's OBJECT_TYPE on the frames of that value."""
+    from tests.waymo_breakdown_cases import velocity_edges, with_context
+
+    gt, pred = velocity_edges(3300)
+    gt = with_context(gt, 2)
+    res = evaluate(gt, pred, breakdown="time_of_day,weather")
+    runs, expected = [], []
+    for field, gen in (("time_of_day", "TIME_OF_DAY"), ("weather", "WEATHER")):
+        for value in sorted(set(gt.frames[field].tolist()) - {""}):
+            keep = gt.frames[field] == value
+            runs.append((gt.select_frames(keep), pred.select_frames(np.isin(pred.frame_id, gt.frame_id[keep])),
+                         ("object_type",)))
+            expected.append((gen, value))
+    official = _run(tmp_path, runs)
+    for (gen, value), op in zip(expected, official, strict=True):
+        for cls in ("VEHICLE", "PEDESTRIAN", "CYCLIST"):
+            for level in (1, 2):
+                e = res.entry(f"{gen}_TYPE_{cls}_{value}_LEVEL_{level}")
+                i = op["names"].index(f"OBJECT_TYPE_TYPE_{cls}_LEVEL_{level}")
+                pr = np.asarray(op["precision_recall"][i])
+                np.testing.assert_array_equal(e.tp, pr[:, 2].astype(np.int64))
+                np.testing.assert_array_equal(e.fp, pr[:, 3].astype(np.int64))
+                np.testing.assert_array_equal(e.fn, pr[:, 4].astype(np.int64))
+                assert (e.ap, e.aph) == (op["ap"][i], op["aph"][i]), (gen, value, cls, level)
