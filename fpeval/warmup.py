@@ -291,7 +291,7 @@ def _warm_waymo_pairs() -> None:
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]])
     cls, typ, off = np.zeros(1, np.int64), np.ones(1, np.int64), np.array([0, 1])
     can_match_pairs(box, cls, typ, off, box.copy(), cls, off, load_config(), 1)
-    ordered_sum_ha(np.zeros((1, 2), np.float32), np.zeros((1, 1, 2), np.float32))
+    ordered_sum_ha(np.zeros((1, 1, 2), np.float32), np.zeros((1, 1, 1, 2), np.float32))  # (S, C, K), (F, S, C, K)
 
 
 def _warm_iou() -> None:
