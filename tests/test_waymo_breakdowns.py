@@ -298,6 +298,7 @@ def test_frames_with_predictions_is_labelled_and_scores_the_subset(files, capsys
     assert full.metrics["metrics"]["VEHICLE"]["LEVEL_2"]["AP"] < doc["metrics"]["VEHICLE"]["LEVEL_2"]["AP"]
 
 
+@pytest.mark.slow
 def test_pictures_per_breakdown_generator(files, tmp_path):
     pytest.importorskip("matplotlib")
     from fpeval import api
@@ -333,6 +334,7 @@ def test_velocity_on_the_ops_own_fake_files_equals_the_op(tmp_path):
     _assert_equal("fake files", res, op)
 
 
+@pytest.mark.slow
 def test_velocity_counts_equal_the_literal_twin():
     """The fused OBJECT_TYPE + VELOCITY kernel against the op's per-shard loop taken literally."""
     from fpeval.metrics.iou import iou_3d_aligned
@@ -374,6 +376,7 @@ def test_velocity_counts_equal_the_literal_twin():
                 np.testing.assert_array_equal(e.precision_ha, precision_recall(counts[s, :, 0], counts[s, :, 1], fn, sha[s])[2])
 
 
+@pytest.mark.slow
 def test_report_has_the_breakdown_pictures_and_the_non_official_label(files, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     from tests.fuzz_inputs import run
