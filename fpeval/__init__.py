@@ -22,11 +22,12 @@ cache.configure_numba_cache()
 # From a checkout, ``fpeval.converters`` / ``fpeval.metrics`` are the sibling folders.
 _layout.install(__path__[0])
 
-_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "ScoreResult")
+_API = ("read", "score", "convert", "export", "infer", "diff", "plot_curves", "view", "report", "Evaluator", "ScoreResult")
 __all__ = ["__version__", *_API]
 
 if TYPE_CHECKING:
     from fpeval.api import (  # noqa: F401
+        Evaluator,
         ScoreResult,
         convert,
         diff,
@@ -38,6 +39,14 @@ if TYPE_CHECKING:
         score,
         view,
     )
+
+
+def register_datasets() -> None:
+    """Register every protocol's ``meta.dataset`` names and columns into :mod:`fpeval.dataset`
+    (which asks for them on first need: a leaf imports no protocol, the package root connects them)."""
+    from fpeval import protocols
+
+    protocols.register_datasets()
 
 
 def __getattr__(name: str) -> Any:
