@@ -465,6 +465,10 @@ class ScoringProtocol:
         found = sniff(path)
         if found.kind == "dataset":
             return dataset.load(path), str(path)
+        if found.kind == "info_pickle" and role == "gt":
+            from fpeval.converters.framework_infos import load_split
+
+            return load_split(path), str(path)  # the split a Det3D / mmdetection3d info pickle describes
         if found.kind in PICKLE_KINDS and role == "pred" and gt is not None:
             return read_framework_pickle(path, gt), str(path)
         if found.protocol != self.name:
