@@ -577,11 +577,12 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
 
 def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: int = 6,
            score_min: float = DEFAULT_SCORE_MIN, dataroot: PathLike | None = None, protocol: str | None = None,
-           pictures_dir: PathLike | None = None, **options: Any) -> dict[str, Any]:
+           pictures_dir: PathLike | None = None, score_frames: str = "all", **options: Any) -> dict[str, Any]:
     """One self-contained HTML file at ``output``: the metric tables, the curve pictures, the
     ``frames`` worst frames (most FN + FP at ``score_min``) as a table and a contact sheet, all
     images embedded. ``options``: the protocol's scoring options (Waymo defaults to
-    ``breakdown="range"`` here). ``pictures_dir``: also keep the PNGs there (else they are drawn
+    ``breakdown="range"`` here); ``score_frames``: the scoring option ``frames``
+    (``"with-predictions"``: non-official, only the GT frames with predictions). ``pictures_dir``: also keep the PNGs there (else they are drawn
     in a temporary folder). Returns the ``fpeval report --json`` document.
     """
     import tempfile
@@ -594,11 +595,21 @@ def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: i
     if dataroot is None and isinstance(gt, (str, os.PathLike)) and "record_offset" in gt_ds.frames:
         dataroot = Path(gt) if Path(gt).is_dir() else Path(gt).parent
     proto = _protocol_of(gt_ds, preds, protocol)
-    opts = proto.resolve_options({**proto.report_options, **options})
+    options = {**proto.report_options, **options}
+    if score_frames != "all":
+        options["frames"] = score_frames
+    try:
+        opts = proto.resolve_options(options)
+    except ValueError as exc:
+        raise TypeError(str(exc)) from None
     gt_ds = proto.load_gt(gt_ds, opts)
     pred_ds = proto.load_pred(preds, gt_ds, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (str(preds) if isinstance(preds, (str, os.PathLike)) else "<predictions>", gt_name))
     tables = proto.report(result)
+    if opts.get("frames") == "with-predictions":  # the worst frames of the scored (non-official) subset
+        from fpeval.protocols.frame_filter import frames_with_predictions
+
+        gt_ds, pred_ds, _ = frames_with_predictions(gt_ds, pred_ds)
     errors = proto.frame_errors(pred_ds, gt_ds, score_min, opts)
     order = np.lexsort((np.arange(len(errors["frame_id"])), -(errors["fn"] + errors["fp"])))[:max(0, int(frames))]
     worst = [{"frame_id": str(errors["frame_id"][i]), "tp": int(errors["tp"][i]), "fp": int(errors["fp"][i]),

@@ -346,6 +346,22 @@ class Dataset:
         offsets = kept_before[self.frame_offsets]
         return replace(self, boxes={k: v[keep] for k, v in self.boxes.items()}, frame_offsets=offsets)
 
+    def select_frames(self, keep: np.ndarray) -> Dataset:
+        """A copy keeping the frames where ``keep`` ((F,) bool) is true, with their boxes,
+        sweeps and racks (order kept)."""
+        keep = np.asarray(keep, dtype=bool)
+
+        def table(cols: dict[str, np.ndarray], offsets: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+            rows = np.repeat(keep, np.diff(offsets))
+            return {k: v[rows] for k, v in cols.items()}, np.concatenate([[0], np.cumsum(np.diff(offsets)[keep])]).astype(np.int64)
+
+        boxes, frame_offsets = table(self.boxes, self.frame_offsets)
+        sweeps, sweep_offsets = table(self.sweeps, self.sweep_offsets)
+        racks, rack_offsets = table(self.racks, self.rack_offsets)
+        return replace(self, frames={k: v[keep] for k, v in self.frames.items()}, boxes=boxes,
+                       frame_offsets=frame_offsets, sweeps=sweeps, sweep_offsets=sweep_offsets, racks=racks,
+                       rack_offsets=rack_offsets)
+
     def with_meta(self, **changes: object) -> Dataset:
         return replace(self, meta=replace(self.meta, **changes))
 
