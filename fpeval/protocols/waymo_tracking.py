@@ -21,7 +21,7 @@ from fpeval.protocols.base import (
     Source,
     per_frame_counts,
 )
-from fpeval.protocols.waymo import WaymoProtocol
+from fpeval.protocols.waymo import _BREAKDOWNS, WaymoProtocol
 from fpeval.warmup import KernelGroup
 
 
@@ -73,8 +73,10 @@ class WaymoTrackingProtocol(WaymoProtocol):
                     ("fpeval.tracking.waymo:warm_up",), 3.0),
     )
     options = (
+        # declared as the detection protocol declares it (one --breakdown flag); the op's tracking
+        # metric has the object type and range generators only: resolve_options refuses the rest
         OptionSpec("breakdown", str, "none", "Also report the official range shards [0,30), [30,50), [50,inf).",
-                   choices=("none", "range")),
+                   choices=_BREAKDOWNS, metavar="LIST", multiple=True),
         OptionSpec("tracking_difficulty", str, "op",
                    "'op': no tracking difficulty, as the op sets none (every GT counts at LEVEL_1 and LEVEL_2); "
                    "'detection': the GT's detection level (label, else <= 5 points is LEVEL_2) as its tracking level "
@@ -123,6 +125,18 @@ class WaymoTrackingProtocol(WaymoProtocol):
 
     def slim_predictions(self, preds: Dataset) -> Dataset:
         return preds  # track ids are needed
+
+    @classmethod
+    def resolve_options(cls, given: Mapping[str, Any]) -> dict[str, Any]:
+        """As every protocol's, and ``breakdown`` reduced to the op's tracking generators:
+        ``"range"`` or ``"none"`` (OBJECT_TYPE); any other generator is a ``ValueError``."""
+        opts = super().resolve_options(given)
+        items = {i for i in str(opts["breakdown"]).split(",") if i} - {"none", "object_type"}
+        if items - {"range"}:
+            raise ValueError(f"waymo_tracking option 'breakdown': the op's tracking metric has object_type and range "
+                             f"only, not {', '.join(sorted(items - {'range'}))}")
+        opts["breakdown"] = "range" if items else "none"
+        return opts
 
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
