@@ -18,7 +18,9 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 
 from fpeval.jsonio import dumps_strict
 
-stderr = Console(stderr=True, highlight=False)
+#: Markup is off: every text shown is the user's or a library's (paths, messages such as
+#: "pip install 'fpeval[plot]'"), never rich markup; styles are given as ``style=`` / Text.
+stderr = Console(stderr=True, highlight=False, markup=False)
 
 
 class Output:
@@ -34,13 +36,13 @@ class Output:
             stderr.print(renderable)
 
     def info(self, text: str, verbatim: bool = False) -> None:
-        """A message on stderr (not with --quiet); ``verbatim``: no markup, never re-wrapped
-        (command lines to copy)."""
+        """A message on stderr (not with --quiet), printed as given (never read as markup);
+        ``verbatim``: never re-wrapped (command lines to copy)."""
         if not self.quiet:
             if verbatim:
                 stderr.print(text, markup=False, soft_wrap=True)
             else:
-                stderr.print(text)
+                stderr.print(text, markup=False)
 
     def summary(self, title: str, doc: dict[str, Any]) -> None:
         """A flat result: JSON on stdout with --json, else a two-column table on stderr."""
@@ -75,7 +77,7 @@ class Output:
             yield lambda n=1: None
             return
         bar = Progress(
-            TextColumn("[bold]{task.description}"),
+            TextColumn("{task.description}", style="bold", markup=False),
             BarColumn(),
             TextColumn("{task.completed}/{task.total} " + unit),
             TextColumn("{task.fields[rate]}"),
@@ -132,7 +134,13 @@ def render_report(out: Output, tables: list[Any], notes: list[str]) -> None:
             table.add_row(*row)
         out.table(table)
     for note in notes:
-        out.info(note.replace("warning:", "[yellow]warning:[/]", 1) if note.startswith("warning:") else note)
+        if note.startswith("warning:"):
+            from rich.text import Text
+
+            if not out.quiet:
+                stderr.print(Text.assemble(("warning:", "yellow"), note[len("warning:"):]))
+        else:
+            out.info(note)
 
 
 def require_output(output: Path | None, alias: Path | None) -> Path:

@@ -25,7 +25,7 @@ class _Bar:
             return
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-        self.bar = Progress(TextColumn("[bold]infer"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
+        self.bar = Progress(TextColumn("infer", style="bold", markup=False), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
                             TextColumn("{task.fields[rate]}"), TextColumn("ETA"), TimeRemainingColumn(),
                             TextColumn("workers {task.fields[workers]}  retries {task.fields[retries]}"),
                             console=stderr, transient=True)
