@@ -671,11 +671,11 @@ def _read_members(path: str, npz, names: list[str]) -> dict[str, np.ndarray]:
     return {name: both[name] for name in names}
 
 
-def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
+def load(path: str | Path) -> Dataset:
     """Read and validate an fpeval ``.npz``; raise :class:`FormatError` on any problem.
 
-    ``skip_optional``: optional columns not to read (a reader that does not need them saves
-    their decompression, e.g. the nuScenes metric skips prediction quaternions).
+    Every array the file holds is read and validated, whatever the caller needs of it: one
+    validation path, so a file ``inspect`` refuses is refused by every verb.
     """
     p = str(path)
     try:
@@ -685,9 +685,7 @@ def load(path: str | Path, skip_optional: Iterable[str] = ()) -> Dataset:
     except InputError as exc:  # not a zip of arrays at all: same message, the format's error type
         raise FormatError(exc.path, exc.problem) from None
     with npz:
-        optional = {n for cols in TABLE_COLUMNS.values() for n, c in cols.items() if not c.required}
-        skipped = set(skip_optional) & optional
-        names = [n for n in npz.files if n not in skipped]  # file order: a re-save gives the same bytes
+        names = list(npz.files)  # file order: a re-save gives the same bytes
         if "meta" not in names:
             hint = " (a model.npz from export-weights?)" if "__fpeval_meta__" in names else ""
             raise FormatError(p, f"not an fpeval .npz: no 'meta' array{hint}", field="meta")

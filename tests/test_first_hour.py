@@ -55,3 +55,45 @@ def test_notes_and_info_print_brackets_literally(capsys):
 
 def test_readme_lists_the_onnx_extra():
     assert "`fpeval[onnx]`" in (ROOT / "README.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def nus(tmp_path_factory) -> dict[str, Path]:
+    from fpeval.converters.nuscenes_results import read_results
+    from fpeval.converters.nuscenes_tables import convert_tables
+    from fpeval.synthetic_nuscenes import NuScenesSpec, ResultsSpec, synthetic_results, write_dataroot, write_results
+
+    d = tmp_path_factory.mktemp("nus")
+    f = {"dataroot": d / "nuscenes", "gt": d / "gt.npz", "results": d / "results.json", "pred": d / "pred.npz"}
+    spec = NuScenesSpec(version="v1.0-mini", scenes={"mini_val": 1, "mini_train": 1}, samples_per_scene=3,
+                        annotations_per_sample=5, seed=1)
+    write_dataroot(f["dataroot"], spec)
+    gt = convert_tables(f["dataroot"], "v1.0-mini", "mini_val")
+    dataset.save(gt, f["gt"])
+    write_results(f["results"], synthetic_results(gt, ResultsSpec(seed=1)))
+    dataset.save(read_results(f["results"], gt), f["pred"])
+    return f
+
+
+def _rewrite(src: Path, dst: Path, **changes) -> Path:
+    """``src``'s members with some replaced, written without validation (a broken file)."""
+    with np.load(src, allow_pickle=False) as npz:
+        members = {k: npz[k] for k in npz.files}
+    for key, edit in changes.items():
+        members[key] = edit(members[key].copy())
+    np.savez_compressed(dst, **members)
+    return dst
+
+
+# ---- 3: one validation path for every reader and verb -------------------------------------------
+def test_score_refuses_the_rotation_inspect_refuses(capsys, tmp_path, nus):
+    def minus_inf(q):
+        q[1, 0] = -np.inf
+        return q
+
+    bad = _rewrite(nus["pred"], tmp_path / "bad_pred.npz", rotation=minus_inf)
+    code_i, _, err_i = run(capsys, "inspect", bad)
+    code_s, out_s, err_s = run(capsys, "score", bad, nus["gt"], "--json")
+    line = f"fpeval: error: {bad}: rotation row 1: quaternion must be finite (or all NaN)\n"
+    assert (code_i, err_i) == (1, line)
+    assert (code_s, out_s, err_s) == (1, "", line)

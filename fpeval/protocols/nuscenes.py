@@ -87,9 +87,7 @@ class NuScenesProtocol(ScoringProtocol):
             return read_results(path, gt, options["allow_missing_samples"])
         if is_framework_pickle(path):
             return read_framework_pickle(path, gt)
-        # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
-        # the quaternions are not needed, so their decompression is skipped.
-        return dataset.load(path, skip_optional=("rotation",))
+        return dataset.load(path)  # every array validated, the quaternions the metric does not use included
 
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
