@@ -36,7 +36,9 @@ from fpeval.errors import FormatError, InputError
 
 FORMAT_VERSION = 1
 KINDS = ("gt", "pred")
-DATASETS = ("waymo", "nuscenes", "custom")
+#: ``meta.dataset`` of files of no dataset (e.g. ``infer --points`` output): no protocol scores them.
+CUSTOM_DATASET = "custom"
+DATASETS = ("waymo", "nuscenes", CUSTOM_DATASET)
 BOX_FRAMES = ("global", "ego", "lidar")
 
 

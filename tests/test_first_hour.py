@@ -97,3 +97,22 @@ def test_score_refuses_the_rotation_inspect_refuses(capsys, tmp_path, nus):
     line = f"fpeval: error: {bad}: rotation row 1: quaternion must be finite (or all NaN)\n"
     assert (code_i, err_i) == (1, line)
     assert (code_s, out_s, err_s) == (1, "", line)
+
+
+# ---- 12: infer --points output says how to get scorable predictions ---------------------------------
+def test_custom_predictions_name_the_command_that_scores(capsys, tmp_path, waymo):
+    from fpeval.dataset import Meta, make_dataset
+
+    meta = Meta(kind="pred", dataset="custom", box_frame="lidar", class_names=("VEHICLE", "PEDESTRIAN", "CYCLIST"))
+    custom = make_dataset(meta, {"frame_id": np.array(["scan"])},
+                          {"center": np.zeros((1, 3)), "size": np.ones((1, 3)), "yaw": np.zeros(1),
+                           "label": np.zeros(1, np.int16), "score": np.full(1, 0.5)}, frame_offsets=np.array([0, 1]))
+    dataset.save(custom, tmp_path / "scan_preds.npz")
+    code, out, err = run(capsys, "score", tmp_path / "scan_preds.npz", waymo["gt"])
+    assert code == 1 and out == ""
+    assert err == (f"fpeval: error: {tmp_path / 'scan_preds.npz'}: meta.dataset: dataset 'custom' (fpeval infer --points: "
+                   "boxes in each point file's own frame, frames named after the files) is matched to no ground truth; "
+                   "to score, predict on the GT's own frames: fpeval infer --weights W --dataset GT.npz --dataroot DIR "
+                   "-o preds.npz (docs/model_inference.md)\n")
+    code, _, err = run(capsys, "score", waymo["pred"], tmp_path / "scan_preds.npz")
+    assert code == 1 and "dataset 'custom' has no metric" in err

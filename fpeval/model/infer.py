@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fpeval.dataset import Dataset, Meta, make_dataset
+from fpeval.dataset import CUSTOM_DATASET, Dataset, Meta, make_dataset
 from fpeval.det3d_boxes import (
     boxes_to_frame,
     ego_to_box_frame,
@@ -225,7 +225,7 @@ def infer_point_files(backend: Backend, files: Sequence[Path], on_frame: Progres
     cfg = backend.cfg
     loaders = [lambda p=p: single_frame_cloud(p, cfg.input.point_features) for p in files]
     results, stats = infer_clouds(backend, loaders, on_frame, dump_raw)
-    meta = Meta(kind="pred", dataset="custom", box_frame="lidar", class_names=tuple(cfg.class_names),
+    meta = Meta(kind="pred", dataset=CUSTOM_DATASET, box_frame="lidar", class_names=tuple(cfg.class_names),
                 source=source, extra={"model": cfg.name})
     ids = list(frame_ids) if frame_ids is not None else point_frame_ids(files)
     boxes, offsets = _box_table(results, [np.eye(4)] * len(results), np.arange(len(cfg.class_names), dtype=np.int16), meta)

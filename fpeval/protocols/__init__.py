@@ -83,6 +83,17 @@ def _dataset_name(source: Source) -> str | None:
         return dataset.load(path).meta.dataset  # raises the precise FormatError
 
 
+#: What to do with a file of no dataset (``meta.dataset`` 'custom': ``fpeval infer --points``
+#: output, boxes in each point file's own frame, frames named after the files).
+CUSTOM_HINT = {
+    "pred": ("dataset 'custom' (fpeval infer --points: boxes in each point file's own frame, frames named after the "
+             "files) is matched to no ground truth; to score, predict on the GT's own frames: fpeval infer --weights W "
+             "--dataset GT.npz --dataroot DIR -o preds.npz (docs/model_inference.md)"),
+    "gt": ("dataset 'custom' has no metric: a ground truth is scored by its dataset's protocol; convert it with "
+           "fpeval convert waymo / nuscenes (docs/format.md)"),
+}
+
+
 def _for_source(source: Source, role: str) -> ScoringProtocol | None:
     label = "predictions" if role == "pred" else "ground truth"
     if isinstance(source, (str, Path)) and not Path(source).exists():
@@ -94,6 +105,8 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
         for name in names():
             if ds_name in get(name).datasets:
                 return get(name)
+        if ds_name == dataset.CUSTOM_DATASET:
+            raise InputError(_label(source, role), CUSTOM_HINT[role], field="meta.dataset")
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
