@@ -84,6 +84,11 @@ def _load(path: Path) -> object:
         raise InputError(str(path), "JSON nested too deeply (a results file is an object of box lists)") from None
 
 
+#: A box without ``velocity``: refused by every reader with these words (the devkit reads the
+#: field from every box; a dict of arrays without it would otherwise score vel_err 1.0).
+MISSING_VELOCITY = "missing field 'velocity' (vx, vy of every box, NaN where unknown: the devkit reads it from every box)"
+
+
 def _box_error(path: Path, token: str, index: int, problem: str) -> InputError:
     return InputError(str(path), problem, field=f"results[{token}]", row=f"box {index}")
 
@@ -673,7 +678,7 @@ def _box_columns(path: Path, det: dict, boxes: list, tokens: list[str], starts: 
                 raise _box_error(path, tok, k, "a box must be a JSON object") from None
             for name in REQUIRED:
                 if name not in b:
-                    raise _box_error(path, tok, k, f"missing field '{name}'") from None
+                    raise _box_error(path, tok, k, MISSING_VELOCITY if name == "velocity" else f"missing field '{name}'") from None
         raise
     cols = list(zip(*fields, strict=True)) if n else [[] for _ in REQUIRED]
     s_tok, trans, size, rot, vel, names, attrs = cols

@@ -106,6 +106,7 @@ def score(
     gt: Source,
     protocol: str | None = None,
     *,
+    classes: Sequence[str] | str | None = None,
     progress: Progress | None = None,
     **options: Any,
 ) -> ScoreResult:
@@ -119,9 +120,29 @@ def score(
     ``legacy_ap=True``, ``pr_out="pr.npz"``, ``details_out=...``, ``config=...``, ``workers=2``);
     an option of another protocol is a ``TypeError``. The result's ``metrics`` is the CLI's
     ``--json`` document.
+
+    ``classes``: what the class numbers of a per-box dict's ``label`` mean, the model's class
+    list (e.g. ``["VEHICLE", "PEDESTRIAN", "CYCLIST"]``) or a model config by name or YAML
+    (``"waymo_fastpillars_6631"``: its class list); boxes are then mapped to the GT's classes by
+    name. Without it (and without a ``classes`` key in the dict) numbers index the GT's own
+    class list, and ``notes`` warns when predictions land on classes the metric does not
+    report. ``label`` may also hold the names themselves.
     """
     from fpeval import protocols
 
+    if classes is not None:
+        from collections.abc import Mapping
+
+        from fpeval import arrays
+
+        if not isinstance(preds, Mapping) or arrays.is_members(preds):
+            raise TypeError("classes= names what a per-box dict's 'label' numbers mean; these predictions carry "
+                            "their class names")
+        if isinstance(classes, (str, os.PathLike)):
+            from fpeval.model.config import load_config
+
+            classes = load_config(classes).class_names
+        preds = {**preds, "classes": arrays.class_list(classes, "classes=")}
     return protocols.score(preds, gt, protocol, progress, **options)
 
 

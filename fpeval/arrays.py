@@ -13,11 +13,18 @@ the source, array and first bad row):
   ``frame_id``          (N,) str: the GT frame of each box                           yes
   ``boxes``             (N, 7) float [x, y, z, l, w, h, yaw] in the GT's box frame   yes
   ``score``             (N,) float in [0, 1]                                         yes
-  ``label``             (N,) int index into the GT's class names, or ``name`` (N,) str  one
+  ``label``             (N,) int index into ``classes`` (default: the GT's class       one
+                        names), or (N,) str class names; or ``name`` (N,) str
+  ``classes``           (C,) str: the class list ``label`` indexes (the model's)     no
   ``velocity``          (N, 2) float vx, vy (nuScenes)                               no
   ``attribute``         (N,) int index, or ``attribute_name`` (N,) str (nuScenes)    no
   ``overlap_nlz``       (N,) bool (Waymo)                                            no
   ====================  ===========================================================  ========
+
+  Class numbers are only meaningful against a class list: a model's is rarely the GT's (a
+  Waymo FastPillars model has VEHICLE, PEDESTRIAN, CYCLIST; a Waymo GT VEHICLE, PEDESTRIAN,
+  SIGN, CYCLIST), so give ``classes`` (``fpeval.score(..., classes=...)`` takes the model's list
+  or its config name), or names. Boxes are then mapped to the GT's classes by name.
 
   The predictions cover every GT frame (a frame without rows has no predictions). Frames come
   in order of first appearance, then the GT frames without rows; boxes keep their order within
@@ -37,7 +44,8 @@ from fpeval import dataset
 from fpeval.dataset import Dataset, Meta
 from fpeval.errors import FormatError
 
-PREDICTION_KEYS = ("frame_id", "boxes", "score", "label", "name", "velocity", "attribute", "attribute_name", "overlap_nlz")
+PREDICTION_KEYS = ("frame_id", "boxes", "score", "label", "name", "classes", "velocity", "attribute", "attribute_name",
+                   "overlap_nlz")
 
 
 def is_members(arrays: Mapping[str, Any]) -> bool:
@@ -86,6 +94,49 @@ def _names_to_index(names: np.ndarray, known: tuple[str, ...], source: str, key:
     return out
 
 
+def class_list(classes: Any, source: str) -> tuple[str, ...]:
+    """``classes`` (a sequence of str) as a tuple of names; FormatError for anything else."""
+    arr = np.asarray(classes)
+    if arr.ndim != 1 or arr.dtype.kind not in "UO" or not all(isinstance(c, str) and c for c in arr.tolist()):
+        raise FormatError(source, "must be a list of class names (the class list 'label' indexes)", field="classes")
+    names = tuple(arr.tolist())
+    if len(set(names)) != len(names):
+        raise FormatError(source, f"a class is named twice ({', '.join(names)})", field="classes")
+    return names
+
+
+def _labels(arrays: Mapping[str, Any], gt: Dataset, source: str, n: int) -> np.ndarray:
+    """(N,) int16 labels into the GT's class names, from ``label`` (numbers into ``classes``,
+    or names) or ``name``."""
+    if "name" in arrays:
+        if "classes" in arrays:
+            raise FormatError(source, "'classes' names what 'label' numbers mean; 'name' needs none", field="classes")
+        names = _column(arrays, "name", source, n, (), "str").astype(str)
+        return _names_to_index(names, gt.meta.class_names, source, "name")
+    label = np.asarray(arrays["label"])
+    if label.dtype.kind in "UO":
+        if "classes" in arrays:
+            raise FormatError(source, "'label' holds names: 'classes' is for class numbers", field="classes")
+        names = _column(arrays, "label", source, n, (), "str").astype(str)
+        return _names_to_index(names, gt.meta.class_names, source, "label")
+    label = _column(arrays, "label", source, n, (), "int")
+    if "classes" not in arrays:
+        return label.astype(np.int16)
+    classes = class_list(arrays["classes"], source)
+    bad = (label < 0) | (label >= len(classes))
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise FormatError(source, f"class number {int(label[row])} outside the {len(classes)} classes ({', '.join(classes)})",
+                          field="label", row=row)
+    known = {c: i for i, c in enumerate(gt.meta.class_names)}
+    to_gt = np.array([known.get(c, -1) for c in classes], dtype=np.int16)[label.astype(np.int64)]
+    if (to_gt < 0).any():
+        row = int(np.flatnonzero(to_gt < 0)[0])
+        raise FormatError(source, f"class '{classes[int(label[row])]}' is not one of the ground truth's "
+                                  f"({', '.join(gt.meta.class_names)})", field="label", row=row)
+    return to_gt
+
+
 def predictions_from_arrays(arrays: Mapping[str, Any], gt: Dataset, source: str = "<predictions>") -> Dataset:
     """Predictions (kind 'pred') in the GT's dataset, frame and class names; validated."""
     unknown = sorted(set(arrays) - set(PREDICTION_KEYS))
@@ -106,11 +157,7 @@ def predictions_from_arrays(arrays: Mapping[str, Any], gt: Dataset, source: str 
         "center": boxes[:, :3], "size": boxes[:, 3:6], "yaw": boxes[:, 6],
         "score": _column(arrays, "score", source, n, (), "number").astype(np.float64),
     }
-    if "label" in arrays:
-        cols["label"] = _column(arrays, "label", source, n, (), "int").astype(np.int16)
-    else:
-        names = _column(arrays, "name", source, n, (), "str").astype(str)
-        cols["label"] = _names_to_index(names, gt.meta.class_names, source, "name")
+    cols["label"] = _labels(arrays, gt, source, n)
     if "velocity" in arrays:
         cols["velocity"] = _column(arrays, "velocity", source, n, (2,), "number").astype(np.float64)
     if "attribute" in arrays and "attribute_name" in arrays:

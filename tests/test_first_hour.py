@@ -34,9 +34,9 @@ def test_missing_extra_message_keeps_its_brackets(capsys, tmp_path, monkeypatch,
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else real(name, *a))
-    from fpeval.demo.pictures import step_pictures
-    from fpeval.cli.demo import _render
     from fpeval.cli.common import stderr
+    from fpeval.cli.demo import _render
+    from fpeval.demo.pictures import step_pictures
 
     section = step_pictures(tmp_path)
     with stderr.capture() as cap:
@@ -61,7 +61,13 @@ def test_readme_lists_the_onnx_extra():
 def nus(tmp_path_factory) -> dict[str, Path]:
     from fpeval.converters.nuscenes_results import read_results
     from fpeval.converters.nuscenes_tables import convert_tables
-    from fpeval.synthetic_nuscenes import NuScenesSpec, ResultsSpec, synthetic_results, write_dataroot, write_results
+    from fpeval.synthetic_nuscenes import (
+        NuScenesSpec,
+        ResultsSpec,
+        synthetic_results,
+        write_dataroot,
+        write_results,
+    )
 
     d = tmp_path_factory.mktemp("nus")
     f = {"dataroot": d / "nuscenes", "gt": d / "gt.npz", "results": d / "results.json", "pred": d / "pred.npz"}
@@ -116,3 +122,84 @@ def test_custom_predictions_name_the_command_that_scores(capsys, tmp_path, waymo
                    "-o preds.npz (docs/model_inference.md)\n")
     code, _, err = run(capsys, "score", waymo["pred"], tmp_path / "scan_preds.npz")
     assert code == 1 and "dataset 'custom' has no metric" in err
+
+
+# ---- 1: class numbers of the Python API --------------------------------------------------------
+def _per_box(gt: dataset.Dataset, take: np.ndarray) -> dict[str, np.ndarray]:
+    """A training loop's predictions: the GT boxes of rows ``take`` given back with score 0.9."""
+    return {"frame_id": gt.frame_id[gt.box_frame_index()[take]], "score": np.full(len(take), 0.9),
+            "boxes": np.column_stack([gt.center[take], gt.size[take], gt.yaw[take]])}
+
+
+def _model_labels(gt: dataset.Dataset, take: np.ndarray) -> np.ndarray:
+    model = ("VEHICLE", "PEDESTRIAN", "CYCLIST")  # the Waymo FastPillars config's classes
+    return np.array([model.index(gt.meta.class_names[c]) for c in gt.label[take]], dtype=np.int64)
+
+
+@pytest.fixture(scope="module")
+def waymo_cyclists(tmp_path_factory):
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth
+
+    gt = synthetic_ground_truth(SceneSpec(frames=2, gt_per_frame=12, pred_per_frame=1, seed=9))
+    keep = np.isin(np.asarray(gt.meta.class_names)[gt.label], ("VEHICLE", "PEDESTRIAN", "CYCLIST"))
+    take = np.flatnonzero(keep & (gt.boxes["num_points"] > 0))
+    assert "CYCLIST" in np.asarray(gt.meta.class_names)[gt.label[take]]
+    return gt, take
+
+
+def test_model_class_numbers_with_classes_score_cyclists(waymo_cyclists):
+    import fpeval
+
+    gt, take = waymo_cyclists
+    preds = _per_box(gt, take) | {"label": _model_labels(gt, take)}
+    by_list = fpeval.score(preds, gt, classes=["VEHICLE", "PEDESTRIAN", "CYCLIST"])
+    by_config = fpeval.score(preds, gt, classes="waymo_fastpillars_6631")
+    by_names = fpeval.score(_per_box(gt, take) | {"label": np.asarray(gt.meta.class_names)[gt.label[take]]}, gt)
+    for result in (by_list, by_config, by_names):
+        assert result.metrics["metrics"]["CYCLIST"]["LEVEL_1"]["AP"] == pytest.approx(1.0)
+        assert not any("does not report" in n for n in result.notes)
+
+
+def test_class_numbers_on_an_unreported_class_warn_in_notes(waymo_cyclists):
+    import fpeval
+
+    gt, take = waymo_cyclists
+    labels = _model_labels(gt, take)
+    result = fpeval.score(_per_box(gt, take) | {"label": labels}, gt)  # numbers read as the GT's list
+    n_sign = int((labels == 2).sum())
+    assert result.metrics["metrics"]["CYCLIST"]["LEVEL_1"]["AP"] == 0.0
+    assert (f"warning: {n_sign} of {len(take)} predictions are of classes the metric does not report (SIGN: {n_sign}; "
+            "it reports VEHICLE, PEDESTRIAN, CYCLIST); class numbers index the list VEHICLE, PEDESTRIAN, SIGN, CYCLIST: "
+            "for a model with other classes give names, or classes= its class list") in result.notes
+
+
+def test_classes_errors_name_the_row(waymo_cyclists):
+    import fpeval
+    from fpeval.errors import FormatError
+
+    gt, take = waymo_cyclists
+    with pytest.raises(FormatError, match=r"^<predictions>: label row 0: class number 3 outside the 3 classes "
+                                          r"\(VEHICLE, PEDESTRIAN, CYCLIST\)$"):
+        fpeval.score(_per_box(gt, take) | {"label": np.full(len(take), 3)}, gt, classes="waymo_fastpillars_6631")
+    with pytest.raises(FormatError, match=r"^<predictions>: label row 0: unknown name 'TRUCK'"):
+        fpeval.score(_per_box(gt, take) | {"label": np.full(len(take), "TRUCK")}, gt)
+
+
+def test_nuscenes_dict_without_velocity_is_refused_as_the_json_is(nus, tmp_path):
+    import fpeval
+    from fpeval.errors import InputError
+
+    gt = dataset.load(nus["gt"])
+    take = np.arange(min(5, gt.num_boxes))
+    preds = _per_box(gt, take) | {"label": gt.label[take]}
+    with pytest.raises(InputError) as from_dict:
+        fpeval.score(preds, gt)
+    doc = json.loads(nus["results"].read_text())
+    token = next(t for t, boxes in doc["results"].items() if boxes)
+    del doc["results"][token][0]["velocity"]
+    (tmp_path / "r.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError) as from_json:
+        fpeval.score(tmp_path / "r.json", gt)
+    words = "missing field 'velocity' (vx, vy of every box, NaN where unknown: the devkit reads it from every box)"
+    assert str(from_dict.value) == f"<predictions>: velocity: {words}"
+    assert str(from_json.value) == f"{tmp_path / 'r.json'}: results[{token}] row box 0: {words}"

@@ -255,6 +255,21 @@ def read_framework_pickle(path: str | Path, gt: Dataset) -> Dataset:
     return read(path, gt)
 
 
+def unreported_classes_note(pred: Dataset, reported: tuple[str, ...] | list[str]) -> str | None:
+    """A warning when predictions land on classes the metric does not report (e.g. a Waymo
+    model's class 2, CYCLIST, read as the GT's SIGN): those boxes count for nothing."""
+    names = pred.meta.class_names
+    counts = np.bincount(np.asarray(pred.label, dtype=np.int64), minlength=len(names)) if pred.num_boxes else []
+    off = {names[c]: int(n) for c, n in enumerate(counts) if n and names[c] not in reported}
+    if not off:
+        return None
+    k = sum(off.values())
+    lead = f"all {k}" if k == pred.num_boxes else f"{k} of {pred.num_boxes}"
+    return (f"warning: {lead} predictions are of classes the metric does not report "
+            f"({', '.join(f'{c}: {n}' for c, n in off.items())}; it reports {', '.join(reported)}); class numbers index "
+            f"the list {', '.join(names)}: for a model with other classes give names, or classes= its class list")
+
+
 def per_frame_counts(gt: Dataset, pred: Dataset) -> dict[str, np.ndarray]:
     """Box counts per frame over the union of both sides' frames (GT frames first)."""
     gt_ids = gt.frame_id

@@ -27,6 +27,7 @@ from fpeval.protocols.base import (
     is_framework_pickle,
     per_frame_counts,
     read_framework_pickle,
+    unreported_classes_note,
 )
 from fpeval.protocols.sources import dataset_from_source
 
@@ -79,6 +80,10 @@ class NuScenesProtocol(ScoringProtocol):
 
     def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
         if not isinstance(source, (str, Path)):
+            if isinstance(source, Mapping) and "meta" not in source and "velocity" not in source:
+                from fpeval.converters.nuscenes_results import MISSING_VELOCITY
+
+                raise InputError("<predictions>", MISSING_VELOCITY, field="velocity")
             return dataset_from_source(source, gt, "<predictions>")[0]
         path = Path(source)
         if path.suffix.lower() == ".json":
@@ -106,6 +111,9 @@ class NuScenesProtocol(ScoringProtocol):
             for (c, th), md in result.metric_data.items()
         }
         notes = []
+        unreported = unreported_classes_note(pred, tuple(cfg.class_names))
+        if unreported:
+            notes.append(unreported)
         outside = _scores_outside_unit(pred)
         if outside:
             notes.append(outside)

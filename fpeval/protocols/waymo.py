@@ -25,6 +25,7 @@ from fpeval.protocols.base import (
     is_framework_pickle,
     per_frame_counts,
     read_framework_pickle,
+    unreported_classes_note,
 )
 from fpeval.protocols.sources import dataset_from_source
 
@@ -140,7 +141,9 @@ class WaymoProtocol(ScoringProtocol):
             | {"score_cutoffs": arrays["score_cutoffs"]}
             for i, name in enumerate(arrays["names"].tolist())
         }
-        return ScoreResult("waymo", result.to_json(), pr, per_frame, dict(options), raw=result)
+        note = unreported_classes_note(pred, tuple(cfg.reported_types))
+        return ScoreResult("waymo", result.to_json(), pr, per_frame, dict(options), raw=result,
+                           notes=[note] if note else [])
 
     def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
         if options["pr_out"] is None:
