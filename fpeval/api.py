@@ -148,7 +148,11 @@ def score(
 
 def convert(source: PathLike | Sequence[PathLike], output: PathLike, kind: str | None = None,
             **read_options: Any) -> Dataset:
-    """:func:`read` ``source`` and write it as an fpeval .npz (atomically); returns the dataset."""
+    """:func:`read` ``source`` and write it as an fpeval .npz (atomically); returns the dataset.
+    ``output`` is checked before ``source`` is read (an unwritable folder fails at once)."""
+    from fpeval.atomic import check_writable
+
+    check_writable(output)
     ds = read(source, kind, **read_options)
     dataset.save(ds, output)
     return ds

@@ -12,11 +12,51 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+from fpeval.errors import InputError
+
 
 def _current_umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+class OutputKindError(InputError):
+    """The output path itself is of the wrong kind (a folder given for a file, or the reverse)."""
+
+
+def _nearest_existing(path: Path) -> Path:
+    here = path
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    return here
+
+
+def check_writable(path: str | os.PathLike[str], folder: bool = False) -> Path:
+    """Refuse, before any work, an output that cannot be written: ``path`` (a file, or with
+    ``folder`` a folder created if needed) is an existing folder / file of the wrong kind, or
+    the folder it would go in cannot be created or written to. The check writes and removes a
+    probe file (permission bits say nothing for root or a read-only mount). InputError naming
+    ``path``, the user's own path."""
+    target = Path(path)
+    if folder:
+        if target.exists() and not target.is_dir():
+            raise OutputKindError(str(target), "exists and is not a folder (expected a folder to write into)")
+        where = target if target.is_dir() else target.parent
+    else:
+        if target.is_dir():
+            raise OutputKindError(str(target), "is a folder (expected a file to write)")
+        where = target.parent
+    base = _nearest_existing(where)
+    if not base.is_dir():
+        raise InputError(str(target), f"cannot write: '{base}' is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".fpeval-write-check.", dir=base)
+    except OSError as exc:
+        raise InputError(str(target), f"cannot write into '{base}' ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(probe)
+    return target
 
 
 def temp_beside(target: str | os.PathLike[str]) -> tuple[int, str]:
@@ -27,8 +67,11 @@ def temp_beside(target: str | os.PathLike[str]) -> tuple[int, str]:
     removes the temporaries on failure. Single files use :func:`atomic_output`.
     """
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:  # the user's path, not the temporary's
+        raise InputError(str(target), f"cannot write ({exc.strerror or exc})") from None
     os.fchmod(fd, 0o666 & ~_current_umask())
     return fd, tmp
 

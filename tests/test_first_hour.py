@@ -203,3 +203,69 @@ def test_nuscenes_dict_without_velocity_is_refused_as_the_json_is(nus, tmp_path)
     words = "missing field 'velocity' (vx, vy of every box, NaN where unknown: the devkit reads it from every box)"
     assert str(from_dict.value) == f"<predictions>: velocity: {words}"
     assert str(from_json.value) == f"{tmp_path / 'r.json'}: results[{token}] row box 0: {words}"
+
+
+# ---- 8: every output path is checked before the work starts, naming the user's path -----------
+WRITING_VERBS = [
+    ("infer", "--numpy", "--weights", "{model}", "--points", "{scan}", "-o", "{out}"),
+    ("score", "{pred}", "{gt}", "--pr-out", "{out}"),
+    ("score", "{pred}", "{gt}", "--plots", "{out}"),
+    ("convert", "waymo", "{objects}", "-o", "{out}"),
+    ("export", "waymo", "{pred}", "-o", "{out}"),
+    ("merge", "{pred}", "-o", "{out}"),
+    ("report", "{pred}", "{gt}", "-o", "{out}"),
+    ("view", "{gt}", "{pred}", "--frame", "0", "-o", "{out}"),
+]
+
+
+@pytest.mark.parametrize("words", WRITING_VERBS, ids=lambda w: "-".join(w[:2]))
+def test_unwritable_output_fails_before_work_naming_the_path(capsys, tmp_path, monkeypatch, waymo, words):
+    import fpeval.api
+    from fpeval import protocols
+    from fpeval.converters.waymo_objects import write_objects
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before the output path was checked")
+
+    for name in ("infer_run", "read", "report", "view", "export"):
+        monkeypatch.setattr(fpeval.api, name, no_work)
+    monkeypatch.setattr(protocols, "detect", no_work)
+    monkeypatch.setattr(dataset, "concatenate", no_work)
+    (tmp_path / "ro").write_text("a file where a folder should be")
+    objects = tmp_path / "pred.bin"
+    write_objects(dataset.load(waymo["pred"]), objects)
+    out = tmp_path / "ro" / "p.npz"
+    args = [w.format(model=tmp_path / "m.npz", scan=tmp_path / "s.npy", out=out, pred=waymo["pred"], gt=waymo["gt"],
+                     objects=objects) for w in words]
+    code, stdout, err = run(capsys, *args)
+    assert (code, stdout) == (1, "")
+    assert err == f"fpeval: error: {out}: cannot write: '{tmp_path / 'ro'}' is a file, not a folder\n"
+
+
+@pytest.mark.skipif(hasattr(__import__("os"), "geteuid") and __import__("os").geteuid() == 0,
+                    reason="root writes into read-only folders")
+def test_read_only_folder_is_named(capsys, tmp_path, waymo):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        code, _, err = run(capsys, "merge", waymo["pred"], "-o", ro / "p.npz")
+    finally:
+        ro.chmod(0o755)
+    assert code == 1
+    assert err == f"fpeval: error: {ro / 'p.npz'}: cannot write into '{ro}' (Permission denied)\n"
+
+
+def test_atomic_output_names_the_target_not_the_temporary(tmp_path, monkeypatch):
+    import tempfile
+
+    from fpeval.atomic import atomic_output
+    from fpeval.errors import InputError
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    with pytest.raises(InputError, match=rf"^{tmp_path / 'p.npz'}: cannot write \(Permission denied\)$"):
+        with atomic_output(tmp_path / "p.npz"):
+            pass

@@ -109,6 +109,30 @@ def _keep_layout(help_text: str) -> str:
     return "\n\n".join(paragraphs)
 
 
+#: Parameters that name a file (or folder) a verb writes: checked while the command line is
+#: parsed, before any work, so a read-only folder fails at once naming the user's path.
+OUTPUT_FILES = {"output", "out_alias", "dump_raw"}
+OUTPUT_FOLDERS = {"plots", "workdir", "points_dir"}
+
+
+def _output_check(param: Any, folder: bool) -> None:
+    inner = param.callback
+
+    def check(ctx: Any, p: Any, value: Any) -> Any:
+        if inner is not None:
+            value = inner(ctx, p, value)
+        if value is not None and not ctx.resilient_parsing:
+            from fpeval.atomic import OutputKindError, check_writable
+
+            try:
+                check_writable(value, folder=folder)
+            except OutputKindError as exc:  # the path given is of the wrong kind: a usage error
+                raise typer.BadParameter(f"{exc.path} {exc.problem}") from None
+        return value
+
+    param.callback = check
+
+
 def _polish(cmd: Any) -> None:
     if getattr(cmd, "help", None):
         cmd.help = _keep_layout(cmd.help)
@@ -116,6 +140,8 @@ def _polish(cmd: Any) -> None:
             first = cmd.help.split("\n\n")[0].replace("\n", " ")
             cmd.short_help = re.split(r"(?<=\.)\s", first)[0]
     for param in getattr(cmd, "params", ()):
+        if param.name in OUTPUT_FILES or param.name in OUTPUT_FOLDERS:
+            _output_check(param, folder=param.name in OUTPUT_FOLDERS)
         if getattr(param, "is_flag", False):
             param.show_default = False  # "[default: no-...]" says nothing the flag name does not
             continue

@@ -15,7 +15,7 @@ from typing import Any
 import typer
 
 from fpeval import protocols
-from fpeval.cli.app import app
+from fpeval.cli.app import OUTPUT_FILES, app
 from fpeval.cli.common import Output, render_report
 from fpeval.protocols import OptionSpec
 
@@ -89,6 +89,7 @@ def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspe
 
 
 _DECLARED = _declared()
+OUTPUT_FILES.update(name for name, (spec, _) in _DECLARED.items() if spec.output)  # --pr-out, --details-out...
 
 
 def score(ctx: typer.Context, **kwargs: Any) -> None:
