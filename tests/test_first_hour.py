@@ -269,3 +269,37 @@ def test_atomic_output_names_the_target_not_the_temporary(tmp_path, monkeypatch)
     with pytest.raises(InputError, match=rf"^{tmp_path / 'p.npz'}: cannot write \(Permission denied\)$"):
         with atomic_output(tmp_path / "p.npz"):
             pass
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> dict[str, Path]:
+    from fpeval.demo.model import demo_scene, seeded_weights
+    from fpeval.model.config import load_config
+    from fpeval.model.weights_npz import export_fused
+
+    d = tmp_path_factory.mktemp("tiny")
+    cfg = load_config("tiny")
+    f = {"model": d / "model.npz", "scan": d / "scan.npy"}
+    export_fused(f["model"], seeded_weights(cfg), cfg)
+    points, _, _ = demo_scene(cfg, n_objects=2)
+    np.save(f["scan"], points[::8])
+    return f
+
+
+# ---- 9: Ctrl-C on a plain infer says what was lost ----------------------------------------------
+def test_ctrl_c_on_a_plain_infer_says_what_was_lost(capsys, tmp_path, monkeypatch, tiny):
+    import fpeval.model.infer as model_infer
+
+    def interrupted(net, files, on_frame, *a, **k):
+        on_frame(1)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(model_infer, "infer_point_files", interrupted)
+    out = tmp_path / "p.npz"
+    code, stdout, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", tiny["scan"],
+                            "--points", tiny["scan"], "-o", out)
+    assert (code, stdout) == (130, "")
+    assert err.endswith(f"fpeval: interrupted after 1 of 2 frames: nothing written to {out} (a run without --workdir keeps "
+                        "no partial results); to keep finished frames, run with --workdir DIR, and add --resume to go on "
+                        "after a stop\n")
+    assert not out.exists()

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import sys
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import typer
@@ -104,21 +106,37 @@ def infer(
             config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard_kn, engine=engine.value,
             scheduler=scheduler, workers=workers, chunk_frames=chunk_frames, resume=resume, source=source, model=net))
         return
-    if points is not None:
-        files = list_point_files(list(points))
-        rows = select_frames(len(files), limit, shard_kn)
-        files = [files[int(r)] for r in rows]
-        with out.progress("infer", len(files)) as advance:
-            preds, results, stats = infer_point_files(net, files, advance, dump_raw is not None, source)
-    else:
-        from fpeval.api import dataset_clouds
+    done, total = [0], [0]
 
-        gt = fds.load(dataset_path)
-        rows = select_frames(gt.num_frames, limit, shard_kn)
-        clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
-        with out.progress("infer", len(rows)) as advance:
-            preds, results, stats = infer_dataset(net, gt, dataroot, rows, nsweeps, advance, dump_raw is not None, source,
-                                                  str(dataset_path), clouds)
+    def counted(advance: Any) -> Any:
+        def step(n: int = 1) -> None:
+            done[0] += n
+            advance(n)
+
+        return step
+
+    try:
+        if points is not None:
+            files = list_point_files(list(points))
+            rows = select_frames(len(files), limit, shard_kn)
+            files = [files[int(r)] for r in rows]
+            total[0] = len(files)
+            with out.progress("infer", len(files)) as advance:
+                preds, results, stats = infer_point_files(net, files, counted(advance), dump_raw is not None, source)
+        else:
+            from fpeval.api import dataset_clouds
+
+            gt = fds.load(dataset_path)
+            rows = select_frames(gt.num_frames, limit, shard_kn)
+            total[0] = len(rows)
+            clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
+            with out.progress("infer", len(rows)) as advance:
+                preds, results, stats = infer_dataset(net, gt, dataroot, rows, nsweeps, counted(advance), dump_raw is not None,
+                                                      source, str(dataset_path), clouds)
+    except KeyboardInterrupt:
+        sys.stderr.write(interrupted_plain(done[0], total[0], output) + "\n")
+        sys.stderr.flush()
+        raise SystemExit(130) from None
     if stats.dropped_points:
         stderr.print(f"fpeval: warning: dropped {stats.dropped_points} non-finite points (NaN / inf) in {stats.frames_with_dropped} frame(s)")
     fds.save(preds, output)
@@ -158,6 +176,12 @@ def merge(
     if json_out:
         out.json({"output": str(output), "parts": [str(p) for p in parts], "frames": merged.num_frames,
                   "boxes": merged.num_boxes})
+
+
+def interrupted_plain(done: int, total: int, output: Path) -> str:
+    """The one line after Ctrl-C on a run in one process: what was lost and how not to lose it."""
+    return (f"fpeval: interrupted after {done} of {total} frames: nothing written to {output} (a run without --workdir "
+            "keeps no partial results); to keep finished frames, run with --workdir DIR, and add --resume to go on after a stop")
 
 
 def _holds_waymo(path: Path) -> bool:
