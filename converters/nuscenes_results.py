@@ -676,6 +676,9 @@ def _box_columns(path: Path, det: dict, boxes: list, tokens: list[str], starts: 
             tok, k = where(i)
             if not isinstance(b, dict):
                 raise _box_error(path, tok, k, "a box must be a JSON object") from None
+            if "detection_name" not in b and "tracking_name" in b:
+                raise InputError(str(path), f"{filetype.NUSCENES_TRACKING}; the detection metric does not read it",
+                                 field=f"results[{tok}]", row=f"box {k}") from None
             for name in REQUIRED:
                 if name not in b:
                     raise _box_error(path, tok, k, MISSING_VELOCITY if name == "velocity" else f"missing field '{name}'") from None

@@ -115,16 +115,17 @@ def decide_kind(has_score: np.ndarray, has_gt_fields: np.ndarray, score: np.ndar
 
     Predictions carry ``score`` and no ``num_lidar_points_in_box`` / ``detection_difficulty_level``;
     ground truth the other way round (its score defaults to 1.0). If both kinds of field occur,
-    the file is ground truth only if every score present is exactly 1.0; otherwise (or if
-    neither occurs) the kind is ambiguous and must be given explicitly.
+    the scores decide: all exactly 1.0 is ground truth (the default written out), any other
+    score is predictions (a ground truth has no confidences; e.g. Waymo's own
+    ``fake_predictions.bin``, predictions made from labelled boxes, keeps their point counts).
+    Neither kind of field: ambiguous, the kind must be given explicitly.
     """
     any_score, any_gt = bool(has_score.any()), bool(has_gt_fields.any())
     if any_gt and (not any_score or bool((score[has_score] == 1.0).all())):
         return "gt"
-    if any_score and not any_gt:
+    if any_score:
         return "pred"
-    why = ("objects carry both scores and ground-truth fields (num_lidar_points_in_box / detection_difficulty_level)"
-           if any_score else "objects carry neither scores nor ground-truth fields")
+    why = "objects carry neither scores nor ground-truth fields (num_lidar_points_in_box / detection_difficulty_level)"
     raise InputError(path, f"cannot tell ground truth from predictions: {why}; pass the kind explicitly (--kind gt|pred)", field="objects")
 
 

@@ -31,6 +31,7 @@ from typing import IO
 
 import numpy as np
 
+from fpeval import filetype
 from fpeval.atomic import temp_beside
 from fpeval.converters.waymo_labels import (
     WAYMO_CLASS_NAMES,
@@ -410,6 +411,9 @@ def read_objects(
         except IsADirectoryError:
             raise InputError(str(path), "is a folder, expected an Objects .bin file") from None
         with handle:
+            other = filetype.other_waymo_bin(path)
+            if other is not None:
+                raise InputError(str(path), f"{other}; fpeval scores 3D detection and does not read it")
             if engine == "fast":
                 _read_fast(handle, str(path), file_index, cols, chunk_bytes, progress, stats)
             else:

@@ -542,6 +542,13 @@ def _matrix(blob: bytes | None, laser: str, what: str, channels: int) -> np.ndar
     return m
 
 
+#: A frame whose ``lasers`` entries are kept but emptied (name UNKNOWN, no range image), as in
+#: Waymo's camera-segmentation (PVPS) files.
+STRIPPED_LIDAR = ("the frame's LiDAR data was stripped (its lasers hold no range images, as in a file kept for its "
+                  "camera data, e.g. Waymo's panoptic segmentation frames); fpeval reads points only from frames "
+                  "with LiDAR range images")
+
+
 def frame_points(frame: FrameLidar) -> FramePoints:
     """Both returns of every laser of ``frame`` as Det3D's ``extract_points`` gives them.
 
@@ -550,6 +557,8 @@ def frame_points(frame: FrameLidar) -> FramePoints:
     """
     if not frame.lasers:
         raise FrameError(None, "the frame has no lasers (no range images; was it written without lidar data?)")
+    if not any(r is not None for laser in frame.lasers for r in laser.range_image):
+        raise FrameError(None, STRIPPED_LIDAR)
     calibs: dict[int, Calibration] = {}
     for c in frame.calibrations:
         calibs[c.name] = c

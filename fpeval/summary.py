@@ -79,6 +79,7 @@ FILE_TYPES = {
     "tfrecord": "Waymo v1 .tfrecord segment",
     "waymo_v2": "Waymo v2 parquet folder (lidar_box/)",
     "nuscenes_results": "nuScenes detection results JSON",
+    "nuscenes_tracking_results": "nuScenes tracking results JSON (tracking_id / tracking_name; not detection results)",
     "nuscenes_dataroot": "nuScenes dataroot (version folders of JSON tables)",
     "points": "point cloud (.bin float32 x 5, or .npy N x C)",
 }
@@ -238,7 +239,7 @@ def detect(path: str | Path) -> str:
         return _pickle_kind(p)
     if kind in ("json", "text"):
         if kind == "json":
-            return "nuscenes_results"
+            return "nuscenes_tracking_results" if filetype.results_json_task(p) == "tracking" else "nuscenes_results"
         raise InputError(str(p), "text, not a file fpeval reads")
     size = p.stat().st_size
     from fpeval.converters.waymo_tfrecord import is_tfrecord
@@ -246,6 +247,9 @@ def detect(path: str | Path) -> str:
     if is_tfrecord(p):
         return "tfrecord"
     if looks_like_objects(p, size):
+        other = filetype.other_waymo_bin(p)
+        if other is not None:
+            raise InputError(str(p), f"{other}; fpeval scores 3D detection and does not read it")
         return "waymo_objects"
     if size % _POINT_BIN_BYTES == 0:
         return "points"
@@ -267,7 +271,7 @@ def _points_summary(points: np.ndarray, layout: str) -> dict[str, Any]:
     }
 
 
-def _results_summary(path: Path) -> dict[str, Any]:
+def _results_summary(path: Path, task: str = "detection") -> dict[str, Any]:
     import json
 
     try:
@@ -285,9 +289,9 @@ def _results_summary(path: Path) -> dict[str, Any]:
         for i, box in enumerate(sample):
             if not isinstance(box, dict):
                 raise InputError(str(path), "a box must be a JSON object", field=f"results[{token}]", row=f"box {i}")
-            name = str(box.get("detection_name"))
+            name = str(box.get(f"{task}_name"))
             classes[name] = classes.get(name, 0) + 1
-            score = box.get("detection_score")
+            score = box.get(f"{task}_score")
             if isinstance(score, (int, float)):
                 scores.append(float(score))
         boxes += len(sample)
@@ -305,22 +309,23 @@ def _arrays_summary(arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     return {name: {"shape": list(a.shape), "dtype": str(a.dtype)} for name, a in arrays.items()}
 
 
-def summarize_file(path: str | Path) -> dict[str, Any]:
+def summarize_file(path: str | Path, kind: str | None = None) -> dict[str, Any]:
     """What ``path`` is (:func:`detect`) and what it holds, as a JSON-ready dict.
 
     Always ``{"path", "type", "description", ...}``; datasets, Objects .bin, .tfrecord segments
     and v2 folders add the keys of :func:`summarize` (they are read as fpeval would read them).
+    ``kind`` (``"gt"`` / ``"pred"``) settles an Objects .bin whose fields do not decide it.
     Raises InputError (one line, naming the file) on anything fpeval cannot read.
     """
     p = Path(path)
-    kind = detect(p)
+    box_kind, kind = kind, detect(p)
     head: dict[str, Any] = {"path": str(p), "type": kind, "description": FILE_TYPES[kind]}
     if kind == "dataset":
         return head | summarize(dataset.load(p))
     if kind == "waymo_objects":
         from fpeval.converters.waymo_objects import read_objects
 
-        ds = read_objects([p])
+        ds = read_objects([p], kind=box_kind)
         dataset.validate(ds, str(p))
         return head | summarize(ds)
     if kind == "tfrecord":
@@ -338,6 +343,8 @@ def summarize_file(path: str | Path) -> dict[str, Any]:
                                      for v in versions}}
     if kind == "nuscenes_results":
         return head | _results_summary(p)
+    if kind == "nuscenes_tracking_results":
+        return head | _results_summary(p, "tracking")
     if kind == "points":
         if filetype.guess(filetype.read_head(p)) == "npy":
             arr = np.load(p, allow_pickle=False)

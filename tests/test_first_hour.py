@@ -303,3 +303,110 @@ def test_ctrl_c_on_a_plain_infer_says_what_was_lost(capsys, tmp_path, monkeypatc
                         "no partial results); to keep finished frames, run with --workdir DIR, and add --resume to go on "
                         "after a stop\n")
     assert not out.exists()
+
+
+# ---- 4 and 6: what a file is, by content; files of other tasks named --------------------------------
+def _f32(number: int, value: float) -> bytes:
+    import struct
+
+    from tests.waymo_lidar_data import tag
+
+    return tag(number, 5) + struct.pack("<f", value)
+
+
+def _objects_bin(path: Path, score: float | None, points: int | None) -> Path:
+    """An Objects .bin (metrics.proto: Object {Label object 1, float score 2, string context_name
+    4, int64 frame_timestamp_micros 5}; label.proto: Label {Box 1, type 3, id 4, num_lidar_points 7})."""
+    from tests.waymo_lidar_data import dbl, ld, vint
+
+    records = b""
+    for i in range(3):
+        box = b"".join(dbl(n, v) for n, v in zip((1, 2, 3, 4, 5, 6, 7), (5.0 + 3 * i, 1.0, 0.5, 1.9, 4.2, 1.6, 0.1),
+                                                 strict=True))
+        label = ld(1, box) + vint(3, 1) + ld(4, f"id{i}".encode()) + (vint(7, points) if points is not None else b"")
+        obj = ld(1, label) + (_f32(2, score - 0.1 * i) if score is not None else b"") + ld(4, b"seg") + vint(5, 1000)
+        records += ld(1, obj)
+    path.write_bytes(records)
+    return path
+
+
+def test_scores_decide_a_bin_with_point_counts_is_predictions(capsys, tmp_path):
+    # as Waymo's fake_predictions.bin: predictions made from labelled boxes keep their point counts
+    fake = _objects_bin(tmp_path / "fake_predictions.bin", score=0.5, points=40)
+    code, out, _ = run(capsys, "inspect", fake, "--json")
+    assert code == 0 and json.loads(out)["kind"] == "pred"
+    code, _, err = run(capsys, "convert", "waymo", fake, "-o", tmp_path / "p.npz")
+    assert code == 0 and dataset.load(tmp_path / "p.npz").meta.kind == "pred"
+
+
+def test_inspect_takes_the_kind_it_asks_for(capsys, tmp_path):
+    bare = _objects_bin(tmp_path / "bare.bin", score=None, points=None)
+    code, _, err = run(capsys, "inspect", bare)
+    assert code == 1 and err.endswith("pass the kind explicitly (--kind gt|pred)\n")
+    code, out, _ = run(capsys, "inspect", bare, "--kind", "gt", "--json")
+    assert code == 0 and json.loads(out)["kind"] == "gt" and json.loads(out)["boxes"] == 3
+
+
+def test_waymo_segmentation_bin_is_named_by_every_verb(capsys, tmp_path, waymo):
+    # segmentation_metrics.proto: SegmentationFrameList {SegmentationFrame frames = 1};
+    # SegmentationFrame {Laser segmentation_labels = 1, string context_name = 2, int64 frame_timestamp_micros = 3}
+    from tests.waymo_lidar_data import ld, vint
+
+    frame = ld(1, vint(1, 1) + ld(2, ld(1, b"\x78\x9c" + bytes(20)))) + ld(2, b"segment-1") + vint(3, 1553735853462203)
+    seg = tmp_path / "fake_segmentation_predictions.bin"
+    seg.write_bytes(ld(1, frame) * 2)
+    words = ("a Waymo 3D segmentation frames file (SegmentationFrameList: per-laser point labels as range images), "
+             "not an Objects .bin of 3D boxes; fpeval scores 3D detection and does not read it")
+    for args in (("inspect", seg), ("score", seg, waymo["gt"]), ("convert", "waymo", seg, "-o", tmp_path / "s.npz"),
+                 ("score", waymo["pred"], seg)):
+        code, out, err = run(capsys, *args)
+        assert (code, out, err) == (1, "", f"fpeval: error: {seg}: {words}\n"), args
+
+
+def test_nuscenes_tracking_results_are_named(capsys, tmp_path, nus):
+    gt = dataset.load(nus["gt"])
+    token = str(gt.frame_id[0])
+    box = {"sample_token": token, "translation": [1.0, 2.0, 1.0], "size": [1.9, 4.5, 1.6], "rotation": [1.0, 0, 0, 0],
+           "velocity": [0.0, 0.0], "tracking_id": "7", "tracking_name": "car", "tracking_score": 0.6}
+    doc = {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False},
+           "results": {str(t): [dict(box, sample_token=str(t))] for t in gt.frame_id}}
+    track = tmp_path / "tracking_results.json"
+    track.write_text(json.dumps(doc))
+    code, out, err = run(capsys, "score", track, nus["gt"])
+    assert (code, out) == (1, "")
+    assert err == (f"fpeval: error: {track}: results[{token}] row box 0: a nuScenes tracking results file (boxes with "
+                   "tracking_id / tracking_name / tracking_score), not detection results (detection_name / "
+                   "detection_score); the detection metric does not read it\n")
+    code, out, _ = run(capsys, "inspect", track, "--json")
+    info = json.loads(out)
+    assert code == 0 and info["type"] == "nuscenes_tracking_results"
+    assert info["classes"] == {"car": gt.num_frames} and info["score_range"] == [0.6, 0.6]
+
+
+def test_a_frame_with_its_lidar_stripped_says_so(capsys, tmp_path):
+    # as Waymo's pvps_data_one_frame.tfrecord: laser calibrations kept, lasers emptied (name UNKNOWN, no range image)
+    from fpeval.converters.waymo_tfrecord import tfrecord_frame
+    from tests.waymo_lidar_data import dbl, ld, transform_msg, vint
+
+    context = ld(1, b"segment-pvps")
+    for name in range(1, 6):
+        context += ld(3, vint(1, name) + dbl(3, -0.3) + dbl(4, 0.05) + ld(5, transform_msg(np.eye(4))))
+    box = b"".join(dbl(n, v) for n, v in zip((1, 2, 3, 4, 5, 6, 7), (5.0, 1.0, 0.5, 1.9, 4.2, 1.6, 0.1), strict=True))
+    frame = ld(1, context) + vint(2, 1553735853462203) + ld(3, transform_msg(np.eye(4))) + ld(5, b"") * 5
+    frame += ld(6, ld(1, box) + vint(3, 1) + ld(4, b"obj0") + vint(7, 40))
+    seg = tmp_path / "pvps_data_one_frame.tfrecord"
+    seg.write_bytes(tfrecord_frame(frame))
+    code, _, err = run(capsys, "convert", "waymo", seg, "-o", tmp_path / "gt.npz", "--points", tmp_path / "pts")
+    assert code == 1
+    assert err == (f"fpeval: error: {seg}: frame segment-pvps_1553735853462203: the frame's LiDAR data was stripped (its "
+                   "lasers hold no range images, as in a file kept for its camera data, e.g. Waymo's panoptic "
+                   "segmentation frames); fpeval reads points only from frames with LiDAR range images (record at byte 0)\n")
+
+
+def test_swapped_score_arguments_say_so(capsys, waymo, nus):
+    code, out, err = run(capsys, "score", nus["gt"], nus["results"])
+    assert (code, out) == (1, "")
+    assert err == (f"fpeval: error: the two files look swapped: {nus['results']} holds predictions and {nus['gt']} "
+                   f"ground truth; predictions come first: fpeval score {nus['results']} {nus['gt']}\n")
+    code, _, err = run(capsys, "score", waymo["gt"], waymo["pred"])
+    assert code == 1 and err.startswith(f"fpeval: error: the two files look swapped: {waymo['pred']} holds predictions")

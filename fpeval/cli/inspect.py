@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,12 @@ from rich.table import Table
 from fpeval.cli.app import app
 from fpeval.cli.common import Output
 from fpeval.summary import summarize_file
+
+
+class Kind(str, Enum):
+    gt = "gt"
+    pred = "pred"
+
 
 DATASET_TYPES = ("dataset", "waymo_objects", "tfrecord", "waymo_v2")
 
@@ -60,6 +67,7 @@ def _generic_table(info: dict[str, Any]) -> Table:
 @app.command()
 def inspect(
     file: Path = typer.Argument(..., help="Any file fpeval reads: fpeval .npz, Waymo Objects .bin, .tfrecord, v2 parquet folder, nuScenes results JSON or dataroot, checkpoint .pth, model.npz, point .bin / .npy."),
+    kind: Kind | None = typer.Option(None, "--kind", help="Objects .bin only: ground truth or predictions (default: decided from the fields present)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No table on stderr."),
 ) -> None:
@@ -71,7 +79,7 @@ def inspect(
       fpeval inspect preds.bin   (Objects .bin or point cloud: told by content)
     """
     out = Output(json_out, quiet)
-    info = summarize_file(file)
+    info = summarize_file(file, kind.value if kind is not None else None)
     if json_out:
         out.json(info)
         return

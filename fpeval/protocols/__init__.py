@@ -123,8 +123,40 @@ def _label(source: Source, role: str) -> str:
     return "<predictions>" if role == "pred" else "<ground truth>"
 
 
+def _file_kind(source: Source) -> str | None:
+    """``meta.kind`` of an fpeval .npz path (its meta alone read); None for anything else."""
+    if not isinstance(source, (str, Path)) or not Path(source).is_file() or not dataset.is_fpeval_file(source):
+        return None
+    try:
+        with np.load(source, allow_pickle=False) as npz:
+            return dataset.Meta.from_json(str(npz["meta"]), str(source)).kind
+    except Exception:
+        return None  # the real load names the problem
+
+
+def _pred_only_format(source: Source) -> bool:
+    """A file only predictions come in (a results JSON, a framework pickle): claimed as
+    predictions by a protocol and as ground truth by none."""
+    if not isinstance(source, (str, Path)) or not Path(source).is_file() or dataset.is_fpeval_file(source):
+        return False
+    path = Path(source)
+    protos = [get(name) for name in names()]
+    return any(p.claims(path, "pred") for p in protos) and not any(p.claims(path, "gt") for p in protos)
+
+
+def _check_order(preds: Source, gt: Source) -> None:
+    """The two paths given the wrong way round: say so, with the command in the right order."""
+    if not isinstance(preds, (str, Path)) or not isinstance(gt, (str, Path)):
+        return
+    gt_is_pred = _file_kind(gt) == "pred" or _pred_only_format(gt)
+    if gt_is_pred and _file_kind(preds) == "gt":
+        raise InputError(None, f"the two files look swapped: {gt} holds predictions and {preds} ground truth; "
+                               f"predictions come first: fpeval score {gt} {preds}")
+
+
 def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
     """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name)."""
+    _check_order(preds, gt)
     gt_proto = _for_source(gt, "gt")
     pred_proto = _for_source(preds, "pred")
     if protocol is not None:
