@@ -192,6 +192,7 @@ def infer(
     shard: tuple[int, int] | None = None,
     on_frame: Callable[[int], None] | None = None,
     engine: Any = "local",
+    point_columns: str | None = None,
     **engine_options: Any,
 ) -> Dataset:
     """Run FastPillars on point files (``points``) or on the frames of a converted split
@@ -201,13 +202,16 @@ def infer(
     model.npz; ``config``: a model YAML or shipped config name; ``backend``: a registered model
     backend (:mod:`fpeval.model.backends`); ``conv_algo``: the numpy backend's 3x3 conv
     algorithm, ``auto`` (the default: per layer), ``im2col`` or ``winograd``. ``shard=(k, n)`` runs the k-th
-    (1-based) of n blocks of frames. ``engine``: ``"local"`` (this process), ``"dask"`` (a
+    (1-based) of n blocks of frames. ``point_columns``: what each column of the ``points``
+    files is, e.g. ``"x,y,z,intensity,time"`` or ``"x,y,z,tanh(intensity),elongation,nlz"``
+    (:mod:`fpeval.model.point_columns`; default: the official loaders' rules). ``engine``: ``"local"`` (this process), ``"dask"`` (a
     ``LocalCluster``, or ``scheduler="tcp://HOST:8786"``), a ``distributed.Client`` or an
     :class:`fpeval.engine.base.Engine`; ``engine_options`` are :func:`infer_run`'s
     (``scheduler``, ``workers``, ``chunk_frames``, ``workdir``, ``resume``, ``progress``).
     """
     return infer_run(weights, points=points, dataset_gt=dataset_gt, dataroot=dataroot, config=config, backend=backend,
-                     conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard, on_frame=on_frame, engine=engine, **engine_options).preds
+                     conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard, on_frame=on_frame, engine=engine,
+                     point_columns=point_columns, **engine_options).preds
 
 
 @dataclass
@@ -245,6 +249,7 @@ def infer_run(
     source: str | None = None,
     connect_timeout: float | None = None,
     model: Any = None,
+    point_columns: str | None = None,
 ) -> InferRun:
     """:func:`infer` with the run's statistics; the engine options:
 
@@ -265,6 +270,12 @@ def infer_run(
         raise ValueError("give exactly one of points= or dataset_gt=")
     if dataset_gt is not None and dataroot is None:
         raise ValueError("dataset_gt= needs dataroot= (the folder its lidar paths are relative to)")
+    if point_columns is not None:
+        if points is None:
+            raise ValueError("point_columns= describes the points= files; a split's frames are read as its loader does")
+        from fpeval.model.point_columns import parse_point_columns
+
+        point_columns = str(parse_point_columns(point_columns))  # a bad spec fails before the model loads
     net = model if model is not None else _load_model(Path(weights), config, backend, conv_algo)
     source = source or f"fpeval.infer --backend {backend} --weights {Path(weights).name} (model {net.cfg.name})"
     if points is not None:
@@ -279,7 +290,7 @@ def infer_run(
     chunked = not (isinstance(engine, str) and engine == "local" and workdir is None and not resume)
     if not chunked:
         if points is not None:
-            preds, _, stats = infer_point_files(net, files, on_frame, False, source)
+            preds, _, stats = infer_point_files(net, files, on_frame, False, source, point_columns=point_columns)
         else:
             clouds = dataset_clouds(gt, Path(dataroot), net.cfg, nsweeps)
             preds, _, stats = infer_dataset(net, gt, Path(dataroot), rows, nsweeps, on_frame, False, source, gt_name, clouds)
@@ -294,7 +305,7 @@ def infer_run(
                                 "backend": backend, "config": config, "source": source,
                                 "backend_options": () if conv_algo is None else (("conv_algo", conv_algo),)}
     if points is not None:
-        job = InferJob(mode="points", **job_args)
+        job = InferJob(mode="points", point_columns=point_columns, **job_args)
         frame_ids, run_files, run_rows = point_frame_ids(files), [str(Path(f).resolve()) for f in files], None
     else:
         if isinstance(dataset_gt, Dataset):

@@ -260,15 +260,25 @@ def detect(path: str | Path) -> str:
 def _points_summary(points: np.ndarray, layout: str) -> dict[str, Any]:
     finite = np.isfinite(points).all(axis=1) if points.size else np.zeros(0, dtype=bool)
     good = points[finite].astype(np.float64)
-    columns = ["x", "y", "z", "intensity", "ring" if layout == "nuscenes_bin" else "time"][: points.shape[1]]
+    notes = []
+    fifth = "ring" if layout == "nuscenes_bin" else "time"
+    if layout == "nuscenes_bin" and good.size and not np.array_equal(good[:, 4], np.round(good[:, 4])):
+        fifth = "c4"
+        notes.append("column 5 holds fractions, not the integer ring index of a nuScenes .bin (a time lag?); "
+                     "infer drops it as the official loader does (time lag 0); --point-columns x,y,z,intensity,time "
+                     "reads it as the time lag")
+    columns = ["x", "y", "z", "intensity", fifth][: points.shape[1]]
     columns += [f"c{i}" for i in range(len(columns), points.shape[1])]
-    return {
+    doc = {
         "layout": layout,
         "points": int(len(points)),
         "columns": int(points.shape[1]),
         "non_finite_points": int((~finite).sum()),
         "ranges": {name: _range(good[:, i]) for i, name in enumerate(columns)},
     }
+    if notes:
+        doc["notes"] = notes
+    return doc
 
 
 def _results_summary(path: Path, task: str = "detection") -> dict[str, Any]:

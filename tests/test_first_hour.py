@@ -410,3 +410,87 @@ def test_swapped_score_arguments_say_so(capsys, waymo, nus):
                    f"ground truth; predictions come first: fpeval score {nus['results']} {nus['gt']}\n")
     code, _, err = run(capsys, "score", waymo["gt"], waymo["pred"])
     assert code == 1 and err.startswith(f"fpeval: error: the two files look swapped: {waymo['pred']} holds predictions")
+
+
+# ---- 2: point columns ------------------------------------------------------------------------------
+def _merged_sweeps_bin(path: Path, n: int = 400, seed: int = 0) -> np.ndarray:
+    """A 5-column nuScenes-layout .bin whose 5th column is a time lag (0 .. 0.45 s), as user
+    pipelines that merge sweeps write it."""
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(-20, 20, (n, 2)), rng.uniform(-1, 1, n), rng.uniform(0, 255, n),
+                           rng.choice(np.arange(10) * 0.05, n)]).astype(np.float32)
+    pts.tofile(path)
+    return pts
+
+
+def test_fractional_fifth_column_warns_once_and_point_columns_read_it(capsys, tmp_path, tiny):
+    from fpeval.model.inputs import single_frame_cloud
+
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    pts = _merged_sweeps_bin(a)
+    _merged_sweeps_bin(b, seed=1)
+    features = ("x", "y", "z", "intensity", "time_lag")
+    official = single_frame_cloud(a, features)
+    assert (official.points[:, 4] == 0).all()  # the official rule is kept
+    assert official.points[:, :4].tolist() == pts[:, :4].tolist()
+    timed = single_frame_cloud(a, features, "x,y,z,intensity,time")
+    assert timed.points.tolist() == pts.tolist() and not timed.notes
+
+    code, out, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", a, "--points", b,
+                         "-o", tmp_path / "p.npz", "--json")
+    assert code == 0
+    line = (f"fpeval: warning: {a}: column 5 of this nuScenes .bin holds fractions (0.000 .. 0.450), not the integer "
+            "ring index the layout has; as the official loader (Det3D read_file) it is dropped and the time lag is 0 "
+            "(a key frame alone); if it is the time lag of merged sweeps, pass --point-columns x,y,z,intensity,time "
+            "(and 1 more file)\n")
+    assert err.count("column 5 of this nuScenes .bin") == 1 and line in err
+    assert json.loads(out)["warnings"] == [line[len("fpeval: warning: "):-1]]
+    code, out, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", a,
+                         "--point-columns", "x,y,z,intensity,time", "-o", tmp_path / "q.npz", "--json")
+    assert code == 0 and "warning" not in err and json.loads(out)["warnings"] == []
+
+    code, out, _ = run(capsys, "inspect", a, "--json")
+    info = json.loads(out)
+    assert "ring" not in info["ranges"] and info["ranges"]["c4"] == [0.0, pytest.approx(0.45)]
+    assert info["notes"][0].startswith("column 5 holds fractions, not the integer ring index")
+
+
+def test_openpcdet_waymo_npy_with_point_columns(tmp_path):
+    from fpeval.errors import InputError
+    from fpeval.model.inputs import single_frame_cloud
+
+    # OpenPCDet's waymo_utils: (N, 6) [x, y, z, raw intensity, elongation, NLZ flag (-1 outside no-label zones)]
+    rng = np.random.default_rng(2)
+    n = 300
+    raw = np.column_stack([rng.uniform(-30, 30, (n, 3)), rng.uniform(0, 900, n), rng.uniform(0, 1, n),
+                           np.where(rng.uniform(size=n) < 0.1, 1.0, -1.0)]).astype(np.float32)
+    path = tmp_path / "0000.npy"
+    np.save(path, raw)
+    features = ("x", "y", "z", "intensity", "elongation")
+    with pytest.raises(InputError, match=r"points have 6 columns, the model takes 5 .*--point-columns names what each "
+                                         r"column of the file is, e.g. x,y,z,tanh\(intensity\),elongation,nlz"):
+        single_frame_cloud(path, features)
+    cloud = single_frame_cloud(path, features, "x,y,z,tanh(intensity),elongation,nlz")
+    keep = raw[:, 5] == -1
+    expect = raw[keep, :5].copy()
+    expect[:, 3] = np.tanh(expect[:, 3])
+    assert cloud.points.tolist() == expect.tolist() and len(cloud.points) < n
+
+    np.save(tmp_path / "five.npy", raw[:, :5])
+    notes = single_frame_cloud(tmp_path / "five.npy", features).notes
+    assert notes["raw_intensity"] == (
+        f"{tmp_path / 'five.npy'}: intensity up to {float(raw[:, 3].max()):.1f}, far outside tanh's range (-1, 1) the "
+        "Waymo model takes (Det3D and OpenPCDet feed tanh(intensity)); if the file holds raw intensity (e.g. "
+        "OpenPCDet's .npy), pass --point-columns x,y,z,tanh(intensity),elongation")
+    assert not single_frame_cloud(tmp_path / "five.npy", features, "x,y,z,tanh(intensity),elongation").notes
+
+
+@pytest.mark.parametrize("spec,words", [
+    ("x,y,z,brightness", "column 4 'brightness' is not one of x, y, z, intensity, elongation, time_lag, ring, nlz, _"),
+    ("x,y,intensity", "no column named z"),
+    ("x,y,z,intensity,intensity", "column 5 'intensity': 'intensity' is named twice"),
+])
+def test_bad_point_columns_are_usage_errors(capsys, tmp_path, tiny, spec, words):
+    code, _, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", tiny["scan"],
+                       "--point-columns", spec, "-o", tmp_path / "p.npz")
+    assert code == 2 and words in " ".join(err.split())

@@ -411,9 +411,10 @@ def test_kind_detection_and_override(tmp_path):
     assert wo.read_objects([p]).meta.kind == "pred"
     assert wo.read_objects([g]).meta.kind == "gt"
     assert wo.read_objects([g1]).meta.kind == "gt"
-    for path in (both, neither):
-        with pytest.raises(InputError, match="pass the kind explicitly"):
-            wo.read_objects([path])
+    # scores other than 1.0 decide: predictions made from labelled boxes (Waymo's fake_predictions.bin)
+    assert wo.read_objects([both]).meta.kind == "pred"
+    with pytest.raises(InputError, match="pass the kind explicitly"):
+        wo.read_objects([neither])
     forced = wo.read_objects([neither], kind="pred")
     assert forced.meta.kind == "pred" and forced.score.tolist() == [1.0]  # the proto default
     assert wo.read_objects([both], kind="gt").boxes["num_points"].tolist() == [3]

@@ -80,6 +80,8 @@ def run_chunked(out: Output, output: Path, workdir: Path | None, options: dict[s
     s = run.summary
     if s.dropped_points:
         stderr.print(f"fpeval: warning: dropped {s.dropped_points} non-finite points (NaN / inf) in {s.frames_with_dropped} frame(s)")
+    for line in s.warnings:
+        stderr.print(f"fpeval: warning: {line}", soft_wrap=True)
     fds.save(run.preds, output)
     if not given:
         WorkDir(work, {}, 0).remove()

@@ -31,6 +31,7 @@ def infer(
     points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, .npy N x C, or a Det3D Waymo lidar/seq_i_frame_j.pkl) or folder of them; one frame each. Repeatable."),
     dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz: run its frames as the official loader does."),
     dataroot: Path | None = typer.Option(None, "--dataroot", help="Folder the dataset's lidar_path / sweep_path are relative to (Waymo from .tfrecord: the segments folder; points are decoded from it)."),
+    point_columns: str | None = typer.Option(None, "--point-columns", metavar="SPEC", help="--points: what each column of the files is, e.g. x,y,z,intensity,time (a .bin whose 5th column is the time lag) or x,y,z,tanh(intensity),elongation,nlz (OpenPCDet's Waymo .npy); names x y z intensity elongation time ring nlz _ (ignored), tanh(NAME). Default: the official loaders' rules."),
     nsweeps: int = typer.Option(10, "--nsweeps", min=1, help="nuScenes: key frame + previous sweeps per input (official: 10)."),
     limit: int | None = typer.Option(None, "--limit", min=0, help="Only the first N frames."),
     shard: str | None = typer.Option(None, "--shard", metavar="K/N", help="K/N: run the K-th of N contiguous blocks of frames (1-based), merge with 'fpeval merge'."),
@@ -77,6 +78,15 @@ def infer(
         raise typer.BadParameter("give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", param_hint="'--points' / '--dataset'")
     if dataset_path is not None and dataroot is None:
         raise typer.BadParameter("--dataset needs --dataroot (the folder its lidar paths are relative to)", param_hint="'--dataroot'")
+    if point_columns is not None:
+        from fpeval.model.point_columns import parse_point_columns
+
+        if points is None:
+            raise typer.BadParameter("describes --points files; a --dataset split is read as its loader does", param_hint="'--point-columns'")
+        try:
+            point_columns = str(parse_point_columns(point_columns))
+        except InputError as exc:
+            raise typer.BadParameter(exc.problem, param_hint="'--point-columns'") from None
     try:
         shard_kn = parse_shard(shard) if shard is not None else None
     except InputError as exc:
@@ -104,7 +114,8 @@ def infer(
         run_chunked(out, output, workdir, dict(
             weights=weights, points=list(points) if points is not None else None, dataset_gt=dataset_path, dataroot=dataroot,
             config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard_kn, engine=engine.value,
-            scheduler=scheduler, workers=workers, chunk_frames=chunk_frames, resume=resume, source=source, model=net))
+            scheduler=scheduler, workers=workers, chunk_frames=chunk_frames, resume=resume, source=source, model=net,
+            point_columns=point_columns))
         return
     done, total = [0], [0]
 
@@ -122,7 +133,8 @@ def infer(
             files = [files[int(r)] for r in rows]
             total[0] = len(files)
             with out.progress("infer", len(files)) as advance:
-                preds, results, stats = infer_point_files(net, files, counted(advance), dump_raw is not None, source)
+                preds, results, stats = infer_point_files(net, files, counted(advance), dump_raw is not None, source,
+                                                          point_columns=point_columns)
         else:
             from fpeval.api import dataset_clouds
 
@@ -139,6 +151,8 @@ def infer(
         raise SystemExit(130) from None
     if stats.dropped_points:
         stderr.print(f"fpeval: warning: dropped {stats.dropped_points} non-finite points (NaN / inf) in {stats.frames_with_dropped} frame(s)")
+    for line in stats.warnings():
+        stderr.print(f"fpeval: warning: {line}", soft_wrap=True)
     fds.save(preds, output)
     if dump_raw is not None and results:
         raw = dict(results[0].raw)
@@ -151,7 +165,7 @@ def infer(
     if json_out:
         out.json({"output": str(output), "frames": stats.frames, "boxes": stats.boxes, "seconds": stats.seconds,
                   "frames_per_second": rate, "times": dict(stats.times), "dropped_points": stats.dropped_points,
-                  "frames_with_dropped": stats.frames_with_dropped,
+                  "frames_with_dropped": stats.frames_with_dropped, "warnings": stats.warnings(),
                   "dump_raw": str(dump_raw) if dump_raw is not None and results else None})
 
 

@@ -47,6 +47,7 @@ class InferJob:
     nsweeps: int = 10
     clouds: CloudsFactory | None = None
     backend_options: tuple[tuple[str, str], ...] = ()  # e.g. (("conv_algo", "winograd"),): they change the bits
+    point_columns: str | None = None  # what each column of the point files is (--point-columns)
 
 
 @dataclass
@@ -98,7 +99,8 @@ def run_chunk(job: InferJob, index: int, rows: Sequence[int], files: Sequence[st
         net = cached_backend(job)
         if job.mode == "points":
             preds, _, stats = infer_point_files(net, [Path(f) for f in files or ()], None, False, job.source,
-                                                frame_ids=list(frame_ids) if frame_ids is not None else None)
+                                                frame_ids=list(frame_ids) if frame_ids is not None else None,
+                                                point_columns=job.point_columns)
         else:
             gt = _cached_split(job)
             root = Path(job.dataroot or ".")
@@ -109,5 +111,6 @@ def run_chunk(job: InferJob, index: int, rows: Sequence[int], files: Sequence[st
         return ChunkResult(None, {"index": index, "pid": os.getpid()}, str(exc))
     doc = {"index": index, "frames": stats.frames, "boxes": stats.boxes, "dropped_points": stats.dropped_points,
            "frames_with_dropped": stats.frames_with_dropped, "times": dict(stats.times),
+           "notes": dict(stats.notes), "note_counts": dict(stats.note_counts),
            "seconds": time.perf_counter() - t0, "pid": os.getpid(), "model_loads": _LOADS["model"]}
     return ChunkResult(preds, doc)

@@ -62,6 +62,7 @@ class RunSummary:
     chunk_seconds: float
     times: dict[str, float] = field(default_factory=dict)
     model_loads: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # remarks on the inputs, one per kind
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -134,6 +135,12 @@ def run_inference(job: InferJob, engine: Engine, frame_ids: Sequence[str], workd
         dropped_points=sum(s["dropped_points"] for s in stats), frames_with_dropped=sum(s["frames_with_dropped"] for s in stats),
         seconds=time.perf_counter() - t0, chunk_seconds=sum(float(s["seconds"]) for s in stats if int(s["index"]) not in before),
         times=times, model_loads=loads)
+    from fpeval.model.infer import RunStats
+
+    notes = RunStats()
+    for s in stats:
+        notes.add_notes(s.get("notes", {}), s.get("note_counts", {}))
+    summary.warnings = notes.warnings()
     return merged, summary
 
 
@@ -144,5 +151,5 @@ def _manifest_run(job: InferJob, frame_ids: Sequence[str], chunk_frames: int) ->
     clouds = None if job.clouds is None else f"{job.clouds.__module__}.{job.clouds.__qualname__}"
     return {"fpeval_version": __version__, "mode": job.mode, "weights_sha256": job.weights_sha256,
             "backend": job.backend, "backend_options": dict(job.backend_options), "config": job.config, "source": job.source, "dataset": job.dataset_path,
-            "dataset_sha256": job.dataset_sha256, "dataroot": job.dataroot, "nsweeps": job.nsweeps,
+            "dataset_sha256": job.dataset_sha256, "dataroot": job.dataroot, "nsweeps": job.nsweeps, "point_columns": job.point_columns,
             "clouds": clouds, "chunk_frames": chunk_frames, "frames": len(frame_ids), "frame_ids": [str(f) for f in frame_ids]}

@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -72,6 +73,22 @@ class RunStats:
     frames_with_dropped: int = 0
     seconds: float = 0.0
     times: dict[str, float] = field(default_factory=dict)
+    #: remarks on the inputs, once per kind: the first file's message and the number of files
+    notes: dict[str, str] = field(default_factory=dict)
+    note_counts: dict[str, int] = field(default_factory=dict)
+
+    def add_notes(self, notes: dict[str, str], counts: dict[str, int] | None = None) -> None:
+        for key, text in notes.items():
+            self.notes.setdefault(key, text)
+            self.note_counts[key] = self.note_counts.get(key, 0) + (1 if counts is None else counts[key])
+
+    def warnings(self) -> list[str]:
+        """One line per kind of remark (``"... (and 3 more files)"``)."""
+        out = []
+        for key, text in self.notes.items():
+            more = self.note_counts.get(key, 1) - 1
+            out.append(text + (f" (and {more} more file{'s' if more > 1 else ''})" if more else ""))
+        return out
 
 
 def run_frame(backend: Backend, cloud: PointCloud, dump_raw: bool = False) -> FrameResult:
@@ -199,6 +216,7 @@ def infer_clouds(backend: Backend, clouds: Sequence[Callable[[], PointCloud]], o
         stats.boxes += len(res.detections)
         stats.dropped_points += cloud.dropped
         stats.frames_with_dropped += int(cloud.dropped > 0)
+        stats.add_notes(cloud.notes)
         for k, v in res.times.items():
             stats.times[k] = stats.times.get(k, 0.0) + v
         if on_frame is not None:
@@ -219,11 +237,17 @@ def point_frame_ids(files: Sequence[Path]) -> list[str]:
 
 def infer_point_files(backend: Backend, files: Sequence[Path], on_frame: ProgressFn | None = None,
                       dump_raw: bool = False, source: str = "fpeval infer",
-                      frame_ids: Sequence[str] | None = None) -> tuple[Dataset, list[FrameResult], RunStats]:
+                      frame_ids: Sequence[str] | None = None,
+                      point_columns: Any = None) -> tuple[Dataset, list[FrameResult], RunStats]:
     """One frame per file; boxes stay in the lidar frame; frame_id = file name stem (made unique,
-    :func:`point_frame_ids`; ``frame_ids``: given by a caller that runs a part of a longer list)."""
+    :func:`point_frame_ids`; ``frame_ids``: given by a caller that runs a part of a longer list).
+    ``point_columns``: what each column of the files is (:mod:`fpeval.model.point_columns`)."""
     cfg = backend.cfg
-    loaders = [lambda p=p: single_frame_cloud(p, cfg.input.point_features) for p in files]
+    if point_columns is not None:
+        from fpeval.model.point_columns import parse_point_columns
+
+        point_columns = parse_point_columns(point_columns)
+    loaders = [lambda p=p: single_frame_cloud(p, cfg.input.point_features, point_columns) for p in files]
     results, stats = infer_clouds(backend, loaders, on_frame, dump_raw)
     meta = Meta(kind="pred", dataset=CUSTOM_DATASET, box_frame="lidar", class_names=tuple(cfg.class_names),
                 source=source, extra={"model": cfg.name})

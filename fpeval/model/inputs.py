@@ -23,13 +23,17 @@ Non-finite points (NaN / inf in any column) are dropped and counted.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fpeval import filetype
 from fpeval.errors import InputError
+
+if TYPE_CHECKING:
+    from fpeval.model.point_columns import PointColumns
 
 NUSCENES_BIN_COLUMNS = 5
 POINT_SUFFIXES = (".bin", ".npy", ".pkl")
@@ -37,10 +41,12 @@ POINT_SUFFIXES = (".bin", ".npy", ".pkl")
 
 @dataclass
 class PointCloud:
-    """One model input: ``points`` (N, C) float32 and ``dropped`` (count of non-finite rows removed)."""
+    """One model input: ``points`` (N, C) float32, ``dropped`` (count of non-finite rows
+    removed), ``notes`` (remarks on the file, keyed by kind: :func:`~fpeval.model.point_columns.column_notes`)."""
 
     points: np.ndarray
     dropped: int = 0
+    notes: dict[str, str] = field(default_factory=dict)
 
 
 def read_point_file(path: str | Path, columns: int = 4) -> np.ndarray:
@@ -110,7 +116,9 @@ def fit_columns(pts: np.ndarray, point_features: tuple[str, ...] | list[str], wh
     if pts.shape[1] == num_features - 1 and point_features[-1] == "time_lag":
         pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
     if pts.shape[1] != num_features:
-        raise InputError(where, f"points have {pts.shape[1]} columns, the model takes {num_features}")
+        raise InputError(where, f"points have {pts.shape[1]} columns, the model takes {num_features} "
+                                f"({', '.join(point_features)}); --point-columns names what each column of the file is, "
+                                "e.g. x,y,z,tanh(intensity),elongation,nlz for OpenPCDet's Waymo .npy")
     return drop_non_finite(np.ascontiguousarray(pts, dtype=np.float32))
 
 
@@ -122,15 +130,28 @@ def drop_non_finite(points: np.ndarray) -> PointCloud:
     return PointCloud(np.ascontiguousarray(points[ok]), int((~ok).sum()))
 
 
-def single_frame_cloud(path: str | Path, point_features: tuple[str, ...] | list[str]) -> PointCloud:
+def single_frame_cloud(path: str | Path, point_features: tuple[str, ...] | list[str],
+                       columns: PointColumns | str | None = None) -> PointCloud:
     """A point file as model input with the columns ``point_features``.
 
-    A nuScenes ``.bin`` gives x, y, z, intensity. When the model's last column is ``time_lag``
-    and the file has one column fewer, a zero time lag is appended (a single key frame has lag
-    0). Otherwise the file must have exactly the model's columns.
+    Without ``columns``: a nuScenes ``.bin`` gives x, y, z, intensity. When the model's last
+    column is ``time_lag`` and the file has one column fewer, a zero time lag is appended (a
+    single key frame has lag 0). Otherwise the file must have exactly the model's columns.
+    ``notes`` says when the file looks otherwise (:func:`~fpeval.model.point_columns.column_notes`).
+    ``columns``: what each column of the file is (:mod:`fpeval.model.point_columns`).
     """
+    from fpeval.model.point_columns import apply_point_columns, column_notes, parse_point_columns
+
     p = Path(path)
-    return fit_columns(read_point_file(p), point_features, str(p))
+    whole = p.suffix.lower() == ".bin"
+    raw = read_point_file(p, NUSCENES_BIN_COLUMNS) if whole else read_point_file(p)
+    if columns is not None:
+        points, _ = apply_point_columns(raw, parse_point_columns(columns), point_features, str(p))
+        return drop_non_finite(points)
+    notes = column_notes(raw, "nuscenes_bin" if whole else "array", point_features, str(p))
+    cloud = fit_columns(raw[:, :4] if whole else raw, point_features, str(p))
+    cloud.notes = notes
+    return cloud
 
 
 def remove_close(points: np.ndarray, radius: float = 1.0) -> np.ndarray:
