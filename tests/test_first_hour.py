@@ -494,3 +494,56 @@ def test_bad_point_columns_are_usage_errors(capsys, tmp_path, tiny, spec, words)
     code, _, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", tiny["scan"],
                        "--point-columns", spec, "-o", tmp_path / "p.npz")
     assert code == 2 and words in " ".join(err.split())
+
+
+# ---- 10: every GT input any verb reads, all verbs read -------------------------------------------------
+@pytest.fixture(scope="module")
+def segment(tmp_path_factory) -> dict[str, Path]:
+    import pickle
+
+    from fpeval import api
+    from fpeval.arrays import predictions_from_arrays
+    from fpeval.converters.waymo_objects import write_objects
+    from tests.waymo_lidar_data import make_frame, write_segment
+
+    d = tmp_path_factory.mktemp("segment")
+    rng = np.random.default_rng(4)
+    f = {"tfrecord": write_segment(d / "seg.tfrecord", [make_frame(rng, "ctx", i) for i in range(2)]),
+         "gt": d / "gt.npz", "pred": d / "pred.npz", "gt_bin": d / "gt.bin", "pkl": d / "result.pkl"}
+    gt = api.read(f["tfrecord"])
+    dataset.save(gt, f["gt"])
+    write_objects(gt, f["gt_bin"])
+    take = np.arange(gt.num_boxes)
+    pred = predictions_from_arrays(_per_box(gt, take) | {"label": gt.label[take]}, gt)
+    dataset.save(pred, f["pred"])
+    # OpenPCDet result.pkl: boxes in the vehicle frame, classes by name, frames by context + timestamp
+    f["pkl"].write_bytes(pickle.dumps([
+        {"name": np.array(["Vehicle"]), "score": np.array([0.5], np.float32),
+         "boxes_lidar": np.array([[3.0, -1.0, 0.8, 4.2, 1.9, 1.6, 0.0]], np.float32), "frame_id": f"ctx_{i}",
+         "metadata": {"context_name": str(gt.frames["context_name"][i]), "timestamp_micros": int(gt.frames["timestamp_us"][i])}}
+        for i in range(gt.num_frames)]))
+    return f
+
+
+def test_score_reads_the_tfrecord_gt_view_reads(capsys, segment):
+    code, out_npz, _ = run(capsys, "score", segment["pred"], segment["gt"], "--json")
+    assert code == 0
+    code, out_rec, err = run(capsys, "score", segment["pred"], segment["tfrecord"], "--json")
+    assert code == 0, err
+    assert json.loads(out_rec)["metrics"] == json.loads(out_npz)["metrics"]
+    code, out_dir, _ = run(capsys, "score", segment["pred"], segment["tfrecord"].parent, "--json")
+    assert code == 0 and json.loads(out_dir)["metrics"] == json.loads(out_npz)["metrics"]
+
+
+def test_framework_convert_and_diff_take_a_waymo_bin_gt(capsys, tmp_path, segment):
+    outs = {}
+    for name in ("gt", "gt_bin", "tfrecord"):
+        outs[name] = tmp_path / f"from_{name}.npz"
+        code, _, err = run(capsys, "convert", "openpcdet", segment["pkl"], "--gt", segment[name], "-o", outs[name])
+        assert code == 0, err
+    ref = dataset.load(outs["gt"])
+    for name in ("gt_bin", "tfrecord"):
+        other = dataset.load(outs[name])
+        assert other.boxes7().tolist() == ref.boxes7().tolist() and other.frame_id.tolist() == ref.frame_id.tolist()
+    code, out, err = run(capsys, "diff", segment["pred"], segment["pred"], "--gt", segment["gt_bin"], "--json")
+    assert code == 0, err

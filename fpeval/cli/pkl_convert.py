@@ -18,7 +18,9 @@ def _convert(framework: str, src: Path, gt: Path, output: Path, classes: str | N
     from fpeval.converters import prediction_pickles
 
     out = Output(json_out, quiet)
-    gt_ds = dataset.load(gt)
+    from fpeval.api import read
+
+    gt_ds = read(gt, kind="gt")  # any ground truth score / view read: .npz, Waymo .bin, .tfrecord, v2 folder
     names = [c.strip() for c in classes.split(",") if c.strip()] if classes else None
     preds = prediction_pickles.read(src, gt_ds, names, str(gt), framework=framework)
     dataset.save(preds, output)
@@ -31,7 +33,7 @@ def _convert(framework: str, src: Path, gt: Path, output: Path, classes: str | N
 @convert_app.command("det3d")
 def convert_det3d(
     src: Path = typer.Argument(..., help="prediction.pkl of Det3D / FastPillars tools/dist_test.py."),
-    gt: Path = typer.Option(..., "--gt", help="The split's ground truth .npz (nuScenes or Waymo)."),
+    gt: Path = typer.Option(..., "--gt", help="The split's ground truth: fpeval .npz (nuScenes or Waymo), or a Waymo Objects .bin, .tfrecord segment(s) or v2 folder."),
     output: Path = typer.Option(..., "--output", "-o", help="Predictions .npz to write."),
     classes: str | None = typer.Option(None, "--classes", metavar="NAMES", help=_CLASSES_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
@@ -47,7 +49,7 @@ def convert_det3d(
 @convert_app.command("openpcdet")
 def convert_openpcdet(
     src: Path = typer.Argument(..., help="result.pkl of OpenPCDet tools/test.py."),
-    gt: Path = typer.Option(..., "--gt", help="The split's ground truth .npz (Waymo or nuScenes)."),
+    gt: Path = typer.Option(..., "--gt", help="The split's ground truth: fpeval .npz (Waymo or nuScenes), or a Waymo Objects .bin, .tfrecord segment(s) or v2 folder."),
     output: Path = typer.Option(..., "--output", "-o", help="Predictions .npz to write."),
     classes: str | None = typer.Option(None, "--classes", metavar="NAMES",
                                        help="The config's CLASS_NAMES, comma-separated (only for frames without 'name')."),

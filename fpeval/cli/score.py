@@ -69,7 +69,7 @@ def _parameters(declared: dict[str, tuple[OptionSpec, list[str]]]) -> list[inspe
         inspect.Parameter("preds", kw, annotation=Path, default=typer.Argument(
             ..., help="Predictions: fpeval .npz, Waymo Objects .bin, or nuScenes results .json.")),
         inspect.Parameter("gt", kw, annotation=Path, default=typer.Argument(
-            ..., help="Ground truth: fpeval .npz (or a Waymo Objects .bin).")),
+            ..., help="Ground truth: fpeval .npz, or a Waymo Objects .bin, .tfrecord segment(s) or folder, v2 folder.")),
         inspect.Parameter("json_out", kw, annotation=bool, default=typer.Option(
             False, "--json", help="Print the metrics document as JSON on stdout.")),
         inspect.Parameter("quiet", kw, annotation=bool, default=typer.Option(

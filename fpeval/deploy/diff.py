@@ -328,7 +328,12 @@ def diff(reference: PathLike | Dataset | dict[str, np.ndarray], candidate: PathL
     file for an unreadable side, sides of different kinds, or nothing to compare.
     """
     tol = tol or Tolerance()
-    gt_ds = gt if isinstance(gt, Dataset) or gt is None else dataset.load(gt)
+    if gt is None or isinstance(gt, Dataset):
+        gt_ds = gt
+    else:
+        from fpeval.api import read
+
+        gt_ds = read(gt, kind="gt")  # every ground truth the other verbs read
     sides = []
     for name, side in (("reference", reference), ("candidate", candidate)):
         sides.append(_open_side(name, side, gt_ds))

@@ -98,7 +98,8 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
     label = "predictions" if role == "pred" else "ground truth"
     if isinstance(source, (str, Path)) and not Path(source).exists():
         raise InputError(str(source), "no such file")
-    if isinstance(source, (str, Path)) and Path(source).is_dir():
+    if isinstance(source, (str, Path)) and Path(source).is_dir() and not any(
+            get(name).claims(Path(source), role) for name in names()):
         raise InputError(str(source), f"is a directory, expected a {label} file")
     ds_name = _dataset_name(source)
     if ds_name is not None:
@@ -166,7 +167,8 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
                 raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
-        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin")
+        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin, .tfrecord "
+                                           "segment(s) or v2 folder")
     if pred_proto is None:
         if isinstance(preds, Mapping):
             return gt_proto  # per-box predictions are scored by the GT's protocol

@@ -40,9 +40,33 @@ def _check_side(ds: Dataset, source: str, expected_kind: str) -> Dataset:
     return ds
 
 
-def read_side(path: Path, expected_kind: str) -> Dataset:
-    """An fpeval .npz, or an Objects .bin (converted in memory); checks its kind."""
+def is_waymo_source(path: Path, role: str) -> bool:
+    """A Waymo file or folder this protocol reads for ``role`` (not an fpeval .npz): Objects
+    ``.bin`` for either side; for ground truth also ``.tfrecord`` segments, v2 parquet folders
+    and folders of segments or shards (what ``convert waymo``, ``view`` and ``report`` read)."""
+    if path.is_dir():
+        if role != "gt":
+            return False
+        from fpeval.converters.waymo_parquet import find_v2_root
+
+        return find_v2_root(path) is not None or any(
+            q.is_file() and (".tfrecord" in q.name or q.suffix == ".bin") for q in path.iterdir())
     if path.suffix.lower() == ".bin":
+        return True
+    if role != "gt" or dataset.is_fpeval_file(path):
+        return False
+    from fpeval.converters.waymo_tfrecord import is_tfrecord
+
+    return ".tfrecord" in path.name or (path.suffix == ".parquet" and path.parent.name == "lidar_box") or is_tfrecord(path)
+
+
+def read_side(path: Path, expected_kind: str) -> Dataset:
+    """An fpeval .npz, or any Waymo source (converted in memory); checks its kind."""
+    if expected_kind == "gt" and is_waymo_source(path, "gt") and path.suffix.lower() != ".bin":
+        from fpeval.converters.waymo_sources import classify, read_sources
+
+        ds = read_sources(classify([path]), kind="gt")
+    elif path.suffix.lower() == ".bin":
         try:
             from fpeval.converters.waymo_objects import read_objects
         except ImportError as exc:
@@ -89,7 +113,7 @@ class WaymoProtocol(ScoringProtocol):
     def claims(self, path: Path, role: str) -> bool:
         if role == "pred" and is_framework_pickle(path):
             return True  # a Det3D / OpenPCDet pickle, read against the GT
-        return path.suffix.lower() == ".bin"  # Objects files hold either side
+        return is_waymo_source(path, role)  # Objects files hold either side; segments / v2 folders GT
 
     def load(self, preds: Source, gt: Source, options: Mapping[str, Any]) -> tuple[Dataset, Dataset]:
         """Both files at once (decompression releases the GIL) while numba loads its kernels."""
