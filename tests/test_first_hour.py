@@ -547,3 +547,45 @@ def test_framework_convert_and_diff_take_a_waymo_bin_gt(capsys, tmp_path, segmen
         assert other.boxes7().tolist() == ref.boxes7().tolist() and other.frame_id.tolist() == ref.frame_id.tolist()
     code, out, err = run(capsys, "diff", segment["pred"], segment["pred"], "--gt", segment["gt_bin"], "--json")
     assert code == 0, err
+
+
+# ---- 7: diff ----------------------------------------------------------------------------------------
+def test_diff_squeezes_a_leading_batch_dimension_in_one_line(capsys, tmp_path):
+    rng = np.random.default_rng(3)
+    taps = {f"task{i}_heatmap_long_name": rng.normal(size=(2, 8, 6)).astype(np.float32) for i in range(6)}
+    np.savez(tmp_path / "ref.npz", **taps)
+    np.savez(tmp_path / "torch.npz", **{k: v[None] for k, v in taps.items()})  # what PyTorch writes
+    code, out, err = run(capsys, "diff", tmp_path / "ref.npz", tmp_path / "torch.npz", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["within_tolerance"] and all(t["max_abs_error"] == 0 and t["shape"] == [2, 8, 6] for t in doc["tensors"])
+    line = ("note: the candidate's tensors have a leading batch dimension of 1 (as PyTorch dumps them): squeezed in 6 "
+            "tensor(s) (task0_heatmap_long_name, task1_heatmap_long_name, task2_heatmap_long_name, "
+            "task3_heatmap_long_name and 2 more) to compare")
+    assert " ".join(err.split()).count("note:") == 1 and line in " ".join(err.split())
+
+
+def test_diff_tables_fit_80_columns_without_cutting(capsys, monkeypatch):
+    from rich.console import Console
+
+    from fpeval.cli import common
+    from fpeval.cli.diff import _report
+    from fpeval.deploy.diff import DiffResult, TensorDiff, Tolerance
+
+    narrow = Console(stderr=True, width=80, markup=False, highlight=False)
+    monkeypatch.setattr(common, "stderr", narrow)
+    tensors = [TensorDiff(f"backbone.stage{i}.reparam_conv_output", (1, 256, 180, 180), 1.234567e-5 * (i + 1),
+                          2.3456e-7, 12.3456, 9.87654e-7, 0.99999, 0.0123, True) for i in range(3)]
+    with narrow.capture() as cap:
+        _report(common.Output(), DiffResult("raw", Tolerance(), tensors=tensors), top=10)
+    text = cap.get()
+    assert "…" not in text and max(len(line) for line in text.splitlines()) <= 80
+    for t in tensors:
+        assert t.name in text and "1x256x180x180" in text and f"{t.max_abs_error:.3g}" in text
+    assert "1.0e-05" in text and "1.23%" in text  # 1 - cos and over: the last columns are there too
+
+
+def test_diff_gt_names_the_files(capsys, waymo, nus):
+    code, _, err = run(capsys, "diff", waymo["pred"], waymo["pred"], "--gt", nus["gt"])
+    assert code == 1
+    assert err == f"fpeval: error: {waymo['pred']}: predictions are waymo but the ground truth is nuscenes\n"

@@ -143,6 +143,41 @@ def render_report(out: Output, tables: list[Any], notes: list[str]) -> None:
             out.info(note)
 
 
+def fitted_tables(title: str, columns: list[str], rows: list[list[str]], left: set[str] | frozenset[str] = frozenset(),
+                  keys: int = 1, width: int | None = None) -> list[Any]:
+    """Tables that fit ``width`` (default: the terminal's) without cutting a cell: the whole
+    table when it fits, else its columns split over several tables, each led by the first
+    ``keys`` columns (the row's name). Cells are never ellipsised; a cell wider than the
+    terminal folds onto the next line."""
+    from rich.table import Table
+
+    width = width or stderr.width
+
+    def build(cols: list[int], part: str) -> Any:
+        table = Table(title=title + part)
+        for i in cols:
+            table.add_column(columns[i], justify="left" if columns[i] in left else "right", overflow="fold")
+        for row in rows:
+            table.add_row(*[row[i] for i in cols])
+        return table
+
+    unbounded = stderr.options.update_width(1 << 16)
+
+    def needs(cols: list[int]) -> int:
+        return stderr.measure(build(cols, ""), options=unbounded).maximum
+
+    every = list(range(len(columns)))
+    if needs(every) <= width:
+        return [build(every, "")]
+    head, rest = every[:keys], every[keys:]
+    groups: list[list[int]] = [[]]
+    for i in rest:
+        if groups[-1] and needs(head + groups[-1] + [i]) > width:
+            groups.append([])
+        groups[-1].append(i)
+    return [build(head + g, f" ({k + 1}/{len(groups)})") for k, g in enumerate(groups)]
+
+
 def require_output(output: Path | None, alias: Path | None) -> Path:
     """The ``-o/--output`` value, or that of a hidden legacy alias (``--out``); usage error if neither."""
     import typer

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from fpeval.cli.app import app
-from fpeval.cli.common import Output
+from fpeval.cli.common import Output, fitted_tables
 
 #: Exit code of a comparison outside the tolerance (0: within, 1: bad input, 2: usage).
 EXIT_OUTSIDE_TOLERANCE = 3
@@ -52,39 +52,34 @@ def _g(x: float) -> str:
     return f"{x:.3g}"
 
 
-def _report(out: Output, result, top: int) -> None:
-    from rich.table import Table
-
+def _report(out: Output, result, top: int, width: int | None = None) -> None:
     def mark(ok: bool) -> str:
         return "ok" if ok else "OUT"
 
+    def show(title: str, columns: list[str], rows: list[list[str]], left: set[str], keys: int = 1) -> None:
+        for table in fitted_tables(title, columns, rows, left, keys, width):
+            out.table(table)
+
     if result.tensors:
-        t = Table(title=f"tensors (tol {result.tolerance.tensor:g} of abs-max)")
-        for col in ("tensor", "shape", "max err", "mean err", "absmax", "rel err", "1 - cos", "over", ""):
-            t.add_column(col, justify="left" if col in ("tensor", "") else "right")
-        for d in result.tensors:
-            t.add_row(d.name, "x".join(map(str, d.shape)), _g(d.max_abs_error), _g(d.mean_abs_error), _g(d.abs_max),
-                      _g(d.rel_error), f"{1 - d.cosine:.1e}", f"{100 * d.share_over_tol:.2f}%", mark(d.within))
-        out.table(t)
+        show(f"tensors (tol {result.tolerance.tensor:g} of abs-max)",
+             ["tensor", "shape", "max err", "mean err", "absmax", "rel err", "1 - cos", "over", ""],
+             [[d.name, "x".join(map(str, d.shape)), _g(d.max_abs_error), _g(d.mean_abs_error), _g(d.abs_max),
+               _g(d.rel_error), f"{1 - d.cosine:.1e}", f"{100 * d.share_over_tol:.2f}%", mark(d.within)]
+              for d in result.tensors], {"tensor", ""})
     if result.frames:
         frames = sorted(result.frames, key=lambda f: (f.unmatched_reference + f.unmatched_candidate, f.max_abs_score_delta), reverse=True)
         shown = frames[:top]
-        t = Table(title=f"frames ({len(shown)} of {len(frames)}, worst first; score tol {result.tolerance.score:g}, "
-                        f"unmatched tol {result.tolerance.unmatched})")
-        for col in ("frame", "ref", "cand", "match", "only ref", "only cand", "max|dS|", "mean dS", "ctr err m", ""):
-            t.add_column(col, justify="left" if col in ("frame", "") else "right")
-        for f in shown:
-            t.add_row(f.frame_id, str(f.reference_boxes), str(f.candidate_boxes), str(f.matched), str(f.unmatched_reference),
-                      str(f.unmatched_candidate), _g(f.max_abs_score_delta), _g(f.mean_score_delta), _g(f.max_center_error_m),
-                      mark(f.within))
-        out.table(t)
+        show(f"frames ({len(shown)} of {len(frames)}, worst first; score tol {result.tolerance.score:g}, "
+             f"unmatched tol {result.tolerance.unmatched})",
+             ["frame", "ref", "cand", "match", "only ref", "only cand", "max|dS|", "mean dS", "ctr err m", ""],
+             [[f.frame_id, str(f.reference_boxes), str(f.candidate_boxes), str(f.matched), str(f.unmatched_reference),
+               str(f.unmatched_candidate), _g(f.max_abs_score_delta), _g(f.mean_score_delta), _g(f.max_center_error_m),
+               mark(f.within)] for f in shown], {"frame", ""})
     if result.metrics:
-        t = Table(title=f"{result.protocol} metrics vs the ground truth (tol {result.tolerance.metric:g})")
-        for col in ("class", "metric", "reference", "candidate", "delta", ""):
-            t.add_column(col, justify="left" if col in ("class", "metric", "") else "right")
-        for m in result.metrics:
-            t.add_row(m.class_name, m.metric, f"{m.reference:.4f}", f"{m.candidate:.4f}", f"{m.delta:+.4f}", mark(m.within))
-        out.table(t)
+        show(f"{result.protocol} metrics vs the ground truth (tol {result.tolerance.metric:g})",
+             ["class", "metric", "reference", "candidate", "delta", ""],
+             [[m.class_name, m.metric, f"{m.reference:.4f}", f"{m.candidate:.4f}", f"{m.delta:+.4f}", mark(m.within)]
+              for m in result.metrics], {"class", "metric", ""}, keys=2)
     for d in result.tensors:
         if d.note:
             out.info(f"note: {d.name}: {d.note}")

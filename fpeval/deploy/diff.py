@@ -345,7 +345,8 @@ def diff(reference: PathLike | Dataset | dict[str, np.ndarray], candidate: PathL
         if gt_ds is not None:
             raise InputError(rname, "--gt scores prediction files; raw dumps hold one frame of model-frame boxes")
         return _diff_raw(rname, rval, cname, cval, tol)
-    return _diff_predictions(rname, rval, cname, cval, gt_ds, tol)
+    gt_name = "<ground truth>" if gt is None else (gt.meta.source or "<ground truth>") if isinstance(gt, Dataset) else str(gt)
+    return _diff_predictions(rname, rval, cname, cval, gt_ds, tol, gt_name)
 
 
 def _open_side(role: str, side: Any, gt: Dataset | None) -> tuple[str, str, Any]:
@@ -371,9 +372,22 @@ def _diff_raw(rname: str, ref: dict[str, np.ndarray], cname: str, cand: dict[str
     skip = {*BOX_MEMBERS, FRAME_MEMBER}
     tensors_r = [k for k in ref if k not in skip]
     tensors_c = [k for k in cand if k not in skip]
+    squeezed: dict[str, list[str]] = {"reference": [], "candidate": []}
     for k in tensors_r:
         if k in cand:
-            res.tensors.append(compare_tensor(k, ref[k], cand[k], tol.tensor))
+            r, c = np.asarray(ref[k]), np.asarray(cand[k])
+            if r.ndim == c.ndim + 1 and r.shape[0] == 1 and r.shape[1:] == c.shape:
+                r = r[0]
+                squeezed["reference"].append(k)
+            elif c.ndim == r.ndim + 1 and c.shape[0] == 1 and c.shape[1:] == r.shape:
+                c = c[0]
+                squeezed["candidate"].append(k)
+            res.tensors.append(compare_tensor(k, r, c, tol.tensor))
+    for role, names in squeezed.items():
+        if names:
+            shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+            res.notes.append(f"the {role}'s tensors have a leading batch dimension of 1 (as PyTorch dumps them): "
+                             f"squeezed in {len(names)} tensor(s) ({shown}) to compare")
     res.only_in_reference = [k for k in tensors_r if k not in cand]
     res.only_in_candidate = [k for k in tensors_c if k not in ref]
     rb, cb = _raw_boxes(rname, ref), _raw_boxes(cname, cand)
@@ -389,7 +403,8 @@ def _diff_raw(rname: str, ref: dict[str, np.ndarray], cname: str, cand: dict[str
     return res
 
 
-def _diff_predictions(rname: str, ref: Dataset, cname: str, cand: Dataset, gt: Dataset | None, tol: Tolerance) -> DiffResult:
+def _diff_predictions(rname: str, ref: Dataset, cname: str, cand: Dataset, gt: Dataset | None, tol: Tolerance,
+                      gt_name: str = "<ground truth>") -> DiffResult:
     res = DiffResult("predictions", tol)
     cand_rows = cand.frame_index()
 
@@ -420,8 +435,8 @@ def _diff_predictions(rname: str, ref: Dataset, cname: str, cand: Dataset, gt: D
     if gt is not None:
         from fpeval import protocols
 
-        r_score = protocols.score(ref, gt)
-        c_score = protocols.score(cand, gt)
+        r_score = protocols.score(ref, gt, sources=(rname, gt_name))
+        c_score = protocols.score(cand, gt, sources=(cname, gt_name))
         res.protocol = r_score.protocol
         res.metrics = _compare_metrics(per_class_metrics(r_score.protocol, r_score.metrics),
                                        per_class_metrics(c_score.protocol, c_score.metrics), tol.metric)

@@ -181,8 +181,25 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
 
 
 def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
-          **options: Any) -> ScoreResult:
-    """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`."""
+          sources: tuple[str, str] | None = None, **options: Any) -> ScoreResult:
+    """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`.
+
+    ``sources``: what to call the two sides in messages when they are given in memory (e.g.
+    the files a caller loaded them from) instead of ``<predictions>`` / ``<ground truth>``.
+    """
+    if sources is None:
+        return _score(preds, gt, protocol, progress, **options)
+    placeholder = {"<predictions>": sources[0], "<ground truth>": sources[1]}
+    try:
+        return _score(preds, gt, protocol, progress, **options)
+    except InputError as exc:
+        if exc.path not in placeholder:
+            raise
+        raise type(exc)(placeholder[exc.path], exc.problem, field=exc.field, row=exc.row) from None
+
+
+def _score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
+           **options: Any) -> ScoreResult:
     proto = detect(preds, gt, protocol)
     try:
         opts = proto.resolve_options(options)
