@@ -541,6 +541,72 @@ def frame_points(gt: Dataset, row: int, *, points: PathLike | None = None, datar
     return pts if in_ego else transform_points(pts, gt.frames["lidar_to_ego"][row])
 
 
+def _points_or_missing(gt: Dataset, row: int, points: PathLike | None, dataroot: PathLike | None,
+                       next_to: str | None) -> tuple[np.ndarray | None, str | None]:
+    """:func:`frame_points`, or ``(None, what is missing)`` when the frame's point source is not
+    where it would be (``next_to``: the GT file the dataroot was taken from, not given)."""
+    fid = str(gt.frame_id[row])
+    src = str(gt.frames["source_file"][row]) if "source_file" in gt.frames else ""
+    lidar = str(gt.frames["lidar_path"][row]) if "lidar_path" in gt.frames else ""
+    if points is None and dataroot is None:
+        if src or lidar:
+            return None, f"points: give --dataroot, the folder of {src or lidar}"
+        return None, "points: the file names no point file (give --points)"
+    if points is None:
+        root = Path(dataroot)
+        has_segment = src and "record_offset" in gt.frames and (root / src).is_file()
+        if not has_segment and not (lidar and (root / lidar).is_file()):
+            where = f"next to {next_to}" if next_to is not None else f"under {root}"
+            what = src or lidar
+            if not what:
+                return None, f"points: frame {fid} names no segment or point file"
+            return None, f"points: {what} is not {where}" + ("; give --dataroot, the folder of the segments"
+                                                             if next_to is not None else "")
+    return frame_points(gt, row, points=points, dataroot=dataroot), None
+
+
+def _empty_ground_truth(pred: Dataset) -> Dataset:
+    """The predictions' frames without a box, as a ground truth: predictions drawn alone."""
+    meta = dataset.Meta(kind="gt", dataset=pred.meta.dataset, box_frame=pred.meta.box_frame,
+                        class_names=pred.meta.class_names, attribute_names=pred.meta.attribute_names,
+                        source="<no ground truth>")
+    frames = {k: v for k, v in pred.frames.items()}
+    return dataset.make_dataset(meta, frames=frames, boxes={"center": np.zeros((0, 3)), "size": np.ones((0, 3)),
+                                                            "yaw": np.zeros(0), "label": np.zeros(0, np.int16)},
+                                frame_offsets=np.zeros(pred.num_frames + 1, dtype=np.int64))
+
+
+def _view_predictions(pred: Dataset, name: str, output: PathLike, frame: str | int | None, frames: int | None,
+                      points: PathLike | None, dataroot: PathLike | None, score_min: float,
+                      extent_m: float | None) -> dict[str, Any]:
+    """Predictions alone (e.g. ``infer --points`` output): boxes and points, no matching."""
+    from fpeval.plots.bev import frame_scene, render_frame
+    from fpeval.protocols.base import FrameMatch, frame_rows
+
+    if frames is not None:
+        raise InputError(name, "a contact sheet ranks frames by FN + FP, which needs a ground truth: draw one frame "
+                               "with --frame", field="frames")
+    empty = _empty_ground_truth(pred)
+    fid = _frame_of(pred, pred, frame, name)
+    row = pred.frame_index()[fid]
+    lidar = str(pred.frames["lidar_path"][row]) if "lidar_path" in pred.frames else ""
+    if points is None and dataroot is None and lidar and Path(lidar).is_file():
+        dataroot = "."  # infer --points names each frame's file as it was given
+    pts, missing_points = _points_or_missing(empty, row, points, dataroot, None)
+    rows = frame_rows(pred, fid)
+    status = np.where(pred.score[rows] >= score_min, "pred", "below")
+    none = np.zeros(0, np.int64)
+    match = FrameMatch(fid, float(score_min), "", none, np.zeros(0, "<U7"), none, none, rows, status,
+                       np.full(len(rows), -1, np.int64))
+    missing = ["ground truth: none given (no TP / FP / FN)"] + ([missing_points] if missing_points else [])
+    scene = frame_scene(empty, pred, match, pred.meta.dataset, pts, missing=missing, with_gt=False)
+    render_frame(scene, output, extent_m)
+    return {"output": str(output), "protocol": None, "score_min": float(score_min), "predictions": True,
+            "ground_truth": False, "missing": missing,
+            "frames": [{"frame_id": fid, "index": row, "tp": 0, "fp": 0, "fn": 0, "gt": 0, "pred": int(len(rows)),
+                        "shown": int((status == "pred").sum()), "points": None if pts is None else int(len(pts))}]}
+
+
 def _frame_of(gt: Dataset, pred: Dataset, frame: str | int, gt_name: str) -> str:
     ids = gt.frame_id.tolist()
     text = str(frame)
@@ -575,10 +641,20 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
         raise ValueError("give exactly one of frame= or frames=")
     if points is not None and frames is not None:
         raise ValueError("points= is one frame's file: a contact sheet (frames=) takes dataroot=")
+    if preds is None:  # the one file given may be predictions: drawn alone
+        alone = gt if isinstance(gt, Dataset) and gt.meta.kind == "pred" else None
+        if isinstance(gt, (str, os.PathLike)) and Path(gt).is_file() and dataset.is_fpeval_file(gt):
+            loaded = dataset.load(gt)
+            alone = loaded if loaded.meta.kind == "pred" else None
+        if alone is not None:
+            name = str(gt) if not isinstance(gt, Dataset) else (gt.meta.source or "<predictions>")
+            return _view_predictions(alone, name, output, frame, frames, points, dataroot, score_min, extent_m)
     gt_ds, gt_name = _gt_side(gt)
+    next_to = None
     if points is None and dataroot is None and isinstance(gt, (str, os.PathLike)) and "record_offset" in gt_ds.frames:
         given = Path(gt)
         dataroot = given if given.is_dir() else given.parent  # the segments themselves hold the points
+        next_to = str(gt)
     proto = _protocol_of(gt_ds, preds, protocol)
     opts = proto.resolve_options(options)
     gt_ds = proto.load_gt(gt_ds, opts)
@@ -595,8 +671,11 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
     for m in matches:
         if preds is None:
             m.gt_status = np.where(m.gt_status == "fn", "gt", m.gt_status)
-        pts = frame_points(gt_ds, index[m.frame_id], points=points, dataroot=dataroot) if m.frame_id in index else None
-        scenes.append(frame_scene(gt_ds, None if preds is None else pred_ds, m, proto.name, pts))
+        pts, missing = None, None
+        if m.frame_id in index:
+            pts, missing = _points_or_missing(gt_ds, index[m.frame_id], points, dataroot, next_to)
+        scenes.append(frame_scene(gt_ds, None if preds is None else pred_ds, m, proto.name, pts,
+                                  missing=[missing] if missing else []))
     if frames is None:
         render_frame(scenes[0], output, extent_m)
     else:
@@ -605,9 +684,9 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
     for m, sc in zip(matches, scenes, strict=True):
         rows.append({"frame_id": m.frame_id, "index": index.get(m.frame_id, -1), **sc.counts,
                      "gt": int(len(m.gt_rows)), "pred": int(len(m.pred_rows)),
-                     "points": None if sc.points is None else int(len(sc.points))})
+                     "points": None if sc.points is None else int(len(sc.points)), "missing": list(sc.missing)})
     return {"output": str(output), "protocol": proto.name, "score_min": float(score_min),
-            "predictions": preds is not None, "frames": rows}
+            "predictions": preds is not None, "ground_truth": True, "frames": rows}
 
 
 def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: int = 6,

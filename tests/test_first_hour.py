@@ -589,3 +589,36 @@ def test_diff_gt_names_the_files(capsys, waymo, nus):
     code, _, err = run(capsys, "diff", waymo["pred"], waymo["pred"], "--gt", nus["gt"])
     assert code == 1
     assert err == f"fpeval: error: {waymo['pred']}: predictions are waymo but the ground truth is nuscenes\n"
+
+
+# ---- 11: view draws what is there and says what is missing --------------------------------------------
+def test_view_draws_infer_points_output_alone(capsys, tmp_path, tiny):
+    pytest.importorskip("matplotlib")
+    preds = tmp_path / "scan_preds.npz"
+    code, _, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", tiny["scan"], "-o", preds)
+    assert code == 0, err
+    code, out, err = run(capsys, "view", preds, "--frame", 0, "-o", tmp_path / "v.png", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    n = dataset.load(preds).num_boxes
+    assert doc["ground_truth"] is False and doc["frames"][0]["pred"] == n
+    assert doc["frames"][0]["points"] == len(np.load(tiny["scan"]))  # the file infer --points names
+    assert doc["missing"] == ["ground truth: none given (no TP / FP / FN)"]
+    assert "missing: ground truth: none given (no TP / FP / FN)" in err
+    assert (tmp_path / "v.png").stat().st_size > 10_000
+
+
+def test_view_of_a_tfrecord_gt_without_its_segment_says_so(capsys, tmp_path, segment):
+    pytest.importorskip("matplotlib")
+    import shutil
+
+    gt = tmp_path / "gt.npz"
+    shutil.copy(segment["gt"], gt)  # converted from seg.tfrecord, which is not beside it here
+    code, out, err = run(capsys, "view", gt, "--frame", 0, "-o", tmp_path / "v.png", "--json")
+    assert code == 0, err
+    row = json.loads(out)["frames"][0]
+    words = f"points: seg.tfrecord is not next to {gt}; give --dataroot, the folder of the segments"
+    assert row["points"] is None and row["missing"] == [words] and f"missing: {words}" in err
+    code, out, err = run(capsys, "view", gt, "--frame", 0, "--dataroot", segment["tfrecord"].parent,
+                         "-o", tmp_path / "w.png", "--json")
+    assert code == 0 and json.loads(out)["frames"][0]["points"] > 0 and json.loads(out)["frames"][0]["missing"] == []

@@ -15,7 +15,7 @@ SCORE_MIN_HELP = "Score cutoff: predictions below it are left out and do not mat
 
 @app.command()
 def view(
-    gt: Path = typer.Argument(..., help="Ground truth: fpeval .npz, Waymo Objects .bin, .tfrecord segment(s) or folder."),
+    gt: Path = typer.Argument(..., help="Ground truth: fpeval .npz, Waymo Objects .bin, .tfrecord segment(s) or folder; or, alone, a predictions .npz (e.g. infer --points output: drawn without matching)."),
     preds: Path | None = typer.Argument(None, help="Predictions (optional): .npz, Waymo .bin, nuScenes results .json, .pkl."),
     frame: str | None = typer.Option(None, "--frame", metavar="ID|INDEX", help="The frame to draw: its id, or its index in GT."),
     frames: int | None = typer.Option(None, "--frames", metavar="N", min=1,
@@ -32,7 +32,8 @@ def view(
 
     The marks come from the protocol's own matching at --score-min (Waymo: 3D IoU with the
     class thresholds, LEVEL_1 / LEVEL_2; nuScenes: centre distance at 2 m). A .tfrecord GT
-    brings its own points.
+    brings its own points. What is there is drawn: a predictions file alone, a frame whose points
+    are not found; the caption says what is missing.
 
     \b
     Examples:
@@ -55,7 +56,12 @@ def view(
     doc = api.view(gt, preds, output=target, frame=frame, frames=frames, points=points, dataroot=dataroot,
                    score_min=score_min, extent_m=extent)
     for row in doc["frames"]:
-        out.info(f"{row['frame_id']}: TP {row['tp']}  FP {row['fp']}  FN {row['fn']}", verbatim=True)
+        if doc.get("ground_truth", True):
+            out.info(f"{row['frame_id']}: TP {row['tp']}  FP {row['fp']}  FN {row['fn']}", verbatim=True)
+        else:
+            out.info(f"{row['frame_id']}: {row['shown']} predictions at score >= {doc['score_min']:g}", verbatim=True)
+        for missing in row.get("missing", doc.get("missing", [])):
+            out.info(f"missing: {missing}", verbatim=True)
     out.info(f"wrote {target}", verbatim=True)
     if json_out:
         out.json(doc)

@@ -25,7 +25,7 @@ from fpeval.protocols.base import FrameMatch
 GT_COLOURS = {"tp": "#1a9641", "fn": "#d7191c", "ignored": "#8c8c8c", "gt": "#1a9641"}
 GT_FILL_ALPHA = 0.25
 PRED_FILL_ALPHA = 0.18
-PRED_STYLES = {"tp": "-", "fp": "--", "ignored": ":"}
+PRED_STYLES = {"tp": "-", "fp": "--", "ignored": ":", "pred": "-"}  # pred: no ground truth to match
 SCORE_CMAP = "Blues"
 SCORE_CMAP_RANGE = (0.4, 1.0)  # the pale end of Blues vanishes on white
 POINT_CMAP = "Greys"
@@ -53,6 +53,8 @@ class FrameScene:
     pred_status: np.ndarray
     points: np.ndarray | None
     with_predictions: bool = True
+    with_gt: bool = True
+    missing: tuple[str, ...] = ()  # what the picture lacks, said in its caption
 
     @property
     def counts(self) -> dict[str, int]:
@@ -70,8 +72,11 @@ def _to_ego(ds: Dataset, rows: np.ndarray, to_box: np.ndarray) -> np.ndarray:
 
 
 def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: str,
-                points: np.ndarray | None = None) -> FrameScene:
-    """The scene of ``match``'s frame. ``points``: (N, >=3) in the ego frame, or None."""
+                points: np.ndarray | None = None, missing: tuple[str, ...] | list[str] = (),
+                with_gt: bool = True) -> FrameScene:
+    """The scene of ``match``'s frame. ``points``: (N, >=3) in the ego frame, or None;
+    ``missing``: what is not drawn and why (the caption says it); ``with_gt``: False for
+    predictions drawn alone (no matching)."""
     index = gt.frame_index()
     if match.frame_id in index:
         to_box = ego_to_box_frame(gt, index[match.frame_id])
@@ -93,7 +98,8 @@ def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: 
     return FrameScene(frame_id=match.frame_id, protocol=protocol, cutoff=match.cutoff, rule=match.rule,
                       gt_boxes=_to_ego(gt, match.gt_rows, to_box), gt_status=match.gt_status,
                       gt_level=match.gt_level, gt_names=names, pred_boxes=pred_boxes, pred_score=pred_score,
-                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None)
+                      pred_status=match.pred_status, points=pts, with_predictions=pred is not None, with_gt=with_gt,
+                      missing=tuple(missing))
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -203,7 +209,10 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
             handles.append(Patch(facecolor=GT_COLOURS[st], alpha=0.5, edgecolor=GT_COLOURS[st], label=labels[st]))
     if any(s.protocol == "waymo" and (s.gt_level >= 2).any() for s in scenes):
         handles.append(Line2D([], [], color="#555555", ls="--", lw=1.5, label="GT LEVEL_2 (dashed)"))
-    if any(s.with_predictions for s in scenes):
+    if any(s.with_predictions and not s.with_gt for s in scenes):
+        blue = score_colour(np.array([0.8]))[0]
+        handles.append(Line2D([], [], color=blue, ls="-", lw=1.5, label="prediction (no GT to match)"))
+    if any(s.with_predictions and s.with_gt for s in scenes):
         blue = score_colour(np.array([0.8]))[0]
         handles.append(Line2D([], [], color=blue, ls="-", lw=1.5, label="prediction TP"))
         handles.append(Line2D([], [], color=blue, ls="--", lw=1.5, label="prediction FP"))
@@ -215,7 +224,10 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
 def _summary_lines(scene: FrameScene) -> list[str]:
     c = scene.counts
     lines = [f"frame {scene.frame_id}"]
-    if scene.with_predictions:
+    if scene.with_predictions and not scene.with_gt:
+        shown = int((scene.pred_status != "below").sum())
+        lines += [f"score >= {scene.cutoff:g}: {shown} predictions", f"({len(scene.pred_status) - shown} below hidden)"]
+    elif scene.with_predictions:
         hidden = int((scene.pred_status == "below").sum())
         lines += [f"score >= {scene.cutoff:g} ({hidden} below hidden)", f"TP {c['tp']}   FP {c['fp']}   FN {c['fn']}"]
         if scene.protocol == "waymo":
@@ -225,7 +237,7 @@ def _summary_lines(scene: FrameScene) -> list[str]:
         lines.append(f"{len(scene.gt_boxes)} GT boxes (no predictions)")
     n_pts = 0 if scene.points is None else len(scene.points)
     lines.append(f"{n_pts} points shown" if scene.points is not None else "no points given")
-    return lines
+    return lines + [f"missing: {m}" for m in scene.missing]
 
 
 def _wrap(text: str, width: int) -> str:
@@ -249,12 +261,13 @@ def render_frame(scene: FrameScene, path: str | Path, extent: float | None = Non
     side = fig.add_axes((0.75, 0.30, 0.24, 0.63))
     side.axis("off")
     lines = _summary_lines(scene)
-    lines = [_wrap(lines[0], 30)] + lines[1:]
+    lines = [_wrap(line, 30) for line in lines]
     side.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=9.5, family="monospace",
               transform=side.transAxes)
-    side.legend(handles=_legend_handles([scene]), loc="upper left", bbox_to_anchor=(0.0, 0.6), fontsize=9,
-                frameon=False)
-    if scene.with_predictions:
+    n_lines = sum(line.count("\n") + 1 for line in lines)  # a longer caption pushes the legend down
+    side.legend(handles=_legend_handles([scene]), loc="upper left", bbox_to_anchor=(0.0, min(0.6, 0.97 - 0.03 * n_lines)),
+                fontsize=9, frameon=False)
+    if scene.with_predictions and scene.with_gt:
         side.text(0.0, 0.0, _wrap("matching: " + scene.rule, 40), va="bottom", ha="left", fontsize=8, color="#444444",
                   transform=side.transAxes)
         cax = fig.add_axes((0.76, 0.2, 0.2, 0.022))
