@@ -622,3 +622,18 @@ def test_view_of_a_tfrecord_gt_without_its_segment_says_so(capsys, tmp_path, seg
     code, out, err = run(capsys, "view", gt, "--frame", 0, "--dataroot", segment["tfrecord"].parent,
                          "-o", tmp_path / "w.png", "--json")
     assert code == 0 and json.loads(out)["frames"][0]["points"] > 0 and json.loads(out)["frames"][0]["missing"] == []
+
+
+def test_a_dict_made_from_predictions_keeps_their_class_list(waymo_cyclists):
+    import fpeval
+    from fpeval.arrays import predictions_from_arrays, to_per_box
+
+    gt, take = waymo_cyclists
+    by_name = predictions_from_arrays(_per_box(gt, take) | {"name": np.asarray(gt.meta.class_names)[gt.label[take]]}, gt)
+    model = ("VEHICLE", "PEDESTRIAN", "CYCLIST")  # as fpeval.infer --points leaves them: the model's own list
+    by_name.boxes["label"] = _model_labels(gt, take).astype(np.int16)
+    in_model_classes = by_name.with_meta(class_names=model)
+    per_box = to_per_box(in_model_classes)
+    assert per_box["classes"].tolist() == list(model) and per_box["label"].max() == 2
+    result = fpeval.score(per_box, gt)
+    assert result.metrics["metrics"]["CYCLIST"]["LEVEL_1"]["AP"] == pytest.approx(1.0)
