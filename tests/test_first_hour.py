@@ -637,3 +637,14 @@ def test_a_dict_made_from_predictions_keeps_their_class_list(waymo_cyclists):
     assert per_box["classes"].tolist() == list(model) and per_box["label"].max() == 2
     result = fpeval.score(per_box, gt)
     assert result.metrics["metrics"]["CYCLIST"]["LEVEL_1"]["AP"] == pytest.approx(1.0)
+
+
+def test_diff_counts_tensor_notes_past_three(capsys, tmp_path):
+    rng = np.random.default_rng(3)
+    taps = {f"t{i}": rng.normal(size=(2, 8, 6)).astype(np.float32) for i in range(6)}
+    np.savez(tmp_path / "ref.npz", **taps)
+    np.savez(tmp_path / "other.npz", **{k: v.transpose(0, 2, 1) for k, v in taps.items()})  # not a batch dimension
+    code, _, err = run(capsys, "diff", tmp_path / "ref.npz", tmp_path / "other.npz")
+    notes = [line for line in err.splitlines() if line.startswith("note:")]
+    assert code == 3 and len(notes) == 4
+    assert notes[-1] == "note: 3 more tensors with notes (all of them in --json)"

@@ -11,6 +11,8 @@ from fpeval.cli.common import Output, fitted_tables
 
 #: Exit code of a comparison outside the tolerance (0: within, 1: bad input, 2: usage).
 EXIT_OUTSIDE_TOLERANCE = 3
+#: Tensor notes printed before the rest are counted in one line (a mismatch often hits every tensor).
+MAX_TENSOR_NOTES = 3
 
 
 @app.command()
@@ -80,9 +82,11 @@ def _report(out: Output, result, top: int, width: int | None = None) -> None:
              ["class", "metric", "reference", "candidate", "delta", ""],
              [[m.class_name, m.metric, f"{m.reference:.4f}", f"{m.candidate:.4f}", f"{m.delta:+.4f}", mark(m.within)]
               for m in result.metrics], {"class", "metric", ""}, keys=2)
-    for d in result.tensors:
-        if d.note:
-            out.info(f"note: {d.name}: {d.note}")
+    noted = [d for d in result.tensors if d.note]
+    for d in noted[:MAX_TENSOR_NOTES]:
+        out.info(f"note: {d.name}: {d.note}")
+    if len(noted) > MAX_TENSOR_NOTES:
+        out.info(f"note: {len(noted) - MAX_TENSOR_NOTES} more tensors with notes (all of them in --json)")
     for note in result.notes:
         out.info(f"note: {note}")
     verdict = "within tolerance" if result.within_tolerance else "OUTSIDE tolerance"
