@@ -648,3 +648,30 @@ def test_diff_counts_tensor_notes_past_three(capsys, tmp_path):
     notes = [line for line in err.splitlines() if line.startswith("note:")]
     assert code == 3 and len(notes) == 4
     assert notes[-1] == "note: 3 more tensors with notes (all of them in --json)"
+
+
+def test_conv_threads_stop_when_the_caller_gives_up(monkeypatch):
+    # a Ctrl-C (here: an error) while the main thread waits must not leave the conv threads
+    # running every block left: the process would wait for them at exit (54 s measured)
+    import threading
+    import time
+
+    from fpeval.model import layers
+
+    monkeypatch.setattr(layers, "CONV_THREADS", 2)
+    done = []
+    lock = threading.Lock()
+
+    def make_worker():
+        def work(i: int) -> None:
+            if i == 0:
+                raise KeyboardInterrupt
+            time.sleep(0.002)
+            with lock:
+                done.append(i)
+        return work
+
+    with pytest.raises(KeyboardInterrupt):
+        layers.run_blocks(2000, make_worker)
+    time.sleep(0.5)
+    assert len(done) < 50

@@ -156,19 +156,27 @@ def run_blocks(n_blocks: int, make_worker: Callable[[], Callable[[int], None]]) 
                 work(i)
         return
     counter = itertools.count()  # next() on a count is atomic under the GIL
+    stop = threading.Event()  # set when the caller gives up (Ctrl-C): threads end after their block
 
     def loop(first: int) -> None:
         work = make_worker()
         if CONV_SCHEDULE == "static":
             for i in range(first, n_blocks, workers):
+                if stop.is_set():
+                    return
                 work(i)
             return
-        while (i := next(counter)) < n_blocks:
+        while not stop.is_set() and (i := next(counter)) < n_blocks:
             work(i)
 
     with blas.limit(1):
-        for f in [pool.submit(loop, w) for w in range(workers)]:
-            f.result()
+        futures = [pool.submit(loop, w) for w in range(workers)]
+        try:
+            for f in futures:
+                f.result()
+        except BaseException:
+            stop.set()  # else the threads run every block left, and the process waits for them at exit
+            raise
 
 
 # Rows per block of the plain GEMMs (narrow convs, deconvs, MAPE). Fixed, not derived from the
