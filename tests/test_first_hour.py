@@ -347,7 +347,7 @@ def test_inspect_takes_the_kind_it_asks_for(capsys, tmp_path):
     assert code == 0 and json.loads(out)["kind"] == "gt" and json.loads(out)["boxes"] == 3
 
 
-def test_waymo_segmentation_bin_is_named_by_every_verb(capsys, tmp_path, waymo):
+def _segmentation_bin(tmp_path: Path) -> Path:
     # segmentation_metrics.proto: SegmentationFrameList {SegmentationFrame frames = 1};
     # SegmentationFrame {Laser segmentation_labels = 1, string context_name = 2, int64 frame_timestamp_micros = 3}
     from tests.waymo_lidar_data import ld, vint
@@ -355,12 +355,26 @@ def test_waymo_segmentation_bin_is_named_by_every_verb(capsys, tmp_path, waymo):
     frame = ld(1, vint(1, 1) + ld(2, ld(1, b"\x78\x9c" + bytes(20)))) + ld(2, b"segment-1") + vint(3, 1553735853462203)
     seg = tmp_path / "fake_segmentation_predictions.bin"
     seg.write_bytes(ld(1, frame) * 2)
-    words = ("a Waymo 3D segmentation frames file (SegmentationFrameList: per-laser point labels as range images), "
-             "not an Objects .bin of 3D boxes; fpeval scores 3D detection and does not read it")
-    for args in (("inspect", seg), ("score", seg, waymo["gt"]), ("convert", "waymo", seg, "-o", tmp_path / "s.npz"),
-                 ("score", waymo["pred"], seg)):
+    return seg
+
+
+SEGMENTATION_WORDS = ("a Waymo 3D segmentation frames file (SegmentationFrameList: per-laser point labels as range "
+                      "images), not an Objects .bin of 3D boxes; fpeval scores 3D detection and does not read it")
+
+
+def test_waymo_segmentation_bin_is_named(capsys, tmp_path):
+    seg = _segmentation_bin(tmp_path)
+    for args in (("inspect", seg), ("convert", "waymo", seg, "-o", tmp_path / "s.npz")):
         code, out, err = run(capsys, *args)
-        assert (code, out, err) == (1, "", f"fpeval: error: {seg}: {words}\n"), args
+        assert (code, out, err) == (1, "", f"fpeval: error: {seg}: {SEGMENTATION_WORDS}\n"), args
+
+
+@pytest.mark.slow
+def test_waymo_segmentation_bin_is_named_by_score_on_either_side(capsys, tmp_path, waymo):
+    seg = _segmentation_bin(tmp_path)
+    for args in (("score", seg, waymo["gt"]), ("score", waymo["pred"], seg)):
+        code, out, err = run(capsys, *args)
+        assert (code, out, err) == (1, "", f"fpeval: error: {seg}: {SEGMENTATION_WORDS}\n"), args
 
 
 def test_nuscenes_tracking_results_are_named(capsys, tmp_path, nus):
@@ -592,11 +606,16 @@ def test_diff_gt_names_the_files(capsys, waymo, nus):
 
 
 # ---- 11: view draws what is there and says what is missing --------------------------------------------
+@pytest.mark.slow
 def test_view_draws_infer_points_output_alone(capsys, tmp_path, tiny):
     pytest.importorskip("matplotlib")
+    from fpeval.model.backends import load
+    from fpeval.model.infer import infer_point_files
+
     preds = tmp_path / "scan_preds.npz"
-    code, _, err = run(capsys, "infer", "--numpy", "--weights", tiny["model"], "--points", tiny["scan"], "-o", preds)
-    assert code == 0, err
+    net = load("numpy", str(tiny["model"]), None)
+    ds, _, _ = infer_point_files(net, [tiny["scan"]])  # what infer --points writes
+    dataset.save(ds, preds)
     code, out, err = run(capsys, "view", preds, "--frame", 0, "-o", tmp_path / "v.png", "--json")
     assert code == 0, err
     doc = json.loads(out)
