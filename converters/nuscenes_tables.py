@@ -461,6 +461,25 @@ def _ints(path: Path, values: list, field: str, tokens: list[str]) -> np.ndarray
     return np.array(values, dtype=np.int64)
 
 
+#: the split a ground truth is scored on, per version (the devkit's validation split of each)
+EVAL_SPLIT = {"v1.0-trainval": "val", "v1.0-mini": "mini_val", "v1.0-test": "test"}
+
+
+def dataroot_versions(dataroot: str | Path) -> list[str]:
+    """The version folders (holding ``sample.json``) of a nuScenes dataroot, sorted."""
+    root = Path(dataroot)
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "sample.json").is_file()) if root.is_dir() else []
+
+
+def default_version_split(dataroot: str | Path, version: str | None = None, split: str | None = None) -> tuple[str, str]:
+    """``(version, split)`` of a dataroot given as a ground truth without them: the one version
+    it holds (v1.0-trainval when there are several) and that version's evaluation split."""
+    if version is None:
+        versions = dataroot_versions(dataroot)
+        version = versions[0] if len(versions) == 1 else "v1.0-trainval"
+    return version, split if split is not None else EVAL_SPLIT.get(version, "val")
+
+
 def convert_tables(dataroot: str | Path, version: str = "v1.0-trainval", split: str = "val",
                    progress: ProgressFn | None = None, block_bytes: int = BLOCK_BYTES, parallel: bool = True) -> Dataset:
     """Read the nuScenes tables of ``dataroot``/``version`` and return the GT of ``split``.

@@ -42,8 +42,8 @@ def read(
     kind: str | None = None,
     *,
     gt: Dataset | PathLike | None = None,
-    version: str = "v1.0-trainval",
-    split: str = "val",
+    version: str | None = None,
+    split: str | None = None,
     allow_missing_samples: bool = False,
     classes: Sequence[str] | None = None,
     framework: str | None = None,
@@ -55,7 +55,9 @@ def read(
     * an fpeval ``.npz``;
     * Waymo: Objects ``.bin`` file(s), v1 ``.tfrecord`` segment(s) or folders of them, a v2
       parquet folder (``kind`` settles an ambiguous Objects file: ``"gt"`` or ``"pred"``);
-    * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples);
+    * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples;
+      default: the one version it holds, else v1.0-trainval, and its evaluation split: val,
+      mini_val or test);
     * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth);
     * a Det3D / official FastPillars ``prediction.pkl`` or an OpenPCDet ``result.pkl`` (needs
       ``gt``; read without torch, plain pickle or ``torch.save``; ``framework`` ``"det3d"`` /
@@ -95,6 +97,7 @@ def read(
     if len(paths) == 1 and _is_nuscenes_dataroot(first):
         from fpeval.converters import nuscenes_tables
 
+        version, split = nuscenes_tables.default_version_split(first, version, split)
         return nuscenes_tables.convert_tables(first, version, split, progress=progress)
     from fpeval.converters.waymo_sources import classify, read_sources
 

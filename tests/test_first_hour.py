@@ -694,3 +694,12 @@ def test_conv_threads_stop_when_the_caller_gives_up(monkeypatch):
         layers.run_blocks(2000, make_worker)
     time.sleep(0.5)
     assert len(done) < 50
+
+
+def test_score_reads_the_nuscenes_dataroot_view_reads(capsys, nus):
+    code, out_npz, _ = run(capsys, "score", nus["results"], nus["gt"], "--json")
+    assert code == 0
+    code, out_root, err = run(capsys, "score", nus["results"], nus["dataroot"], "--json")  # v1.0-mini: mini_val
+    assert code == 0, err
+    assert json.loads(out_root)["mean_ap"] == json.loads(out_npz)["mean_ap"]
+    assert json.loads(out_root)["nd_score"] == json.loads(out_npz)["nd_score"]

@@ -53,8 +53,12 @@ class NuScenesProtocol(ScoringProtocol):
         return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
     def claims(self, path: Path, role: str) -> bool:
-        # a results JSON or a framework pickle; GT is always an npz
-        return role == "pred" and (path.suffix.lower() == ".json" or is_framework_pickle(path))
+        # predictions: a results JSON or a framework pickle; GT: an npz, or a dataroot (as view reads it)
+        if role == "gt":
+            from fpeval.converters.nuscenes_tables import dataroot_versions
+
+            return path.is_dir() and bool(dataroot_versions(path))
+        return path.suffix.lower() == ".json" or is_framework_pickle(path)
 
     def warm_up(self) -> threading.Thread:
         """Import numba and load the matching kernel on a thread while the files are read
@@ -70,7 +74,11 @@ class NuScenesProtocol(ScoringProtocol):
         return thread
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
-        if isinstance(source, (str, Path)):
+        if isinstance(source, (str, Path)) and Path(source).is_dir():
+            from fpeval.converters.nuscenes_tables import convert_tables, default_version_split
+
+            gt, name = convert_tables(source, *default_version_split(source)), str(source)
+        elif isinstance(source, (str, Path)):
             gt, name = dataset.load(source), str(source)
         else:
             gt, name = dataset_from_source(source, None, "<ground truth>")
