@@ -167,8 +167,8 @@ def detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPro
                 raise InputError(_label(side, role), f"holds {found.name} data, not {forced.name}")
         return forced
     if gt_proto is None:
-        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz or a Waymo .bin, .tfrecord "
-                                           "segment(s) or v2 folder")
+        raise InputError(_label(gt, "gt"), "cannot tell the dataset: expected an fpeval .npz, a Waymo .bin, .tfrecord "
+                                           "segment(s) or v2 folder, or a nuScenes dataroot")
     if pred_proto is None:
         if isinstance(preds, Mapping):
             return gt_proto  # per-box predictions are scored by the GT's protocol
