@@ -199,10 +199,8 @@ def to_per_box(ds: Dataset) -> dict[str, np.ndarray]:
     """The per-box form of predictions ``ds`` (e.g. what :func:`fpeval.infer` returns), with
     ``classes``: its class list, so the class numbers keep their meaning wherever the dict goes."""
     out = {"frame_id": ds.frame_id[ds.box_frame_index()], "boxes": ds.boxes7(), "score": ds.score.copy(),
-           "label": ds.label.astype(np.int64), "classes": np.array(ds.meta.class_names)}
-    velocity = ds.boxes["velocity"]
-    if ds.meta.dataset == "nuscenes" or not np.isnan(velocity).all():
-        out["velocity"] = velocity.copy()
+           "label": ds.label.astype(np.int64), "classes": np.array(ds.meta.class_names),
+           "velocity": ds.boxes["velocity"].copy()}  # NaN where unknown, as in the file
     if ds.meta.attribute_names and "attribute" in ds.boxes:
         out["attribute"] = ds.boxes["attribute"].astype(np.int64)
     return out
