@@ -56,10 +56,11 @@ def infer(
       fpeval infer --numpy --weights latest.pth --dataset nusc_val.npz \\
         --dataroot /data/nuscenes --engine dask --workers 2 -o preds.npz
     """
+    from fpeval import api
     from fpeval import dataset as fds
     from fpeval.atomic import atomic_output
     from fpeval.model import backends
-    from fpeval.model.infer import infer_dataset, infer_point_files, parse_shard, select_frames
+    from fpeval.model.infer import parse_shard, select_frames
     from fpeval.model.inputs import list_point_files
 
     out = Output(json_out, quiet)
@@ -70,10 +71,10 @@ def infer(
         backend_factory = backends.get_backend(backend or backends.DEFAULT_BACKEND)
     except backends.UnknownBackendError as exc:
         raise typer.BadParameter(str(exc), param_hint="'--backend'") from None
-    if conv_algo is not None and conv_algo not in ("auto", "im2col", "winograd"):
-        raise typer.BadParameter(f"'{conv_algo}' is not one of auto, im2col, winograd", param_hint="'--conv-algo'")
-    if conv_algo is not None and (backend or backends.DEFAULT_BACKEND) != "numpy":
-        raise typer.BadParameter(f"--conv-algo is an option of the numpy backend, not of '{backend}'", param_hint="'--conv-algo'")
+    try:
+        backend_options = backends.backend_options(backend or backends.DEFAULT_BACKEND, conv_algo)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--conv-algo'") from None
     if (points is None) == (dataset_path is None):
         raise typer.BadParameter("give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", param_hint="'--points' / '--dataset'")
     if dataset_path is not None and dataroot is None:
@@ -103,21 +104,25 @@ def infer(
 
     from fpeval.cli.warmup import compile_notice
 
-    # Waymo splits decode their range images with a kernel of their own.
-    waymo = dataset_path is not None and dataset_path.is_file() and dataset_path.suffix == ".npz" and _holds_waymo(dataset_path)
-    compile_notice(["model", "waymo_points"] if waymo else ["model"], quiet)
-    net = backend_factory(weights, config, **({} if conv_algo is None else {"conv_algo": conv_algo}))
+    compile_notice(["model", *_split_kernel_groups(dataset_path)], quiet)
+    net = backend_factory(weights, config, **backend_options)
     source = f"fpeval infer --backend {net.name} --weights {weights.name} (model {net.cfg.name})"
+    run_options = dict(weights=weights, points=list(points) if points is not None else None, dataset_gt=dataset_path,
+                       dataroot=dataroot, config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit,
+                       shard=shard_kn, source=source, model=net, point_columns=point_columns)
     if chunked:
         from fpeval.cli.engine_progress import run_chunked
 
-        run_chunked(out, output, workdir, dict(
-            weights=weights, points=list(points) if points is not None else None, dataset_gt=dataset_path, dataroot=dataroot,
-            config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard_kn, engine=engine.value,
-            scheduler=scheduler, workers=workers, chunk_frames=chunk_frames, resume=resume, source=source, model=net,
-            point_columns=point_columns))
+        run_chunked(out, output, workdir, dict(run_options, engine=engine.value, scheduler=scheduler, workers=workers,
+                                               chunk_frames=chunk_frames, resume=resume))
         return
-    done, total = [0], [0]
+    if points is not None:
+        total = len(select_frames(len(list_point_files(list(points))), limit, shard_kn))
+    else:
+        gt = fds.load(dataset_path)
+        total = len(select_frames(gt.num_frames, limit, shard_kn))
+        run_options.update(dataset_gt=gt, dataset_name=str(dataset_path))
+    done = [0]
 
     def counted(advance: Any) -> Any:
         def step(n: int = 1) -> None:
@@ -127,35 +132,20 @@ def infer(
         return step
 
     try:
-        if points is not None:
-            files = list_point_files(list(points))
-            rows = select_frames(len(files), limit, shard_kn)
-            files = [files[int(r)] for r in rows]
-            total[0] = len(files)
-            with out.progress("infer", len(files)) as advance:
-                preds, results, stats = infer_point_files(net, files, counted(advance), dump_raw is not None, source,
-                                                          point_columns=point_columns)
-        else:
-            from fpeval.api import dataset_clouds
-
-            gt = fds.load(dataset_path)
-            rows = select_frames(gt.num_frames, limit, shard_kn)
-            total[0] = len(rows)
-            clouds = dataset_clouds(gt, dataroot, net.cfg, nsweeps)
-            with out.progress("infer", len(rows)) as advance:
-                preds, results, stats = infer_dataset(net, gt, dataroot, rows, nsweeps, counted(advance), dump_raw is not None,
-                                                      source, str(dataset_path), clouds)
+        with out.progress("infer", total) as advance:
+            run = api.infer_run(**run_options, on_frame=counted(advance), dump_raw=dump_raw is not None)
     except KeyboardInterrupt:
-        sys.stderr.write(interrupted_plain(done[0], total[0], output) + "\n")
+        sys.stderr.write(interrupted_plain(done[0], total, output) + "\n")
         sys.stderr.flush()
         raise SystemExit(130) from None
+    preds, stats = run.preds, run.stats
     if stats.dropped_points:
         stderr.print(f"fpeval: warning: dropped {stats.dropped_points} non-finite points (NaN / inf) in {stats.frames_with_dropped} frame(s)")
     for line in stats.warnings():
         stderr.print(f"fpeval: warning: {line}", soft_wrap=True)
     fds.save(preds, output)
-    if dump_raw is not None and results:
-        raw = dict(results[0].raw)
+    if dump_raw is not None and run.raw:
+        raw = dict(run.raw)
         raw["frame_id"] = np.array(str(preds.frame_id[0]))
         with atomic_output(dump_raw) as handle:
             np.savez(handle, **raw)
@@ -166,7 +156,7 @@ def infer(
         out.json({"output": str(output), "frames": stats.frames, "boxes": stats.boxes, "seconds": stats.seconds,
                   "frames_per_second": rate, "times": dict(stats.times), "dropped_points": stats.dropped_points,
                   "frames_with_dropped": stats.frames_with_dropped, "warnings": stats.warnings(),
-                  "dump_raw": str(dump_raw) if dump_raw is not None and results else None})
+                  "dump_raw": str(dump_raw) if dump_raw is not None and run.raw else None})
 
 
 @app.command()
@@ -198,12 +188,15 @@ def interrupted_plain(done: int, total: int, output: Path) -> str:
             "keeps no partial results); to keep finished frames, run with --workdir DIR, and add --resume to go on after a stop")
 
 
-def _holds_waymo(path: Path) -> bool:
-    """Whether an fpeval .npz holds a Waymo split (its meta alone is read)."""
-    from fpeval import dataset as fds
+def _split_kernel_groups(path: Path | None) -> list[str]:
+    """The kernel groups reading a converted split's inputs takes, as its protocol says (only the
+    file's meta is read; the real load reports what is wrong with the file)."""
+    if path is None or not path.is_file():
+        return []
+    from fpeval import protocols
 
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            return fds.Meta.from_json(str(npz["meta"]), str(path)).dataset == "waymo"
+        name = protocols.dataset_name_of(path)
+        return [] if name is None else protocols.for_dataset(name).inference_kernel_groups()
     except Exception:
-        return False  # the real load reports what is wrong with the file
+        return []

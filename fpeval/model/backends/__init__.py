@@ -55,6 +55,19 @@ def get_backend(name: str) -> BackendFactory:
         raise UnknownBackendError(f"unknown model backend '{name}' (known backends: {', '.join(known_backends())})") from None
 
 
+def backend_options(name: str, conv_algo: str | None = None) -> dict[str, str]:
+    """The keywords of backend ``name`` from the user's choices, checked once for every caller
+    (API and CLI): ``conv_algo`` is the numpy backend's (checked by
+    :func:`fpeval.model.network.check_conv_algo`). ``ValueError`` naming the option otherwise."""
+    if conv_algo is None:
+        return {}
+    from fpeval.model.network import check_conv_algo
+
+    if name != "numpy":
+        raise ValueError(f"conv_algo is an option of the numpy backend, not of '{name}'")
+    return {"conv_algo": check_conv_algo(conv_algo)}
+
+
 def load(name: str, weights: str | os.PathLike[str], config: str | ModelConfig | None = None, **options: object) -> Backend:
     """Backend ``name`` loaded with ``weights`` for ``config`` (``None``: the weights' own config,
     else the default, see :func:`fpeval.model.weights_npz.load_weights_and_config`).
@@ -63,4 +76,4 @@ def load(name: str, weights: str | os.PathLike[str], config: str | ModelConfig |
 
 
 __all__ = ["BACKENDS", "DEFAULT_BACKEND", "Backend", "BackendFactory", "ForwardResult", "UnknownBackendError",
-           "get_backend", "known_backends", "load"]
+           "backend_options", "get_backend", "known_backends", "load"]
