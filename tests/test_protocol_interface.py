@@ -117,8 +117,11 @@ def test_a_results_json_named_txt_is_the_same_to_read_inspect_and_score(nus, tmp
     assert read.num_boxes == pred.num_boxes
     got = fpeval.score(tmp_path / "results.txt", tmp_path / "gt.npz")
     assert got.metrics["nd_score"] == fpeval.score(read, gt).metrics["nd_score"]
-    with pytest.raises(InputError, match="holds predictions only"):
+    with pytest.raises(InputError, match="the two files look swapped"):  # a GT given as predictions: swapped
         fpeval.score(tmp_path / "gt.npz", tmp_path / "results.txt")
+    dataset.save(read, tmp_path / "pred.npz")
+    with pytest.raises(InputError, match="holds predictions only"):  # predictions on both sides
+        fpeval.score(tmp_path / "pred.npz", tmp_path / "results.txt")
 
 
 def test_a_waymo_objects_file_named_json_is_read_as_waymo(waymo, tmp_path):
