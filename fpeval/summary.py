@@ -99,18 +99,37 @@ def detect(path: str | Path) -> str:
 
 
 def _prediction_pickle_summary(p: Path) -> dict[str, Any]:
+    from fpeval.converters.pickle_kinds import KINDS
     from fpeval.protocols.sniff import framework_of_pickle
 
-    framework, obj = framework_of_pickle(p)
+    kind, obj = framework_of_pickle(p)
     frames = list(obj.values()) if isinstance(obj, dict) else list(obj)
-    box_key = "box3d_lidar" if framework == "det3d" else "boxes_lidar"
-    score_key = "scores" if framework == "det3d" else "score"
-    boxes = [np.asarray(f[box_key]) for f in frames]
-    scores = np.concatenate([np.asarray(f.get(score_key, np.zeros(0)), dtype=np.float64).reshape(-1) for f in frames])
+    if kind.startswith("mmdet3d_results"):
+        inner = [f["pred_instances_3d"] if "pred_instances_3d" in f else f.get("pts_bbox", f) for f in frames]
+        states = [getattr(f.get("bboxes_3d", f.get("boxes_3d")), "state", None) or {} for f in inner]
+        boxes = [np.asarray(st.get("tensor", np.zeros((0, 0)))) for st in states]
+        scores = np.concatenate([np.asarray(f.get("scores_3d", np.zeros(0)), dtype=np.float64).reshape(-1) for f in inner])
+        keys = sorted(map(str, frames[0])) if frames else []
+    else:
+        box_key = "box3d_lidar" if kind == "det3d_predictions" else "boxes_lidar"
+        score_key = "scores" if kind == "det3d_predictions" else "score"
+        boxes = [np.asarray(f[box_key]) for f in frames]
+        scores = np.concatenate([np.asarray(f.get(score_key, np.zeros(0)), dtype=np.float64).reshape(-1) for f in frames])
+        keys = sorted(frames[0]) if frames else []
     widths = sorted({int(b.shape[1]) for b in boxes if b.ndim == 2})
-    return {"framework": framework, "frames": len(frames), "boxes": int(sum(len(b) for b in boxes)),
-            "box_columns": widths, "score_range": [float(scores.min()), float(scores.max())] if scores.size else None,
-            "frame_keys": sorted(frames[0]) if frames else []}
+    return {"description": KINDS[kind], "pickle_kind": kind, "framework": kind.split("_")[0], "frames": len(frames),
+            "boxes": int(sum(len(b) for b in boxes)), "box_columns": widths,
+            "score_range": [float(scores.min()), float(scores.max())] if scores.size else None, "frame_keys": keys}
+
+
+def _info_pickle_summary(p: Path) -> dict[str, Any]:
+    from fpeval.converters.framework_infos import read_infos
+    from fpeval.converters.pickle_kinds import KINDS
+    from fpeval.protocols.sniff import framework_of_pickle
+
+    kind, obj = framework_of_pickle(p)
+    read = read_infos(str(p), obj)
+    return summarize(read.dataset) | {"description": KINDS[kind], "pickle_kind": kind, "notes": read.notes}
 
 
 def _points_summary(points: np.ndarray, layout: str) -> dict[str, Any]:
@@ -180,6 +199,8 @@ def summarize_file(path: str | Path, kind: str | None = None) -> dict[str, Any]:
                        "parameters": int(sum(a.size for a in fused.values()))}
     if kind == "prediction_pickle":
         return head | _prediction_pickle_summary(p)
+    if kind == "info_pickle":
+        return head | _info_pickle_summary(p)
     if kind == "checkpoint":
         from fpeval.model.checkpoint import read_state_dict
 

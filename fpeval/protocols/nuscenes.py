@@ -235,7 +235,9 @@ class NuScenesProtocol(ScoringProtocol):
 
             gt, name = convert_tables(source, *default_version_split(source)), str(source)
         elif isinstance(source, (str, Path)):
-            gt, name = dataset.load(source), str(source)
+            from fpeval.converters.framework_infos import load_split
+
+            gt, name = load_split(source), str(source)  # an fpeval .npz or an info pickle
         else:
             gt, name = dataset_from_source(source, None, "<ground truth>")
         if gt.meta.kind != "gt":
