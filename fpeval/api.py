@@ -38,8 +38,8 @@ def read(
     kind: str | None = None,
     *,
     gt: Dataset | PathLike | None = None,
-    version: str = "v1.0-trainval",
-    split: str = "val",
+    version: str | None = None,
+    split: str | None = None,
     allow_missing_samples: bool = False,
     classes: Sequence[str] | None = None,
     framework: str | None = None,
@@ -57,7 +57,9 @@ def read(
     * an fpeval ``.npz``;
     * Waymo: Objects ``.bin`` file(s), v1 ``.tfrecord`` segment(s) or folders of them, a v2
       parquet folder (``kind`` settles an ambiguous Objects file: ``"gt"`` or ``"pred"``);
-    * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples);
+    * a nuScenes dataroot (``version`` / ``split`` choose the tables and the split's samples;
+      default: the one version it holds, else v1.0-trainval, and its evaluation split: val,
+      mini_val or test);
     * a nuScenes results ``.json`` (needs ``gt``, the split's ground truth);
     * a Det3D / official FastPillars ``prediction.pkl`` or an OpenPCDet ``result.pkl`` (needs
       ``gt``; read without torch, plain pickle or ``torch.save``; ``framework`` ``"det3d"`` /
@@ -115,6 +117,7 @@ def read(
         return prediction_pickles.read(first, gt_ds, classes, gt_path, framework, infos=infos, box_convention=box_convention)
     proto = protocols.get(found.protocol)
     named = {"version": version, "split": split, "allow_missing_samples": allow_missing_samples}
+    named = {k: v for k, v in named.items() if v is not None}  # None: the protocol's own default
     accepted = {o.name for o in proto.read_options}
     unknown = sorted(set(options) - accepted)
     if unknown:
@@ -130,6 +133,7 @@ def score(
     gt: Source,
     protocol: str | None = None,
     *,
+    classes: Sequence[str] | str | None = None,
     progress: Progress | None = None,
     task: str | None = None,
     **options: Any,
@@ -145,10 +149,30 @@ def score(
     an option of another protocol is a ``TypeError``. The result's ``metrics`` is the CLI's
     ``--json`` document. ``task``: ``"detection"`` or ``"tracking"`` for a file that can be
     both (default: predictions with track ids are scored as tracking).
+
+    ``classes``: what the class numbers of a per-box dict's ``label`` mean, the model's class
+    list (e.g. ``["VEHICLE", "PEDESTRIAN", "CYCLIST"]``) or a model config by name or YAML
+    (``"waymo_fastpillars_6631"``: its class list); boxes are then mapped to the GT's classes by
+    name. Without it (and without a ``classes`` key in the dict) numbers index the GT's own
+    class list, and ``notes`` warns when predictions land on classes the metric does not
+    report. ``label`` may also hold the names themselves.
     """
     from fpeval import protocols
 
-    return protocols.score(preds, gt, protocol, progress, task, **options)
+    if classes is not None:
+        from collections.abc import Mapping
+
+        from fpeval import arrays
+
+        if not isinstance(preds, Mapping) or arrays.is_members(preds):
+            raise TypeError("classes= names what a per-box dict's 'label' numbers mean; these predictions carry "
+                            "their class names")
+        if isinstance(classes, (str, os.PathLike)):
+            from fpeval.model.config import load_config
+
+            classes = load_config(classes).class_names
+        preds = {**preds, "classes": arrays.class_list(classes, "classes=")}
+    return protocols.score(preds, gt, protocol, progress, task=task, **options)
 
 
 class Evaluator:
@@ -231,7 +255,11 @@ def _frames_of(ds: Dataset, keep: np.ndarray) -> Dataset:
 
 def convert(source: PathLike | Sequence[PathLike], output: PathLike, kind: str | None = None,
             **read_options: Any) -> Dataset:
-    """:func:`read` ``source`` and write it as an fpeval .npz (atomically); returns the dataset."""
+    """:func:`read` ``source`` and write it as an fpeval .npz (atomically); returns the dataset.
+    ``output`` is checked before ``source`` is read (an unwritable folder fails at once)."""
+    from fpeval.atomic import check_writable
+
+    check_writable(output)
     ds = read(source, kind, **read_options)
     dataset.save(ds, output)
     return ds
@@ -312,6 +340,7 @@ def infer(
     shard: tuple[int, int] | None = None,
     on_frame: Callable[[int], None] | None = None,
     engine: Any = "local",
+    point_columns: str | None = None,
     **engine_options: Any,
 ) -> Dataset:
     """Run FastPillars on point files (``points``) or on the frames of a converted split
@@ -323,13 +352,16 @@ def infer(
     model.npz; ``config``: a model YAML or shipped config name; ``backend``: a registered model
     backend (:mod:`fpeval.model.backends`); ``conv_algo``: the numpy backend's 3x3 conv
     algorithm, ``auto`` (the default: per layer), ``im2col`` or ``winograd``. ``shard=(k, n)`` runs the k-th
-    (1-based) of n blocks of frames. ``engine``: ``"local"`` (this process), ``"dask"`` (a
+    (1-based) of n blocks of frames. ``point_columns``: what each column of the ``points``
+    files is, e.g. ``"x,y,z,intensity,time"`` or ``"x,y,z,tanh(intensity),elongation,nlz"``
+    (:mod:`fpeval.model.point_columns`; default: the official loaders' rules). ``engine``: ``"local"`` (this process), ``"dask"`` (a
     ``LocalCluster``, or ``scheduler="tcp://HOST:8786"``), a ``distributed.Client`` or an
     :class:`fpeval.engine.base.Engine`; ``engine_options`` are :func:`infer_run`'s
     (``scheduler``, ``workers``, ``chunk_frames``, ``workdir``, ``resume``, ``progress``).
     """
     return infer_run(weights, points=points, dataset_gt=dataset_gt, dataroot=dataroot, config=config, backend=backend,
-                     conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard, on_frame=on_frame, engine=engine, **engine_options).preds
+                     conv_algo=conv_algo, nsweeps=nsweeps, limit=limit, shard=shard, on_frame=on_frame, engine=engine,
+                     point_columns=point_columns, **engine_options).preds
 
 
 def infer_run(
@@ -357,6 +389,7 @@ def infer_run(
     model: Any = None,
     dump_raw: bool = False,
     dataset_name: str | None = None,
+    point_columns: str | None = None,
 ) -> InferRun:
     """:func:`infer` with the run's statistics; the engine options:
 
@@ -371,6 +404,7 @@ def infer_run(
     skip loading it again here. ``dump_raw=True`` (a local run): ``InferRun.raw`` holds the first
     frame's raw tensors and final det3d boxes (``fpeval infer --dump-raw``). ``dataset_name``:
     how messages name ``dataset_gt`` (default: its path, or its ``meta.source``).
+    ``point_columns``: what each column of the ``points`` files is (:func:`infer`).
 
     The split's protocol says where its frame inputs come from
     (:meth:`~fpeval.protocols.base.ScoringProtocol.model_inputs`) and finishes the predictions
@@ -398,7 +432,7 @@ def infer_run(
                         shard=shard, on_frame=on_frame, engine=engine, scheduler=scheduler, workers=workers,
                         chunk_frames=chunk_frames, workdir=workdir, resume=resume, progress=progress, source=source,
                         connect_timeout=connect_timeout, model=model, dump_raw=dump_raw, dataset_name=dataset_name,
-                        clouds=None if proto is None else proto.model_inputs)
+                        clouds=None if proto is None else proto.model_inputs, point_columns=point_columns)
     if proto is not None:
         run.preds = proto.finish_predictions(run.preds, gt_ds)
     return run
@@ -505,6 +539,72 @@ def frame_points(gt: Dataset, row: int, *, points: PathLike | None = None, datar
                               dataroot=None if dataroot is None else Path(dataroot))
 
 
+def _points_or_missing(gt: Dataset, row: int, points: PathLike | None, dataroot: PathLike | None,
+                       next_to: str | None, protocol: str | None = None) -> tuple[np.ndarray | None, str | None]:
+    """:func:`frame_points`, or ``(None, what is missing)`` when the frame's point source is not
+    where it would be (``next_to``: the GT file the dataroot was taken from, not given)."""
+    fid = str(gt.frame_id[row])
+    src = str(gt.frames["source_file"][row]) if "source_file" in gt.frames else ""
+    lidar = str(gt.frames["lidar_path"][row]) if "lidar_path" in gt.frames else ""
+    if points is None and dataroot is None:
+        if src or lidar:
+            return None, f"points: give --dataroot, the folder of {src or lidar}"
+        return None, "points: the file names no point file (give --points)"
+    if points is None:
+        root = Path(dataroot)
+        has_segment = src and "record_offset" in gt.frames and (root / src).is_file()
+        if not has_segment and not (lidar and (root / lidar).is_file()):
+            where = f"next to {next_to}" if next_to is not None else f"under {root}"
+            what = src or lidar
+            if not what:
+                return None, f"points: frame {fid} names no segment or point file"
+            return None, f"points: {what} is not {where}" + ("; give --dataroot, the folder of the segments"
+                                                             if next_to is not None else "")
+    return frame_points(gt, row, points=points, dataroot=dataroot, protocol=protocol), None
+
+
+def _empty_ground_truth(pred: Dataset) -> Dataset:
+    """The predictions' frames without a box, as a ground truth: predictions drawn alone."""
+    meta = dataset.Meta(kind="gt", dataset=pred.meta.dataset, box_frame=pred.meta.box_frame,
+                        class_names=pred.meta.class_names, attribute_names=pred.meta.attribute_names,
+                        source="<no ground truth>")
+    frames = {k: v for k, v in pred.frames.items()}
+    return dataset.make_dataset(meta, frames=frames, boxes={"center": np.zeros((0, 3)), "size": np.ones((0, 3)),
+                                                            "yaw": np.zeros(0), "label": np.zeros(0, np.int16)},
+                                frame_offsets=np.zeros(pred.num_frames + 1, dtype=np.int64))
+
+
+def _view_predictions(pred: Dataset, name: str, output: PathLike, frame: str | int | None, frames: int | None,
+                      points: PathLike | None, dataroot: PathLike | None, score_min: float,
+                      extent_m: float | None) -> dict[str, Any]:
+    """Predictions alone (e.g. ``infer --points`` output): boxes and points, no matching."""
+    from fpeval.plots.bev import frame_scene, render_frame
+    from fpeval.protocols.base import FrameMatch, frame_rows
+
+    if frames is not None:
+        raise InputError(name, "a contact sheet ranks frames by FN + FP, which needs a ground truth: draw one frame "
+                               "with --frame", field="frames")
+    empty = _empty_ground_truth(pred)
+    fid = _frame_of(pred, pred, frame, name)
+    row = pred.frame_index()[fid]
+    lidar = str(pred.frames["lidar_path"][row]) if "lidar_path" in pred.frames else ""
+    if points is None and dataroot is None and lidar and Path(lidar).is_file():
+        dataroot = "."  # infer --points names each frame's file as it was given
+    pts, missing_points = _points_or_missing(empty, row, points, dataroot, None)
+    rows = frame_rows(pred, fid)
+    status = np.where(pred.score[rows] >= score_min, BoxStatus.PRED, BoxStatus.BELOW)
+    none = np.zeros(0, np.int64)
+    match = FrameMatch(fid, float(score_min), "", none, np.zeros(0, "<U7"), none, none, rows, status,
+                       np.full(len(rows), -1, np.int64))
+    missing = ["ground truth: none given (no TP / FP / FN)"] + ([missing_points] if missing_points else [])
+    scene = frame_scene(empty, pred, match, pred.meta.dataset, pts, missing=missing, with_gt=False)
+    render_frame(scene, output, extent_m)
+    return {"output": str(output), "protocol": None, "score_min": float(score_min), "predictions": True,
+            "ground_truth": False, "missing": missing,
+            "frames": [{"frame_id": fid, "index": row, "tp": 0, "fp": 0, "fn": 0, "gt": 0, "pred": int(len(rows)),
+                        "shown": int((status == BoxStatus.PRED).sum()), "points": None if pts is None else int(len(pts))}]}
+
+
 def _frame_of(gt: Dataset, pred: Dataset, frame: str | int, gt_name: str) -> str:
     ids = gt.frame_id.tolist()
     text = str(frame)
@@ -539,10 +639,20 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
         raise ValueError("give exactly one of frame= or frames=")
     if points is not None and frames is not None:
         raise ValueError("points= is one frame's file: a contact sheet (frames=) takes dataroot=")
+    if preds is None:  # the one file given may be predictions: drawn alone
+        alone = gt if isinstance(gt, Dataset) and gt.meta.kind == "pred" else None
+        if isinstance(gt, (str, os.PathLike)) and Path(gt).is_file() and dataset.is_fpeval_file(gt):
+            loaded = dataset.load(gt)
+            alone = loaded if loaded.meta.kind == "pred" else None
+        if alone is not None:
+            name = str(gt) if not isinstance(gt, Dataset) else (gt.meta.source or "<predictions>")
+            return _view_predictions(alone, name, output, frame, frames, points, dataroot, score_min, extent_m)
     gt_ds, gt_name = _gt_side(gt)
+    next_to = None
     if points is None and dataroot is None and isinstance(gt, (str, os.PathLike)) and "record_offset" in gt_ds.frames:
         given = Path(gt)
         dataroot = given if given.is_dir() else given.parent  # the segments themselves hold the points
+        next_to = str(gt)
     proto = _protocol_of(gt_ds, preds, protocol)
     opts = proto.resolve_options(options)
     gt_ds = proto.load_gt(gt_ds, opts)
@@ -559,9 +669,11 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
     for m in matches:
         if preds is None:
             m.gt_status = np.where(m.gt_status == BoxStatus.FN, BoxStatus.GT, m.gt_status)
-        pts = (frame_points(gt_ds, index[m.frame_id], points=points, dataroot=dataroot, protocol=proto.name)
-               if m.frame_id in index else None)
-        scenes.append(frame_scene(gt_ds, None if preds is None else pred_ds, m, proto.name, pts))
+        pts, missing = None, None
+        if m.frame_id in index:
+            pts, missing = _points_or_missing(gt_ds, index[m.frame_id], points, dataroot, next_to, proto.name)
+        scenes.append(frame_scene(gt_ds, None if preds is None else pred_ds, m, proto.name, pts,
+                                  missing=[missing] if missing else []))
     if frames is None:
         render_frame(scenes[0], output, extent_m)
     else:
@@ -570,9 +682,9 @@ def view(gt: Dataset | PathLike, preds: Source | None = None, *, output: PathLik
     for m, sc in zip(matches, scenes, strict=True):
         rows.append({"frame_id": m.frame_id, "index": index.get(m.frame_id, -1), **sc.counts,
                      "gt": int(len(m.gt_rows)), "pred": int(len(m.pred_rows)),
-                     "points": None if sc.points is None else int(len(sc.points))})
+                     "points": None if sc.points is None else int(len(sc.points)), "missing": list(sc.missing)})
     return {"output": str(output), "protocol": proto.name, "score_min": float(score_min),
-            "predictions": preds is not None, "frames": rows}
+            "predictions": preds is not None, "ground_truth": True, "frames": rows}
 
 
 def report(preds: Source, gt: Dataset | PathLike, output: PathLike, *, frames: int = 6,

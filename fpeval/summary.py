@@ -135,40 +135,52 @@ def _info_pickle_summary(p: Path) -> dict[str, Any]:
 def _points_summary(points: np.ndarray, layout: str) -> dict[str, Any]:
     finite = np.isfinite(points).all(axis=1) if points.size else np.zeros(0, dtype=bool)
     good = points[finite].astype(np.float64)
-    columns = ["x", "y", "z", "intensity", "ring" if layout == "nuscenes_bin" else "time"][: points.shape[1]]
+    notes = []
+    fifth = "ring" if layout == "nuscenes_bin" else "time"
+    if layout == "nuscenes_bin" and good.size and not np.array_equal(good[:, 4], np.round(good[:, 4])):
+        fifth = "c4"
+        notes.append("column 5 holds fractions, not the integer ring index of a nuScenes .bin (a time lag?); "
+                     "infer drops it as the official loader does (time lag 0); --point-columns x,y,z,intensity,time "
+                     "reads it as the time lag")
+    columns = ["x", "y", "z", "intensity", fifth][: points.shape[1]]
     columns += [f"c{i}" for i in range(len(columns), points.shape[1])]
-    return {
+    doc = {
         "layout": layout,
         "points": int(len(points)),
         "columns": int(points.shape[1]),
         "non_finite_points": int((~finite).sum()),
         "ranges": {name: _range(good[:, i]) for i, name in enumerate(columns)},
     }
+    if notes:
+        doc["notes"] = notes
+    return doc
 
 
 def _arrays_summary(arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     return {name: {"shape": list(a.shape), "dtype": str(a.dtype)} for name, a in arrays.items()}
 
 
-def summarize_file(path: str | Path) -> dict[str, Any]:
+def summarize_file(path: str | Path, kind: str | None = None) -> dict[str, Any]:
     """What ``path`` is (:func:`detect`) and what it holds, as a JSON-ready dict.
 
     Always ``{"path", "type", "description", ...}``; datasets and the protocol kinds read as
     datasets (e.g. Waymo Objects .bin, .tfrecord segments, v2 folders) add the keys of
     :func:`summarize` (read as fpeval reads them); other protocol kinds add what their protocol's
     ``summarize_file`` says. Raises InputError (one line, naming the file) on anything fpeval
-    cannot read.
+    cannot read. ``kind`` (``"gt"`` / ``"pred"``) settles a file whose content does not (a Waymo
+    Objects .bin with neither scores nor ground-truth fields).
     """
     from fpeval.protocols.sniff import POINT_BIN_BYTES, sniff
 
     p = Path(path)
     found = sniff(p)
-    kind = found.kind
+    role, kind = kind, found.kind
     head: dict[str, Any] = {"path": str(p), "type": kind, "description": found.description}
     if found.protocol is not None:
         from fpeval import protocols
 
-        return head | protocols.get(found.protocol).summarize_file(p, kind)
+        proto = protocols.get(found.protocol)
+        return head | (proto.summarize_file(p, kind) if role is None else proto.summarize_file(p, kind, role=role))
     if kind == "dataset":
         return head | summarize(dataset.load(p))
     if kind == "points":

@@ -17,7 +17,9 @@ from rich.console import Console
 
 from fpeval.jsonio import dumps_strict
 
-stderr = Console(stderr=True, highlight=False)
+#: Markup is off: every text shown is the user's or a library's (paths, messages such as
+#: "pip install 'fpeval[plot]'"), never rich markup; styles are given as ``style=`` / Text.
+stderr = Console(stderr=True, highlight=False, markup=False)
 
 
 class Output:
@@ -33,13 +35,13 @@ class Output:
             stderr.print(renderable)
 
     def info(self, text: str, verbatim: bool = False) -> None:
-        """A message on stderr (not with --quiet); ``verbatim``: no markup, never re-wrapped
-        (command lines to copy)."""
+        """A message on stderr (not with --quiet), printed as given (never read as markup);
+        ``verbatim``: never re-wrapped (command lines to copy)."""
         if not self.quiet:
             if verbatim:
                 stderr.print(text, markup=False, soft_wrap=True)
             else:
-                stderr.print(text)
+                stderr.print(text, markup=False)
 
     def summary(self, title: str, doc: dict[str, Any]) -> None:
         """A flat result: JSON on stdout with --json, else a two-column table on stderr."""
@@ -82,7 +84,7 @@ class Output:
         )
 
         bar = Progress(
-            TextColumn("[bold]{task.description}"),
+            TextColumn("{task.description}", style="bold", markup=False),
             BarColumn(),
             TextColumn("{task.completed}/{task.total} " + unit),
             TextColumn("{task.fields[rate]}"),
@@ -139,7 +141,48 @@ def render_report(out: Output, tables: list[Any], notes: list[str]) -> None:
             table.add_row(*row)
         out.table(table)
     for note in notes:
-        out.info(note.replace("warning:", "[yellow]warning:[/]", 1) if note.startswith("warning:") else note)
+        if note.startswith("warning:"):
+            from rich.text import Text
+
+            if not out.quiet:
+                stderr.print(Text.assemble(("warning:", "yellow"), note[len("warning:"):]))
+        else:
+            out.info(note)
+
+
+def fitted_tables(title: str, columns: list[str], rows: list[list[str]], left: set[str] | frozenset[str] = frozenset(),
+                  keys: int = 1, width: int | None = None) -> list[Any]:
+    """Tables that fit ``width`` (default: the terminal's) without cutting a cell: the whole
+    table when it fits, else its columns split over several tables, each led by the first
+    ``keys`` columns (the row's name). Cells are never ellipsised; a cell wider than the
+    terminal folds onto the next line."""
+    from rich.table import Table
+
+    width = width or stderr.width
+
+    def build(cols: list[int], part: str) -> Any:
+        table = Table(title=title + part)
+        for i in cols:
+            table.add_column(columns[i], justify="left" if columns[i] in left else "right", overflow="fold")
+        for row in rows:
+            table.add_row(*[row[i] for i in cols])
+        return table
+
+    unbounded = stderr.options.update_width(1 << 16)
+
+    def needs(cols: list[int]) -> int:
+        return stderr.measure(build(cols, ""), options=unbounded).maximum
+
+    every = list(range(len(columns)))
+    if needs(every) <= width:
+        return [build(every, "")]
+    head, rest = every[:keys], every[keys:]
+    groups: list[list[int]] = [[]]
+    for i in rest:
+        if groups[-1] and needs(head + groups[-1] + [i]) > width:
+            groups.append([])
+        groups[-1].append(i)
+    return [build(head + g, f" ({k + 1}/{len(groups)})") for k, g in enumerate(groups)]
 
 
 def require_output(output: Path | None, alias: Path | None) -> Path:

@@ -25,7 +25,7 @@ class _Bar:
             return
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-        self.bar = Progress(TextColumn("[bold]infer"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
+        self.bar = Progress(TextColumn("infer", style="bold", markup=False), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
                             TextColumn("{task.fields[rate]}"), TextColumn("ETA"), TimeRemainingColumn(),
                             TextColumn("workers {task.fields[workers]}  retries {task.fields[retries]}"),
                             console=stderr, transient=True)
@@ -80,6 +80,8 @@ def run_chunked(out: Output, output: Path, workdir: Path | None, options: dict[s
     s = run.summary
     if s.dropped_points:
         stderr.print(f"fpeval: warning: dropped {s.dropped_points} non-finite points (NaN / inf) in {s.frames_with_dropped} frame(s)")
+    for line in s.warnings:
+        stderr.print(f"fpeval: warning: {line}", soft_wrap=True)
     fds.save(run.preds, output)
     if not given:
         WorkDir(work, {}, 0).remove()

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import sys
 from enum import Enum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import typer
@@ -29,6 +31,7 @@ def infer(
     points: list[Path] | None = typer.Option(None, "--points", help="Point file (.bin nuScenes float32 x 5, .npy N x C, or a Det3D Waymo lidar/seq_i_frame_j.pkl) or folder of them; one frame each. Repeatable."),
     dataset_path: Path | None = typer.Option(None, "--dataset", help="Converted ground truth .npz, or a Det3D / mmdetection3d nuScenes info pickle: run its frames as the official loader does."),
     dataroot: Path | None = typer.Option(None, "--dataroot", help="Folder the dataset's lidar_path / sweep_path are relative to (Waymo from .tfrecord: the segments folder; points are decoded from it)."),
+    point_columns: str | None = typer.Option(None, "--point-columns", metavar="SPEC", help="--points: what each column of the files is, e.g. x,y,z,intensity,time (a .bin whose 5th column is the time lag) or x,y,z,tanh(intensity),elongation,nlz (OpenPCDet's Waymo .npy); names x y z intensity elongation time ring nlz _ (ignored), tanh(NAME). Default: the official loaders' rules."),
     nsweeps: int = typer.Option(10, "--nsweeps", min=1, help="nuScenes: key frame + previous sweeps per input (official: 10)."),
     limit: int | None = typer.Option(None, "--limit", min=0, help="Only the first N frames."),
     shard: str | None = typer.Option(None, "--shard", metavar="K/N", help="K/N: run the K-th of N contiguous blocks of frames (1-based), merge with 'fpeval merge'."),
@@ -76,6 +79,15 @@ def infer(
         raise typer.BadParameter("give exactly one of --points FILE... or --dataset GT.npz --dataroot DIR", param_hint="'--points' / '--dataset'")
     if dataset_path is not None and dataroot is None:
         raise typer.BadParameter("--dataset needs --dataroot (the folder its lidar paths are relative to)", param_hint="'--dataroot'")
+    if point_columns is not None:
+        from fpeval.model.point_columns import parse_point_columns
+
+        if points is None:
+            raise typer.BadParameter("describes --points files; a --dataset split is read as its loader does", param_hint="'--point-columns'")
+        try:
+            point_columns = str(parse_point_columns(point_columns))
+        except InputError as exc:
+            raise typer.BadParameter(exc.problem, param_hint="'--point-columns'") from None
     try:
         shard_kn = parse_shard(shard) if shard is not None else None
     except InputError as exc:
@@ -97,7 +109,7 @@ def infer(
     source = f"fpeval infer --backend {net.name} --weights {weights.name} (model {net.cfg.name})"
     run_options = dict(weights=weights, points=list(points) if points is not None else None, dataset_gt=dataset_path,
                        dataroot=dataroot, config=config, backend=net.name, conv_algo=conv_algo, nsweeps=nsweeps, limit=limit,
-                       shard=shard_kn, source=source, model=net)
+                       shard=shard_kn, source=source, model=net, point_columns=point_columns)
     if chunked:
         from fpeval.cli.engine_progress import run_chunked
 
@@ -112,11 +124,27 @@ def infer(
         gt = load_split(dataset_path)  # an fpeval .npz or an info pickle (Det3D / mmdetection3d infos)
         total = len(select_frames(gt.num_frames, limit, shard_kn))
         run_options.update(dataset_gt=gt, dataset_name=str(dataset_path))
-    with out.progress("infer", total) as advance:
-        run = api.infer_run(**run_options, on_frame=advance, dump_raw=dump_raw is not None)
+    done = [0]
+
+    def counted(advance: Any) -> Any:
+        def step(n: int = 1) -> None:
+            done[0] += n
+            advance(n)
+
+        return step
+
+    try:
+        with out.progress("infer", total) as advance:
+            run = api.infer_run(**run_options, on_frame=counted(advance), dump_raw=dump_raw is not None)
+    except KeyboardInterrupt:
+        sys.stderr.write(interrupted_plain(done[0], total, output) + "\n")
+        sys.stderr.flush()
+        raise SystemExit(130) from None
     preds, stats = run.preds, run.stats
     if stats.dropped_points:
         stderr.print(f"fpeval: warning: dropped {stats.dropped_points} non-finite points (NaN / inf) in {stats.frames_with_dropped} frame(s)")
+    for line in stats.warnings():
+        stderr.print(f"fpeval: warning: {line}", soft_wrap=True)
     fds.save(preds, output)
     if dump_raw is not None and run.raw:
         raw = dict(run.raw)
@@ -129,7 +157,7 @@ def infer(
     if json_out:
         out.json({"output": str(output), "frames": stats.frames, "boxes": stats.boxes, "seconds": stats.seconds,
                   "frames_per_second": rate, "times": dict(stats.times), "dropped_points": stats.dropped_points,
-                  "frames_with_dropped": stats.frames_with_dropped,
+                  "frames_with_dropped": stats.frames_with_dropped, "warnings": stats.warnings(),
                   "dump_raw": str(dump_raw) if dump_raw is not None and run.raw else None})
 
 
@@ -154,6 +182,12 @@ def merge(
     if json_out:
         out.json({"output": str(output), "parts": [str(p) for p in parts], "frames": merged.num_frames,
                   "boxes": merged.num_boxes})
+
+
+def interrupted_plain(done: int, total: int, output: Path) -> str:
+    """The one line after Ctrl-C on a run in one process: what was lost and how not to lose it."""
+    return (f"fpeval: interrupted after {done} of {total} frames: nothing written to {output} (a run without --workdir "
+            "keeps no partial results); to keep finished frames, run with --workdir DIR, and add --resume to go on after a stop")
 
 
 def _split_kernel_groups(path: Path | None) -> list[str]:

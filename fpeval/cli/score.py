@@ -15,7 +15,7 @@ from typing import Any
 import typer
 
 from fpeval import protocols
-from fpeval.cli.app import app
+from fpeval.cli.app import OUTPUT_FILES, app
 from fpeval.cli.common import Output, render_report
 from fpeval.protocols import OptionSpec
 
@@ -148,6 +148,7 @@ def register() -> None:
     """(Re)build ``score``'s flags from every registered protocol and register the verb."""
     global _DECLARED
     _DECLARED = _declared()
+    OUTPUT_FILES.update(name for name, (spec, _) in _DECLARED.items() if spec.output)  # --pr-out, --details-out...
     score.__signature__ = inspect.Signature(_parameters(_DECLARED))  # type: ignore[attr-defined]
     score.__annotations__ = {p.name: p.annotation for p in score.__signature__.parameters.values()}  # type: ignore[attr-defined]
     score.__doc__ = HELP

@@ -71,9 +71,11 @@ def run_inference(
     dump_raw: bool = False,
     clouds: Callable[[Dataset, Path, Any, int], Any] | None = None,
     dataset_name: str | None = None,
+    point_columns: str | None = None,
 ) -> InferRun:
     """See :func:`fpeval.api.infer_run` (``clouds``: the split's input factory, from its protocol;
-    ``dataset_name``: the split in messages, default its path or ``meta.source``)."""
+    ``dataset_name``: the split in messages, default its path or ``meta.source``; ``point_columns``:
+    what each column of the ``points`` files is, :mod:`fpeval.model.point_columns`)."""
     from fpeval.model.infer import infer_dataset, infer_point_files, point_frame_ids, select_frames
     from fpeval.model.inputs import list_point_files
 
@@ -81,6 +83,12 @@ def run_inference(
         raise ValueError("give exactly one of points= or dataset_gt=")
     if dataset_gt is not None and dataroot is None:
         raise ValueError("dataset_gt= needs dataroot= (the folder its lidar paths are relative to)")
+    if point_columns is not None:
+        if points is None:
+            raise ValueError("point_columns= describes the points= files; a split's frames are read as its loader does")
+        from fpeval.model.point_columns import parse_point_columns
+
+        point_columns = str(parse_point_columns(point_columns))  # a bad spec fails before the model loads
     chunked = not (isinstance(engine, str) and engine == "local" and workdir is None and not resume)
     if chunked and dump_raw:
         raise ValueError("dump_raw= runs in one process: engine='local' without workdir= / resume=")
@@ -97,7 +105,7 @@ def run_inference(
         gt_name = dataset_name or (gt.meta.source if isinstance(dataset_gt, Dataset) else str(dataset_gt))
     if not chunked:
         if points is not None:
-            preds, results, stats = infer_point_files(net, files, on_frame, dump_raw, source)
+            preds, results, stats = infer_point_files(net, files, on_frame, dump_raw, source, point_columns=point_columns)
         else:
             inputs = clouds(gt, Path(dataroot), net.cfg, nsweeps) if clouds is not None else None
             preds, results, stats = infer_dataset(net, gt, Path(dataroot), rows, nsweeps, on_frame, dump_raw, source, gt_name,
@@ -115,7 +123,7 @@ def run_inference(
                                 "backend": backend, "config": config, "source": source,
                                 "backend_options": () if conv_algo is None else (("conv_algo", conv_algo),)}
     if points is not None:
-        job = InferJob(mode="points", **job_args)
+        job = InferJob(mode="points", point_columns=point_columns, **job_args)
         frame_ids, run_files, run_rows = point_frame_ids(files), [str(Path(f).resolve()) for f in files], None
     else:
         if isinstance(dataset_gt, Dataset):

@@ -26,7 +26,7 @@ S = BoxStatus
 GT_COLOURS = {S.TP.value: "#1a9641", S.FN.value: "#d7191c", S.IGNORED.value: "#8c8c8c", S.GT.value: "#1a9641"}
 GT_FILL_ALPHA = 0.25
 PRED_FILL_ALPHA = 0.18
-PRED_STYLES = {S.TP.value: "-", S.FP.value: "--", S.IGNORED.value: ":"}
+PRED_STYLES = {S.TP.value: "-", S.FP.value: "--", S.IGNORED.value: ":", S.PRED.value: "-"}  # pred: no GT to match
 SCORE_CMAP = "Blues"
 TRAIL_COLOUR = "#6a3d9a"  # track ids and their trails
 SCORE_CMAP_RANGE = (0.4, 1.0)  # the pale end of Blues vanishes on white
@@ -58,6 +58,8 @@ class FrameScene:
     levels: tuple[str, ...] = ()
     pred_track: np.ndarray | None = None
     pred_trails: list[np.ndarray] | None = None
+    with_gt: bool = True
+    missing: tuple[str, ...] = ()  # what the picture lacks, said in its caption
 
     @property
     def counts(self) -> dict[str, int]:
@@ -115,8 +117,11 @@ def _trails(gt: Dataset, pred: Dataset, match: FrameMatch, to_box: np.ndarray) -
 
 
 def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: str,
-                points: np.ndarray | None = None) -> FrameScene:
-    """The scene of ``match``'s frame. ``points``: (N, >=3) in the ego frame, or None."""
+                points: np.ndarray | None = None, missing: tuple[str, ...] | list[str] = (),
+                with_gt: bool = True) -> FrameScene:
+    """The scene of ``match``'s frame. ``points``: (N, >=3) in the ego frame, or None;
+    ``missing``: what is not drawn and why (the caption says it); ``with_gt``: False for
+    predictions drawn alone (no matching)."""
     index = gt.frame_index()
     if match.frame_id in index:
         to_box = ego_to_box_frame(gt, index[match.frame_id])
@@ -141,7 +146,7 @@ def frame_scene(gt: Dataset, pred: Dataset | None, match: FrameMatch, protocol: 
                       gt_level=match.gt_level, gt_names=names, pred_boxes=pred_boxes, pred_score=pred_score,
                       pred_status=match.pred_status, points=pts, with_predictions=pred is not None,
                       levels=tuple(match.levels), pred_track=None if tracks is None else tracks[0],
-                      pred_trails=None if tracks is None else tracks[1])
+                      pred_trails=None if tracks is None else tracks[1], with_gt=with_gt, missing=tuple(missing))
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -260,7 +265,10 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
     leveled = [s for s in scenes if len(s.levels) > 1 and (s.gt_level >= 2).any()]
     if leveled:
         handles.append(Line2D([], [], color="#555555", ls="--", lw=1.5, label=f"GT {leveled[0].levels[1]} (dashed)"))
-    if any(s.with_predictions for s in scenes):
+    if any(s.with_predictions and not s.with_gt for s in scenes):
+        blue = score_colour(np.array([0.8]))[0]
+        handles.append(Line2D([], [], color=blue, ls="-", lw=1.5, label="prediction (no GT to match)"))
+    if any(s.with_predictions and s.with_gt for s in scenes):
         blue = score_colour(np.array([0.8]))[0]
         handles.append(Line2D([], [], color=blue, ls="-", lw=1.5, label="prediction TP"))
         handles.append(Line2D([], [], color=blue, ls="--", lw=1.5, label="prediction FP"))
@@ -272,7 +280,10 @@ def _legend_handles(scenes: list[FrameScene]) -> list[Any]:
 def _summary_lines(scene: FrameScene) -> list[str]:
     c = scene.counts
     lines = [f"frame {scene.frame_id}"]
-    if scene.with_predictions:
+    if scene.with_predictions and not scene.with_gt:
+        shown = int((scene.pred_status != S.BELOW).sum())
+        lines += [f"score >= {scene.cutoff:g}: {shown} predictions", f"({len(scene.pred_status) - shown} below hidden)"]
+    elif scene.with_predictions:
         hidden = int((scene.pred_status == S.BELOW).sum())
         lines += [f"score >= {scene.cutoff:g} ({hidden} below hidden)", f"TP {c['tp']}   FP {c['fp']}   FN {c['fn']}"]
         if scene.levels:
@@ -282,7 +293,7 @@ def _summary_lines(scene: FrameScene) -> list[str]:
         lines.append(f"{len(scene.gt_boxes)} GT boxes (no predictions)")
     n_pts = 0 if scene.points is None else len(scene.points)
     lines.append(f"{n_pts} points shown" if scene.points is not None else "no points given")
-    return lines
+    return lines + [f"missing: {m}" for m in scene.missing]
 
 
 def _wrap(text: str, width: int) -> str:
@@ -306,12 +317,13 @@ def render_frame(scene: FrameScene, path: str | Path, extent: float | None = Non
     side = fig.add_axes((0.75, 0.30, 0.24, 0.63))
     side.axis("off")
     lines = _summary_lines(scene)
-    lines = [_wrap(lines[0], 30)] + lines[1:]
+    lines = [_wrap(line, 30) for line in lines]
     side.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=9.5, family="monospace",
               transform=side.transAxes)
-    side.legend(handles=_legend_handles([scene]), loc="upper left", bbox_to_anchor=(0.0, 0.6), fontsize=9,
-                frameon=False)
-    if scene.with_predictions:
+    n_lines = sum(line.count("\n") + 1 for line in lines)  # a longer caption pushes the legend down
+    side.legend(handles=_legend_handles([scene]), loc="upper left", bbox_to_anchor=(0.0, min(0.6, 0.97 - 0.03 * n_lines)),
+                fontsize=9, frameon=False)
+    if scene.with_predictions and scene.with_gt:
         side.text(0.0, 0.0, _wrap("matching: " + scene.rule, 40), va="bottom", ha="left", fontsize=8, color="#444444",
                   transform=side.transAxes)
         cax = fig.add_axes((0.76, 0.2, 0.2, 0.022))

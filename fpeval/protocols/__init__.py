@@ -151,6 +151,17 @@ def _dataset_name(source: Source) -> str | None:
         return dataset.load(path).meta.dataset  # raises the precise FormatError
 
 
+#: What to do with a file of no dataset (``meta.dataset`` 'custom': ``fpeval infer --points``
+#: output, boxes in each point file's own frame, frames named after the files).
+CUSTOM_HINT = {
+    "pred": ("dataset 'custom' (fpeval infer --points: boxes in each point file's own frame, frames named after the "
+             "files) is matched to no ground truth; to score, predict on the GT's own frames: fpeval infer --weights W "
+             "--dataset GT.npz --dataroot DIR -o preds.npz (docs/model_inference.md)"),
+    "gt": ("dataset 'custom' has no metric: a ground truth is scored by its dataset's protocol; convert it with "
+           "fpeval convert waymo / nuscenes (docs/format.md)"),
+}
+
+
 def dataset_name_of(path: str | Path) -> str | None:
     """``meta.dataset`` of an fpeval .npz (only its meta is read); None for other files."""
     return _dataset_name(Path(path))
@@ -182,6 +193,8 @@ def _for_source(source: Source, role: str) -> ScoringProtocol | None:
             # the dataset's first protocol, unless a task protocol of the same dataset claims the data
             meta = _meta_of(source)
             return next((p for p in owners[1:] if p.claims_meta(meta, role)), owners[0])
+        if ds_name == dataset.CUSTOM_DATASET:
+            raise InputError(_label(source, role), CUSTOM_HINT[role], field="meta.dataset")
         raise InputError(_label(source, role), f"no scoring protocol for dataset '{ds_name}' (known: {', '.join(names())})",
                          field="meta.dataset")
     if isinstance(source, (str, Path)):
@@ -205,6 +218,40 @@ def _label(source: Source, role: str) -> str:
     if isinstance(source, (str, Path)):
         return str(source)
     return "<predictions>" if role == "pred" else "<ground truth>"
+
+
+def _file_kind(source: Source) -> str | None:
+    """``meta.kind`` of an fpeval .npz path (its meta alone read); None for anything else."""
+    if not isinstance(source, (str, Path)) or not Path(source).is_file() or not dataset.is_fpeval_file(source):
+        return None
+    try:
+        with np.load(source, allow_pickle=False) as npz:
+            return dataset.Meta.from_json(str(npz["meta"]), str(source)).kind
+    except Exception:
+        return None  # the real load names the problem
+
+
+def _pred_only_format(source: Source) -> bool:
+    """A file only predictions come in (a results JSON, a framework pickle), as the sniffer says."""
+    if not isinstance(source, (str, Path)) or not Path(source).is_file() or dataset.is_fpeval_file(source):
+        return False
+    from fpeval.protocols.sniff import sniff
+
+    try:
+        found = sniff(Path(source))
+    except InputError:
+        return False  # the real read names the problem
+    return found.kind == "prediction_pickle" or (found.protocol is not None and tuple(found.roles) == ("pred",))
+
+
+def _check_order(preds: Source, gt: Source) -> None:
+    """The two paths given the wrong way round: say so, with the command in the right order."""
+    if not isinstance(preds, (str, Path)) or not isinstance(gt, (str, Path)):
+        return
+    gt_is_pred = _file_kind(gt) == "pred" or _pred_only_format(gt)
+    if gt_is_pred and _file_kind(preds) == "gt":
+        raise InputError(None, f"the two files look swapped: {gt} holds predictions and {preds} ground truth; "
+                               f"predictions come first: fpeval score {gt} {preds}")
 
 
 def for_ground_truth(gt: Source) -> ScoringProtocol:
@@ -247,6 +294,7 @@ def detect(preds: Source, gt: Source, protocol: str | None = None, task: str | N
 
 
 def _detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
+    _check_order(preds, gt)
     gt_proto = _for_source(gt, "gt")
     pred_proto = _for_source(preds, "pred")
     if protocol is not None:
@@ -281,8 +329,25 @@ def _detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringPr
 
 
 def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
-          task: str | None = None, **options: Any) -> ScoreResult:
-    """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`."""
+          task: str | None = None, sources: tuple[str, str] | None = None, **options: Any) -> ScoreResult:
+    """Load both sides, evaluate, write the output options' files; see :func:`fpeval.score`.
+
+    ``sources``: what to call the two sides in messages when they are given in memory (e.g.
+    the files a caller loaded them from) instead of ``<predictions>`` / ``<ground truth>``.
+    """
+    if sources is None:
+        return _score(preds, gt, protocol, progress, task, **options)
+    placeholder = {"<predictions>": sources[0], "<ground truth>": sources[1]}
+    try:
+        return _score(preds, gt, protocol, progress, task, **options)
+    except InputError as exc:
+        if exc.path not in placeholder:
+            raise
+        raise type(exc)(placeholder[exc.path], exc.problem, field=exc.field, row=exc.row) from None
+
+
+def _score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
+           task: str | None = None, **options: Any) -> ScoreResult:
     proto = detect(preds, gt, protocol, task)
     try:
         opts = proto.resolve_options(options)

@@ -71,6 +71,7 @@ class BoxStatus(str, Enum):
     IGNORED = "ignored"  # not evaluated (the metric's filters, a no-label zone)
     BELOW = "below"      # a prediction under the score cutoff
     GT = "gt"            # a GT box drawn without predictions
+    PRED = "pred"        # a prediction drawn without a ground truth (nothing to match)
 
     def __str__(self) -> str:
         return self.value
@@ -351,12 +352,13 @@ class ScoringProtocol:
         ``progress(n)`` as units are read. Bad input: :class:`~fpeval.errors.InputError`."""
         raise NotImplementedError(f"the {self.name} protocol reads no '{kind}' files")
 
-    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+    def summarize_file(self, path: Path, kind: str, role: str | None = None) -> dict[str, Any]:
         """``fpeval inspect``'s keys for one of its files (after ``path``, ``type``,
-        ``description``): by default the file read and summarised as a Dataset."""
+        ``description``): by default the file read and summarised as a Dataset (``role``:
+        ``"gt"`` / ``"pred"``, for a file whose content does not say, ``inspect --kind``)."""
         from fpeval.summary import summarize
 
-        return summarize(self.read([path], kind))
+        return summarize(self.read([path], kind, role=role))
 
     def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, name: str | None = None,
                **options: Any) -> list[Path]:
@@ -605,6 +607,21 @@ def read_framework_pickle(path: str | Path, gt: Dataset) -> Dataset:
     from fpeval.converters.prediction_pickles import read
 
     return read(path, gt)
+
+
+def unreported_classes_note(pred: Dataset, reported: tuple[str, ...] | list[str]) -> str | None:
+    """A warning when predictions land on classes the metric does not report (e.g. a Waymo
+    model's class 2, CYCLIST, read as the GT's SIGN): those boxes count for nothing."""
+    names = pred.meta.class_names
+    counts = np.bincount(np.asarray(pred.label, dtype=np.int64), minlength=len(names)) if pred.num_boxes else []
+    off = {names[c]: int(n) for c, n in enumerate(counts) if n and names[c] not in reported}
+    if not off:
+        return None
+    k = sum(off.values())
+    lead = f"all {k}" if k == pred.num_boxes else f"{k} of {pred.num_boxes}"
+    return (f"warning: {lead} predictions are of classes the metric does not report "
+            f"({', '.join(f'{c}: {n}' for c, n in off.items())}; it reports {', '.join(reported)}); class numbers index "
+            f"the list {', '.join(names)}: for a model with other classes give names, or classes= its class list")
 
 
 def per_frame_counts(gt: Dataset, pred: Dataset) -> dict[str, np.ndarray]:

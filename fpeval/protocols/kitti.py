@@ -143,7 +143,7 @@ class KittiProtocol(ScoringProtocol):
             raise InputError(str(paths[1]), "one KITTI folder at a time")
         return self._read_path(Path(paths[0]), "gt" if kind == "kitti_training" else "pred", gt, split=split)
 
-    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+    def summarize_file(self, path: Path, kind: str, role: str | None = None) -> dict[str, Any]:
         """``inspect`` of a result folder (read without the GT): files, detections per type,
         score range; a ``training/`` folder is read and summarised as a Dataset."""
         if kind != "kitti_results":

@@ -28,6 +28,7 @@ from fpeval.protocols.base import (
     frame_match_of,
     per_frame_counts,
     read_framework_pickle,
+    unreported_classes_note,
 )
 from fpeval.protocols.frame_filter import (
     FRAMES_CHOICES,
@@ -58,8 +59,9 @@ def _range(values: np.ndarray) -> list[float] | None:
     return [float(values.min()), float(values.max())] if values.size else None
 
 
-def _results_summary(path: Path) -> dict[str, Any]:
-    """``inspect``'s keys of a results JSON: samples, boxes per class, score range."""
+def _results_summary(path: Path, task: str = "detection") -> dict[str, Any]:
+    """``inspect``'s keys of a results JSON (``task``: detection / tracking names and scores):
+    samples, boxes per class, score range."""
     import json
 
     try:
@@ -77,9 +79,9 @@ def _results_summary(path: Path) -> dict[str, Any]:
         for i, box in enumerate(sample):
             if not isinstance(box, dict):
                 raise InputError(str(path), "a box must be a JSON object", field=f"results[{token}]", row=f"box {i}")
-            name = str(box.get("detection_name"))
+            name = str(box.get(f"{task}_name"))
             classes[name] = classes.get(name, 0) + 1
-            score = box.get("detection_score")
+            score = box.get(f"{task}_score")
             if isinstance(score, (int, float)):
                 scores.append(float(score))
         boxes += len(sample)
@@ -144,8 +146,8 @@ class NuScenesProtocol(ScoringProtocol):
     )
 
     read_options = (
-        OptionSpec("version", str, "v1.0-trainval", "Dataroot: the tables' version folder."),
-        OptionSpec("split", str, "val", "Dataroot: the split whose samples are read."),
+        OptionSpec("version", str, None, "Dataroot: the tables' version folder (default: the one it holds, else v1.0-trainval)."),
+        OptionSpec("split", str, None, "Dataroot: the split whose samples are read (default: the version's evaluation split)."),
         OptionSpec("allow_missing_samples", bool, False, "Results JSON: read only the samples present."),
     )
     file_kinds = (
@@ -204,7 +206,7 @@ class NuScenesProtocol(ScoringProtocol):
         return None
 
     def read(self, paths, kind, *, role=None, gt=None, gt_path=None, progress=None, warnings=None,
-             version: str = "v1.0-trainval", split: str = "val", allow_missing_samples: bool = False,
+             version: str | None = None, split: str | None = None, allow_missing_samples: bool = False,
              **options: Any) -> Dataset:
         """A results JSON (against ``gt``) or a dataroot's ``version`` tables and ``split``."""
         if len(paths) != 1:
@@ -220,14 +222,15 @@ class NuScenesProtocol(ScoringProtocol):
             raise InputError(str(path), "a nuScenes dataroot holds ground truth only (got kind pred)")
         from fpeval.converters import nuscenes_tables
 
+        version, split = nuscenes_tables.default_version_split(path, version, split)
         return nuscenes_tables.convert_tables(path, version, split, progress=progress)
 
-    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+    def summarize_file(self, path: Path, kind: str, role: str | None = None) -> dict[str, Any]:
         if kind == "nuscenes_dataroot":
             return {"versions": {v: {"tables": sorted(t.stem for t in (path / v).glob("*.json")),
                                      "table_bytes": sum(t.stat().st_size for t in (path / v).glob("*.json"))}
                                  for v in _versions(path)}}
-        return _results_summary(path)
+        return _results_summary(path, "detection")
 
     def export(self, ds: Dataset, output: Path, *, gt: Dataset | None = None, name: str | None = None,
                **options: Any) -> list[Path]:
@@ -258,7 +261,11 @@ class NuScenesProtocol(ScoringProtocol):
         return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
-        if isinstance(source, (str, Path)):
+        if isinstance(source, (str, Path)) and Path(source).is_dir():
+            from fpeval.converters.nuscenes_tables import convert_tables, default_version_split
+
+            gt, name = convert_tables(source, *default_version_split(source)), str(source)
+        elif isinstance(source, (str, Path)):
             from fpeval.converters.framework_infos import load_split
 
             gt, name = load_split(source), str(source)  # an fpeval .npz or an info pickle
@@ -270,6 +277,10 @@ class NuScenesProtocol(ScoringProtocol):
 
     def load_pred(self, source: Source, gt: Dataset, options: Mapping[str, Any]) -> Dataset:
         if not isinstance(source, (str, Path)):
+            if isinstance(source, Mapping) and "meta" not in source and "velocity" not in source:
+                from fpeval.converters.nuscenes_results import MISSING_VELOCITY
+
+                raise InputError("<predictions>", MISSING_VELOCITY, field="velocity")
             return dataset_from_source(source, gt, "<predictions>")[0]
         from fpeval.protocols.sniff import PICKLE_KINDS, sniff
 
@@ -281,9 +292,7 @@ class NuScenesProtocol(ScoringProtocol):
             return read_results(path, gt, options["allow_missing_samples"])
         if kind in PICKLE_KINDS:  # a framework pickle (for another pickle the reader says why not)
             return read_framework_pickle(path, gt)
-        # The metric uses the stored yaw (the devkit's quaternion_yaw, written by the converter):
-        # the quaternions are not needed, so their decompression is skipped.
-        return dataset.load(path, skip_optional=("rotation",))
+        return dataset.load(path)  # every array validated, the quaternions the metric does not use included
 
     def evaluate(self, pred: Dataset, gt: Dataset, options: Mapping[str, Any],
                  sources: tuple[str, str], progress: Progress | None = None) -> ScoreResult:
@@ -305,6 +314,9 @@ class NuScenesProtocol(ScoringProtocol):
                           "confidence": np.asarray(md.confidence)}
             for (c, th), md in result.metric_data.items()
         }
+        unreported = unreported_classes_note(pred, tuple(cfg.class_names))
+        if unreported:
+            notes.append(unreported)
         outside = _scores_outside_unit(pred)
         if outside:
             notes.append(outside)

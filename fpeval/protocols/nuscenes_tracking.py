@@ -103,7 +103,7 @@ class NuScenesTrackingProtocol(ScoringProtocol):
             raise InputError(str(paths[0]), "a nuScenes tracking results JSON is read against its ground truth: pass gt=")
         return read_tracking_results(Path(paths[0]), gt)
 
-    def summarize_file(self, path: Path, kind: str) -> dict[str, Any]:
+    def summarize_file(self, path: Path, kind: str, role: str | None = None) -> dict[str, Any]:
         import json
 
         doc = json.loads(Path(path).read_text())

@@ -24,6 +24,7 @@ from fpeval.protocols.base import (
     advance_of,
     frame_match_of,
     per_frame_counts,
+    unreported_classes_note,
 )
 from fpeval.protocols.base import BoxStatus as S
 from fpeval.protocols.frame_filter import (
@@ -242,6 +243,9 @@ class WaymoProtocol(ScoringProtocol):
         c = doc["counts"]
         notes.append(f"{c['frames']} frames ({c['frames_only_in_predictions']} only in predictions), "
                      f"{c['gt_boxes']} GT boxes ({c['gt_dropped_zero_points']} 0-point GT dropped), {c['predictions']} predictions")
+        note = unreported_classes_note(pred, tuple(cfg.reported_types))
+        if note:
+            notes.append(note)
         return ScoreResult("waymo", doc, pr, per_frame, dict(options), raw=result, notes=notes)
 
     def write_outputs(self, result: ScoreResult, options: Mapping[str, Any]) -> list[Path]:
