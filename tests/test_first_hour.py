@@ -386,11 +386,13 @@ def test_nuscenes_tracking_results_are_named(capsys, tmp_path, nus):
            "results": {str(t): [dict(box, sample_token=str(t))] for t in gt.frame_id}}
     track = tmp_path / "tracking_results.json"
     track.write_text(json.dumps(doc))
-    code, out, err = run(capsys, "score", track, nus["gt"])
+    # the tracking protocol scores it (its own metric); forced onto the detection metric, the file is named
+    code, out, err = run(capsys, "score", track, nus["gt"], "--json")
+    assert code == 0, err
+    assert "amota" in json.loads(out)
+    code, out, err = run(capsys, "score", track, nus["gt"], "--protocol", "nuscenes")
     assert (code, out) == (1, "")
-    assert err == (f"fpeval: error: {track}: results[{token}] row box 0: a nuScenes tracking results file (boxes with "
-                   "tracking_id / tracking_name / tracking_score), not detection results (detection_name / "
-                   "detection_score); the detection metric does not read it\n")
+    assert err.startswith(f"fpeval: error: {track}: ") and "tracking_id" in err and len(err.splitlines()) == 1, err
     code, out, _ = run(capsys, "inspect", track, "--json")
     info = json.loads(out)
     assert code == 0 and info["type"] == "nuscenes_tracking_results"
