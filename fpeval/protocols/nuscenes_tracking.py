@@ -106,11 +106,14 @@ class NuScenesTrackingProtocol(ScoringProtocol):
     def summarize_file(self, path: Path, kind: str, role: str | None = None) -> dict[str, Any]:
         import json
 
+        from fpeval.protocols.nuscenes import _results_summary
+
         doc = json.loads(Path(path).read_text())
         results = doc.get("results", {}) if isinstance(doc, dict) else {}
         boxes = [b for v in results.values() if isinstance(v, list) for b in v]
         ids = {(b.get("sample_token"), b.get("tracking_id")) for b in boxes if isinstance(b, dict)}
-        return {"samples": len(results), "boxes": len(boxes), "tracking_ids": len({t for _, t in ids})}
+        # the detection file's keys (samples, boxes, classes, score_range: tracking names and scores) + the ids
+        return _results_summary(Path(path), "tracking") | {"tracking_ids": len({t for _, t in ids})}
 
     def claims_meta(self, meta: Meta | None, role: str) -> bool:
         return role == "pred" and meta is not None and meta.dataset in self.dataset_names() and is_tracking_meta(meta)
