@@ -142,8 +142,8 @@ def test_bad_dict_input_is_one_message(waymo_files):
     nan = {"frame_id": gt_ds.frame_id[:1], "boxes": np.full((1, 7), np.nan), "score": np.ones(1), "label": np.zeros(1, int)}
     with pytest.raises(FormatError, match="<predictions>"):
         fpeval.score(nan, gt_ds)
-    with pytest.raises(InputError, match="unknown protocol 'kitti'"):
-        fpeval.score(pred, gt, protocol="kitti")
+    with pytest.raises(InputError, match="unknown protocol 'argoverse2'"):
+        fpeval.score(pred, gt, protocol="argoverse2")
     with pytest.raises(InputError, match="holds waymo data, not nuscenes"):
         fpeval.score(pred, gt, protocol="nuscenes")
 
