@@ -130,7 +130,7 @@ def _keep_layout(help_text: str) -> str:
 #: Parameters that name a file (or folder) a verb writes: checked while the command line is
 #: parsed, before any work, so a read-only folder fails at once naming the user's path.
 OUTPUT_FILES = {"output", "out_alias", "dump_raw"}
-OUTPUT_FOLDERS = {"plots", "workdir", "points_dir"}
+OUTPUT_FOLDERS = {"plots", "workdir", "points_dir", "output_dir"}  # output_dir: a verb writing a folder of files
 
 
 def _output_check(param: Any, folder: bool) -> None:

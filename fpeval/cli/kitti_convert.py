@@ -60,7 +60,7 @@ def convert_kitti_results(
 @export_app.command("kitti")
 def export_kitti(
     preds: Path = typer.Argument(..., help="KITTI predictions .npz (camera columns, or LiDAR boxes with --gt)."),
-    output: Path = typer.Option(..., "--output", "-o", help="Folder to write <frame>.txt files into (new or empty)."),
+    output_dir: Path = typer.Option(..., "--output", "-o", help="Folder to write <frame>.txt files into (new or empty)."),
     gt: Path | None = typer.Option(None, "--gt", help="Ground truth with the calibration (for LiDAR-only predictions)."),
     json_out: bool = typer.Option(False, "--json", help="Print a summary as JSON on stdout."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No message on stderr."),
@@ -74,7 +74,7 @@ def export_kitti(
     out = Output(json_out, quiet)
     ds = dataset.load(preds)
     gt_ds = dataset.load(gt) if gt is not None else None
-    files = write_results(ds, output, gt_ds, str(preds))
-    out.info(f"wrote {len(files)} files into {output}: {ds.num_boxes} boxes")
+    files = write_results(ds, output_dir, gt_ds, str(preds))
+    out.info(f"wrote {len(files)} files into {output_dir}: {ds.num_boxes} boxes")
     if json_out:
-        out.json({"output": str(output), "frames": len(files), "boxes": ds.num_boxes})
+        out.json({"output": str(output_dir), "frames": len(files), "boxes": ds.num_boxes})
