@@ -10,6 +10,7 @@ is given a case below.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shlex
@@ -441,6 +442,8 @@ def test_plain_numbers_convert_as_typer_does(annotation):
         ours = _leaf(word, annotation, desc.parameter_info, param, None)
         if ours is _MISS:
             continue
-        typed = type(desc)(annotation=annotation, parameter_info=desc.parameter_info, file_annotation=None)
+        # typer's descriptor with only the annotation changed (its other fields differ by typer version)
+        changes = {f.name: annotation for f in dataclasses.fields(desc) if f.name in ('annotation', 'validation_annotation')}
+        typed = dataclasses.replace(desc, **changes)
         theirs = build_runtime_param(typed).coerce(word, param=param, ctx=None)
         assert type(ours) is type(theirs) and ours == theirs, (word, ours, theirs)
