@@ -22,7 +22,8 @@ is done here:
 
 The official code computes in float32 (TensorFlow's default ``dtype``), and so does this module,
 rounding as TensorFlow 2.13's CPU kernels do (Eigen's float32 sin / cos, the same product and
-sum order, ``tf.linalg.inv`` as Eigen's LU; see "geometry" below), and returns float32 (as
+sum order, ``tf.linalg.inv`` as Eigen's LU; see "geometry" below; the products' rounding depends
+on the CPU, :data:`FUSED_PRODUCTS`), and returns float32 (as
 Det3D's ``points_xyz`` / ``points_feature`` are). The oracle test measures 0 m (bit for bit) to
 the official float32 output at vehicle-scale and km-scale poses; the official float32 output is
 itself ~4e-5 m (vehicle scale) to ~1e-3 m (km-scale translations: float32 spacing at 4 km is
@@ -35,6 +36,7 @@ camera images, labels and the rest are stepped over by their length.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 import zlib
@@ -284,6 +286,34 @@ def parse_frame_lidar(data: bytes | memoryview) -> FrameLidar:
 # the world coordinates of the TOP laser's per-pixel-pose path are float32 (spacing 5e-4 m at
 # 4 km): matching the official output to 1e-4 m needs the same roundings, not a closer value.
 _F = np.float32
+
+
+def _tensorflow_fuses_products() -> bool:
+    """Whether TensorFlow's CPU matrix products (``tf.einsum``, ``tf.matmul``) fuse every term
+    on this machine: ``fma(a2, b2, fma(a1, b1, a0 b0))``.
+
+    Measured against TensorFlow 2.13.1 (the oracle venv) on two x86-64 machines: on a CPU with
+    AVX-512 every 3-term product of the official code is a chain of fused multiply-adds; on one
+    without, the shared 3x3 products fuse only the last term, ``fma(a2, b2, a0 b0 + a1 b1)``, and
+    the per-pixel ones fuse none, ``(a0 b0 + a1 b1) + a2 b2`` (TensorFlow's matrix kernels pick
+    their code by the CPU at run time). ``FPEVAL_TF_PRODUCTS=fused|split`` overrides the choice,
+    e.g. to reproduce points decoded by TensorFlow on another machine.
+    """
+    forced = os.environ.get("FPEVAL_TF_PRODUCTS", "").strip().lower()
+    if forced in ("fused", "split"):
+        return forced == "fused"
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2
+        try:
+            from numpy.core._multiarray_umath import __cpu_features__ as features
+        except ImportError:
+            return False
+    return bool(features.get("AVX512_SKX", False))
+
+
+#: TensorFlow's product rounding on this machine (see :func:`_tensorflow_fuses_products`).
+FUSED_PRODUCTS: bool = _tensorflow_fuses_products()
 _SIN_COS_COEFFS = (-1.5703125, -0.000483989715576171875, 1.62865035235881805419921875e-07,
                    5.5644315544167710640977020375430583953857421875e-11)
 
@@ -352,10 +382,18 @@ def beam_inclinations(calib: Calibration, height: int) -> np.ndarray:
     return np.ascontiguousarray(incl[::-1], dtype=_F)
 
 
+@njit(cache=True)
+def _atan2f(y, x):  # pragma: no cover - numba
+    """libm ``atan2f`` of two float32 (numba calls the C library's float32 function)."""
+    return math.atan2(np.float32(y), np.float32(x))
+
+
 def azimuths(extrinsic: np.ndarray, width: int) -> np.ndarray:
     """(W,) float32 azimuth of each range-image column, in the laser frame (float32 steps)."""
     ext = np.asarray(extrinsic, dtype=np.float64).astype(_F)
-    correction = np.arctan2(ext[1, 0], ext[0, 0])  # a scalar tf.atan2: libm atan2f
+    # a scalar tf.atan2 is libm's atan2f; NumPy's float32 arctan2 is its own SIMD code since 2.x
+    # on some CPUs and differs from atan2f in the last bit for ~1/3 of inputs (measured)
+    correction = _F(_atan2f(ext[1, 0], ext[0, 0]))
     ratios = (np.arange(width, 0, -1).astype(_F) - _F(0.5)) / _F(width)
     return (ratios * _F(2) - _F(1)) * _F(np.pi) - correction
 
@@ -367,16 +405,33 @@ def _fma32(a, b, c):  # pragma: no cover - numba
 
 
 @njit(cache=True)
-def _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pixel_pose, w2v, use_pose, features, xyz, feat):  # pragma: no cover - numba
+def _shared_dot3(m0, p0, m1, p1, m2, p2, fused):  # pragma: no cover - numba
+    """One row of a shared 3x3 times a point, as ``tf.einsum`` rounds it (see FUSED_PRODUCTS)."""
+    if fused:
+        return _fma32(m2, p2, _fma32(m1, p1, m0 * p0))
+    return _fma32(m2, p2, m0 * p0 + m1 * p1)
+
+
+@njit(cache=True)
+def _pixel_dot3(a0, b0, a1, b1, a2, b2, fused):  # pragma: no cover - numba
+    """A 3-term product of per-pixel matrices (batched ``tf.matmul`` / ``einsum``), TF's rounding."""
+    if fused:
+        return _fma32(a2, b2, _fma32(a1, b1, a0 * b0))
+    return (a0 * b0 + a1 * b1) + a2 * b2
+
+
+@njit(cache=True)
+def _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pixel_pose, w2v, use_pose, features, fused, xyz, feat):  # pragma: no cover - numba
     """Pixels with range > 0 -> ``xyz[k]`` (vehicle frame) and ``feat[k] = image[h, w, features]``;
     returns the count k. Everything float32, rounded as the official TensorFlow ops round:
 
     * polar -> laser frame: ``(cos_az * cos_incl) * r``, ``(sin_az * cos_incl) * r``, ``sin_incl * r``;
     * a shared 3x3 (``ext``, ``w2v``: (4, 4)) applied to every pixel (``tf.einsum``):
-      ``fma(m2, p2, m0 p0 + m1 p1) + t``;
+      ``fma(m2, p2, m0 p0 + m1 p1) + t`` (``fused``: ``fma(m2, p2, fma(m1, p1, m0 p0)) + t``);
     * TOP: ``pose_sc`` (H, W, 6) sin / cos of roll, pitch, yaw; R = Rz(yaw) @ (Ry(pitch) @ Rx(roll))
       as batched 3x3 matmuls ``(a0 b0 + a1 b1) + a2 b2``; world = ``(R0 p0 + R1 p1) + R2 p2 + t``
-      (t = ``pixel_pose[h, w, 3:]``); then ``w2v`` (the float32 inverse of the frame pose).
+      (t = ``pixel_pose[h, w, 3:]``; ``fused``: every term fused); then ``w2v`` (the float32
+      inverse of the frame pose).
     """
     h_n, w_n, _ = image.shape
     zero = np.float32(0.0)
@@ -396,9 +451,9 @@ def _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pixel_po
             px = cos_az[w] * ci * r
             py = sin_az[w] * ci * r
             pz = si * r
-            x = _fma32(ext[0, 2], pz, ext[0, 0] * px + ext[0, 1] * py) + ext[0, 3]
-            y = _fma32(ext[1, 2], pz, ext[1, 0] * px + ext[1, 1] * py) + ext[1, 3]
-            z = _fma32(ext[2, 2], pz, ext[2, 0] * px + ext[2, 1] * py) + ext[2, 3]
+            x = _shared_dot3(ext[0, 0], px, ext[0, 1], py, ext[0, 2], pz, fused) + ext[0, 3]
+            y = _shared_dot3(ext[1, 0], px, ext[1, 1], py, ext[1, 2], pz, fused) + ext[1, 3]
+            z = _shared_dot3(ext[2, 0], px, ext[2, 1], py, ext[2, 2], pz, fused) + ext[2, 3]
             if use_pose:
                 sr, cr = pose_sc[h, w, 0], pose_sc[h, w, 1]
                 sp, cp = pose_sc[h, w, 2], pose_sc[h, w, 3]
@@ -412,19 +467,19 @@ def _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pixel_po
                 b[2, 0], b[2, 1], b[2, 2] = -sp, zero, cp
                 for i in range(3):
                     for j in range(3):
-                        c[i, j] = (b[i, 0] * a[0, j] + b[i, 1] * a[1, j]) + b[i, 2] * a[2, j]
+                        c[i, j] = _pixel_dot3(b[i, 0], a[0, j], b[i, 1], a[1, j], b[i, 2], a[2, j], fused)
                 b[0, 0], b[0, 1], b[0, 2] = cy, -sy, zero
                 b[1, 0], b[1, 1], b[1, 2] = sy, cy, zero
                 b[2, 0], b[2, 1], b[2, 2] = zero, zero, one
                 for i in range(3):
                     for j in range(3):
-                        rot[i, j] = (b[i, 0] * c[0, j] + b[i, 1] * c[1, j]) + b[i, 2] * c[2, j]
-                gx = ((rot[0, 0] * x + rot[0, 1] * y) + rot[0, 2] * z) + pixel_pose[h, w, 3]
-                gy = ((rot[1, 0] * x + rot[1, 1] * y) + rot[1, 2] * z) + pixel_pose[h, w, 4]
-                gz = ((rot[2, 0] * x + rot[2, 1] * y) + rot[2, 2] * z) + pixel_pose[h, w, 5]
-                x = _fma32(w2v[0, 2], gz, w2v[0, 0] * gx + w2v[0, 1] * gy) + w2v[0, 3]
-                y = _fma32(w2v[1, 2], gz, w2v[1, 0] * gx + w2v[1, 1] * gy) + w2v[1, 3]
-                z = _fma32(w2v[2, 2], gz, w2v[2, 0] * gx + w2v[2, 1] * gy) + w2v[2, 3]
+                        rot[i, j] = _pixel_dot3(b[i, 0], c[0, j], b[i, 1], c[1, j], b[i, 2], c[2, j], fused)
+                gx = _pixel_dot3(rot[0, 0], x, rot[0, 1], y, rot[0, 2], z, fused) + pixel_pose[h, w, 3]
+                gy = _pixel_dot3(rot[1, 0], x, rot[1, 1], y, rot[1, 2], z, fused) + pixel_pose[h, w, 4]
+                gz = _pixel_dot3(rot[2, 0], x, rot[2, 1], y, rot[2, 2], z, fused) + pixel_pose[h, w, 5]
+                x = _shared_dot3(w2v[0, 0], gx, w2v[0, 1], gy, w2v[0, 2], gz, fused) + w2v[0, 3]
+                y = _shared_dot3(w2v[1, 0], gx, w2v[1, 1], gy, w2v[1, 2], gz, fused) + w2v[1, 3]
+                z = _shared_dot3(w2v[2, 0], gx, w2v[2, 1], gy, w2v[2, 2], gz, fused) + w2v[2, 3]
             xyz[k, 0] = x
             xyz[k, 1] = y
             xyz[k, 2] = z
@@ -443,7 +498,7 @@ def pose_sincos(pixel_pose: np.ndarray) -> np.ndarray:
 def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np.ndarray,
                        pixel_pose: np.ndarray | None = None, frame_pose: np.ndarray | None = None,
                        features: tuple[int, ...] = (1, 2), pixel_pose_sincos: np.ndarray | None = None,
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       fused: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pixels with range > 0: ``xyz`` (N, 3) in the vehicle frame and their channels
     ``features`` (N, F), both float32 (computed in float32 as the official code), in row-major
     pixel order.
@@ -452,7 +507,8 @@ def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np
     :func:`beam_inclinations`; cast to float32); ``pixel_pose`` (H, W, 6) with ``frame_pose``
     (4, 4): the TOP laser's per-pixel pose (vehicle -> world at the pixel's time) and the frame's
     pose; ``pixel_pose_sincos``: :func:`pose_sincos` of it, when already computed (both returns
-    share the pose).
+    share the pose); ``fused``: TensorFlow's product rounding to follow (default: this machine's,
+    :data:`FUSED_PRODUCTS`).
     """
     image = np.ascontiguousarray(image, dtype=np.float32)
     h, w, c = image.shape
@@ -476,7 +532,8 @@ def range_image_points(image: np.ndarray, extrinsic: np.ndarray, inclination: np
     sin_az, cos_az = sincos_f32(azimuths(extrinsic, w))
     xyz = np.empty((h * w, 3), dtype=np.float32)
     feat = np.empty((h * w, feats.size), dtype=np.float32)
-    n = _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pose6, w2v, use_pose, feats, xyz, feat)
+    n = _points_kernel(image, sin_in, cos_in, sin_az, cos_az, ext, pose_sc, pose6, w2v, use_pose, feats,
+                       FUSED_PRODUCTS if fused is None else bool(fused), xyz, feat)
     return xyz[:n], feat[:n]
 
 

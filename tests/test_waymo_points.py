@@ -14,18 +14,29 @@ from tests.waymo_range_twin import inclination_f32, range_image_points_twin
 
 
 # ---- kernel vs twin ---------------------------------------------------------------------------
+@pytest.mark.parametrize("fused", [False, True], ids=["split_products", "fused_products"])
 @pytest.mark.parametrize("with_pose", [False, True])
-def test_kernel_matches_numpy_twin(with_pose):
+def test_kernel_matches_numpy_twin(with_pose, fused):
+    """Both of TensorFlow's product roundings (wr.FUSED_PRODUCTS picks this machine's)."""
     rng = np.random.default_rng(0)
     f = make_frame(rng, "ctx", 0, top=(32, 300))
     top = next(laser for laser in f.lasers if laser.name == 1)
     incl = rng.uniform(-0.3, 0.05, 32)
     args = (top.images[0], top.extrinsic, incl, top.pixel_pose if with_pose else None, f.pose if with_pose else None)
-    xyz, feat = wr.range_image_points(*args)
-    t_xyz, t_feat = range_image_points_twin(*args)
+    xyz, feat = wr.range_image_points(*args, fused=fused)
+    t_xyz, t_feat = range_image_points_twin(*args, fused=fused)
     assert len(xyz) == int((top.images[0][..., 0] > 0).sum()) > 0
     np.testing.assert_array_equal(xyz, t_xyz)  # the same float32 steps: bit for bit
     np.testing.assert_array_equal(feat, t_feat)
+    other, _ = wr.range_image_points(*args, fused=not fused)
+    assert (other != xyz).any()  # the two roundings are told apart by these inputs
+
+
+def test_tensorflow_products_choice_follows_the_override(monkeypatch):
+    monkeypatch.setenv("FPEVAL_TF_PRODUCTS", "fused")
+    assert wr._tensorflow_fuses_products() is True
+    monkeypatch.setenv("FPEVAL_TF_PRODUCTS", "split")
+    assert wr._tensorflow_fuses_products() is False
 
 
 def test_sincos_and_inverse_helpers_are_close_to_float64():
@@ -72,7 +83,7 @@ def test_generated_frame_decodes_like_the_twin_laser_by_laser(tmp_path):
         incl = inclination_f32(laser.inclinations if laser.inclinations is not None else [], *laser.incl_range, h)
         for k in range(2):
             x, f = range_image_points_twin(laser.images[k], laser.extrinsic, incl, laser.pixel_pose,
-                                           spec.pose if laser.pixel_pose is not None else None)
+                                           spec.pose if laser.pixel_pose is not None else None, fused=wr.FUSED_PRODUCTS)
             parts_xyz.append(x)
             parts_feat.append(f)
     np.testing.assert_array_equal(fp.points_xyz, np.concatenate(parts_xyz))

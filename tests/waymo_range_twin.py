@@ -5,19 +5,24 @@
 over the full [H, W] image in float32, in the order TensorFlow 2.13's CPU kernels round them:
 
 * ``tf.sin`` / ``tf.cos``: Eigen's vectorized ``psincos_float`` (no FMA), ported below;
-* ``tf.atan2`` of a scalar: libm ``atan2f`` (NumPy's float32 ``arctan2``);
+* ``tf.atan2`` of a scalar: libm ``atan2f`` (called through ctypes);
 * ``tf.matmul`` of the batched [H, W, 3, 3] rotations and the per-pixel pose ``einsum``:
   ``(a0 b0 + a1 b1) + a2 b2``, each step rounded;
 * the ``einsum`` of one shared 3x3 with every pixel (extrinsic, world -> vehicle): the third
   term fused, ``fma(a2, b2, a0 b0 + a1 b1)``;
+* with ``fused`` (TensorFlow on a CPU with AVX-512): every product term fused,
+  ``fma(a2, b2, fma(a1, b1, a0 b0))``;
 * ``tf.linalg.inv`` of the float32 frame pose: Eigen's ``PartialPivLU`` then the unit-lower
   and upper solves (multiplying by the reciprocal of the pivot).
 
 Then the pixels with range > 0 in row-major order. Used only to check the numba kernel and
-small enough to be read next to the official code; it needs nothing but NumPy.
+small enough to be read next to the official code; it needs nothing but NumPy (and libm).
 """
 
 from __future__ import annotations
+
+import ctypes
+import ctypes.util
 
 import numpy as np
 
@@ -58,16 +63,33 @@ def sincos_f32(x, sine):
     return (out.view(np.int32) ^ sign).view(f32)
 
 
-def matmul3_seq(a, b):
-    """(..., 3, 3) @ (..., 3, 3) in float32, each output ``(a0 b0 + a1 b1) + a2 b2``."""
+def atan2f(y, x):
+    """libm's float32 atan2 of two scalars."""
+    libm = ctypes.CDLL(ctypes.util.find_library("m"))
+    libm.atan2f.restype = ctypes.c_float
+    libm.atan2f.argtypes = [ctypes.c_float, ctypes.c_float]
+    return f32(libm.atan2f(float(y), float(x)))
+
+
+def dot3(a, b, fused, shared):
+    """sum_k a[k] b[k] of three float32 terms as TensorFlow rounds it (see the module docstring)."""
+    if fused:
+        return fma32(a[2], b[2], fma32(a[1], b[1], a[0] * b[0]))
+    if shared:
+        return fma32(a[2], b[2], a[0] * b[0] + a[1] * b[1])
+    return (a[0] * b[0] + a[1] * b[1]) + a[2] * b[2]
+
+
+def matmul3_seq(a, b, fused=False):
+    """(..., 3, 3) @ (..., 3, 3) in float32, each output ``(a0 b0 + a1 b1) + a2 b2`` (or fused)."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=f32)
     for i in range(3):
         for j in range(3):
-            out[..., i, j] = (a[..., i, 0] * b[..., 0, j] + a[..., i, 1] * b[..., 1, j]) + a[..., i, 2] * b[..., 2, j]
+            out[..., i, j] = dot3([a[..., i, k] for k in range(3)], [b[..., k, j] for k in range(3)], fused, False)
     return out
 
 
-def rotation_rpy(roll, pitch, yaw):
+def rotation_rpy(roll, pitch, yaw, fused=False):
     """(..., 3, 3) float32 Rz(yaw) @ (Ry(pitch) @ Rx(roll)) as get_rotation_matrix multiplies them."""
     one, zero = np.ones_like(roll), np.zeros_like(roll)
     cr, sr, cp, sp, cy, sy = (sincos_f32(roll, False), sincos_f32(roll, True), sincos_f32(pitch, False),
@@ -75,7 +97,7 @@ def rotation_rpy(roll, pitch, yaw):
     rx = np.stack([np.stack([one, zero, zero], -1), np.stack([zero, cr, -sr], -1), np.stack([zero, sr, cr], -1)], -2)
     ry = np.stack([np.stack([cp, zero, sp], -1), np.stack([zero, one, zero], -1), np.stack([-sp, zero, cp], -1)], -2)
     rz = np.stack([np.stack([cy, -sy, zero], -1), np.stack([sy, cy, zero], -1), np.stack([zero, zero, one], -1)], -2)
-    return matmul3_seq(rz, matmul3_seq(ry, rx))
+    return matmul3_seq(rz, matmul3_seq(ry, rx, fused), fused)
 
 
 def inv4_f32(m):
@@ -101,9 +123,9 @@ def inv4_f32(m):
     return x
 
 
-def shared_transform(m, pts):
+def shared_transform(m, pts, fused=False):
     """``einsum('bkr,bijr->bijk', m[:3, :3], pts) + m[:3, 3]`` in float32, TF's rounding."""
-    out = [fma32(m[k, 2], pts[..., 2], m[k, 0] * pts[..., 0] + m[k, 1] * pts[..., 1]) + m[k, 3] for k in range(3)]
+    out = [dot3(m[k, :3], [pts[..., r] for r in range(3)], fused, True) + m[k, 3] for k in range(3)]
     return np.stack(out, -1)
 
 
@@ -117,11 +139,11 @@ def inclination_f32(calib_inclinations, lo, hi, height):
     return incl[::-1].copy()
 
 
-def range_image_points_twin(image, extrinsic, inclination, pixel_pose=None, frame_pose=None, features=(1, 2)):
+def range_image_points_twin(image, extrinsic, inclination, pixel_pose=None, frame_pose=None, features=(1, 2), fused=False):
     image = np.asarray(image, dtype=f32)
     h, w = image.shape[:2]
     ext = np.asarray(extrinsic, dtype=np.float64).astype(f32)
-    az_correction = np.arctan2(ext[1, 0], ext[0, 0])
+    az_correction = atan2f(ext[1, 0], ext[0, 0])
     ratios = (np.arange(w, 0, -1).astype(f32) - f32(0.5)) / f32(w)
     azimuth = (ratios * f32(2) - f32(1)) * f32(np.pi) - az_correction
     incl = np.asarray(inclination).astype(f32)
@@ -129,12 +151,12 @@ def range_image_points_twin(image, extrinsic, inclination, pixel_pose=None, fram
     cos_az, sin_az = sincos_f32(azimuth, False)[None, :], sincos_f32(azimuth, True)[None, :]
     cos_in, sin_in = sincos_f32(incl, False)[:, None], sincos_f32(incl, True)[:, None]
     pts = np.stack([cos_az * cos_in * r, sin_az * cos_in * r, np.broadcast_to(sin_in * r, (h, w))], -1)
-    pts = shared_transform(ext, pts)
+    pts = shared_transform(ext, pts, fused)
     if pixel_pose is not None:
         pp = np.asarray(pixel_pose, dtype=f32)
-        rot = rotation_rpy(pp[..., 0], pp[..., 1], pp[..., 2])
-        pts = np.stack([(rot[..., i, 0] * pts[..., 0] + rot[..., i, 1] * pts[..., 1]) + rot[..., i, 2] * pts[..., 2]
+        rot = rotation_rpy(pp[..., 0], pp[..., 1], pp[..., 2], fused)
+        pts = np.stack([dot3([rot[..., i, k] for k in range(3)], [pts[..., k] for k in range(3)], fused, False)
                         for i in range(3)], -1) + pp[..., 3:]
-        pts = shared_transform(inv4_f32(np.asarray(frame_pose, dtype=np.float64).astype(f32)), pts)
+        pts = shared_transform(inv4_f32(np.asarray(frame_pose, dtype=np.float64).astype(f32)), pts, fused)
     mask = r > 0
     return pts[mask], image[mask][:, list(features)].astype(f32)
