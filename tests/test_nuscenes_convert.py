@@ -103,7 +103,9 @@ def test_gt_equals_devkit_load_gt(case, roots, tmp_path):  # one devkit start pe
     np.testing.assert_array_equal(gt.boxes["num_points"] + gt.boxes["num_radar_points"], ref["num_pts"])
     np.testing.assert_array_equal(names[gt.label], ref["detection_name"])
     np.testing.assert_array_equal(attrs[gt.boxes["attribute"]], ref["attribute_name"])
-    np.testing.assert_array_equal(gt.yaw, ref["yaw"])
+    # yaw: the devkit's np.arctan2 is numpy 1.26's, which on an AVX-512 CPU is SVML's (up to
+    # 2 ulp from libm's atan2, measured); fpeval's numpy 2 is libm's there. Same bits elsewhere.
+    np.testing.assert_array_max_ulp(gt.yaw, ref["yaw"], maxulp=2)
     ego_t = gt.frames["ego_pose"][gt.box_frame_index(), :3, 3]
     np.testing.assert_array_equal(gt.center - ego_t, ref["ego_translation"])
     np.testing.assert_array_equal(gt.boxes["in_bike_rack"], ref["in_rack"])
