@@ -23,12 +23,18 @@ interpolated GT an object is in every counted frame of its span, so these are it
 
 Distances are sklearn's ``euclidean_distances`` as the devkit calls it (``-2 x.y + |x|^2 + |y|^2``
 with ``x.y`` from a BLAS matrix product, clipped at 0, square-rooted), computed once per frame and
-class on all the class's predictions.
+class on all the class's predictions. The devkit computes them on each threshold's *subset* of
+predictions, and the BLAS product's last bit depends on the matrix shape (a few elements in 10^4,
+measured). Through the formula's cancellation that bit becomes ~1e-8 m at km-scale global
+coordinates and ~1e-5 m where a prediction copies a GT box, i.e. MOTP off by more than 1e-9.
+So each frame with a pair that can match gets its distances recomputed on each threshold's
+subset, as the devkit does (equal to sklearn bit for bit, measured on 79,505 distances), once per
+distinct subset (a frame's subsets are nested: the number kept names one).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -316,9 +322,17 @@ def match_frames(g_off: np.ndarray, g_obj: np.ndarray, p_off: np.ndarray, p_hyp:
     return counts, sum_d, freq, tracked, frag, tid, lgd, scores[:n_scores]
 
 
+#: a pair this close to the matching threshold (m) may fall on either side of it in another shape
+_EDGE_M = 1e-6
+
+
 @dataclass
 class ClassFrames:
-    """One class's frames, as :func:`match_frames` takes them (F frames, G objects, P predictions)."""
+    """One class's frames, as :func:`match_frames` takes them (F frames, G objects, P predictions).
+
+    ``gt_xy`` (G, 2) / ``pr_xy`` (P, 2) float64 centres and ``near`` (K,) int64, the frames with a
+    pair that can match, whose distances :meth:`run` recomputes on the kept subset.
+    """
 
     g_off: np.ndarray
     g_obj: np.ndarray
@@ -329,11 +343,43 @@ class ClassFrames:
     d_flat: np.ndarray
     n_obj: int
     n_hyp: int
+    gt_xy: np.ndarray | None = None
+    pr_xy: np.ndarray | None = None
+    near: np.ndarray | None = None
+    dist_th: float = np.inf
+    _subsets: dict = field(default_factory=dict, repr=False)
 
     def run(self, threshold: float | None):
         keep = np.ones(len(self.p_hyp), dtype=bool) if threshold is None else self.p_score >= threshold
-        return match_frames(self.g_off, self.g_obj, self.p_off, self.p_hyp, self.p_score, keep, self.d_off,
-                            self.d_flat, self.n_obj, self.n_hyp, threshold is None)
+        saved = self._subset_distances(keep)
+        try:
+            return match_frames(self.g_off, self.g_obj, self.p_off, self.p_hyp, self.p_score, keep, self.d_off,
+                                self.d_flat, self.n_obj, self.n_hyp, threshold is None)
+        finally:
+            for f, block in saved:
+                self.d_flat[self.d_off[f]:self.d_off[f + 1]] = block
+
+    def _subset_distances(self, keep: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """Write the kept subset's own distances into the near frames (the devkit's shapes);
+        return the overwritten blocks, for :meth:`run` to restore."""
+        saved = []
+        for f in ([] if self.near is None else self.near.tolist()):
+            p0, p1 = int(self.p_off[f]), int(self.p_off[f + 1])
+            kept = keep[p0:p1]
+            if kept.all() or not kept.any():
+                continue
+            g0, g1 = int(self.g_off[f]), int(self.g_off[f + 1])
+            block = self.d_flat[self.d_off[f]:self.d_off[f + 1]]
+            saved.append((f, block.copy()))
+            key = (f, int(kept.sum()))
+            sub = self._subsets.get(key)
+            if sub is None:
+                sub = sklearn_distances(self.gt_xy[g0:g1], self.pr_xy[p0:p1][kept])
+                sub[sub >= self.dist_th] = np.nan
+                self._subsets[key] = sub
+            view = block.reshape(g1 - g0, p1 - p0)
+            view[:, kept] = sub
+        return saved
 
 
 def sklearn_distances(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -361,13 +407,18 @@ def class_frames(n_frames: int, gt_frame: np.ndarray, gt_track: np.ndarray, gt_x
     sizes = ng * npr
     d_off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     d_flat = np.empty(int(d_off[-1]))
+    near = []
     for f in np.flatnonzero(sizes).tolist():
         d = sklearn_distances(gt_xy[g_off[f]:g_off[f + 1]], pr_xy[p_off[f]:p_off[f + 1]])
+        if d.min() < dist_th + _EDGE_M:
+            near.append(f)
         d[d >= dist_th] = np.nan
         d_flat[d_off[f]:d_off[f + 1]] = d.ravel()
     return ClassFrames(g_off, g_obj.reshape(-1).astype(np.int64), p_off, p_hyp.reshape(-1).astype(np.int64),
                        np.ascontiguousarray(pr_score, dtype=np.float64), d_off, d_flat,
-                       int(g_obj.max()) + 1 if len(g_obj) else 0, int(p_hyp.max()) + 1 if len(p_hyp) else 0)
+                       int(g_obj.max()) + 1 if len(g_obj) else 0, int(p_hyp.max()) + 1 if len(p_hyp) else 0,
+                       np.ascontiguousarray(gt_xy, dtype=np.float64), np.ascontiguousarray(pr_xy, dtype=np.float64),
+                       np.array(near, dtype=np.int64), float(dist_th))
 
 
 def threshold_metrics(out, alpha: float = 1.0) -> dict[str, float]:
