@@ -93,6 +93,7 @@ class NuScenesSpec:
     ``sweeps`` = LIDAR_TOP sweeps between key frames (8..10 at random when None, like 20 Hz
     lidar against 2 Hz key frames). ``other_sensors`` adds the key frames of the 6 cameras and 5
     radars (each with its own ego pose), so ``sample_data`` has a realistic mix.
+    ``absent_categories``: categories that get no annotation (a class without GT).
     """
 
     version: str = "v1.0-trainval"
@@ -108,6 +109,7 @@ class NuScenesSpec:
     points_per_cloud: int = 64
     tilted_rotations: float = 0.02
     indent: int | None = None
+    absent_categories: tuple[str, ...] = ()
 
 
 @dataclass
@@ -485,7 +487,7 @@ class _SceneAnnotations:
 
     def tracked_instances(self) -> None:
         """Tracked instances until there are ``annotations_per_sample`` per sample on average."""
-        names = [c for c in _CATEGORIES if _CATEGORIES[c][0] > 0]
+        names = [c for c in _CATEGORIES if _CATEGORIES[c][0] > 0 and c not in self.spec.absent_categories]
         weights = np.array([_CATEGORIES[c][0] for c in names])
         weights /= weights.sum()
         target = self.spec.annotations_per_sample * self.n
@@ -547,7 +549,7 @@ class _SceneAnnotations:
         rng, yaw_quat = self.rng, self.yaw_quat
         for si in range(self.n):
             ego_t = self.key_pose[si][0]
-            for cat in rng.choice(list(_CLASS_RANGE), size=2, replace=False):
+            for cat in rng.choice([c for c in _CLASS_RANGE if c not in self.spec.absent_categories], size=2, replace=False):
                 rng_m = _CLASS_RANGE[str(cat)]
                 phi = float(rng.choice([0.0, math.pi / 2, rng.uniform(-math.pi, math.pi)]))
                 rr = rng_m + float(rng.choice([0.0, -1e-9, 1e-9, -1e-4, 1e-4]))

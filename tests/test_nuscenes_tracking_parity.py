@@ -52,7 +52,7 @@ def _gt_spec(quick: bool) -> NuScenesSpec:
         return NuScenesSpec(version="v1.0-trainval", scenes={"val": 2}, samples_per_scene=8,
                             annotations_per_sample=22, seed=11)
     return NuScenesSpec(version="v1.0-trainval", scenes={"val": 3}, samples_per_scene=10, annotations_per_sample=30,
-                        seed=12)
+                        seed=12, absent_categories=("vehicle.trailer",))  # a class without GT
 
 
 def _pipeline_doc(gt) -> dict:
@@ -129,7 +129,8 @@ def _compare(parity, name) -> None:
         for k, values in curves.items():
             mine = details[c][k]
             if len(mine) != len(values) or not all(_same(x, y) for x, y in zip(mine, values, strict=True)):
-                bad.append(f"curve {c}/{k}")
+                diffs = [(i, x, y) for i, (x, y) in enumerate(zip(mine, values)) if not _same(x, y)]
+                bad.append(f"curve {c}/{k}: {len(mine)} vs {len(values)} points, first differing (index, ours, devkit): {diffs[:3]}")
     assert not bad, "\n".join(bad[:20])
     assert ours["meta"] == theirs["meta"]
     # the case means something: tracks were matched
@@ -142,14 +143,9 @@ def test_quick_parity(quick):
     assert sum(v for v in lm["ids"].values() if v == v) > 0  # ID switches happened and were counted
 
 
-# Known gap (docs/tracking.md): the devkit computes sklearn's euclidean_distances on each recall
-# threshold's subset of predictions, and BLAS rounds -2 x.y differently for other matrix shapes;
-# where a distance is close to 0 the square root lifts that rounding to ~1e-7 in MOTP / AMOTP.
-# fpeval computes each frame's distances once. Strict: the day these match, the marks must go.
-_MOTP_SUBSET_ROUNDING = pytest.mark.xfail(strict=True, reason="MOTP/AMOTP ~1e-7 off where distances are ~0: the "
-                                          "devkit's per-threshold sklearn distances (docs/tracking.md)")
-_SWEEP_PARAMS = [pytest.param(n, marks=_MOTP_SUBSET_ROUNDING) if n in ("perfect", "false_tracks", "pipeline") else n
-                 for n in [*SWEEP, "pipeline", "hungarian_pipeline"]]
+# "perfect" copies the GT boxes: distances ~0, where the devkit's per-threshold subsets round the
+# BLAS product differently (metrics/nuscenes_tracking/algo.py, ClassFrames.run).
+_SWEEP_PARAMS = [*SWEEP, "pipeline", "hungarian_pipeline"]
 
 
 @pytest.mark.slow
@@ -159,8 +155,6 @@ def test_parity_sweep(sweep, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the sweep was cut to 3 scenes for the devkit's time and no longer holds "
-                                       "a class without GT")
 def test_sweep_exercises_every_rule(sweep):
     """The sweep holds interpolated boxes on both sides, fragmentations, ID switches, classes
     without GT and repeated thresholds."""
