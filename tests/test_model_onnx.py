@@ -52,8 +52,10 @@ def tiny_files(tmp_path_factory, tiny_weights):
 def assert_same_run(want, got, tol=1e-4, min_matched=1.0):
     """Every tap within ``tol`` of its abs-max; the final boxes equal (count, labels, order; values to float32 noise).
 
-    ``min_matched`` < 1: the share of boxes that must match (a box at a score cut can trade
-    places with the next one when the two sides' convolutions round differently)."""
+    ``min_matched``: the share of boxes that must match. A box at a cut (the score threshold, the
+    box budget, an NMS overlap) can trade places with another box whose score ties it to float32
+    noise when the two sides' convolutions round differently (seen once in 498 boxes with
+    onnxruntime 1.32, im2col): every unmatched box must have such a partner on the other side."""
     taps = [k for k in want.raw if k not in ("boxes", "scores", "labels")]
     assert set(taps) <= set(got.raw), set(taps) - set(got.raw)
     for k in taps:
@@ -68,6 +70,9 @@ def assert_same_run(want, got, tol=1e-4, min_matched=1.0):
     ri, ci = match_boxes(np.column_stack(det3d_to_fpeval(wb)[:3]), want.raw["labels"],
                          np.column_stack(det3d_to_fpeval(gb)[:3]), got.raw["labels"])
     assert len(ri) >= min_matched * len(wb), (len(ri), len(wb))
+    lost = np.sort(np.delete(want.raw["scores"], ri))
+    gained = np.sort(np.delete(got.raw["scores"], ci))
+    np.testing.assert_allclose(gained, lost, rtol=0, atol=1e-5, err_msg="an unmatched box without a score-tied partner")
     np.testing.assert_allclose(gb[ci], wb[ri], rtol=0, atol=1e-4)
     np.testing.assert_allclose(got.raw["scores"][ci], want.raw["scores"][ri], rtol=0, atol=1e-5)
     np.testing.assert_array_equal(got.raw["labels"][ci], want.raw["labels"][ri])
@@ -199,7 +204,7 @@ def test_onnxruntime_equals_numpy_at_nuscenes_size(conv_algo):
                            rng.uniform(0, 0.5, n)]).astype(np.float32)
     want = run_frame(NumpyBackend(cfg, fused, conv_algo), PointCloud(pts), dump_raw=True)
     got = run_frame(OnnxRuntimeBackend(cfg, fused, build_onnx(cfg, fused).SerializeToString()), PointCloud(pts), dump_raw=True)
-    assert_same_run(want, got, min_matched=1.0 if conv_algo == "im2col" else 0.99)
+    assert_same_run(want, got, min_matched=0.99)
 
 
 @pytest.mark.oracle
