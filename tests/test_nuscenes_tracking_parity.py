@@ -129,7 +129,7 @@ def _compare(parity, name) -> None:
         for k, values in curves.items():
             mine = details[c][k]
             if len(mine) != len(values) or not all(_same(x, y) for x, y in zip(mine, values, strict=True)):
-                diffs = [(i, x, y) for i, (x, y) in enumerate(zip(mine, values)) if not _same(x, y)]
+                diffs = [(i, x, y) for i, (x, y) in enumerate(zip(mine, values, strict=False)) if not _same(x, y)]
                 bad.append(f"curve {c}/{k}: {len(mine)} vs {len(values)} points, first differing (index, ours, devkit): {diffs[:3]}")
     assert not bad, "\n".join(bad[:20])
     assert ours["meta"] == theirs["meta"]
