@@ -329,7 +329,7 @@ def test_velocity_on_the_ops_own_fake_files_equals_the_op(tmp_path):
     op = json.loads((tmp_path / "out.json").read_text())[0]
     from fpeval import api
 
-    res = api.score(pred_bin, gt_bin, breakdown="velocity").raw
+    res = api.score(pred_bin, gt_bin, breakdown="velocity", task="detection").raw  # the file carries object.id
     assert len(res.entries) == 36
     _assert_equal("fake files", res, op)
 

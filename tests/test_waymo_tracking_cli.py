@@ -49,6 +49,27 @@ def test_track_to_bin_keeps_ids_and_scores_as_tracking(files, capsys):
     assert json.loads(out)["protocol"] == "waymo"
 
 
+def test_tracking_chosen_by_the_ids_is_said(files, capsys):
+    """Track ids switch the metric from AP to MOTA: the note says so, and a detection-only option
+    names --task detection instead of only refusing."""
+    tmp, gt, det = files
+    tracks = track(det, gt=gt)
+    dataset.save(tracks, tmp / "tracks_said.npz")
+    code, out, err = run(capsys, "score", tmp / "tracks_said.npz", tmp / "gt.npz")
+    said = " ".join(err.split())  # the note is wrapped on stderr
+    assert code == 0 and "carry track ids, so they are scored for tracking" in said and "--task detection" in said
+    code, out, err = run(capsys, "score", tmp / "tracks_said.npz", tmp / "gt.npz", "--task", "tracking")
+    assert code == 0 and "carry track ids" not in " ".join(err.split())
+    from fpeval import api
+
+    assert any("carry track ids" in n for n in api.score(tmp / "tracks_said.npz", tmp / "gt.npz").notes)
+    code, out, err = run(capsys, "score", tmp / "tracks_said.npz", tmp / "gt.npz", "--breakdown", "velocity")
+    assert code == 2 and "not velocity" in err and "--task detection" in err
+    code, out, err = run(capsys, "score", tmp / "tracks_said.npz", tmp / "gt.npz", "--breakdown", "velocity",
+                         "--task", "detection", "--json")
+    assert code == 0 and json.loads(out)["protocol"] == "waymo"
+
+
 def test_detections_scored_as_detection_unless_asked(files, capsys):
     tmp, _gt, _det = files
     code, out, err = run(capsys, "score", tmp / "det.npz", tmp / "gt.npz", "--json")

@@ -123,16 +123,17 @@ def _check(cases, tmp):
 
 def test_the_ops_own_fake_data(tmp_path):
     """The op's tools/fake_ground_truths.bin and fake_predictions.bin (not shipped: point
-    WAYMO_OD_TOOLS at waymo_open_dataset/metrics/tools of a 1.6.7 source tree). Predictions there
+    FPEVAL_WAYMO_FAKES at a folder holding them, e.g. waymo_open_dataset/metrics/tools of a
+    source tree). Predictions there
     reuse GT ids, several in one frame: the duplicate rule is exercised."""
     import os
     from pathlib import Path
 
     from fpeval.converters.waymo_objects import read_objects
 
-    tools = Path(os.environ.get("WAYMO_OD_TOOLS", "/nonexistent"))
+    tools = Path(os.environ.get("FPEVAL_WAYMO_FAKES", "/nonexistent"))
     if not (tools / "fake_predictions.bin").is_file():
-        pytest.skip("WAYMO_OD_TOOLS does not point at the op's metrics/tools folder")
+        pytest.skip("FPEVAL_WAYMO_FAKES: a folder with the op's fake_ground_truths.bin / fake_predictions.bin")
     gt = read_objects([tools / "fake_ground_truths.bin"], kind="gt")
     pred = read_objects([tools / "fake_predictions.bin"], kind="pred")
     assert _check([("op fake data", gt, pred)], tmp_path) == 24

@@ -115,7 +115,7 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
         require_matplotlib("--plots")
     if forced is not None and forced not in protocols.names():
         raise typer.BadParameter(f"unknown protocol '{forced}' (known: {', '.join(protocols.names())})", param_hint="--protocol")
-    proto = protocols.detect(preds, gt, forced, task)
+    proto, chosen = protocols.detect_task(preds, gt, forced, task)
     given = {name: value for name, value in kwargs.items() if ctx.get_parameter_source(name).name != "DEFAULT"}
     for name in given:
         spec, owners = _DECLARED[name]
@@ -125,13 +125,15 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
     try:
         options = proto.resolve_options({k: getattr(v, "value", v) for k, v in given.items()})
     except ValueError as exc:  # e.g. an unknown item of a comma-list option
-        raise typer.BadParameter(str(exc)) from None
+        raise typer.BadParameter(f"{exc}; {chosen}" if chosen else str(exc)) from None
     from fpeval.cli.warmup import compile_notice
 
     compile_notice(proto.kernel_groups(preds, gt), out.quiet)
     with out.progress_sink() as sink:
         pred_ds, gt_ds = proto.load(preds, gt, options)
         result = proto.evaluate(pred_ds, gt_ds, options, (str(preds), str(gt)), sink)
+    if chosen:
+        result.notes.append(chosen)
     result.notes.extend(protocols.reader_notes(pred_ds, gt_ds))
     proto.write_outputs(result, options)
     render_report(out, proto.report(result), result.notes)

@@ -287,10 +287,21 @@ def detect(preds: Source, gt: Source, protocol: str | None = None, task: str | N
     """The protocol that scores ``preds`` against ``gt`` (``protocol`` forces one by name;
     ``task`` picks the task of the files' dataset, else the predictions decide: e.g. track ids
     make a Waymo file a tracking submission)."""
+    return detect_task(preds, gt, protocol, task)[0]
+
+
+def detect_task(preds: Source, gt: Source, protocol: str | None = None,
+                task: str | None = None) -> tuple[ScoringProtocol, str | None]:
+    """:func:`detect`, and a note when the predictions chose the task (e.g. Waymo track ids make
+    the files a tracking submission): that changes what is measured, so it is said."""
     found = _detect(preds, gt, protocol)
     if protocol is not None:
-        return found
-    return _for_task(found, preds, task, _label(preds, "pred"))
+        return found, None
+    proto = _for_task(found, preds, task, _label(preds, "pred"))
+    if proto is found or task is not None:
+        return proto, None
+    return proto, (f"the predictions carry track ids, so they are scored for {proto.task} "
+                   f"(task='{found.task}' / --task {found.task} scores them for {found.task})")
 
 
 def _detect(preds: Source, gt: Source, protocol: str | None = None) -> ScoringProtocol:
@@ -348,13 +359,15 @@ def score(preds: Source, gt: Source, protocol: str | None = None, progress: Any 
 
 def _score(preds: Source, gt: Source, protocol: str | None = None, progress: Any = None,
            task: str | None = None, **options: Any) -> ScoreResult:
-    proto = detect(preds, gt, protocol, task)
+    proto, chosen = detect_task(preds, gt, protocol, task)
     try:
         opts = proto.resolve_options(options)
     except ValueError as exc:
-        raise TypeError(str(exc)) from None
+        raise TypeError(f"{exc}; {chosen}" if chosen else str(exc)) from None
     pred_ds, gt_ds = proto.load(preds, gt, opts)
     result = proto.evaluate(pred_ds, gt_ds, opts, (_label(preds, "pred"), _label(gt, "gt")), progress)
+    if chosen:
+        result.notes.append(chosen)
     result.notes.extend(reader_notes(pred_ds, gt_ds))
     proto.write_outputs(result, opts)
     return result
