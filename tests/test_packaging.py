@@ -15,13 +15,16 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"fpeval": ROOT / "fpeval", "fpeval.converters": ROOT / "converters", "fpeval.metrics": ROOT / "metrics"}
 
 
+DATA_PACKAGES = {"fpeval.model.configs", "fpeval.metrics.configs"}  # folders of data files only
+
+
 def _packages_on_disk() -> set[str]:
     found = set()
     for name, folder in FOLDERS.items():
         for init in folder.rglob("__init__.py"):
             rel = init.parent.relative_to(folder)
             found.add(".".join([name, *rel.parts]))
-    return found
+    return found | DATA_PACKAGES
 
 
 def test_pyproject_lists_every_package_folder():
