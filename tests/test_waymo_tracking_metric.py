@@ -101,3 +101,32 @@ def test_dense_ids_survive_a_hash_collision(monkeypatch):
     monkeypatch.setattr(data, "_string_hash", lambda s: np.zeros(len(s), dtype=np.uint64))
     oid2, n2 = dense_ids(seq, ids, 2)
     assert n2.tolist() == [2, 1] and oid2[0] == oid2[4] != oid2[1] and oid2[2] == oid2[3]
+
+
+def _string_hash_twin(strings: np.ndarray) -> np.ndarray:
+    """NumPy twin of data._string_hash: the polynomial hash vectorised over characters."""
+    arr = np.ascontiguousarray(strings)
+    width = arr.dtype.itemsize // 4
+    h = np.zeros(len(arr), dtype=np.uint64)
+    codes = arr.view(np.uint32).reshape(len(arr), width)
+    with np.errstate(over="ignore"):
+        for j in range(width):
+            h = h * np.uint64(1_000_003) + codes[:, j].astype(np.uint64)
+    return h
+
+
+def test_string_hash_kernel_equals_its_twin_and_dense_ids_number_like_sorting():
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(4)
+    ids = np.array(["".join(rng.choice(list("abcXYZ019_-"), size=rng.integers(0, 30))) for _ in range(3000)])
+    np.testing.assert_array_equal(data._string_hash(ids), _string_hash_twin(ids))
+    seq = rng.integers(0, 5, len(ids))
+    oid, n = dense_ids(seq, ids, 5)
+    for s in range(5):  # per sequence: equal strings <-> equal numbers, numbers 0 .. n - 1
+        rows = seq == s
+        _, want = np.unique(ids[rows], return_inverse=True)
+        got = oid[rows]
+        assert n[s] == len(np.unique(ids[rows])) and set(got.tolist()) == set(range(n[s]))
+        pairs = set(zip(want.tolist(), got.tolist(), strict=True))
+        assert len(pairs) == n[s]  # a bijection between the strings and the numbers

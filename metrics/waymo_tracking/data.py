@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from fpeval.dataset import Dataset
 from fpeval.errors import InputError
@@ -97,19 +98,48 @@ def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _string_hash(strings: np.ndarray) -> np.ndarray:
-    """(N,) uint64 polynomial hash of fixed-width unicode strings (vectorised over characters)."""
+def _codes(strings: np.ndarray) -> np.ndarray:
+    """(N, W) uint32 code points of fixed-width unicode strings (zero-padded), a view where possible."""
     arr = np.ascontiguousarray(strings.astype(str) if strings.dtype.kind != "U" else strings)
     width = arr.dtype.itemsize // 4
-    h = np.zeros(len(arr), dtype=np.uint64)
-    if width == 0 or not len(arr):
-        return h
-    codes = arr.view(np.uint32).reshape(len(arr), width)
+    return arr.view(np.uint32).reshape(len(arr), width) if width else np.zeros((len(arr), 0), np.uint32)
+
+
+@njit(cache=True)
+def _hash_codes(codes: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """(N, W) uint32 -> (N,) uint64 polynomial hash of each row (wrapping arithmetic)."""
+    n, w = codes.shape
+    out = np.empty(n, dtype=np.uint64)
     mult = np.uint64(1_000_003)
-    with np.errstate(over="ignore"):
-        for j in range(width):
-            h = h * mult + codes[:, j].astype(np.uint64)
-    return h
+    for i in range(n):
+        h = np.uint64(0)
+        for j in range(w):
+            h = h * mult + np.uint64(codes[i, j])
+        out[i] = h
+    return out
+
+
+def _string_hash(strings: np.ndarray) -> np.ndarray:
+    """(N,) uint64 polynomial hash of fixed-width unicode strings (twin: tests/test_waymo_tracking_metric.py)."""
+    return _hash_codes(_codes(strings))
+
+
+@njit(cache=True)
+def _new_keys(order: np.ndarray, h: np.ndarray, seq: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, bool]:  # pragma: no cover - numba
+    """Rows in ``order`` (sorted by (seq, hash)): whether each starts a new (seq, hash) key, and
+    whether two different strings share a key (a hash collision)."""
+    n = len(order)
+    new = np.ones(n, dtype=np.bool_)
+    collision = False
+    for k in range(1, n):
+        a, b = order[k - 1], order[k]
+        if h[a] == h[b] and seq[a] == seq[b]:
+            new[k] = False
+            for j in range(codes.shape[1]):
+                if codes[a, j] != codes[b, j]:
+                    collision = True
+                    break
+    return new, collision
 
 
 def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray, np.ndarray]:
@@ -120,13 +150,12 @@ def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray,
     n = len(ids)
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(n_seq, dtype=np.int64)
+    seq = np.ascontiguousarray(seq, dtype=np.int64)
     h = _string_hash(ids)
     order = np.lexsort((h, seq))
-    hs, ss, idv = h[order], seq[order], ids[order]
-    new = np.ones(n, dtype=bool)
-    new[1:] = (hs[1:] != hs[:-1]) | (ss[1:] != ss[:-1])
-    same_key = ~new[1:]
-    if (same_key & (idv[1:] != idv[:-1])).any():  # a collision: fall back to the strings themselves
+    new, collision = _new_keys(order, h, seq, _codes(ids))
+    ss = seq[order]
+    if collision:  # fall back to the strings themselves
         order = np.lexsort((ids.astype(str), seq))
         ss, idv = seq[order], ids[order]
         new = np.ones(n, dtype=bool)

@@ -166,7 +166,9 @@ def warm_up() -> None:
     from fpeval.metrics.iou import iou_3d_aligned
     from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
     from fpeval.metrics.waymo_tracking import mot
+    from fpeval.metrics.waymo_tracking.data import dense_ids
 
+    dense_ids(np.zeros(2, np.int64), np.array(["a", "b"]), 1)
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]], dtype=np.float32)
     one = np.zeros(1, dtype=np.int64)
     candidate_pairs(box.astype(np.float64), one, np.array([0, 1]), box.astype(np.float64), one, np.array([0, 1]), 1)
