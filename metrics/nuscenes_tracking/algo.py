@@ -343,10 +343,10 @@ class ClassFrames:
     d_flat: np.ndarray
     n_obj: int
     n_hyp: int
-    gt_xy: np.ndarray | None = None
-    pr_xy: np.ndarray | None = None
-    near: np.ndarray | None = None
-    dist_th: float = np.inf
+    gt_xy: np.ndarray
+    pr_xy: np.ndarray
+    near: np.ndarray
+    dist_th: float
     _subsets: dict = field(default_factory=dict, repr=False)
 
     def run(self, threshold: float | None):
@@ -363,7 +363,7 @@ class ClassFrames:
         """Write the kept subset's own distances into the near frames (the devkit's shapes);
         return the overwritten blocks, for :meth:`run` to restore."""
         saved = []
-        for f in ([] if self.near is None else self.near.tolist()):
+        for f in self.near.tolist():
             p0, p1 = int(self.p_off[f]), int(self.p_off[f + 1])
             kept = keep[p0:p1]
             if kept.all() or not kept.any():

@@ -151,12 +151,13 @@ def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray,
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(n_seq, dtype=np.int64)
     seq = np.ascontiguousarray(seq, dtype=np.int64)
+    ids = ids if ids.dtype.kind == "U" else ids.astype(str)  # once: the code-point views below are free
     h = _string_hash(ids)
     order = np.lexsort((h, seq))
     new, collision = _new_keys(order, h, seq, _codes(ids))
     ss = seq[order]
     if collision:  # fall back to the strings themselves
-        order = np.lexsort((ids.astype(str), seq))
+        order = np.lexsort((ids, seq))
         ss, idv = seq[order], ids[order]
         new = np.ones(n, dtype=bool)
         new[1:] = (idv[1:] != idv[:-1]) | (ss[1:] != ss[:-1])
