@@ -121,7 +121,8 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
         spec, owners = _DECLARED[name]
         if proto.name not in owners:
             raise typer.BadParameter(
-                f"applies to {', '.join(owners)} only; these files are {proto.name}", param_hint=spec.flag)
+                f"applies to {', '.join(owners)} only; these files are {proto.name}" + (f"; {chosen}" if chosen else ""),
+                param_hint=spec.flag)
     try:
         options = proto.resolve_options({k: getattr(v, "value", v) for k, v in given.items()})
     except ValueError as exc:  # e.g. an unknown item of a comma-list option
