@@ -141,8 +141,11 @@ def score(ctx: typer.Context, **kwargs: Any) -> None:
     if plots is not None:
         from fpeval.api import plot_curves
 
-        for path in plot_curves(result, plots):
+        written = plot_curves(result, plots)
+        for path in written:
             out.info(f"wrote {path}", verbatim=True)
+        if not written:
+            out.info(f"--plots: {proto.name} has no curves to draw (its numbers are the table's)")
     if out.json_mode:
         out.json(result.to_json())
 
