@@ -104,6 +104,8 @@ class DatasetSpec:
       scores are probabilities).
     * ``points_frame``: the frame a split's point files (``lidar_path``) are in, ``"lidar"``
       (moved by ``lidar_to_ego``) or ``"ego"`` (Det3D's Waymo files: the vehicle frame).
+    * ``sequence_column``: the frame column naming a frame's sequence (scene, segment), for
+      whatever follows tracks across frames (e.g. ``view``'s trails); None: frames stand alone.
     """
 
     name: str
@@ -111,6 +113,7 @@ class DatasetSpec:
     box_columns: Mapping[str, Column] = field(default_factory=dict)
     scores_in_unit_interval: bool = False
     points_frame: str = "lidar"
+    sequence_column: str | None = None
 
 
 #: ``meta.dataset`` of files no protocol owns (e.g. ``fpeval infer --points``)

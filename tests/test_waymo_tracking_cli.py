@@ -161,3 +161,38 @@ def test_tracking_difficulty_and_range_options(files, capsys, tmp_path):
     code, out, err = run(capsys, "score", tmp_path / "t.npz", tmp_path / "gt2.npz", "--json")
     same = json.loads(out)["metrics"]["VEHICLE"]
     assert same["LEVEL_1"] == same["LEVEL_2"] and same["LEVEL_2"] == lv["LEVEL_2"]
+
+
+
+def test_view_trails_of_ego_frame_tracks_follow_the_vehicle(files):
+    """Waymo boxes are in each frame's vehicle frame: a trail point of an earlier frame goes
+    through the world (that frame's pose) into this frame's vehicle frame."""
+    pytest.importorskip("matplotlib")
+    from fpeval import protocols
+    from fpeval.plots.bev import TRAIL_FRAMES, frame_scene
+
+    _tmp, gt, det = files
+    tracks = track(det, gt=gt)
+    ctx, ts = tracks.frames["context_name"], tracks.frames["timestamp_us"]
+    seg = np.flatnonzero(ctx == ctx[0])
+    seg = seg[np.argsort(ts[seg])]
+    here = int(seg[-1])
+    pose = tracks.frames["ego_pose"]
+    assert np.abs(pose[here][:3, 3] - pose[seg[0]][:3, 3]).max() > 1.0  # the vehicle drives
+    proto = protocols.get("waymo_tracking")
+    (m,) = proto.match_frames(tracks, gt, [str(tracks.frame_id[here])], 0.0, proto.resolve_options({}))
+    sc = frame_scene(gt, tracks, m, proto.name)
+    tid = tracks.boxes["track_id"]
+    to_here = np.linalg.inv(pose[here])
+    checked = 0
+    for k, r in enumerate(m.pred_rows.tolist()):
+        want = []
+        for f in seg[-1 - TRAIL_FRAMES:-1].tolist():
+            sl = tracks.frame_boxes(f)
+            hit = np.flatnonzero(tid[sl] == tid[r])
+            for c in tracks.center[sl][hit]:
+                want.append((to_here @ pose[f] @ np.append(c, 1.0))[:2])
+        want.append(sc.pred_boxes[k, :2])
+        np.testing.assert_allclose(sc.pred_trails[k], np.array(want), atol=1e-9)
+        checked += len(want) > 1
+    assert checked > 0

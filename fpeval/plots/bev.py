@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from fpeval import dataset
 from fpeval.dataset import Dataset
 from fpeval.det3d_boxes import ego_to_box_frame
 from fpeval.plots.canvas import PlotFile, new_figure, save
@@ -86,33 +87,45 @@ def _trails(gt: Dataset, pred: Dataset, match: FrameMatch, to_box: np.ndarray) -
     tid = pred.boxes["track_id"]
     if not len(match.pred_rows) or (tid[match.pred_rows] == "").any():
         return None
-    frames = gt if "scene_name" in gt.frames else pred
-    if "scene_name" not in frames.frames:
+    column = dataset.spec(gt.meta.dataset).sequence_column or dataset.spec(pred.meta.dataset).sequence_column
+    if column is None:
+        return None
+    frames = gt if column in gt.frames else pred
+    if column not in frames.frames:
         return None
     index = frames.frame_index()
     if match.frame_id not in index:
         return None
     here = index[match.frame_id]
-    scene = frames.frames["scene_name"][here]
+    sequence = frames.frames[column][here]
     ts = frames.frames["timestamp_us"]
-    earlier = np.flatnonzero((frames.frames["scene_name"] == scene) & (ts < ts[here]))
+    earlier = np.flatnonzero((frames.frames[column] == sequence) & (ts < ts[here]))
     earlier = earlier[np.argsort(ts[earlier], kind="stable")][-TRAIL_FRAMES:]
     pred_index = pred.frame_index()
-    inv = np.linalg.inv(to_box)
     ids = tid[match.pred_rows]
+
+    def to_world(row: int) -> np.ndarray:
+        """(4, 4) from frame ``row``'s box frame to the world: an ego-frame box (Waymo) of an
+        earlier frame stands where that frame's vehicle stood."""
+        return pred.frames["ego_pose"][row] @ np.linalg.inv(ego_to_box_frame(pred, row))
+
     past: dict[str, list[np.ndarray]] = {str(t): [] for t in ids.tolist()}
     for f in earlier.tolist():
         row = pred_index.get(str(frames.frame_id[f]))
         if row is None:
             continue
         sl = pred.frame_boxes(row)
-        for t, c in zip(tid[sl].tolist(), pred.center[sl].tolist(), strict=True):
+        m = to_world(row)
+        for t, c in zip(tid[sl].tolist(), (pred.center[sl] @ m[:3, :3].T + m[:3, 3]).tolist(), strict=True):
             if t in past:
                 past[t].append(np.asarray(c))
+    world_to_ego = np.linalg.inv(pred.frames["ego_pose"][pred_index[match.frame_id]])
+    box_to_ego = np.linalg.inv(to_box)  # as the frame's boxes are drawn: each trail ends at its box
     trails = []
     for t, r in zip(ids.tolist(), match.pred_rows.tolist(), strict=True):
-        pts = np.array(past[t] + [pred.center[r]]).reshape(-1, 3)
-        trails.append((pts @ inv[:3, :3].T + inv[:3, 3])[:, :2])
+        pts = np.array(past[t]).reshape(-1, 3) @ world_to_ego[:3, :3].T + world_to_ego[:3, 3]
+        end = pred.center[r] @ box_to_ego[:3, :3].T + box_to_ego[:3, 3]
+        trails.append(np.vstack([pts, end])[:, :2])
     return ids, trails
 
 

@@ -116,6 +116,7 @@ def _fmt(value: float, digits: int) -> str:
 
 NUSCENES = DatasetSpec(
     "nuscenes",
+    sequence_column="scene_name",
     frame_columns={"scene_name": Column("U", (), "", "nuScenes scene name", required=False)},
     box_columns={
         "in_bike_rack": Column("bool", (), False, "nuScenes: centre inside a bicycle rack of its sample", required=False),

@@ -52,6 +52,7 @@ def _percent_table(title: str, table: Mapping[str, Any]) -> ReportTable:
 
 WAYMO = DatasetSpec(
     "waymo",
+    sequence_column="context_name",
     frame_columns={
         "context_name": Column("U", (), "", "Waymo segment context name", required=False),
         "source_file": Column("U", (), "", "Waymo .tfrecord: file name of the segment holding the frame's record (relative to --dataroot)", required=False),
