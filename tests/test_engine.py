@@ -3,14 +3,18 @@ a killed worker, resumes after Ctrl-C, fails fast on an unreachable scheduler, s
 
 from __future__ import annotations
 
+import asyncio
 import json
+import logging
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -288,3 +292,56 @@ def test_conv_algo_reaches_the_chunks_and_is_part_of_the_run(split, tmp_path, ca
     code, _, err = cli(capsys, *base, "--conv-algo", "winograd", "--workdir", work, "--chunk-frames", 2, "--resume",
                        "-o", tmp_path / "other.npz")
     assert code == 1 and "another run" in err and len(err.strip().splitlines()) == 1
+
+
+def _sync_interrupted_before_its_future(caplog) -> list[logging.LogRecord]:
+    """Ctrl-C in ``distributed.utils.sync`` before its coroutine has made a future: the case in
+    which distributed's own ``cancel`` callback raises a NameError that tornado logs with a traceback."""
+    from distributed.utils import LoopRunner, sync
+
+    runner = LoopRunner(asynchronous=False)
+    runner.start()
+    real_wait = threading.Event.wait
+    interrupted: list[bool] = []
+
+    def wait_interrupted_once(self, timeout=None):
+        if not interrupted:
+            interrupted.append(True)
+            raise KeyboardInterrupt
+        return real_wait(self, timeout)
+
+    try:
+        with caplog.at_level(logging.ERROR, logger="tornado.application"):
+            with mock.patch.object(threading.Event, "wait", wait_interrupted_once), pytest.raises(KeyboardInterrupt):
+                sync(runner.loop, asyncio.sleep, 0.2)
+            time.sleep(0.4)  # the loop thread runs the cancel callback
+    finally:
+        runner.stop()
+    return [r for r in caplog.records if r.name == "tornado.application"]
+
+
+def test_ctrl_c_in_distributed_sync_logs_no_traceback_once_an_engine_exists(caplog):
+    from fpeval.engine import dask as fdask
+
+    log = logging.getLogger("tornado.application")
+    before = list(log.filters)
+    try:
+        for f in before:
+            log.removeFilter(f)
+        unfiltered = _sync_interrupted_before_its_future(caplog)
+        # the record exists without the filter (if distributed fixes its bug, this test says so)
+        assert any(isinstance(r.exc_info[1], NameError) for r in unfiltered if r.exc_info)
+        caplog.clear()
+        fdask._quiet_interrupts()
+        fdask._quiet_interrupts()  # once only
+        assert sum(isinstance(f, fdask._UnsetFutureOnInterrupt) for f in log.filters) == 1
+        assert _sync_interrupted_before_its_future(caplog) == []
+        # other tornado errors still reach the log
+        log.error("Exception in callback %r", "something else", exc_info=(ValueError, ValueError("x"), None))
+        assert [r.getMessage() for r in caplog.records if r.name == "tornado.application"] == [
+            "Exception in callback 'something else'"]
+    finally:
+        for f in list(log.filters):
+            log.removeFilter(f)
+        for f in before:
+            log.addFilter(f)

@@ -70,6 +70,23 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, before)
 
 
+class _UnsetFutureOnInterrupt(logging.Filter):
+    """Drops the one error ``distributed.utils.sync`` logs when Ctrl-C lands before its coroutine
+    has made a future: its ``cancel`` callback reads the unset variable (a NameError on the event
+    loop's thread, logged by tornado with a traceback). The interrupt itself is handled by the
+    CLI; this record would be a traceback on the user's terminal for nothing."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not (isinstance(exc, NameError) and "'future'" in str(exc) and "sync.<locals>.cancel" in record.getMessage())
+
+
+def _quiet_interrupts() -> None:
+    log = logging.getLogger("tornado.application")
+    if not any(isinstance(f, _UnsetFutureOnInterrupt) for f in log.filters):
+        log.addFilter(_UnsetFutureOnInterrupt())
+
+
 def _sigint_plugin():
     """A WorkerPlugin that ignores SIGINT in each worker process (also one the nanny restarts)."""
     distributed = _distributed()
@@ -106,6 +123,7 @@ class DaskEngine:
         self.cluster = cluster
         self.retries = retries
         self.status = EngineStatus(workers=len(client.nthreads()), retries=0)
+        _quiet_interrupts()
 
     @classmethod
     def connect(cls, scheduler: str | None = None, workers: int | None = None,
