@@ -20,6 +20,7 @@ it and raises one :class:`~fpeval.errors.FormatError` naming the file, array and
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import zipfile
@@ -733,11 +734,26 @@ def save(ds: Dataset, path: str | Path) -> None:
     arrays.update(ds.sweeps)
     arrays["rack_offsets"] = ds.rack_offsets
     arrays.update(ds.racks)
-    with atomic_output(path) as handle, zipfile.ZipFile(handle, "w") as zf:
-        for name, arr in arrays.items():
-            arr = np.asanyarray(arr)
-            with zf.open(_member_info(name, arr), "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, arr, allow_pickle=False)
+    with atomic_output(path) as handle:
+        zf = zipfile.ZipFile(handle, "w")
+        try:
+            for name, arr in arrays.items():
+                arr = np.asanyarray(arr)
+                with zf.open(_member_info(name, arr), "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, arr, allow_pickle=False)
+        except BaseException:
+            _abandon(zf)
+            raise
+        zf.close()
+
+
+def _abandon(zf: zipfile.ZipFile) -> None:
+    """Let go of an archive whose writing failed (its temporary file is removed): a Ctrl-C inside
+    ``ZipFile.open`` leaves zipfile believing a member is open, and its ``close()`` (also the one
+    in ``__del__``) would then raise a ValueError in place of the interrupt."""
+    zf._writing = False
+    with contextlib.suppress(Exception):
+        zf.close()
 
 
 _PARALLEL_READ_BYTES = 32 << 20

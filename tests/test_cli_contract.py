@@ -447,3 +447,31 @@ def test_plain_numbers_convert_as_typer_does(annotation):
         typed = dataclasses.replace(desc, **changes)
         theirs = build_runtime_param(typed).coerce(word, param=param, ctx=None)
         assert type(ours) is type(theirs) and ours == theirs, (word, ours, theirs)
+
+
+def test_an_error_raised_while_handling_ctrl_c_is_the_interrupt(monkeypatch, capsys):
+    from fpeval import cli
+    from fpeval.cli import app
+
+    def command_whose_cleanup_fails(args):
+        def run(**kwargs):
+            try:
+                raise KeyboardInterrupt
+            finally:
+                raise ValueError("Can't close the ZIP file while there is an open writing handle on it")
+        return run
+
+    monkeypatch.setattr(app, "build_command", command_whose_cleanup_fails)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["score", "a", "b"])
+    assert exit_info.value.code == 130
+    assert capsys.readouterr().err == "fpeval: error: interrupted\n"  # as a plain Ctrl-C
+
+    def command_with_a_plain_bug(args):
+        def run(**kwargs):
+            raise ValueError("a bug")
+        return run
+
+    monkeypatch.setattr(app, "build_command", command_with_a_plain_bug)
+    with pytest.raises(ValueError, match="a bug"):  # not taken for an interrupt
+        cli.main(["score", "a", "b"])

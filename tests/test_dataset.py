@@ -194,3 +194,33 @@ def test_outputs_get_ordinary_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert (tmp_path / "gt.npz").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+@pytest.mark.parametrize("member", [0, 5])
+def test_ctrl_c_inside_a_member_open_is_the_interrupt_and_leaves_no_file(tmp_path, monkeypatch, member):
+    # zipfile marks a member as open before building its compressor: an interrupt there used to
+    # surface as "ValueError: Can't close the ZIP file while there is an open writing handle"
+    import gc
+    import sys
+
+    calls = []
+    real = zipfile._get_compressor
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == member + 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(zipfile, "_get_compressor", interrupted)
+    out = tmp_path / "gt.npz"
+    with pytest.raises(KeyboardInterrupt):
+        dataset.save(small_gt(), out)
+    gc.collect()
+    assert len(calls) == member + 1
+    assert list(tmp_path.iterdir()) == [] and unraisable == []
+    monkeypatch.setattr(zipfile, "_get_compressor", real)
+    dataset.save(small_gt(), out)
+    np.testing.assert_array_equal(dataset.load(out).boxes["center"], small_gt().boxes["center"])

@@ -26,4 +26,22 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         fail("interrupted", code=130)
     except (OSError, MemoryError) as exc:
+        if _raised_by_an_interrupt(exc):
+            fail("interrupted", code=130)
         fail(f"{type(exc).__name__}: {exc}")
+    except Exception as exc:
+        if _raised_by_an_interrupt(exc):  # a library's cleanup failing on the way out of a Ctrl-C
+            fail("interrupted", code=130)
+        raise
+
+
+def _raised_by_an_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised while a KeyboardInterrupt was being handled."""
+    seen: set[int] = set()
+    cause = exc.__context__
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        seen.add(id(cause))
+        cause = cause.__context__
+    return False
