@@ -3,7 +3,7 @@
     python bench/compile.py                      # Waymo 600 frames, a nuScenes case, the demo
     python bench/compile.py --repeat 5 --json out.json --skip-demo
 
-Every measured run is a fresh ``fpeval`` process (``python -c 'from fpeval.cli import main'``)
+Every measured run is a fresh ``fpeval`` process (``python -c 'from fpeval.cli import entry; entry()'``, what the console script runs)
 with ``FPEVAL_CACHE_DIR`` pointing at a folder of its own (``NUMBA_CACHE_DIR`` unset):
 
 * cold: the first run in an empty cache folder (numba compiles every kernel the command uses);
@@ -80,8 +80,8 @@ if events_path:
                                            "args": str(event.data["args"]), "self": dur - child, "total": dur})
         _ev.register("numba:compile", _Compiles())
 sys.argv[0] = "fpeval"
-from fpeval.cli import main
-main()
+from fpeval.cli import entry  # the console script's own function
+entry()
 """
 
 

@@ -66,7 +66,7 @@ def main() -> None:
         read_objects([path], engine="protobuf")
         t_runtime = time.perf_counter() - t
         print(f"fpeval read_objects: numba decoder {t_read:.2f} s, protobuf runtime engine {t_runtime:.2f} s")
-        cmd = [sys.executable, "-c", "from fpeval.cli import main; main()", "convert", "waymo", str(path), "-o", str(Path(tmp) / "p.npz"), "-q"]
+        cmd = [sys.executable, "-c", "from fpeval.cli import entry; entry()", "convert", "waymo", str(path), "-o", str(Path(tmp) / "p.npz"), "-q"]
         subprocess.run(cmd, check=True)  # warm the numba cache
         t = time.perf_counter()
         subprocess.run(cmd, check=True)

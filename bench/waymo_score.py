@@ -37,7 +37,7 @@ from fpeval import dataset  # noqa: E402
 from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions  # noqa: E402
 
 ORACLE = Path(os.environ.get("FPEVAL_ORACLE_HOME", Path.home() / ".cache" / "fpeval-oracles")) / "waymo" / "bin" / "python"
-FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()"]
+FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import entry; sys.argv[0] = 'fpeval'; entry()"]  # the console script
 
 
 def make_set(frames: int, seed: int, folder: Path) -> tuple[Path, Path]:

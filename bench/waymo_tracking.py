@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 ORACLE = Path(os.environ.get("FPEVAL_ORACLE_HOME", Path.home() / ".cache" / "fpeval-oracles")) / "waymo" / "bin" / "python"
-FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import main; sys.argv[0] = 'fpeval'; main()"]
+FPEVAL = [sys.executable, "-c", "import sys; from fpeval.cli import entry; sys.argv[0] = 'fpeval'; entry()"]  # the console script
 
 
 def write_split(segments: int, frames: int, folder: Path, seed: int = 0, objects: int = 12) -> tuple[Path, Path]:

@@ -76,7 +76,7 @@ def _mul_64x64(a: np.uint64, b: np.uint64) -> tuple[np.uint64, np.uint64]:
     return hi, a * b
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def eisel_lemire(w: np.uint64, q: int, pow_hi: np.ndarray, pow_lo: np.ndarray) -> tuple[bool, np.uint64]:
     """(decided, IEEE bits of +w * 10**q) for w > 0; decided False leaves it to Python."""
     if q < POW10_MIN or q > POW10_MAX:
@@ -116,7 +116,7 @@ def eisel_lemire(w: np.uint64, q: int, pow_hi: np.ndarray, pow_lo: np.ndarray) -
     return True, (np.uint64(exp2) << np.uint64(52)) | (mant & np.uint64(0x000FFFFFFFFFFFFF))
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def parse_json_number(buf: np.ndarray, i: int, n: int, pow_hi: np.ndarray, pow_lo: np.ndarray,
                       exact: np.ndarray) -> tuple[int, int, float, np.uint64]:
     """Read the JSON number starting at ``buf[i]`` (``buf``: (n,) uint8).

@@ -140,6 +140,8 @@ _EMPTY_LIST = re.compile(rb"\[\s*\]")
 _WS = frozenset(b" \t\r\n")
 BATCH_BOXES = 100_000  # checking decoder: boxes turned into columns at once
 BATCH_BYTES = 16 << 20  # fast decoder: bytes of sample lists decoded at once (~40 k boxes)
+# column scanner: smaller batches keep both scanning threads busy to the end of a file
+SCAN_BATCH_BYTES = 4 << 20
 DROP_BYTES = 64 << 20  # mapped file pages given back after this many bytes are scanned
 
 
@@ -444,7 +446,7 @@ def _read_mapped(path: Path, raw: bytes | mmap.mmap, gt: Dataset, allow_missing_
         if fast is None and not columns:
             checked(tokens)
         else:
-            groups = _groups(tokens, spans, BATCH_BYTES)
+            groups = _groups(tokens, spans, SCAN_BATCH_BYTES if columns else BATCH_BYTES)
             scans = _scan_ahead(raw, groups, spans, ScanTables(det["class_names"], det["attribute_names"]), max_boxes) \
                 if columns else repeat(None)
             for group, got in zip(groups, scans, strict=False):  # repeat(None) is endless
@@ -458,8 +460,11 @@ def _read_mapped(path: Path, raw: bytes | mmap.mmap, gt: Dataset, allow_missing_
                 _drop_pages(raw)
     except _Fallback:  # a box list the structural scan cut wrongly: parse the whole file
         return _read_results_whole(path, gt, allow_missing_samples)
+    for part in parts:  # the column scanner's batches have theirs already
+        if "yaw" not in part:
+            part["yaw"] = quaternion_yaw(part["rotation"])
     cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if len(parts) > 1 else \
-        parts[0] if parts else _box_columns(path, det, [], [], [])
+        parts[0] if parts else {**_box_columns(path, det, [], [], []), "yaw": np.zeros(0)}
     parts.clear()
     wlh = cols["wlh"]
     frame_rows = np.array([gt_index[t] for t in tokens], dtype=np.int64)
@@ -473,8 +478,7 @@ def _read_mapped(path: Path, raw: bytes | mmap.mmap, gt: Dataset, allow_missing_
                        "missing_samples": len(missing)})
     return make_dataset(
         meta, frames=frames,
-        boxes={"center": cols["center"], "size": wlh[:, [1, 0, 2]],
-               "yaw": quaternion_yaw(cols["rotation"]) if len(wlh) else np.zeros(0),
+        boxes={"center": cols["center"], "size": wlh[:, [1, 0, 2]], "yaw": cols["yaw"],
                "rotation": cols["rotation"], "velocity": cols["velocity"], "label": cols["label"], "score": cols["score"],
                "attribute": cols["attribute"], "num_points": cols["num_points"], "num_points_given": cols["given"]},
         frame_offsets=np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))]).astype(np.int64),
@@ -486,25 +490,35 @@ SCAN_THREADS = 2  # batches scanned at once (the kernel releases the GIL)
 
 def _scan_ahead(raw: bytes | mmap.mmap, groups: list[list[str]], spans: dict[str, tuple[int, int]],
                 tables: ScanTables, max_boxes: int) -> Iterator[tuple[dict[str, np.ndarray], list[int]] | None]:
-    """:func:`scan_groups` of each group, in order, computed on up to ``SCAN_THREADS`` threads
+    """:func:`_scan_with_yaw` of each group, in order, computed on up to ``SCAN_THREADS`` threads
     (at most that many batches ahead of the consumer, so memory stays one batch per thread)."""
     threads = max(1, min(SCAN_THREADS, os.cpu_count() or 1, len(groups)))
     if threads == 1:
         for g in groups:
-            yield scan_groups(raw, [spans[t] for t in g], g, tables, max_boxes)
+            yield _scan_with_yaw(raw, [spans[t] for t in g], g, tables, max_boxes)
         return
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max_workers=threads) as pool:
         todo = iter(groups)
-        pending = deque(pool.submit(scan_groups, raw, [spans[t] for t in g], g, tables, max_boxes)
+        pending = deque(pool.submit(_scan_with_yaw, raw, [spans[t] for t in g], g, tables, max_boxes)
                         for g in islice(todo, threads))
         while pending:
             got = pending.popleft().result()
             nxt = next(todo, None)
             if nxt is not None:
-                pending.append(pool.submit(scan_groups, raw, [spans[t] for t in nxt], nxt, tables, max_boxes))
+                pending.append(pool.submit(_scan_with_yaw, raw, [spans[t] for t in nxt], nxt, tables, max_boxes))
             yield got
+
+
+def _scan_with_yaw(raw: bytes | mmap.mmap, spans: list[tuple[int, int]], tokens: list[str], tables: ScanTables,
+                   max_boxes: int) -> tuple[dict[str, np.ndarray], list[int]] | None:
+    """:func:`scan_groups`, and the boxes' yaw with them (in the scanning thread: numpy's
+    matmul releases the GIL, and yaw is row by row, so batches give the bits of one call)."""
+    got = scan_groups(raw, spans, tokens, tables, max_boxes)
+    if got is not None:
+        got[0]["yaw"] = quaternion_yaw(got[0]["rotation"])
+    return got
 
 
 def _groups(tokens: list[str], spans: dict[str, tuple[int, int]], max_bytes: int) -> list[list[str]]:

@@ -61,7 +61,7 @@ def _skip_ws(buf: np.ndarray, i: int, n: int) -> int:
     return i
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _string_end(buf: np.ndarray, i: int, n: int) -> int:
     """Index of the closing quote of the string whose content starts at ``i``; -1 for an escape,
     a control character or no end (all left to the checking decoder)."""
@@ -75,7 +75,7 @@ def _string_end(buf: np.ndarray, i: int, n: int) -> int:
     return -1
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _find(buf: np.ndarray, a: int, b: int, table: np.ndarray, offsets: np.ndarray) -> int:
     """Index of buf[a:b] in the word table, or -1."""
     size = b - a
@@ -93,56 +93,7 @@ def _find(buf: np.ndarray, a: int, b: int, table: np.ndarray, offsets: np.ndarra
     return -1
 
 
-@numba.njit(cache=True, nogil=True)
-def _number(buf, i, n, row, col, values, bits, deferred, n_def, pow_hi, pow_lo, exact):
-    """Read the JSON number at ``i`` into values[row, col] (its IEEE bits through ``bits``, or a
-    ``deferred`` row for Python's float). Returns (end, n_deferred), end -1 if not a number."""
-    status, end, v, b = parse_json_number(buf, i, n, pow_hi, pow_lo, exact)
-    if status == INVALID:
-        return -1, n_def
-    if status == DEFERRED:
-        if n_def >= deferred.shape[0]:
-            return -1, n_def
-        deferred[n_def, 0] = row
-        deferred[n_def, 1] = col
-        deferred[n_def, 2] = i
-        deferred[n_def, 3] = end
-        n_def += 1
-    elif status == OK_BITS:
-        bits[row, col] = b
-    else:
-        values[row, col] = v
-    return end, n_def
-
-
-@numba.njit(cache=True, nogil=True)
-def _vector(buf, i, n, row, col, width, nan_ok, values, bits, deferred, n_def, pow_hi, pow_lo, exact):
-    """Read ``[x, y, ...]`` (``width`` numbers) into values[row, col:col + width].
-
-    Returns (end, n_deferred) with end -1 on anything unusual."""
-    if i >= n or buf[i] != 91:
-        return -1, n_def
-    i += 1
-    for k in range(width):
-        i = _skip_ws(buf, i, n)
-        if k > 0:
-            if i >= n or buf[i] != 44:
-                return -1, n_def
-            i = _skip_ws(buf, i + 1, n)
-        if nan_ok and i + 2 < n and buf[i] == 78 and buf[i + 1] == 97 and buf[i + 2] == 78:  # NaN
-            values[row, col + k] = np.nan
-            i += 3
-            continue
-        i, n_def = _number(buf, i, n, row, col + k, values, bits, deferred, n_def, pow_hi, pow_lo, exact)
-        if i < 0:
-            return -1, n_def
-    i = _skip_ws(buf, i, n)
-    if i >= n or buf[i] != 93:
-        return -1, n_def
-    return i + 1, n_def
-
-
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _integer(buf: np.ndarray, i: int, n: int) -> tuple[int, int]:
     """(end, value) of a JSON integer of at most 18 digits at ``i``; end -1 otherwise."""
     j = i
@@ -243,11 +194,6 @@ def scan_box_lists(buf, starts, ends, tok_buf, tok_off, key_buf, key_off, class_
                                 return BAIL, row, n_def
                             ints[row, 1] = attr
                     i = se + 1
-                elif key == 7:
-                    i, n_def = _number(buf, i, stop, row, SCORE_COL, values, bits, deferred, n_def, pow_hi, pow_lo, exact)
-                    if i < 0:
-                        return BAIL, row, n_def
-                    ints[row, 3] |= FLAG_SCORE
                 elif key == 8:
                     end, p = _integer(buf, i, stop)
                     if end < 0:
@@ -255,8 +201,12 @@ def scan_box_lists(buf, starts, ends, tok_buf, tok_off, key_buf, key_off, class_
                     ints[row, 2] = p
                     ints[row, 3] |= FLAG_PTS
                     i = end
-                else:  # number vectors
-                    if key == 1:
+                else:  # numbers: the score bare, the vectors in brackets
+                    bracket = key != 7
+                    if key == 7:
+                        col, width = SCORE_COL, 1
+                        ints[row, 3] |= FLAG_SCORE
+                    elif key == 1:
                         col, width = 0, 3
                     elif key == 2:
                         col, width = 3, 3
@@ -267,10 +217,42 @@ def scan_box_lists(buf, starts, ends, tok_buf, tok_off, key_buf, key_off, class_
                     else:
                         col, width = 13, 3
                         ints[row, 3] |= FLAG_EGO
-                    i, n_def = _vector(buf, i, stop, row, col, width, key == 4, values, bits, deferred,
-                                       n_def, pow_hi, pow_lo, exact)
-                    if i < 0:
-                        return BAIL, row, n_def
+                    if bracket:
+                        if i >= stop or buf[i] != 91:
+                            return BAIL, row, n_def
+                        i = _skip_ws(buf, i + 1, stop)
+                    for k in range(width):
+                        if k > 0:
+                            i = _skip_ws(buf, i, stop)
+                            if i >= stop or buf[i] != 44:
+                                return BAIL, row, n_def
+                            i = _skip_ws(buf, i + 1, stop)
+                        if key == 4 and i + 2 < stop and buf[i] == 78 and buf[i + 1] == 97 and buf[i + 2] == 78:
+                            values[row, col + k] = np.nan  # velocity's NaN token
+                            i += 3
+                            continue
+                        # the one place a number is parsed (parse_json_number is inlined: once)
+                        status, end, v, b = parse_json_number(buf, i, stop, pow_hi, pow_lo, exact)
+                        if status == INVALID:
+                            return BAIL, row, n_def
+                        if status == DEFERRED:
+                            if n_def >= deferred.shape[0]:
+                                return BAIL, row, n_def
+                            deferred[n_def, 0] = row
+                            deferred[n_def, 1] = col + k
+                            deferred[n_def, 2] = i
+                            deferred[n_def, 3] = end
+                            n_def += 1
+                        elif status == OK_BITS:
+                            bits[row, col + k] = b
+                        else:
+                            values[row, col + k] = v
+                        i = end
+                    if bracket:
+                        i = _skip_ws(buf, i, stop)
+                        if i >= stop or buf[i] != 93:
+                            return BAIL, row, n_def
+                        i += 1
                 i = _skip_ws(buf, i, stop)
                 if i < stop and buf[i] == 44:
                     i = _skip_ws(buf, i + 1, stop)

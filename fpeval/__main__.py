@@ -1,5 +1,5 @@
 """``python -m fpeval``: the same as the ``fpeval`` command."""
 
-from fpeval.cli import main
+from fpeval.cli import entry
 
-main()
+entry()

@@ -261,10 +261,10 @@ def test_every_verb_has_a_contract_case():
     assert set(VERBS) == set(CASES), "give each new verb a Case in tests/test_cli_contract.py"
 
 
-def test_cli_package_exposes_main_only_and_has_no_import_cycle():
+def test_cli_package_exposes_its_entry_points_only_and_has_no_import_cycle():
     import fpeval.cli
 
-    assert fpeval.cli.__all__ == ["main"]
+    assert fpeval.cli.__all__ == ["entry", "main"]  # the console script's, and the in-process one
     # the app module imports no command module; a fresh interpreter imports each command module alone
     code = ("import importlib, sys; import fpeval.cli.app as a; "
             "assert not [m for m in sys.modules if m.startswith('fpeval.cli.') and m.split('.')[-1] in a.COMMAND_MODULES]; "
@@ -475,3 +475,41 @@ def test_an_error_raised_while_handling_ctrl_c_is_the_interrupt(monkeypatch, cap
     monkeypatch.setattr(app, "build_command", command_with_a_plain_bug)
     with pytest.raises(ValueError, match="a bug"):  # not taken for an interrupt
         cli.main(["score", "a", "b"])
+
+
+def test_console_entry_exits_promptly_with_the_exit_handlers_run_and_output_flushed(tmp_path):
+    # entry() ends with os._exit after the command: the exit handlers must still run, non-daemon
+    # threads be waited for, buffered output reach a file, and sys.exit's codes keep their meaning
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import atexit, sys, threading, time\n"
+        "from fpeval import cli\n"
+        "mode, marker = sys.argv.pop(1), sys.argv.pop(1)\n"
+        "atexit.register(lambda: open(marker, 'w').write('atexit ran'))\n"
+        "def late():\n"
+        "    time.sleep(0.3)\n"
+        "    print('thread done')\n"
+        "threading.Thread(target=late).start()\n"
+        "if mode == 'message':\n"
+        "    cli.main = lambda: sys.exit('fpeval: stopped')\n"
+        "elif mode == 'big':\n"
+        "    cli.main = lambda: print('x' * 200000)\n"
+        "cli.entry()\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    marker = tmp_path / "marker.txt"
+    for mode, argv, code in [("cli", ["--version"], 0), ("cli", ["score"], 2), ("message", [], 1), ("big", [], 0)]:
+        marker.unlink(missing_ok=True)
+        out = tmp_path / "out.txt"
+        with out.open("w") as fh:
+            proc = subprocess.run([sys.executable, str(script), mode, str(marker), *argv], stdout=fh,
+                                  stderr=subprocess.PIPE, text=True, env=env, timeout=120)
+        assert proc.returncode == code, (mode, argv, proc.stderr)
+        assert marker.read_text() == "atexit ran"
+        text = out.read_text()
+        assert text.endswith("thread done\n"), (mode, text[-200:])
+        if mode == "big":
+            assert text.startswith("x" * 200000 + "\n")
+        if mode == "message":
+            assert proc.stderr == "fpeval: stopped\n"
+        if argv == ["--version"]:
+            assert text.startswith("fpeval ")

@@ -628,7 +628,8 @@ def test_fast_decoder_and_fallback_give_identical_datasets(val_gt, tmp_path, mon
     scanned = []
     real_scan = nuscenes_results.scan_groups
     monkeypatch.setattr(nuscenes_results, "scan_groups", lambda *a: scanned.append(real_scan(*a)) or scanned[-1])
-    monkeypatch.setattr(nuscenes_results, "BATCH_BYTES", 20_000)  # many batches
+    monkeypatch.setattr(nuscenes_results, "BATCH_BYTES", 20_000)  # many batches (msgspec)
+    monkeypatch.setattr(nuscenes_results, "SCAN_BATCH_BYTES", 20_000)  # many batches (column scanner)
     fast = nuscenes_results.read_results(path, val_gt)
     assert not calls, "the fast decoder fell back on a valid file"
     assert len(scanned) > 3 and all(got is not None for got in scanned), "the column scanner refused a valid batch"

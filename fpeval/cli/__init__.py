@@ -7,9 +7,12 @@ parses its arguments, calls library functions and prints. Library errors of type
 
 from __future__ import annotations
 
+import atexit
+import os
 import sys
+import threading
 
-__all__ = ["main"]
+__all__ = ["entry", "main"]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -45,3 +48,43 @@ def _raised_by_an_interrupt(exc: BaseException) -> bool:
         seen.add(id(cause))
         cause = cause.__context__
     return False
+
+
+def entry() -> None:
+    """The ``fpeval`` console script and ``python -m fpeval``: :func:`main`, then a prompt exit.
+
+    When the command has finished, its exit handlers run and its output is flushed as on a
+    normal exit, then the process ends without the interpreter's teardown: with numba's
+    kernels loaded that teardown (LLVM's and the modules') costs 0.1-0.3 s, a fifth of a
+    small ``fpeval score``. Non-daemon threads are waited for first, as Python would. An
+    unexpected exception (a bug) takes the normal way out, its traceback printed.
+    """
+    try:
+        main()
+    except SystemExit as exc:
+        code = exc.code
+    else:
+        code = 0
+    exit_promptly(code)
+
+
+def exit_promptly(code: object = 0) -> None:
+    """End the process as ``sys.exit(code)`` would, minus the interpreter's teardown."""
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:  # sys.exit("message"): printed, status 1
+        sys.stderr.write(f"{code}\n")
+        status = 1
+    main_thread = threading.main_thread()
+    for thread in threading.enumerate():
+        if thread is not main_thread and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (fpeval ... | head) or a closed stream
+            pass
+    os._exit(status & 0xFF)

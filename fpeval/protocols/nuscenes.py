@@ -161,7 +161,8 @@ class NuScenesProtocol(ScoringProtocol):
         KernelGroup("nuscenes", "nuScenes metric (greedy matching)", ("fpeval.metrics.nuscenes.algo",),
                     ("fpeval.metrics.nuscenes.algo:warm_up",), 2.0, background=True),
         KernelGroup("nuscenes_read", "nuScenes results JSON column scanner", ("fpeval.converters.nuscenes_results_scan",
-                    "fpeval.converters.decimal_float"), ("fpeval.protocols.nuscenes:warm_read",), 10.0),
+                    "fpeval.converters.decimal_float"), ("fpeval.protocols.nuscenes:warm_read",), 10.0,
+                    background=True),
     )
     pictures = "fpeval.plots.curves:nuscenes_pictures"
     cli_modules = ("fpeval.cli.nuscenes_convert",)
@@ -259,7 +260,8 @@ class NuScenesProtocol(ScoringProtocol):
         from fpeval.protocols.sniff import sniff
 
         json_in = isinstance(preds, (str, Path)) and sniff(preds).kind == "nuscenes_results"
-        return ["nuscenes", "nuscenes_read"] if json_in else ["nuscenes"]
+        # the scanner first: the GT is read meanwhile, and the metric's kernels load while it scans
+        return ["nuscenes_read", "nuscenes"] if json_in else ["nuscenes"]
 
     def load_gt(self, source: Source, options: Mapping[str, Any]) -> Dataset:
         if isinstance(source, (str, Path)) and Path(source).is_dir():
