@@ -20,9 +20,8 @@ import mmap
 
 import numba
 import numpy as np
-from numba.core import cgutils
-from numba.extending import intrinsic
 
+from fpeval.borrowed import borrowed
 from fpeval.converters.decimal_float import (
     DEFERRED,
     EXACT_POW10,
@@ -54,22 +53,6 @@ def _table(words: list[bytes] | tuple[bytes, ...]) -> tuple[np.ndarray, np.ndarr
     offsets = np.zeros(len(words) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(w) for w in words])
     return np.frombuffer(b"".join(words), dtype=np.uint8).copy(), offsets
-
-
-@intrinsic
-def _borrowed(typingctx, arr):
-    """``arr`` without its reference count (a NULL meminfo), for a kernel's own use of an array
-    argument while the caller holds it: numba updates an array's count atomically each time a
-    helper receives it, which was 40 % of the scanner's time."""
-
-    def codegen(context, builder, sig, args):
-        src = context.make_array(sig.args[0])(context, builder, value=args[0])
-        out = context.make_array(sig.return_type)(context, builder)
-        cgutils.copy_struct(out, src)
-        out.meminfo = cgutils.get_null_value(out.meminfo.type)
-        return out._getvalue()
-
-    return arr(arr), codegen
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -143,11 +126,12 @@ def scan_box_lists(buf, starts, ends, tok_buf, tok_off, key_buf, key_off, class_
     sample; deferred: (capd, 4) int64 [row, column, start, end] of numbers for Python's float.
     Returns (status, boxes, deferred numbers); status BAIL on anything unusual.
     """
-    buf, tok_buf, key_buf, class_buf, attr_buf = (_borrowed(buf), _borrowed(tok_buf), _borrowed(key_buf),
-                                                  _borrowed(class_buf), _borrowed(attr_buf))
-    key_off, class_off, attr_off, tok_off = _borrowed(key_off), _borrowed(class_off), _borrowed(attr_off), _borrowed(tok_off)
-    values, bits, ints, deferred = _borrowed(values), _borrowed(bits), _borrowed(ints), _borrowed(deferred)
-    pow_hi, pow_lo, exact = _borrowed(pow_hi), _borrowed(pow_lo), _borrowed(exact)
+    # the helpers below take these arrays thousands of times per batch: no reference counting
+    buf, tok_buf, key_buf, class_buf, attr_buf = (borrowed(buf), borrowed(tok_buf), borrowed(key_buf),
+                                                  borrowed(class_buf), borrowed(attr_buf))
+    key_off, class_off, attr_off, tok_off = borrowed(key_off), borrowed(class_off), borrowed(attr_off), borrowed(tok_off)
+    values, bits, ints, deferred = borrowed(values), borrowed(bits), borrowed(ints), borrowed(deferred)
+    pow_hi, pow_lo, exact = borrowed(pow_hi), borrowed(pow_lo), borrowed(exact)
     cap = values.shape[0]
     row = 0
     n_def = 0
