@@ -490,6 +490,9 @@ def test_console_entry_exits_promptly_with_the_exit_handlers_run_and_output_flus
         "    time.sleep(0.3)\n"
         "    print('thread done')\n"
         "threading.Thread(target=late).start()\n"
+        "from concurrent.futures import ThreadPoolExecutor\n"
+        "pool = ThreadPoolExecutor(2)  # never shut down: its idle workers must not hold the exit\n"
+        "pool.submit(time.sleep, 0.01).result()\n"
         "if mode == 'message':\n"
         "    cli.main = lambda: sys.exit('fpeval: stopped')\n"
         "elif mode == 'big':\n"
@@ -502,7 +505,7 @@ def test_console_entry_exits_promptly_with_the_exit_handlers_run_and_output_flus
         out = tmp_path / "out.txt"
         with out.open("w") as fh:
             proc = subprocess.run([sys.executable, str(script), mode, str(marker), *argv], stdout=fh,
-                                  stderr=subprocess.PIPE, text=True, env=env, timeout=120)
+                                  stderr=subprocess.PIPE, text=True, env=env, timeout=60)
         assert proc.returncode == code, (mode, argv, proc.stderr)
         assert marker.read_text() == "atexit ran"
         text = out.read_text()

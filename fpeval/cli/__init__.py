@@ -56,7 +56,7 @@ def entry() -> None:
     When the command has finished, its exit handlers run and its output is flushed as on a
     normal exit, then the process ends without the interpreter's teardown: with numba's
     kernels loaded that teardown (LLVM's and the modules') costs 0.1-0.3 s, a fifth of a
-    small ``fpeval score``. Non-daemon threads are waited for first, as Python would. An
+    small ``fpeval score``. Threads are ended and waited for first, as Python does. An
     unexpected exception (a bug) takes the normal way out, its traceback printed.
     """
     try:
@@ -77,10 +77,17 @@ def exit_promptly(code: object = 0) -> None:
     else:  # sys.exit("message"): printed, status 1
         sys.stderr.write(f"{code}\n")
         status = 1
-    main_thread = threading.main_thread()
-    for thread in threading.enumerate():
-        if thread is not main_thread and not thread.daemon:
-            thread.join()
+    # what the interpreter does first on its way out: the threading exit hooks (they tell idle
+    # ThreadPoolExecutor workers to stop: a pool never shut down would otherwise be waited for
+    # forever), then every non-daemon thread joined
+    shutdown = getattr(threading, "_shutdown", None)
+    if shutdown is not None:
+        shutdown()
+    else:  # pragma: no cover - every CPython this package supports has it
+        main_thread = threading.main_thread()
+        for thread in threading.enumerate():
+            if thread is not main_thread and not thread.daemon:
+                thread.join()
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
