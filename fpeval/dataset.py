@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
+import threading
 import zipfile
 import zlib
 from collections.abc import Iterable, Mapping
@@ -759,13 +761,55 @@ def _abandon(zf: zipfile.ZipFile) -> None:
 _PARALLEL_READ_BYTES = 32 << 20
 
 
+# numpy parses a .npy header with ast.literal_eval, and CPython 3.11's AST conversion keeps a
+# recursion counter shared by all threads: two threads parsing at once can raise "SystemError:
+# AST constructor recursion depth mismatch" (CPython gh-106905; seen in CI with the GT and the
+# predictions loading on two threads). Every header fpeval reads is parsed under this lock.
+_HEADER_LOCK = threading.Lock()
+_READ_CHUNK = 1 << 18  # numpy's own read size for .npy data in a zip
+
+
+def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:
+    """The array of member ``name`` (``np.load``'s result for fpeval's arrays: no pickles), its
+    header parsed under :data:`_HEADER_LOCK`, its data read outside it. A member that is not a
+    ``.npy`` comes back as its bytes (uint8), as ``np.load`` gives it (the schema then names it)."""
+    try:
+        info = zf.getinfo(name + ".npy")
+    except KeyError:
+        return np.frombuffer(zf.read(name), dtype=np.uint8)
+    with zf.open(info) as fp:
+        with _HEADER_LOCK:
+            version = np.lib.format.read_magic(fp)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp)
+            else:
+                raise ValueError(f"unsupported .npy format version {version}")
+        if dtype.hasobject:
+            raise ValueError("an object array (fpeval files hold none; they are never unpickled)")
+        count = math.prod(shape)
+        if count * dtype.itemsize > info.file_size - fp.tell():  # before allocating what a header claims
+            raise ValueError(f"member {name}: its header promises more data than the member holds")
+        arr = np.empty(count, dtype=dtype)
+        if dtype.itemsize and count:
+            raw = memoryview(arr.view(np.uint8))
+            got = 0
+            while got < len(raw):  # in chunks: a zip member's readinto reads into a temporary first
+                n = fp.readinto(raw[got:got + _READ_CHUNK])
+                if not n:
+                    raise EOFError(f"member {name}: {len(raw) - got} bytes missing")
+                got += n
+    return arr.reshape(shape[::-1]).transpose() if fortran else arr.reshape(shape)
+
+
 def _read_members(path: str, npz, names: list[str]) -> dict[str, np.ndarray]:
     """All arrays of an open npz. Big files are inflated by two threads (zlib releases the GIL),
     each with its own handle, members split by compressed size."""
     infos = {i.filename[:-4]: i for i in npz.zip.infolist() if i.filename.endswith(".npy")}
     total = sum(i.compress_size for i in infos.values())
     if total < _PARALLEL_READ_BYTES or (os.cpu_count() or 1) < 2:
-        return {name: npz[name] for name in names}
+        return {name: _read_npy(npz.zip, name) for name in names}
     from concurrent.futures import ThreadPoolExecutor
 
     halves: list[list[str]] = [[], []]
@@ -776,8 +820,8 @@ def _read_members(path: str, npz, names: list[str]) -> dict[str, np.ndarray]:
         sizes[k] += infos[name].compress_size if name in infos else 0
 
     def read(part: list[str]) -> dict[str, np.ndarray]:
-        with np.load(path, allow_pickle=False) as own:
-            return {name: own[name] for name in part}
+        with zipfile.ZipFile(path) as own:
+            return {name: _read_npy(own, name) for name in part}
 
     with ThreadPoolExecutor(2) as pool:
         first, second = pool.map(read, halves)

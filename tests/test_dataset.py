@@ -224,3 +224,69 @@ def test_ctrl_c_inside_a_member_open_is_the_interrupt_and_leaves_no_file(tmp_pat
     monkeypatch.setattr(zipfile, "_get_compressor", real)
     dataset.save(small_gt(), out)
     np.testing.assert_array_equal(dataset.load(out).boxes["center"], small_gt().boxes["center"])
+
+
+def _npz_with(tmp_path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    path = tmp_path / "arrays.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def test_member_reader_equals_np_load_for_every_kind_of_array(tmp_path):
+    arrays = {
+        "f8": np.arange(12.0).reshape(3, 4), "f4": np.linspace(0, 1, 7, dtype=np.float32),
+        "i8": np.arange(-5, 5), "b": np.array([True, False, True]), "u": np.array(["a", "", "segment-1"]),
+        "zero_d": np.array('{"kind": "gt"}'), "empty": np.zeros((0, 7)), "empty_u": np.zeros(0, dtype="<U1"),
+        "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)), "u0": np.zeros(3, dtype="<U0"),
+    }
+    path = _npz_with(tmp_path, arrays)
+    with zipfile.ZipFile(path) as zf, np.load(path) as ref:
+        for name, want in arrays.items():
+            got = dataset._read_npy(zf, name)
+            assert got.dtype == ref[name].dtype and got.shape == ref[name].shape, name
+            np.testing.assert_array_equal(got, ref[name])
+            np.testing.assert_array_equal(got, want)
+            assert got.flags.writeable
+    # version 2.0 headers (numpy writes them for very long headers)
+    with zipfile.ZipFile(tmp_path / "v2.npz", "w") as zf:
+        with zf.open("x.npy", "w") as fh:
+            np.lib.format.write_array(fh, np.arange(4.0), version=(2, 0))
+    with zipfile.ZipFile(tmp_path / "v2.npz") as zf:
+        np.testing.assert_array_equal(dataset._read_npy(zf, "x"), np.arange(4.0))
+
+
+def test_member_reader_refuses_truncated_data_and_a_header_that_promises_too_much(tmp_path):
+    with zipfile.ZipFile(tmp_path / "bad.npz", "w") as zf:
+        with zf.open("short.npy", "w") as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (10**12,)})
+            fh.write(b"\0" * 64)
+        with zf.open("cut.npy", "w") as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (10,)})
+            fh.write(b"\0" * 72)  # 8 bytes short
+    with zipfile.ZipFile(tmp_path / "bad.npz") as zf:
+        for name in ("short", "cut"):  # the first refused before allocating 8 TB
+            with pytest.raises(ValueError, match="promises more data"):
+                dataset._read_npy(zf, name)
+
+
+def test_npy_headers_are_parsed_under_the_lock_when_files_load_on_threads(tmp_path, monkeypatch):
+    # CPython 3.11 raises SystemError when two threads build ASTs at once (numpy's header parse)
+    from concurrent.futures import ThreadPoolExecutor
+
+    real = np.lib.format.read_array_header_1_0
+    unlocked = []
+
+    def checked(fp, *args, **kwargs):
+        if not dataset._HEADER_LOCK.locked():
+            unlocked.append(1)
+        return real(fp, *args, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "read_array_header_1_0", checked)
+    path = tmp_path / "gt.npz"
+    dataset.save(small_gt(), path)
+    monkeypatch.setattr(dataset, "_PARALLEL_READ_BYTES", 0)  # the two-thread member reader too
+    with ThreadPoolExecutor(4) as pool:
+        loaded = list(pool.map(lambda _: dataset.load(path), range(8)))
+    assert not unlocked
+    for ds in loaded:
+        np.testing.assert_array_equal(ds.boxes["center"], small_gt().boxes["center"])
