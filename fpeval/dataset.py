@@ -24,6 +24,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import threading
 import zipfile
 import zlib
@@ -762,30 +763,57 @@ _PARALLEL_READ_BYTES = 32 << 20
 
 
 # numpy parses a .npy header with ast.literal_eval, and CPython 3.11's AST conversion keeps a
-# recursion counter shared by all threads: two threads parsing at once can raise "SystemError:
+# recursion counter shared by all threads: two threads building ASTs at once can raise "SystemError:
 # AST constructor recursion depth mismatch" (CPython gh-106905; seen in CI with the GT and the
-# predictions loading on two threads). Every header fpeval reads is parsed under this lock.
+# predictions loading on two threads; numba's compiler also calls ast.parse). So the headers numpy
+# writes for plain arrays are read with a regular expression, and any other header is handed to
+# ast.literal_eval under a lock.
 _HEADER_LOCK = threading.Lock()
+_PLAIN_HEADER = re.compile(r"\{'descr': '([<>|=]?[a-zA-Z]\d*)', 'fortran_order': (True|False), "
+                           r"'shape': \(((?:\d+, ?)*\d*)\), \}\s*")
 _READ_CHUNK = 1 << 18  # numpy's own read size for .npy data in a zip
 
 
+def _npy_header(fp) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran_order, dtype) of the .npy stream ``fp`` (positioned at its start)."""
+    version = np.lib.format.read_magic(fp)
+    if version not in ((1, 0), (2, 0), (3, 0)):
+        raise ValueError(f"unsupported .npy format version {version}")
+    size_bytes = 2 if version == (1, 0) else 4
+    size_raw = fp.read(size_bytes)
+    if len(size_raw) != size_bytes:
+        raise ValueError("EOF in the .npy header")
+    size = int.from_bytes(size_raw, "little")
+    raw = fp.read(size)
+    if len(raw) != size:
+        raise ValueError("EOF in the .npy header")
+    header = raw.decode("utf8" if version == (3, 0) else "latin1")
+    m = _PLAIN_HEADER.fullmatch(header)
+    if m is not None:
+        shape = tuple(int(x) for x in m.group(3).split(",") if x.strip())
+        return shape, m.group(2) == "True", np.dtype(m.group(1))
+    with _HEADER_LOCK:
+        import ast
+
+        d = ast.literal_eval(header)
+    if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
+        raise ValueError(f"not a .npy header: {header[:80]!r}")
+    shape, fortran = d["shape"], d["fortran_order"]
+    if not (isinstance(shape, tuple) and all(isinstance(x, int) and x >= 0 for x in shape)) or not isinstance(fortran, bool):
+        raise ValueError(f"bad .npy header: {header[:80]!r}")
+    return shape, fortran, np.lib.format.descr_to_dtype(d["descr"])
+
+
 def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:
-    """The array of member ``name`` (``np.load``'s result for fpeval's arrays: no pickles), its
-    header parsed under :data:`_HEADER_LOCK`, its data read outside it. A member that is not a
-    ``.npy`` comes back as its bytes (uint8), as ``np.load`` gives it (the schema then names it)."""
+    """The array of member ``name`` (``np.load``'s result for fpeval's arrays: no pickles; its
+    header read by :func:`_npy_header`). A member that is not a ``.npy`` comes back as its bytes
+    (uint8), as ``np.load`` gives it (the schema then names it)."""
     try:
         info = zf.getinfo(name + ".npy")
     except KeyError:
         return np.frombuffer(zf.read(name), dtype=np.uint8)
     with zf.open(info) as fp:
-        with _HEADER_LOCK:
-            version = np.lib.format.read_magic(fp)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp)
-            elif version == (2, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp)
-            else:
-                raise ValueError(f"unsupported .npy format version {version}")
+        shape, fortran, dtype = _npy_header(fp)
         if dtype.hasobject:
             raise ValueError("an object array (fpeval files hold none; they are never unpickled)")
         count = math.prod(shape)

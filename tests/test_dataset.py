@@ -269,24 +269,31 @@ def test_member_reader_refuses_truncated_data_and_a_header_that_promises_too_muc
                 dataset._read_npy(zf, name)
 
 
-def test_npy_headers_are_parsed_under_the_lock_when_files_load_on_threads(tmp_path, monkeypatch):
-    # CPython 3.11 raises SystemError when two threads build ASTs at once (numpy's header parse)
+def test_npy_headers_build_no_ast_and_other_headers_parse_under_the_lock(tmp_path, monkeypatch):
+    # CPython 3.11 raises SystemError when two threads build ASTs at once (numpy parses headers
+    # with ast.literal_eval; numba's compiler uses ast.parse too)
+    import ast
     from concurrent.futures import ThreadPoolExecutor
 
-    real = np.lib.format.read_array_header_1_0
-    unlocked = []
+    real = ast.literal_eval
+    calls = []
 
-    def checked(fp, *args, **kwargs):
-        if not dataset._HEADER_LOCK.locked():
-            unlocked.append(1)
-        return real(fp, *args, **kwargs)
+    def recorded(text):
+        calls.append(dataset._HEADER_LOCK.locked())
+        return real(text)
 
-    monkeypatch.setattr(np.lib.format, "read_array_header_1_0", checked)
+    monkeypatch.setattr(ast, "literal_eval", recorded)
     path = tmp_path / "gt.npz"
     dataset.save(small_gt(), path)
     monkeypatch.setattr(dataset, "_PARALLEL_READ_BYTES", 0)  # the two-thread member reader too
     with ThreadPoolExecutor(4) as pool:
         loaded = list(pool.map(lambda _: dataset.load(path), range(8)))
-    assert not unlocked
+    assert calls == []  # every header of an fpeval file is a plain one
     for ds in loaded:
         np.testing.assert_array_equal(ds.boxes["center"], small_gt().boxes["center"])
+    # a header numpy writes for another kind of array goes to literal_eval, under the lock
+    stamps = np.array(["2026-12-24"], dtype="datetime64[D]")
+    other = _npz_with(tmp_path, {"stamps": stamps})
+    with zipfile.ZipFile(other) as zf:
+        np.testing.assert_array_equal(dataset._read_npy(zf, "stamps"), stamps)
+    assert calls == [True]
