@@ -791,17 +791,25 @@ def _npy_header(fp) -> tuple[tuple[int, ...], bool, np.dtype]:
     m = _PLAIN_HEADER.fullmatch(header)
     if m is not None:
         shape = tuple(int(x) for x in m.group(3).split(",") if x.strip())
-        return shape, m.group(2) == "True", np.dtype(m.group(1))
-    with _HEADER_LOCK:
-        import ast
+        fortran, descr = m.group(2) == "True", m.group(1)
+    else:
+        with _HEADER_LOCK:
+            import ast
 
-        d = ast.literal_eval(header)
-    if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
-        raise ValueError(f"not a .npy header: {header[:80]!r}")
-    shape, fortran = d["shape"], d["fortran_order"]
-    if not (isinstance(shape, tuple) and all(isinstance(x, int) and x >= 0 for x in shape)) or not isinstance(fortran, bool):
-        raise ValueError(f"bad .npy header: {header[:80]!r}")
-    return shape, fortran, np.lib.format.descr_to_dtype(d["descr"])
+            try:
+                d = ast.literal_eval(header)
+            except (SyntaxError, ValueError, TypeError, MemoryError, RecursionError):
+                d = None
+        if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
+            raise ValueError(f"not a .npy header: {header[:80]!r}")
+        shape, fortran, descr = d["shape"], d["fortran_order"], d["descr"]
+        if not (isinstance(shape, tuple) and all(isinstance(x, int) and x >= 0 for x in shape)) or not isinstance(fortran, bool):
+            raise ValueError(f"bad .npy header: {header[:80]!r}")
+    try:
+        dtype = np.lib.format.descr_to_dtype(descr)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"bad .npy dtype {descr!r}: {exc}") from None
+    return shape, fortran, dtype
 
 
 def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:

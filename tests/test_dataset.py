@@ -267,6 +267,16 @@ def test_member_reader_refuses_truncated_data_and_a_header_that_promises_too_muc
         for name in ("short", "cut"):  # the first refused before allocating 8 TB
             with pytest.raises(ValueError, match="promises more data"):
                 dataset._read_npy(zf, name)
+    with zipfile.ZipFile(tmp_path / "worse.npz", "w") as zf:
+        for name, header in (("dtype", "{'descr': '<z9', 'fortran_order': False, 'shape': (3,), }"), ("text", "{garbage")):
+            text = header.ljust(117) + "\n"
+            with zf.open(f"{name}.npy", "w") as fh:
+                fh.write(b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text.encode() + bytes(24))
+    with zipfile.ZipFile(tmp_path / "worse.npz") as zf:
+        with pytest.raises(ValueError, match="bad .npy dtype '<z9'"):
+            dataset._read_npy(zf, "dtype")
+        with pytest.raises(ValueError, match="not a .npy header"):
+            dataset._read_npy(zf, "text")
 
 
 def test_npy_headers_build_no_ast_and_other_headers_parse_under_the_lock(tmp_path, monkeypatch):
