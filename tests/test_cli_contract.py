@@ -508,11 +508,11 @@ def test_console_entry_exits_promptly_with_the_exit_handlers_run_and_output_flus
                                   stderr=subprocess.PIPE, text=True, env=env, timeout=60)
         assert proc.returncode == code, (mode, argv, proc.stderr)
         assert marker.read_text() == "atexit ran"
-        text = out.read_text()
-        assert text.endswith("thread done\n"), (mode, text[-200:])
+        lines = out.read_text().splitlines()
+        assert "thread done" in lines, (mode, lines[-3:])  # the thread was waited for (it may finish first)
         if mode == "big":
-            assert text.startswith("x" * 200000 + "\n")
+            assert "x" * 200000 in lines
         if mode == "message":
             assert proc.stderr == "fpeval: stopped\n"
         if argv == ["--version"]:
-            assert text.startswith("fpeval ")
+            assert any(line.startswith("fpeval ") for line in lines)

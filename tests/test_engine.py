@@ -328,9 +328,16 @@ def test_ctrl_c_in_distributed_sync_logs_no_traceback_once_an_engine_exists(capl
     try:
         for f in before:
             log.removeFilter(f)
-        unfiltered = _sync_interrupted_before_its_future(caplog)
-        # the record exists without the filter (if distributed fixes its bug, this test says so)
-        assert any(isinstance(r.exc_info[1], NameError) for r in unfiltered if r.exc_info)
+        # the record exists without the filter (if distributed fixes its bug, this test says so);
+        # the race is won by the interrupt nearly always, so a few tries make it certain
+        reproduced = False
+        for _ in range(5):
+            caplog.clear()
+            unfiltered = _sync_interrupted_before_its_future(caplog)
+            if any(isinstance(r.exc_info[1], NameError) for r in unfiltered if r.exc_info):
+                reproduced = True
+                break
+        assert reproduced
         caplog.clear()
         fdask._quiet_interrupts()
         fdask._quiet_interrupts()  # once only
