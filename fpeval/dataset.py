@@ -21,6 +21,7 @@ it and raises one :class:`~fpeval.errors.FormatError` naming the file, array and
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import os
@@ -777,39 +778,24 @@ _READ_CHUNK = 1 << 18  # numpy's own read size for .npy data in a zip
 def _npy_header(fp) -> tuple[tuple[int, ...], bool, np.dtype]:
     """(shape, fortran_order, dtype) of the .npy stream ``fp`` (positioned at its start)."""
     version = np.lib.format.read_magic(fp)
-    if version not in ((1, 0), (2, 0), (3, 0)):
+    if version not in ((1, 0), (2, 0)):  # 3.0 is for non-latin-1 field names: no fpeval array has fields
         raise ValueError(f"unsupported .npy format version {version}")
-    size_bytes = 2 if version == (1, 0) else 4
-    size_raw = fp.read(size_bytes)
-    if len(size_raw) != size_bytes:
-        raise ValueError("EOF in the .npy header")
-    size = int.from_bytes(size_raw, "little")
-    raw = fp.read(size)
-    if len(raw) != size:
-        raise ValueError("EOF in the .npy header")
-    header = raw.decode("utf8" if version == (3, 0) else "latin1")
+    size_raw = fp.read(2 if version == (1, 0) else 4)
+    raw = fp.read(int.from_bytes(size_raw, "little")) if len(size_raw) in (2, 4) else b""
+    header = raw.decode("latin1")
     m = _PLAIN_HEADER.fullmatch(header)
-    if m is not None:
-        shape = tuple(int(x) for x in m.group(3).split(",") if x.strip())
-        fortran, descr = m.group(2) == "True", m.group(1)
-    else:
+    if m is None:  # numpy's own reader, which parses with ast.literal_eval: under the lock
+        reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
         with _HEADER_LOCK:
-            import ast
-
             try:
-                d = ast.literal_eval(header)
-            except (SyntaxError, ValueError, TypeError, MemoryError, RecursionError):
-                d = None
-        if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
-            raise ValueError(f"not a .npy header: {header[:80]!r}")
-        shape, fortran, descr = d["shape"], d["fortran_order"], d["descr"]
-        if not (isinstance(shape, tuple) and all(isinstance(x, int) and x >= 0 for x in shape)) or not isinstance(fortran, bool):
-            raise ValueError(f"bad .npy header: {header[:80]!r}")
+                return reader(io.BytesIO(size_raw + raw))
+            except Exception:  # ValueError, or the parser's SyntaxError / tokenize.TokenError
+                raise ValueError(f"not a .npy header: {header[:80]!r}") from None
     try:
-        dtype = np.lib.format.descr_to_dtype(descr)
+        dtype = np.lib.format.descr_to_dtype(m.group(1))
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"bad .npy dtype {descr!r}: {exc}") from None
-    return shape, fortran, dtype
+        raise ValueError(f"bad .npy dtype {m.group(1)!r}: {exc}") from None
+    return tuple(int(x) for x in m.group(3).split(",") if x.strip()), m.group(2) == "True", dtype
 
 
 def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:

@@ -28,13 +28,11 @@ def main(argv: list[str] | None = None) -> None:
         fail(str(exc))
     except KeyboardInterrupt:
         fail("interrupted", code=130)
-    except (OSError, MemoryError) as exc:
-        if _raised_by_an_interrupt(exc):
-            fail("interrupted", code=130)
-        fail(f"{type(exc).__name__}: {exc}")
     except Exception as exc:
         if _raised_by_an_interrupt(exc):  # a library's cleanup failing on the way out of a Ctrl-C
             fail("interrupted", code=130)
+        if isinstance(exc, (OSError, MemoryError)):
+            fail(f"{type(exc).__name__}: {exc}")
         raise
 
 
@@ -80,14 +78,7 @@ def exit_promptly(code: object = 0) -> None:
     # what the interpreter does first on its way out: the threading exit hooks (they tell idle
     # ThreadPoolExecutor workers to stop: a pool never shut down would otherwise be waited for
     # forever), then every non-daemon thread joined
-    shutdown = getattr(threading, "_shutdown", None)
-    if shutdown is not None:
-        shutdown()
-    else:  # pragma: no cover - every CPython this package supports has it
-        main_thread = threading.main_thread()
-        for thread in threading.enumerate():
-            if thread is not main_thread and not thread.daemon:
-                thread.join()
+    threading._shutdown()
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
