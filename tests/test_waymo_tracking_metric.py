@@ -130,3 +130,76 @@ def test_string_hash_kernel_equals_its_twin_and_dense_ids_number_like_sorting():
         assert n[s] == len(np.unique(ids[rows])) and set(got.tolist()) == set(range(n[s]))
         pairs = set(zip(want.tolist(), got.tolist(), strict=True))
         assert len(pairs) == n[s]  # a bijection between the strings and the numbers
+
+
+def _kernel_args(inputs, cfg):
+    ep_off, e_g, e_iou, e_w = _edges(inputs, cfg, 0)
+    cutoffs = cfg.score_cutoffs()
+    p_kmax = np.searchsorted(cutoffs, inputs.p_score, side="right").astype(np.int64) - 1
+    return (inputs.n_classes, len(cutoffs), inputs.seq_off, inputs.seq_gids, inputs.seq_pids, inputs.g_off, inputs.g_oid,
+            inputs.g_level.astype(np.int64), inputs.p_off, inputs.p_oid, p_kmax, inputs.p_nlz, ep_off, e_g, e_iou, e_w,
+            np.asarray(cfg.levels, dtype=np.int64))
+
+
+def _grouping_cases():
+    from dataclasses import replace
+
+    from fpeval.tracking.waymo import track
+
+    for seed in range(6):
+        spec = SegmentSpec(segments=2 + seed % 2, frames=30 + 10 * seed, objects=6 + 4 * seed, false_positives=1.0 + seed,
+                           zero_point_rate=0.05 * (seed % 3), seed=40 + seed)
+        gt, det = synthetic_segments(spec)
+        tp = tracked_predictions(gt, seed=seed, detect_rate=0.6 + 0.06 * seed, switch_rate=0.04 * seed,
+                                 fragment_rate=0.03 * (5 - seed), false_tracks=0.5 * seed, noise=0.05 + 0.04 * seed)
+        if seed % 2:  # duplicate ids inside frames and no-label-zone predictions
+            ids = tp.boxes["track_id"].copy()
+            ids[::5] = ids[1]
+            nlz = np.zeros(tp.num_boxes, bool)
+            nlz[::4] = True
+            tp = replace(tp, boxes={**tp.boxes, "track_id": ids, "overlap_nlz": nlz})
+        yield f"tracks {seed}", gt, tp
+        yield f"tracker {seed}", gt, track(det, max_age=1 + seed % 3, score_thresh=0.1 * seed)
+
+
+@pytest.mark.parametrize("breakdown,rule", [("none", "op"), ("range", "official")])
+def test_cutoff_groups_equal_one_mot_per_cutoff(breakdown, rule):
+    """mot_counts shares a frame's work among cutoffs with equal mappings; every count and
+    cost must equal the kernel that runs each cutoff's MOT on its own."""
+    from fpeval.metrics.waymo_tracking import mot
+
+    cfg = load_config()
+    shared_work = 0
+    for name, gt, tp in _grouping_cases():
+        inputs = prepare(gt, tp, cfg, difficulty_rule=rule, breakdown=breakdown)
+        args = _kernel_args(inputs, cfg)
+        counts, cost = mot.mot_counts(*args)
+        want_counts, want_cost = mot.mot_counts_per_cutoff(*args)
+        np.testing.assert_array_equal(counts, want_counts, err_msg=name)
+        np.testing.assert_array_equal(cost, want_cost, err_msg=name)
+        assert counts[..., mot.MISMATCH].sum() > 0 or "tracker" in name, name
+        shared_work += int((np.diff(counts[..., mot.MATCH], axis=-1) != 0).sum())
+    assert shared_work > 0  # the cutoffs do differ: the groups split and merge
+
+
+def test_a_threshold_below_one_half_runs_one_mot_per_cutoff_and_equals_the_twin(monkeypatch):
+    from dataclasses import replace
+
+    from fpeval.metrics.waymo_tracking import mot
+
+    gt, _ = synthetic_segments(SegmentSpec(segments=2, frames=12, objects=5, seed=5))
+    tp = tracked_predictions(gt, seed=5, switch_rate=0.2, fragment_rate=0.1, false_tracks=1.0, noise=0.35)
+    cfg = replace(load_config(), iou_thresholds=(0.0, 0.3, 0.25, 0.3, 0.3))
+    calls = []
+    per_cutoff = mot.mot_counts_per_cutoff
+    monkeypatch.setattr(mot, "mot_counts_per_cutoff", lambda *a: calls.append(1) or per_cutoff(*a))
+    inputs = prepare(gt, tp, cfg)
+    ours = evaluate_inputs(inputs, cfg).measurements
+    assert calls == [1]
+    twin = _twin_measurements(inputs, cfg)
+    for (name, level), fields in twin.items():
+        for key, values in fields.items():
+            np.testing.assert_array_equal(np.asarray(ours[name][f"LEVEL_{level}"][key], dtype=np.float64), values,
+                                          err_msg=f"{name} L{level} {key}")
+    ious = _edges(inputs, cfg, 0)[2]
+    assert (ious < 0.5).any()  # pairs the default config could not match

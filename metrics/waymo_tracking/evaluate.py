@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 
 from fpeval.dataset import Dataset
+from fpeval.metrics.waymo_tracking import mot
 from fpeval.metrics.waymo_tracking.config import TYPE_NAMES, TrackingConfig, load_config
 from fpeval.metrics.waymo_tracking.data import RANGE_SHARDS, TrackingInputs, prepare
-from fpeval.metrics.waymo_tracking.mot import FP, MATCH, MISMATCH, N_FIXED, mot_counts
+from fpeval.metrics.waymo_tracking.mot import FP, MATCH, MISMATCH, N_FIXED
 
 METRICS = ("MOTA", "MOTP", "miss", "mismatch", "fp", "score_cutoff")
 
@@ -107,15 +108,19 @@ def evaluate_inputs(inputs: TrackingInputs, config: TrackingConfig | None = None
     ep_off, e_g, e_iou, e_w = _edges(inputs, cfg, workers)
     # Last cutoff index each prediction passes (score >= cutoff, float32).
     p_kmax = np.searchsorted(cutoffs, inputs.p_score, side="right").astype(np.int64) - 1
+    # Cutoffs share their work when every pair that can match has IoU >= 0.5 (MOTP's sums are
+    # then exact in any order); a custom config below that runs one MOT per cutoff, as the op.
+    shared = float(cfg.thresholds32()[cfg.reported_type_ids()].min(initial=1.0)) >= 0.5
+    kernel = mot.mot_counts if shared else mot.mot_counts_per_cutoff
     if workers:
         import numba
 
         previous = numba.get_num_threads()
         numba.set_num_threads(min(workers, numba.config.NUMBA_NUM_THREADS))
     try:
-        counts, cost = mot_counts(inputs.n_classes, len(cutoffs), inputs.seq_off, inputs.seq_gids, inputs.seq_pids,
-                                  inputs.g_off, inputs.g_oid, inputs.g_level.astype(np.int64), inputs.p_off, inputs.p_oid,
-                                  p_kmax, inputs.p_nlz, ep_off, e_g, e_iou, e_w, levels)
+        counts, cost = kernel(inputs.n_classes, len(cutoffs), inputs.seq_off, inputs.seq_gids, inputs.seq_pids,
+                              inputs.g_off, inputs.g_oid, inputs.g_level.astype(np.int64), inputs.p_off, inputs.p_oid,
+                              p_kmax, inputs.p_nlz, ep_off, e_g, e_iou, e_w, levels)
     finally:
         if workers:
             numba.set_num_threads(previous)
@@ -165,7 +170,6 @@ def warm_up() -> None:
     """Load (or compile) the kernels, e.g. in a thread while files are read."""
     from fpeval.metrics.iou import iou_3d_aligned
     from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
-    from fpeval.metrics.waymo_tracking import mot
     from fpeval.metrics.waymo_tracking.data import dense_ids
 
     dense_ids(np.zeros(2, np.int64), np.array(["a", "b"]), 1)
@@ -173,10 +177,17 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     candidate_pairs(box.astype(np.float64), one, np.array([0, 1]), box.astype(np.float64), one, np.array([0, 1]), 1)
     quantized_weight(np.asarray(iou_3d_aligned(box, box), dtype=np.float64).astype(np.float32), 1000000)
-    empty = np.zeros(0, dtype=np.int64)
-    mot.mot_counts(1, 1, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64),
-                   empty, empty, np.zeros(0, bool), np.zeros(1, np.int64), empty, np.zeros(0, np.float32), empty,
-                   np.ones(1, np.int64))
+    _warm_mot(mot.mot_counts)
 
+
+def warm_up_per_cutoff() -> None:
+    """Load (or compile) the one-MOT-per-cutoff kernel (configs with an IoU threshold below 0.5)."""
+    _warm_mot(mot.mot_counts_per_cutoff)
+
+
+def _warm_mot(kernel) -> None:
+    empty = np.zeros(0, dtype=np.int64)
+    kernel(1, 1, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64), empty, empty,
+           np.zeros(0, bool), np.zeros(1, np.int64), empty, np.zeros(0, np.float32), empty, np.ones(1, np.int64))
 
 __all__ = ["METRICS", "TYPE_NAMES", "TrackingResult", "evaluate", "evaluate_inputs", "to_metrics", "warm_up"]
