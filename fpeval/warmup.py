@@ -318,6 +318,7 @@ def _warm_iou() -> None:
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0], [10.5, 0.0, 1.0, 4.0, 2.0, 1.5, 0.1]])
     iou.iou_3d_sparse(box, box)
     iou.iou_bev_aligned(box, box)
+    iou.iou_3d_indexed(box, box, np.array([0, 1]), np.array([1, 1]), 1)
 
 
 def _warm_model() -> None:

@@ -24,6 +24,7 @@ makes ``iou(a, b)`` and ``iou(b, a)`` bit-identical.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from numba import njit
@@ -32,6 +33,7 @@ __all__ = [
     "MIN_BOX_DIM",
     "MAX_BOX_DIM",
     "iou_3d_aligned",
+    "iou_3d_indexed",
     "iou_bev_aligned",
     "iou_3d_matrix",
     "iou_bev_matrix",
@@ -429,6 +431,52 @@ def iou_3d_aligned(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a64, b64 = _as_aligned_pair(a, b)
     return _aligned_kernel(a64, b64, True, True)
+
+
+@njit(cache=True, nogil=True)
+def _indexed_kernel(a: np.ndarray, b: np.ndarray, rows_a: np.ndarray, rows_b: np.ndarray, lo: int, hi: int,
+                    out: np.ndarray) -> None:
+    verts = np.empty((2, 2, _MAX_VERTS))
+    for k in range(lo, hi):
+        out[k] = _pair_iou(a, rows_a[k], b, rows_b[k], True, True, verts)
+
+
+#: pairs per thread below which :func:`iou_3d_indexed` stays on the calling thread
+INDEXED_PAIRS_PER_THREAD = 50_000
+
+
+def iou_3d_indexed(a: np.ndarray, b: np.ndarray, rows_a: np.ndarray, rows_b: np.ndarray, workers: int = 0) -> np.ndarray:
+    """3D IoU of the pairs ``(a[rows_a[k]], b[rows_b[k]])``, without gathering the boxes.
+
+    Args:
+        a: (M, 7) boxes ``[x, y, z, l, w, h, yaw]``; b: (N, 7) boxes, same layout.
+        rows_a, rows_b: (K,) int64 row indices into ``a`` and ``b``.
+        workers: threads sharing the pairs (0: one per core); the result does not depend on it.
+
+    Returns:
+        (K,) float64, equal to ``iou_3d_aligned(a[rows_a], b[rows_b])`` bit for bit.
+    """
+    a64 = _as_boxes(a, "a")
+    b64 = _as_boxes(b, "b")
+    ia = np.ascontiguousarray(rows_a, dtype=np.int64)
+    ib = np.ascontiguousarray(rows_b, dtype=np.int64)
+    if ia.shape != ib.shape or ia.ndim != 1:
+        raise ValueError(f"rows_a and rows_b must be (K,) of one length: {ia.shape} vs {ib.shape}")
+    for rows, n, name in ((ia, len(a64), "rows_a"), (ib, len(b64), "rows_b")):
+        if len(rows) and (rows.min() < 0 or rows.max() >= n):
+            raise ValueError(f"{name} holds an index outside 0..{n - 1}")
+    out = np.zeros(len(ia), dtype=np.float64)
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = max(1, min(workers if workers > 0 else cpus, len(ia) // INDEXED_PAIRS_PER_THREAD))
+    if threads == 1:
+        _indexed_kernel(a64, b64, ia, ib, 0, len(ia), out)
+        return out
+    from concurrent.futures import ThreadPoolExecutor
+
+    edges = np.linspace(0, len(ia), threads + 1).astype(np.int64)
+    with ThreadPoolExecutor(threads) as pool:  # the kernel releases the GIL
+        list(pool.map(lambda t: _indexed_kernel(a64, b64, ia, ib, int(edges[t]), int(edges[t + 1]), out), range(threads)))
+    return out
 
 
 def iou_bev_aligned(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -539,3 +539,26 @@ def test_against_official_op(tmp_path):
         assert np.max(np.abs(ours - theirs)) <= 6e-8, name
         # Exactly the same pairs are zero (touching, degenerate, disjoint in z).
         assert np.array_equal(ours == 0.0, theirs == 0.0), name
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_indexed_iou_equals_aligned_iou_of_the_gathered_rows(monkeypatch, workers):
+    from fpeval.metrics.iou import iou_3d_indexed
+
+    monkeypatch.setattr(iou_mod, "INDEXED_PAIRS_PER_THREAD", 100)  # threads even on a small input
+    rng = np.random.default_rng(7)
+    a, b = random_near_pairs(rng, 3000)
+    a[::97, 3] = np.nan  # invalid rows give 0, as in the aligned kernel
+    rows_a = rng.integers(0, len(a), 5000)
+    rows_b = np.where(rng.random(5000) < 0.5, rows_a, rng.integers(0, len(b), 5000))
+    want = iou_3d_aligned(a[rows_a], b[rows_b])
+    got = iou_3d_indexed(a.astype(np.float32) if workers == 3 else a, b, rows_a, rows_b, workers)
+    if workers == 3:  # float32 boxes are widened exactly, as everywhere
+        want = iou_3d_aligned(a.astype(np.float32)[rows_a], b[rows_b])
+    np.testing.assert_array_equal(got, want)
+    assert (got > 0).mean() > 0.3
+    assert iou_3d_indexed(a, b, rows_a[:0], rows_b[:0]).shape == (0,)
+    with pytest.raises(ValueError, match="rows_b holds an index outside"):
+        iou_3d_indexed(a, b, rows_a[:2], np.array([0, len(b)]))
+    with pytest.raises(ValueError, match="one length"):
+        iou_3d_indexed(a, b, rows_a[:2], rows_b[:3])

@@ -42,13 +42,10 @@ def can_match_pairs(p_box, p_cls, p_type, p_off, g_box, g_cls, g_off, cfg: Waymo
     CSR offsets of the pairs over frames; with ``overlap`` also (P,) int64 the GT of each
     prediction's largest IoU >= 0.01 (-1: none), see :func:`largest_iou_gt`.
     """
-    from fpeval.metrics.iou import iou_3d_aligned
+    from fpeval.metrics.iou import iou_3d_indexed
 
     cand_p, cand_g = candidate_pairs(p_box, p_cls, p_off, g_box, g_cls, g_off, workers)
-    if len(cand_p):
-        iou32 = np.asarray(iou_3d_aligned(p_box[cand_p], g_box[cand_g]), dtype=np.float64).astype(np.float32)
-    else:
-        iou32 = np.zeros(0, dtype=np.float32)
+    iou32 = iou_3d_indexed(p_box, g_box, cand_p, cand_g, workers).astype(np.float32)
     iou_all = iou32
     can = iou32 >= cfg.thresholds32()[p_type[cand_p]]
     e_p, e_g, iou32 = cand_p[can], cand_g[can], iou32[can]

@@ -78,19 +78,17 @@ def to_metrics(m: dict[str, np.ndarray], cutoffs: np.ndarray) -> dict[str, float
 
 def _edges(inputs: TrackingInputs, cfg: TrackingConfig, workers: int):
     """Can-match pairs by prediction: (ep_off (P+1,), e_g, e_iou float32, e_w int64)."""
-    from fpeval.metrics.iou import iou_3d_aligned
+    from fpeval.metrics.iou import iou_3d_indexed
     from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
 
     n_cls = inputs.n_classes
     n_blocks = len(inputs.p_off) - 1
     blk_p = np.repeat(np.arange(n_blocks), np.diff(inputs.p_off))
     blk_g = np.repeat(np.arange(n_blocks), np.diff(inputs.g_off))
-    cand_p, cand_g = candidate_pairs(inputs.p_box.astype(np.float64), blk_p % n_cls if n_cls else blk_p, inputs.p_off,
-                                     inputs.g_box.astype(np.float64), blk_g % n_cls if n_cls else blk_g, inputs.g_off, workers)
-    if len(cand_p):
-        iou32 = np.asarray(iou_3d_aligned(inputs.p_box[cand_p], inputs.g_box[cand_g]), dtype=np.float64).astype(np.float32)
-    else:
-        iou32 = np.zeros(0, dtype=np.float32)
+    p_box, g_box = inputs.p_box.astype(np.float64), inputs.g_box.astype(np.float64)
+    cand_p, cand_g = candidate_pairs(p_box, blk_p % n_cls if n_cls else blk_p, inputs.p_off,
+                                     g_box, blk_g % n_cls if n_cls else blk_g, inputs.g_off, workers)
+    iou32 = iou_3d_indexed(p_box, g_box, cand_p, cand_g, workers).astype(np.float32)
     can = iou32 >= cfg.thresholds32()[inputs.p_type[cand_p].astype(np.int64)]
     e_p, e_g, e_iou = cand_p[can], cand_g[can], iou32[can]
     order = np.lexsort((e_g, e_p))
@@ -168,7 +166,7 @@ def evaluate(gt: Dataset, pred: Dataset, config: TrackingConfig | str | None = N
 
 def warm_up() -> None:
     """Load (or compile) the kernels, e.g. in a thread while files are read."""
-    from fpeval.metrics.iou import iou_3d_aligned
+    from fpeval.metrics.iou import iou_3d_aligned, iou_3d_indexed
     from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
     from fpeval.metrics.waymo_tracking.data import dense_ids
 
@@ -177,6 +175,7 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     candidate_pairs(box.astype(np.float64), one, np.array([0, 1]), box.astype(np.float64), one, np.array([0, 1]), 1)
     quantized_weight(np.asarray(iou_3d_aligned(box, box), dtype=np.float64).astype(np.float32), 1000000)
+    iou_3d_indexed(box, box, one, one, 1)
     _warm_mot(mot.mot_counts)
 
 
