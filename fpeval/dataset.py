@@ -512,8 +512,8 @@ def _check_table(path: str | None, table: str, cols: Mapping[str, np.ndarray], n
                 raise FormatError(path, f"must be a unicode string array, got {arr.dtype}", field=name)
             if arr.size and arr.dtype.itemsize:
                 points = np.ascontiguousarray(arr).view(arr.dtype.byteorder.replace("|", "=") + "u4")
-                bad = points.reshape(len(arr), -1).max(axis=1) > 0x10FFFF
-                if bad.any():
+                if points.max() > 0x10FFFF:  # one reduction, no temporary: the rows only when one is bad
+                    bad = points.reshape(len(arr), -1).max(axis=1) > 0x10FFFF
                     raise FormatError(path, "string with code points beyond U+10FFFF (not Unicode)", field=name, row=_first_bad(bad))
         elif arr.dtype != np.dtype(col.dtype):
             raise FormatError(path, f"has dtype {arr.dtype}, expected {col.dtype}", field=name)
@@ -696,11 +696,40 @@ def _check_centres(path: str | None, name: str, centre: np.ndarray, ego: np.ndar
         raise FormatError(path, f"{dist[row]:.6g} m from {origin} (more than {MAX_CENTER_DISTANCE_M:g} m)", field=name, row=row)
 
 
+#: code points per block of :func:`_no_control_characters`: 1 MiB of uint32, a temporary that stays
+#: in cache and is reused (on a large column, fresh full-size temporaries cost more in page faults
+#: than the arithmetic)
+_SCAN_BLOCK = 1 << 18
+
+
+def _no_control_characters(arr: np.ndarray, cp: np.ndarray) -> bool:
+    """Whether no string of ``arr`` ((N,) unicode, contiguous; ``cp`` its (N, W) uint32 view) holds
+    a control character (U+0001-U+001F, U+007F-U+009F) or a NUL before its last character: the
+    exact answer of :func:`_check_no_control`'s per-row mask, from reductions over row blocks."""
+    rows = max(1, _SCAN_BLOCK // cp.shape[1])
+    buf = np.empty(min(len(cp), rows) * cp.shape[1], dtype=np.uint32)
+    for r0 in range(0, len(cp), rows):
+        part = cp[r0:r0 + rows].reshape(-1)
+        # A string's length is its last non-NUL position + 1, so it holds as many non-NUL code
+        # points as that only when no NUL comes earlier; no row can hold more, so sums compare.
+        if np.count_nonzero(part) != int(np.char.str_len(arr[r0:r0 + rows]).sum()):
+            return False
+        low = np.subtract(part, np.uint32(1), out=buf[:len(part)])  # NUL wraps round to the top
+        if low.min() < 0x1F:  # U+0001-U+001F
+            return False
+        if part.max() >= 0x7F and np.subtract(part, np.uint32(0x7F), out=low).min() < 0x21:  # U+007F-U+009F
+            return False
+    return True
+
+
 def _check_no_control(path: str | None, name: str, arr: np.ndarray) -> None:
     """No control characters (C0, DEL, C1) in a unicode column; NUL padding is not content."""
     if not arr.size or arr.dtype.itemsize == 0:
         return
-    cp = np.ascontiguousarray(arr).view(np.uint32).reshape(len(arr), -1)
+    arr = np.ascontiguousarray(arr)
+    cp = arr.view(np.uint32).reshape(len(arr), -1)
+    if _no_control_characters(arr, cp):  # the clean case; the rows below only when one is bad
+        return
     ctrl = ((cp >= 1) & (cp < 0x20)) | ((cp >= 0x7F) & (cp < 0xA0))
     ctrl[:, :-1] |= (cp[:, :-1] == 0) & (cp[:, 1:] != 0)  # a NUL inside the string
     bad = ctrl.any(axis=1)

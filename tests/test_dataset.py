@@ -122,6 +122,102 @@ def test_prediction_scores_must_be_finite(tmp_path):
     assert not (tmp_path / "p.npz").exists()
 
 
+def _strings_with(values: dict[int, str], width: int = 12):
+    """A change for _corrupt: the unicode column widened to ``width``, ``values`` put at their rows."""
+    def change(a):
+        a = a.astype(f"<U{width}")
+        for row, value in values.items():
+            a[row] = value
+        return a
+    return change
+
+
+def _code_point_at(row: int, col: int, value: int):
+    """A change for _corrupt: one raw UTF-32 code unit written into a unicode column (any value)."""
+    def change(a):
+        a = a.copy()
+        a.view(np.uint32).reshape(len(a), -1)[row, col] = value
+        return a
+    return change
+
+
+CONTROL = "control character in <the value>"
+BEYOND = "string with code points beyond U+10FFFF (not Unicode)"
+
+
+@pytest.mark.parametrize("block", [None, 4])  # the scan's default block, and a block of one row
+@pytest.mark.parametrize(
+    "column, change, row, problem",
+    [
+        ("track_id", _strings_with({5: "ob\x07j", 7: "x\x01"}), 5, CONTROL),
+        ("track_id", _strings_with({6: "\x1fobj"}), 6, CONTROL),
+        ("track_id", _strings_with({9: "obj\x01"}), 9, CONTROL),
+        ("track_id", _strings_with({4: "ob\x7fj"}), 4, CONTROL),
+        ("track_id", _strings_with({3: "ob\x85j", 8: "ob\x9fj"}), 3, CONTROL),
+        ("track_id", _strings_with({8: "ob\x9fj"}), 8, CONTROL),
+        ("track_id", _strings_with({11: "a\x00b"}), 11, CONTROL),
+        ("track_id", _strings_with({34: "\x00b"}), 34, CONTROL),  # the last row
+        ("frame_id", _strings_with({2: "seq\x1b[0m"}, width=40), 2, CONTROL),
+        ("track_id", _code_point_at(6, 1, 0x110000), 6, BEYOND),
+        ("track_id", _code_point_at(2, 0, 0xFFFFFFFF), 2, BEYOND),
+        ("lidar_path", _code_point_at(3, 0, 0x7FFFFFFF), 3, BEYOND),
+    ],
+)
+def test_bad_strings_are_reported_at_their_first_row(tmp_path, monkeypatch, block, column, change, row, problem):
+    if block is not None:
+        monkeypatch.setattr(dataset, "_SCAN_BLOCK", block)
+    path = _corrupt(tmp_path, **{column: change})
+    with pytest.raises(FormatError) as info:
+        dataset.load(path)
+    if problem is CONTROL:  # the value as repr shows it (NumPy 2: np.str_('...'))
+        with np.load(path) as npz:
+            problem = f"control character in {npz[column][row]!r}"
+    assert str(info.value) == f"{path}: {column} row {row}: {problem}"
+
+
+def test_clean_strings_pass_with_nul_padding_and_non_ascii(tmp_path, monkeypatch):
+    monkeypatch.setattr(dataset, "_SCAN_BLOCK", 16)
+    path = _corrupt(tmp_path, track_id=_strings_with({0: "", 1: "é\xa0 ~", 2: "\U0010ffff", 3: "a" * 12, 4: "\u2028"}))
+    assert dataset.load(path).boxes["track_id"][1] == "é\xa0 ~"
+
+
+def test_code_points_beyond_unicode_are_found_in_big_endian_columns(tmp_path):
+    def big_endian(a):
+        b = a.astype(">U8")
+        b.view(">u4").reshape(len(b), -1)[3, 1] = 0x110000
+        return b
+    path = _corrupt(tmp_path, track_id=big_endian)
+    with pytest.raises(FormatError, match="track_id row 3: string with code points beyond U"):
+        dataset.load(path)
+
+
+def _control_rows_twin(cp: np.ndarray) -> np.ndarray:
+    """(N, W) uint32 -> (N,) bool: the per-row mask of dataset._check_no_control's slow path."""
+    ctrl = ((cp >= 1) & (cp < 0x20)) | ((cp >= 0x7F) & (cp < 0xA0))
+    ctrl[:, :-1] |= (cp[:, :-1] == 0) & (cp[:, 1:] != 0)
+    return ctrl.any(axis=1)
+
+
+@pytest.mark.parametrize("block", [1, 7, 64, 1 << 18])
+def test_control_scan_equals_the_per_row_mask(monkeypatch, block):
+    monkeypatch.setattr(dataset, "_SCAN_BLOCK", block)
+    rng = np.random.default_rng(block)
+    edges = np.array([0, 1, 0x1F, 0x20, 0x41, 0x7E, 0x7F, 0x80, 0x9F, 0xA0, 0xFF, 0x17F, 0x10FFFF], dtype=np.uint32)
+    verdicts = set()
+    for trial in range(300):
+        n, w = int(rng.integers(1, 9)), int(rng.integers(1, 6))
+        cp = rng.choice(edges[3:], size=(n, w)).astype(np.uint32) if trial % 3 else rng.choice(edges, size=(n, w)).astype(np.uint32)
+        for i in range(n):  # NUL padding of random length (whole rows empty too)
+            cp[i, w - int(rng.integers(0, w + 1)):] = 0
+        if trial % 5 == 0:  # one odd code point somewhere
+            cp[rng.integers(n), rng.integers(w)] = rng.choice(edges)
+        arr = cp.view(f"<U{w}").reshape(n)
+        want = not _control_rows_twin(cp).any()
+        assert dataset._no_control_characters(arr, cp) == want, cp.tolist()
+        verdicts.add(want)
+    assert verdicts == {True, False}
+
+
 def test_bad_meta_and_non_npz(tmp_path):
     path = _corrupt(tmp_path, meta=np.array('{"kind": "gt"}'))
     with pytest.raises(FormatError, match="meta: missing key 'dataset'"):
