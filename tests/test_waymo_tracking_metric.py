@@ -98,9 +98,12 @@ def test_dense_ids_survive_a_hash_collision(monkeypatch):
     ids = np.array(["a", "b", "a", "a", "a"])
     oid, n = dense_ids(seq, ids, 2)
     assert n.tolist() == [2, 1] and oid[0] == oid[4] != oid[1] and oid[2] == oid[3]
-    monkeypatch.setattr(data, "_string_hash", lambda s: np.zeros(len(s), dtype=np.uint64))
+    # every string one hash: the numbering falls back to sorting the strings, the table compares them
+    monkeypatch.setattr(data, "_string_hash", lambda codes, rows: np.zeros(len(rows), dtype=np.uint64))
+    monkeypatch.setattr(data, "_table_weights", lambda width: np.zeros(width, dtype=np.uint32))
     oid2, n2 = dense_ids(seq, ids, 2)
     assert n2.tolist() == [2, 1] and oid2[0] == oid2[4] != oid2[1] and oid2[2] == oid2[3]
+    np.testing.assert_array_equal(oid2, _dense_ids_twin(seq, ids, 2, by_string=True)[0])
 
 
 def _string_hash_twin(strings: np.ndarray) -> np.ndarray:
@@ -115,12 +118,33 @@ def _string_hash_twin(strings: np.ndarray) -> np.ndarray:
     return h
 
 
+def _dense_ids_twin(seq: np.ndarray, ids: np.ndarray, n_seq: int, by_string: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Twin of data.dense_ids: the keys ranked by (sequence, polynomial hash), or by (sequence,
+    string) when two strings of a sequence share a hash (or ``by_string``)."""
+    seq = np.asarray(seq, dtype=np.int64)
+    h = _string_hash_twin(ids)
+    pairs = {(int(s), str(i)) for s, i in zip(seq, ids, strict=True)}
+    hashes = {}
+    for s, i in pairs:
+        hashes.setdefault((s, int(h[list(ids).index(i)])), set()).add(i)
+    by_string = by_string or any(len(v) > 1 for v in hashes.values())
+    number = {}
+    for s in range(n_seq):
+        keys = sorted((i for t, i in pairs if t == s),
+                      key=(lambda i: i) if by_string else (lambda i: int(h[list(ids).index(i)])))
+        number.update({(s, i): k for k, i in enumerate(keys)})
+    oid = np.array([number[(int(s), str(i))] for s, i in zip(seq, ids, strict=True)], dtype=np.int64)
+    return oid, np.array([sum(1 for t, _ in pairs if t == s) for s in range(n_seq)], dtype=np.int64)
+
+
 def test_string_hash_kernel_equals_its_twin_and_dense_ids_number_like_sorting():
     from fpeval.metrics.waymo_tracking import data
 
     rng = np.random.default_rng(4)
     ids = np.array(["".join(rng.choice(list("abcXYZ019_-"), size=rng.integers(0, 30))) for _ in range(3000)])
-    np.testing.assert_array_equal(data._string_hash(ids), _string_hash_twin(ids))
+    rows = rng.permutation(len(ids))[:2000]
+    np.testing.assert_array_equal(data._string_hash(data._codes(ids), np.arange(len(ids))), _string_hash_twin(ids))
+    np.testing.assert_array_equal(data._string_hash(data._codes(ids), rows), _string_hash_twin(ids[rows]))
     seq = rng.integers(0, 5, len(ids))
     oid, n = dense_ids(seq, ids, 5)
     for s in range(5):  # per sequence: equal strings <-> equal numbers, numbers 0 .. n - 1
@@ -130,3 +154,50 @@ def test_string_hash_kernel_equals_its_twin_and_dense_ids_number_like_sorting():
         assert n[s] == len(np.unique(ids[rows])) and set(got.tolist()) == set(range(n[s]))
         pairs = set(zip(want.tolist(), got.tolist(), strict=True))
         assert len(pairs) == n[s]  # a bijection between the strings and the numbers
+    small = rng.permutation(len(ids))[:300]  # the twin is quadratic
+    twin_oid, twin_n = _dense_ids_twin(seq[small], ids[small], 5)
+    oid, n = dense_ids(seq[small], ids[small], 5)
+    np.testing.assert_array_equal(oid, twin_oid)  # the numbers of sorting by (sequence, hash)
+    np.testing.assert_array_equal(n, twin_n)
+
+
+def _first_keys_twin(codes: np.ndarray, rows: np.ndarray, seq_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-Python twin of data._first_keys: a dict per sequence, keys numbered as first met."""
+    key, first, key_off = [], [], [0]
+    for s in range(len(seq_rows) - 1):
+        number: dict[tuple[int, ...], int] = {}
+        for k in range(seq_rows[s], seq_rows[s + 1]):
+            text = tuple(codes[rows[k]].tolist())
+            if text not in number:
+                number[text] = len(first)
+                first.append(k)
+            key.append(number[text])
+        key_off.append(len(first))
+    return np.array(key, dtype=np.int64), np.array(first, dtype=np.int64), np.array(key_off, dtype=np.int64)
+
+
+@pytest.mark.parametrize("weights", ["table", "zero", "one"])  # "zero": every row one hash; "one": anagrams collide
+def test_first_keys_kernel_equals_its_twin(weights):
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(7)
+    cases = [(np.array([], dtype="<U3"), [0]), (np.array([], dtype="<U3"), [0, 0, 0]), (np.array(["a"]), [0, 1]),
+             (np.array(["a", "a", "a"]), [0, 3]), (np.array(["ab", "ba", "ab", "b", "", "a"]), [0, 2, 2, 6]),
+             (np.zeros(4, dtype="<U0"), [0, 1, 4])]
+    for _ in range(40):
+        n = int(rng.integers(1, 400))
+        alphabet = rng.choice(list("abz09-\u00e9\u4e2d"), size=int(rng.integers(1, 5)))
+        ids = np.array(["".join(rng.choice(alphabet, size=rng.integers(0, 6))) for _ in range(n)])
+        cuts = np.sort(rng.integers(0, n + 1, size=int(rng.integers(0, 6))))
+        cases.append((ids, [0, *cuts.tolist(), n]))
+    for ids, seq_rows in cases:
+        codes = data._codes(ids)
+        rows = rng.permutation(len(ids)).astype(np.int64)
+        seq_rows = np.array(seq_rows, dtype=np.int64)
+        w = {"table": data._table_weights(codes.shape[1]), "zero": np.zeros(codes.shape[1], np.uint32),
+             "one": np.ones(codes.shape[1], np.uint32)}[weights]
+        got = data._first_keys(w, codes, rows, seq_rows)
+        want = _first_keys_twin(codes, rows, seq_rows)
+        for g, t in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, t)
+            assert g.dtype == np.int64

@@ -106,66 +106,126 @@ def _codes(strings: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _hash_codes(codes: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
-    """(N, W) uint32 -> (N,) uint64 polynomial hash of each row (wrapping arithmetic)."""
-    n, w = codes.shape
-    out = np.empty(n, dtype=np.uint64)
+def _hash_rows(codes: np.ndarray, rows: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """(N, W) uint32, (M,) int64 -> (M,) uint64 polynomial hash of rows ``rows`` of ``codes``
+    (``h = h * 1_000_003 + code point``, wrapping), read in place."""
+    w = codes.shape[1]
+    out = np.empty(len(rows), dtype=np.uint64)
     mult = np.uint64(1_000_003)
-    for i in range(n):
+    for k in range(len(rows)):
+        r = rows[k]
         h = np.uint64(0)
         for j in range(w):
-            h = h * mult + np.uint64(codes[i, j])
-        out[i] = h
+            h = h * mult + np.uint64(codes[r, j])
+        out[k] = h
     return out
 
 
-def _string_hash(strings: np.ndarray) -> np.ndarray:
-    """(N,) uint64 polynomial hash of fixed-width unicode strings (twin: tests/test_waymo_tracking_metric.py)."""
-    return _hash_codes(_codes(strings))
+def _string_hash(codes: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(M,) uint64 polynomial hash of the strings ``codes[rows]`` ((N, W) uint32 code points,
+    (M,) int64 rows; twin: tests/test_waymo_tracking_metric.py)."""
+    return _hash_rows(codes, rows)
+
+
+def _table_weights(width: int) -> np.ndarray:
+    """(W,) uint32 odd weights of :func:`_first_keys`' hash (a fixed seed: runs agree)."""
+    return np.random.default_rng(0x7AB1E).integers(0, 1 << 32, width, dtype=np.uint32) | np.uint32(1)
 
 
 @njit(cache=True)
-def _new_keys(order: np.ndarray, h: np.ndarray, seq: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, bool]:  # pragma: no cover - numba
-    """Rows in ``order`` (sorted by (seq, hash)): whether each starts a new (seq, hash) key, and
-    whether two different strings share a key (a hash collision)."""
-    n = len(order)
-    new = np.ones(n, dtype=np.bool_)
-    collision = False
-    for k in range(1, n):
-        a, b = order[k - 1], order[k]
-        if h[a] == h[b] and seq[a] == seq[b]:
-            new[k] = False
-            for j in range(codes.shape[1]):
-                if codes[a, j] != codes[b, j]:
-                    collision = True
+def _first_keys(weights: np.ndarray, codes: np.ndarray, rows: np.ndarray,
+                seq_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - numba
+    """Number the distinct (sequence, string) keys of the strings ``codes[rows]`` ((N, W) uint32
+    code points, (M,) int64 rows, read in place): an open-addressing hash table per sequence,
+    sequence ``s`` holding positions ``seq_rows[s]:seq_rows[s+1]`` ((S+1,) int64).
+
+    Returns ``key`` (M,) int64, keys numbered in order of first appearance, sequence after
+    sequence; ``first`` (D,) int64 the position of each key's first row; ``key_off`` (S+1,) int64,
+    the keys of sequence ``s`` being ``key_off[s]:key_off[s+1]``. The table's hash is the weighted
+    sum of the code points mod 2^32 (``weights`` (W,) uint32): independent 32-bit products the
+    compiler vectorises. Exact whatever the weights (all zero: every row collides): a hit
+    compares the code points."""
+    m, w = len(rows), codes.shape[1]
+    key = np.empty(m, dtype=np.int64)
+    first = np.empty(m, dtype=np.int64)  # at most a key per row; only the front is ever touched
+    key_hash = np.empty(m, dtype=np.uint32)
+    key_off = np.zeros(len(seq_rows), dtype=np.int64)
+    longest = 0
+    for s in range(len(seq_rows) - 1):
+        longest = max(longest, seq_rows[s + 1] - seq_rows[s])
+    table = np.empty(4 * longest + 2, dtype=np.int64)  # one, reused: a power of 2 >= 2 * rows fits
+    fib = np.uint32(0x9E3779B9)  # Fibonacci hashing: the product's top bits mix all of h
+    n_keys = 0
+    for s in range(len(seq_rows) - 1):
+        lo, hi = seq_rows[s], seq_rows[s + 1]
+        bits = 1
+        while (1 << bits) < 2 * (hi - lo):  # at most half full: short probes
+            bits += 1
+        mask = (1 << bits) - 1
+        table[:mask + 1] = -1
+        for k in range(lo, hi):
+            r = rows[k]
+            h = np.uint32(0)
+            for j in range(w):  # numba widens uint32 arithmetic to 64 bits: truncated at each step
+                h = np.uint32(h + np.uint32(codes[r, j] * weights[j]))
+            slot = np.int64(np.uint32(h * fib) >> np.uint32(32 - bits))
+            while True:
+                t = table[slot]
+                if t < 0:  # a new key
+                    table[slot] = n_keys
+                    first[n_keys] = k
+                    key_hash[n_keys] = h
+                    key[k] = n_keys
+                    n_keys += 1
                     break
-    return new, collision
+                if key_hash[t] == h:
+                    r0 = rows[first[t]]
+                    diff = np.uint32(0)
+                    for j in range(w):  # no early exit: a loop the compiler vectorises
+                        diff |= codes[r0, j] ^ codes[r, j]
+                    if diff == 0:
+                        key[k] = t
+                        break
+                slot = (slot + 1) & mask
+        key_off[s + 1] = n_keys
+    return key, first[:n_keys].copy(), key_off
+
+
+def _dense_ids_of_rows(ids: np.ndarray, rows: np.ndarray, seq_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dense_ids` of the strings ``ids[rows]`` ((N,) unicode, (M,) int64), sequence ``s``
+    holding positions ``seq_rows[s]:seq_rows[s+1]`` ((S+1,) int64): ``(oid (M,) int64, n_ids (S,))``.
+
+    The numbers are those of sorting the keys by (sequence, polynomial hash), or by (sequence,
+    string) when two strings of a sequence share that hash; only the (D,) distinct keys (their
+    first rows) are hashed so and sorted."""
+    codes = _codes(ids)
+    key, first, key_off = _first_keys(_table_weights(codes.shape[1]), codes, rows, seq_rows)
+    n_ids = np.diff(key_off)
+    key_seq = np.repeat(np.arange(len(n_ids), dtype=np.int64), n_ids)
+    h = _string_hash(codes, rows[first])
+    srt = np.lexsort((h, key_seq))  # keys stay grouped by sequence
+    if ((h[srt][1:] == h[srt][:-1]) & (key_seq[srt][1:] == key_seq[srt][:-1])).any():  # a hash collision
+        srt = np.lexsort((ids[rows[first]], key_seq))
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[srt] = np.arange(len(first), dtype=np.int64) - key_off[key_seq]
+    return rank[key], n_ids
 
 
 def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray, np.ndarray]:
     """Dense integer ids per sequence: ``(oid (N,) int64 in 0 .. n_ids[s] - 1, n_ids (S,))``.
 
     Equal (sequence, id string) pairs get equal numbers, different ones different numbers (the
-    strings are hashed, then checked: on a hash collision the strings are sorted instead)."""
+    strings are hashed into a table per sequence that compares them on a hit)."""
     n = len(ids)
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(n_seq, dtype=np.int64)
     seq = np.ascontiguousarray(seq, dtype=np.int64)
     ids = ids if ids.dtype.kind == "U" else ids.astype(str)  # once: the code-point views below are free
-    h = _string_hash(ids)
-    order = np.lexsort((h, seq))
-    new, collision = _new_keys(order, h, seq, _codes(ids))
-    ss = seq[order]
-    if collision:  # fall back to the strings themselves
-        order = np.lexsort((ids, seq))
-        ss, idv = seq[order], ids[order]
-        new = np.ones(n, dtype=bool)
-        new[1:] = (idv[1:] != idv[:-1]) | (ss[1:] != ss[:-1])
-    rank = np.cumsum(new) - 1  # global dense number in (sequence, key) order
-    n_ids = np.bincount(ss[new], minlength=n_seq).astype(np.int64)
-    base = np.concatenate([[0], np.cumsum(n_ids)])[:-1]
+    order = np.argsort(seq, kind="stable")  # the rows of each sequence together, in input order
+    seq_rows = np.concatenate([[0], np.cumsum(np.bincount(seq, minlength=n_seq))]).astype(np.int64)
+    oid_sorted, n_ids = _dense_ids_of_rows(ids, order, seq_rows)
     oid = np.empty(n, dtype=np.int64)
-    oid[order] = rank - base[ss]
+    oid[order] = oid_sorted
     return oid, n_ids
 
 
@@ -253,11 +313,11 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
         if breakdown == "range":
             shard = 3 * shard + _range_bin(ds)[rows]
         block = box_pos[rows] * n_cls + shard
-        rows = rows[np.argsort(block, kind="stable")]
-        block = np.sort(block, kind="stable")
+        srt = np.argsort(block, kind="stable")
+        rows, block = rows[srt], block[srt]
         off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
-        seq = f_seq[order][box_pos[rows]] if len(rows) else np.zeros(0, np.int64)
-        oid, n_ids = dense_ids(seq, ds.boxes["track_id"][rows], len(seq_names))
+        # Frames are in sequence order, so each sequence's rows are one run of the sorted rows.
+        oid, n_ids = _dense_ids_of_rows(ds.boxes["track_id"], rows, off[seq_off * n_cls])
         return rows, off, oid, n_ids, block
 
     g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type, "gt")
