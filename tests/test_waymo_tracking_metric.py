@@ -201,3 +201,79 @@ def test_first_keys_kernel_equals_its_twin(weights):
         for g, t in zip(got, want, strict=True):
             np.testing.assert_array_equal(g, t)
             assert g.dtype == np.int64
+
+
+def _group_rows_twin(frame_offsets, fpos, shard, n_cls, n_blocks):
+    """NumPy twin of data._group_rows: a stable argsort of the kept rows' blocks."""
+    box_pos = np.repeat(fpos, np.diff(frame_offsets))
+    rows = np.flatnonzero(shard >= 0)
+    block = box_pos[rows] * n_cls + shard[rows]
+    srt = np.argsort(block, kind="stable")
+    off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_blocks))]).astype(np.int64)
+    return rows[srt], off
+
+
+def test_group_rows_kernel_equals_its_twin():
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        n_frames, n_cls = int(rng.integers(0, 12)), int(rng.integers(1, 5))
+        counts = rng.integers(0, 9, n_frames) if trial % 7 else np.zeros(n_frames, np.int64)
+        frame_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        n = int(frame_offsets[-1])
+        shard = rng.integers(-1, n_cls, n).astype(np.int64)
+        if trial % 5 == 0:
+            shard[:] = -1  # nothing kept
+        fpos = rng.permutation(n_frames).astype(np.int64)
+        got = data._group_rows(frame_offsets, fpos, shard, n_cls, n_frames * n_cls)
+        want = _group_rows_twin(frame_offsets, fpos, shard, n_cls, n_frames * n_cls)
+        for g, t in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, t)
+            assert g.dtype == np.int64
+
+
+def _first_repeat_twin(off: np.ndarray, oid: np.ndarray) -> int:
+    """NumPy twin of data._first_repeat: sort by (block, id), the second row of the first pair."""
+    block = np.repeat(np.arange(len(off) - 1), np.diff(off))
+    key = block * (int(oid.max()) + 1) + oid
+    srt = np.argsort(key, kind="stable")
+    dup = np.flatnonzero(key[srt][1:] == key[srt][:-1])
+    return int(srt[dup[0] + 1]) if len(dup) else -1
+
+
+def test_first_repeat_kernel_equals_its_twin():
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(12)
+    cases = [(np.array([0, 1]), np.array([0])), (np.array([0, 2]), np.array([0, 0])),
+             (np.array([0, 4, 8]), np.array([3, 1, 3, 1, 2, 2, 0, 0])),  # two repeats in block 0: the smaller id's
+             (np.array([0, 0, 3, 3, 5]), np.array([2, 0, 1, 1, 1])), (np.array([0, 3, 6]), np.array([0, 1, 2, 2, 1, 2]))]
+    found = set()
+    for _ in range(200):
+        counts = rng.integers(0, 6, int(rng.integers(1, 8)))
+        off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        if off[-1] == 0:
+            continue
+        cases.append((off, rng.integers(0, int(rng.integers(1, 12)), int(off[-1]))))
+    for off, oid in cases:
+        off, oid = off.astype(np.int64), oid.astype(np.int64)
+        want = _first_repeat_twin(off, oid)
+        assert data._first_repeat(off, oid, int(oid.max()) + 1) == want, (off.tolist(), oid.tolist())
+        found.add(want >= 0)
+    assert found == {True, False}
+
+
+def test_gathered_boxes_equal_their_twin():
+    from fpeval.metrics.waymo_tracking import data
+
+    gt, _ = synthetic_segments(SegmentSpec(segments=1, frames=3, objects=4, seed=5))
+    rng = np.random.default_rng(5)
+    for rows in (np.zeros(0, np.int64), np.array([2]), rng.integers(0, gt.num_boxes, 50), np.arange(gt.num_boxes)[::-1]):
+        want = np.empty((len(rows), 7), dtype=np.float32)  # the twin: float64 gathers, then rounded
+        want[:, 0:3] = gt.center[rows]
+        want[:, 3:6] = gt.size[rows]
+        want[:, 6] = gt.yaw[rows]
+        got = data._boxes32(gt, rows)
+        assert got.dtype == np.float32 and got.shape == (len(rows), 7)
+        np.testing.assert_array_equal(got, want)

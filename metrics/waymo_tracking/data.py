@@ -90,12 +90,24 @@ def _types(ds: Dataset, path: str | None) -> np.ndarray:
     return lut[ds.label.astype(np.int64)] if ds.num_boxes else np.zeros(0, dtype=np.int8)
 
 
-def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+@njit(cache=True)
+def _gather_boxes(center: np.ndarray, size: np.ndarray, yaw: np.ndarray, rows: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """(N, 3), (N, 3), (N,) float64 columns, (M,) int64 rows -> (M, 7) float32 [x, y, z, l, w, h,
+    heading] of those rows (rounded to nearest, as ``astype``), in one pass with no float64 copy."""
     out = np.empty((len(rows), 7), dtype=np.float32)
-    out[:, 0:3] = ds.center[rows]
-    out[:, 3:6] = ds.size[rows]
-    out[:, 6] = ds.yaw[rows]
+    for k in range(len(rows)):
+        r = rows[k]
+        for j in range(3):
+            out[k, j] = center[r, j]
+            out[k, 3 + j] = size[r, j]
+        out[k, 6] = yaw[r]
     return out
+
+
+def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+    """(M, 7) float32 boxes of ``rows`` ((M,) int64) of ``ds`` (twin: tests/test_waymo_tracking_metric.py)."""
+    c = np.ascontiguousarray  # no copy of a file's columns; one compiled layout for the kernel
+    return _gather_boxes(c(ds.center), c(ds.size), c(ds.yaw), c(rows, dtype=np.int64))
 
 
 def _codes(strings: np.ndarray) -> np.ndarray:
@@ -229,6 +241,62 @@ def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray,
     return oid, n_ids
 
 
+@njit(cache=True)
+def _group_rows(frame_offsets: np.ndarray, fpos: np.ndarray, shard: np.ndarray, n_cls: int,
+                n_blocks: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
+    """The kept rows grouped by block ``fpos[frame] * n_cls + shard``, input order kept in a block
+    (a stable counting sort: two passes, no comparison sort).
+
+    ``frame_offsets`` (F+1,) int64 the rows of each file frame; ``fpos`` (F,) int64 its position;
+    ``shard`` (N,) int64 each row's shard in 0 .. n_cls - 1, -1 = not kept. Returns ``rows`` (M,)
+    int64 and ``off`` (n_blocks+1,) int64, block ``b`` holding ``rows[off[b]:off[b+1]]``."""
+    off = np.zeros(n_blocks + 1, dtype=np.int64)
+    for f in range(len(fpos)):
+        base = fpos[f] * n_cls + 1
+        for r in range(frame_offsets[f], frame_offsets[f + 1]):
+            if shard[r] >= 0:
+                off[base + shard[r]] += 1
+    for b in range(n_blocks):
+        off[b + 1] += off[b]
+    fill = off[:-1].copy()
+    rows = np.empty(off[n_blocks], dtype=np.int64)
+    for f in range(len(fpos)):
+        base = fpos[f] * n_cls
+        for r in range(frame_offsets[f], frame_offsets[f + 1]):
+            if shard[r] >= 0:
+                b = base + shard[r]
+                rows[fill[b]] = r
+                fill[b] += 1
+    return rows, off
+
+
+@njit(cache=True)
+def _first_repeat(off: np.ndarray, oid: np.ndarray, n_ids: int) -> int:  # pragma: no cover - numba
+    """Position of the row to report for an id twice in one block (``off`` (B+1,) int64 blocks,
+    ``oid`` (M,) int64 ids in 0 .. n_ids - 1), -1 if none: in the first block holding a repeat,
+    the second row of the smallest repeated id (what sorting by (block, id) reports first)."""
+    seen = np.full(n_ids, -1, dtype=np.int64)  # the block an id was last seen in
+    for b in range(len(off) - 1):
+        repeat = False
+        for k in range(off[b], off[b + 1]):
+            repeat |= seen[oid[k]] == b
+            seen[oid[k]] = b
+        if repeat:
+            for k in range(off[b], off[b + 1]):
+                seen[oid[k]] = -2  # not met yet in this pass
+            best, at = n_ids, -1
+            for k in range(off[b], off[b + 1]):
+                o = oid[k]
+                if seen[o] == -2:
+                    seen[o] = -3  # met once
+                elif seen[o] == -3:
+                    seen[o] = -4  # its second row: later ones are not
+                    if o < best:
+                        best, at = o, k
+            return at
+    return -1
+
+
 def has_track_ids(ds: Dataset) -> bool:
     """Whether a predictions dataset carries track ids (every box a non-empty ``track_id``)."""
     ids = ds.boxes.get("track_id")
@@ -306,29 +374,22 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
     frame_union = {"gt": inverse[:gt.num_frames], "pred": inverse[gt.num_frames:]}
 
     def side(ds: Dataset, keep: np.ndarray, types: np.ndarray, role: str):
-        fpos = pos[frame_union[role]]
-        box_pos = np.repeat(fpos, np.diff(ds.frame_offsets))
-        rows = np.flatnonzero(keep)
-        shard = cls_of_type[types[rows]]
+        shard = np.where(keep, cls_of_type[types], -1)
         if breakdown == "range":
-            shard = 3 * shard + _range_bin(ds)[rows]
-        block = box_pos[rows] * n_cls + shard
-        srt = np.argsort(block, kind="stable")
-        rows, block = rows[srt], block[srt]
-        off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
-        # Frames are in sequence order, so each sequence's rows are one run of the sorted rows.
+            shard = np.where(keep, 3 * shard + _range_bin(ds), -1)
+        rows, off = _group_rows(np.asarray(ds.frame_offsets, dtype=np.int64), pos[frame_union[role]], shard, n_cls,
+                                n_frames * n_cls)
+        # Frames are in sequence order, so each sequence's rows are one run of the grouped rows.
         oid, n_ids = _dense_ids_of_rows(ds.boxes["track_id"], rows, off[seq_off * n_cls])
-        return rows, off, oid, n_ids, block
+        return rows, off, oid, n_ids
 
-    g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type, "gt")
-    p_rows, p_off, p_oid, seq_pids, _ = side(pred, p_keep, p_type, "pred")
+    g_rows, g_off, g_oid, seq_gids = side(gt, g_keep, g_type, "gt")
+    p_rows, p_off, p_oid, seq_pids = side(pred, p_keep, p_type, "pred")
     # The op refuses (LOG(FATAL)) two GT with one id in a frame's class shard.
     if len(g_rows) > 1:
-        key = g_block * (int(g_oid.max()) + 1) + g_oid
-        srt = np.argsort(key, kind="stable")
-        dup = np.flatnonzero(key[srt][1:] == key[srt][:-1])
-        if len(dup):
-            row = int(g_rows[srt[dup[0] + 1]])
+        at = _first_repeat(g_off, g_oid, int(g_oid.max()) + 1)
+        if at >= 0:
+            row = int(g_rows[at])
             raise InputError(gt_path, f"track id '{gt.boxes['track_id'][row]}' twice in one frame", field="track_id", row=row)
     if difficulty_rule == "op":
         g_level = np.zeros(len(g_rows), dtype=np.int8)

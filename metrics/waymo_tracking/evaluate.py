@@ -165,10 +165,13 @@ def warm_up() -> None:
     """Load (or compile) the kernels, e.g. in a thread while files are read."""
     from fpeval.metrics.iou import iou_3d_aligned
     from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
-    from fpeval.metrics.waymo_tracking import mot
-    from fpeval.metrics.waymo_tracking.data import dense_ids
+    from fpeval.metrics.waymo_tracking import data, mot
 
-    dense_ids(np.zeros(2, np.int64), np.array(["a", "b"]), 1)
+    data.dense_ids(np.zeros(2, np.int64), np.array(["a", "b"]), 1)
+    two = np.array([0, 2], dtype=np.int64)
+    rows, off = data._group_rows(two, np.zeros(1, np.int64), np.zeros(2, np.int64), 1, 1)
+    data._first_repeat(off, np.zeros(2, np.int64), 1)
+    data._gather_boxes(np.zeros((2, 3)), np.ones((2, 3)), np.zeros(2), rows)
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]], dtype=np.float32)
     one = np.zeros(1, dtype=np.int64)
     candidate_pairs(box.astype(np.float64), one, np.array([0, 1]), box.astype(np.float64), one, np.array([0, 1]), 1)
