@@ -98,9 +98,12 @@ def test_dense_ids_survive_a_hash_collision(monkeypatch):
     ids = np.array(["a", "b", "a", "a", "a"])
     oid, n = dense_ids(seq, ids, 2)
     assert n.tolist() == [2, 1] and oid[0] == oid[4] != oid[1] and oid[2] == oid[3]
-    monkeypatch.setattr(data, "_string_hash", lambda s: np.zeros(len(s), dtype=np.uint64))
+    # every string one hash: the numbering falls back to sorting the strings, the table compares them
+    monkeypatch.setattr(data, "_string_hash", lambda codes, rows: np.zeros(len(rows), dtype=np.uint64))
+    monkeypatch.setattr(data, "_table_weights", lambda width: np.zeros(width, dtype=np.uint32))
     oid2, n2 = dense_ids(seq, ids, 2)
     assert n2.tolist() == [2, 1] and oid2[0] == oid2[4] != oid2[1] and oid2[2] == oid2[3]
+    np.testing.assert_array_equal(oid2, _dense_ids_twin(seq, ids, 2, by_string=True)[0])
 
 
 def _string_hash_twin(strings: np.ndarray) -> np.ndarray:
@@ -115,12 +118,33 @@ def _string_hash_twin(strings: np.ndarray) -> np.ndarray:
     return h
 
 
+def _dense_ids_twin(seq: np.ndarray, ids: np.ndarray, n_seq: int, by_string: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Twin of data.dense_ids: the keys ranked by (sequence, polynomial hash), or by (sequence,
+    string) when two strings of a sequence share a hash (or ``by_string``)."""
+    seq = np.asarray(seq, dtype=np.int64)
+    h = _string_hash_twin(ids)
+    pairs = {(int(s), str(i)) for s, i in zip(seq, ids, strict=True)}
+    hashes = {}
+    for s, i in pairs:
+        hashes.setdefault((s, int(h[list(ids).index(i)])), set()).add(i)
+    by_string = by_string or any(len(v) > 1 for v in hashes.values())
+    number = {}
+    for s in range(n_seq):
+        keys = sorted((i for t, i in pairs if t == s),
+                      key=(lambda i: i) if by_string else (lambda i: int(h[list(ids).index(i)])))
+        number.update({(s, i): k for k, i in enumerate(keys)})
+    oid = np.array([number[(int(s), str(i))] for s, i in zip(seq, ids, strict=True)], dtype=np.int64)
+    return oid, np.array([sum(1 for t, _ in pairs if t == s) for s in range(n_seq)], dtype=np.int64)
+
+
 def test_string_hash_kernel_equals_its_twin_and_dense_ids_number_like_sorting():
     from fpeval.metrics.waymo_tracking import data
 
     rng = np.random.default_rng(4)
     ids = np.array(["".join(rng.choice(list("abcXYZ019_-"), size=rng.integers(0, 30))) for _ in range(3000)])
-    np.testing.assert_array_equal(data._string_hash(ids), _string_hash_twin(ids))
+    rows = rng.permutation(len(ids))[:2000]
+    np.testing.assert_array_equal(data._string_hash(data._codes(ids), np.arange(len(ids))), _string_hash_twin(ids))
+    np.testing.assert_array_equal(data._string_hash(data._codes(ids), rows), _string_hash_twin(ids[rows]))
     seq = rng.integers(0, 5, len(ids))
     oid, n = dense_ids(seq, ids, 5)
     for s in range(5):  # per sequence: equal strings <-> equal numbers, numbers 0 .. n - 1
@@ -130,6 +154,129 @@ def test_string_hash_kernel_equals_its_twin_and_dense_ids_number_like_sorting():
         assert n[s] == len(np.unique(ids[rows])) and set(got.tolist()) == set(range(n[s]))
         pairs = set(zip(want.tolist(), got.tolist(), strict=True))
         assert len(pairs) == n[s]  # a bijection between the strings and the numbers
+    small = rng.permutation(len(ids))[:300]  # the twin is quadratic
+    twin_oid, twin_n = _dense_ids_twin(seq[small], ids[small], 5)
+    oid, n = dense_ids(seq[small], ids[small], 5)
+    np.testing.assert_array_equal(oid, twin_oid)  # the numbers of sorting by (sequence, hash)
+    np.testing.assert_array_equal(n, twin_n)
+
+
+def _first_keys_twin(codes: np.ndarray, rows: np.ndarray, seq_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-Python twin of data._first_keys: a dict per sequence, keys numbered as first met."""
+    key, first, key_off = [], [], [0]
+    for s in range(len(seq_rows) - 1):
+        number: dict[tuple[int, ...], int] = {}
+        for k in range(seq_rows[s], seq_rows[s + 1]):
+            text = tuple(codes[rows[k]].tolist())
+            if text not in number:
+                number[text] = len(first)
+                first.append(k)
+            key.append(number[text])
+        key_off.append(len(first))
+    return np.array(key, dtype=np.int64), np.array(first, dtype=np.int64), np.array(key_off, dtype=np.int64)
+
+
+@pytest.mark.parametrize("weights", ["table", "zero", "one"])  # "zero": every row one hash; "one": anagrams collide
+def test_first_keys_kernel_equals_its_twin(weights):
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(7)
+    cases = [(np.array([], dtype="<U3"), [0]), (np.array([], dtype="<U3"), [0, 0, 0]), (np.array(["a"]), [0, 1]),
+             (np.array(["a", "a", "a"]), [0, 3]), (np.array(["ab", "ba", "ab", "b", "", "a"]), [0, 2, 2, 6]),
+             (np.zeros(4, dtype="<U0"), [0, 1, 4])]
+    for _ in range(40):
+        n = int(rng.integers(1, 400))
+        alphabet = rng.choice(list("abz09-\u00e9\u4e2d"), size=int(rng.integers(1, 5)))
+        ids = np.array(["".join(rng.choice(alphabet, size=rng.integers(0, 6))) for _ in range(n)])
+        cuts = np.sort(rng.integers(0, n + 1, size=int(rng.integers(0, 6))))
+        cases.append((ids, [0, *cuts.tolist(), n]))
+    for ids, seq_rows in cases:
+        codes = data._codes(ids)
+        rows = rng.permutation(len(ids)).astype(np.int64)
+        seq_rows = np.array(seq_rows, dtype=np.int64)
+        w = {"table": data._table_weights(codes.shape[1]), "zero": np.zeros(codes.shape[1], np.uint32),
+             "one": np.ones(codes.shape[1], np.uint32)}[weights]
+        got = data._first_keys(w, codes, rows, seq_rows)
+        want = _first_keys_twin(codes, rows, seq_rows)
+        for g, t in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, t)
+            assert g.dtype == np.int64
+
+
+def _group_rows_twin(frame_offsets, fpos, shard, n_cls, n_blocks):
+    """NumPy twin of data._group_rows: a stable argsort of the kept rows' blocks."""
+    box_pos = np.repeat(fpos, np.diff(frame_offsets))
+    rows = np.flatnonzero(shard >= 0)
+    block = box_pos[rows] * n_cls + shard[rows]
+    srt = np.argsort(block, kind="stable")
+    off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_blocks))]).astype(np.int64)
+    return rows[srt], off
+
+
+def test_group_rows_kernel_equals_its_twin():
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        n_frames, n_cls = int(rng.integers(0, 12)), int(rng.integers(1, 5))
+        counts = rng.integers(0, 9, n_frames) if trial % 7 else np.zeros(n_frames, np.int64)
+        frame_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        n = int(frame_offsets[-1])
+        shard = rng.integers(-1, n_cls, n).astype(np.int64)
+        if trial % 5 == 0:
+            shard[:] = -1  # nothing kept
+        fpos = rng.permutation(n_frames).astype(np.int64)
+        got = data._group_rows(frame_offsets, fpos, shard, n_cls, n_frames * n_cls)
+        want = _group_rows_twin(frame_offsets, fpos, shard, n_cls, n_frames * n_cls)
+        for g, t in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, t)
+            assert g.dtype == np.int64
+
+
+def _first_repeat_twin(off: np.ndarray, oid: np.ndarray) -> int:
+    """NumPy twin of data._first_repeat: sort by (block, id), the second row of the first pair."""
+    block = np.repeat(np.arange(len(off) - 1), np.diff(off))
+    key = block * (int(oid.max()) + 1) + oid
+    srt = np.argsort(key, kind="stable")
+    dup = np.flatnonzero(key[srt][1:] == key[srt][:-1])
+    return int(srt[dup[0] + 1]) if len(dup) else -1
+
+
+def test_first_repeat_kernel_equals_its_twin():
+    from fpeval.metrics.waymo_tracking import data
+
+    rng = np.random.default_rng(12)
+    cases = [(np.array([0, 1]), np.array([0])), (np.array([0, 2]), np.array([0, 0])),
+             (np.array([0, 4, 8]), np.array([3, 1, 3, 1, 2, 2, 0, 0])),  # two repeats in block 0: the smaller id's
+             (np.array([0, 0, 3, 3, 5]), np.array([2, 0, 1, 1, 1])), (np.array([0, 3, 6]), np.array([0, 1, 2, 2, 1, 2]))]
+    found = set()
+    for _ in range(200):
+        counts = rng.integers(0, 6, int(rng.integers(1, 8)))
+        off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        if off[-1] == 0:
+            continue
+        cases.append((off, rng.integers(0, int(rng.integers(1, 12)), int(off[-1]))))
+    for off, oid in cases:
+        off, oid = off.astype(np.int64), oid.astype(np.int64)
+        want = _first_repeat_twin(off, oid)
+        assert data._first_repeat(off, oid, int(oid.max()) + 1) == want, (off.tolist(), oid.tolist())
+        found.add(want >= 0)
+    assert found == {True, False}
+
+
+def test_gathered_boxes_equal_their_twin():
+    from fpeval.metrics.waymo_tracking import data
+
+    gt, _ = synthetic_segments(SegmentSpec(segments=1, frames=3, objects=4, seed=5))
+    rng = np.random.default_rng(5)
+    for rows in (np.zeros(0, np.int64), np.array([2]), rng.integers(0, gt.num_boxes, 50), np.arange(gt.num_boxes)[::-1]):
+        want = np.empty((len(rows), 7), dtype=np.float32)  # the twin: float64 gathers, then rounded
+        want[:, 0:3] = gt.center[rows]
+        want[:, 3:6] = gt.size[rows]
+        want[:, 6] = gt.yaw[rows]
+        got = data._boxes32(gt, rows)
+        assert got.dtype == np.float32 and got.shape == (len(rows), 7)
+        np.testing.assert_array_equal(got, want)
 
 
 def _kernel_args(inputs, cfg):

@@ -90,12 +90,24 @@ def _types(ds: Dataset, path: str | None) -> np.ndarray:
     return lut[ds.label.astype(np.int64)] if ds.num_boxes else np.zeros(0, dtype=np.int8)
 
 
-def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+@njit(cache=True)
+def _gather_boxes(center: np.ndarray, size: np.ndarray, yaw: np.ndarray, rows: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """(N, 3), (N, 3), (N,) float64 columns, (M,) int64 rows -> (M, 7) float32 [x, y, z, l, w, h,
+    heading] of those rows (rounded to nearest, as ``astype``), in one pass with no float64 copy."""
     out = np.empty((len(rows), 7), dtype=np.float32)
-    out[:, 0:3] = ds.center[rows]
-    out[:, 3:6] = ds.size[rows]
-    out[:, 6] = ds.yaw[rows]
+    for k in range(len(rows)):
+        r = rows[k]
+        for j in range(3):
+            out[k, j] = center[r, j]
+            out[k, 3 + j] = size[r, j]
+        out[k, 6] = yaw[r]
     return out
+
+
+def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+    """(M, 7) float32 boxes of ``rows`` ((M,) int64) of ``ds`` (twin: tests/test_waymo_tracking_metric.py)."""
+    c = np.ascontiguousarray  # no copy of a file's columns; one compiled layout for the kernel
+    return _gather_boxes(c(ds.center), c(ds.size), c(ds.yaw), c(rows, dtype=np.int64))
 
 
 def _codes(strings: np.ndarray) -> np.ndarray:
@@ -106,67 +118,183 @@ def _codes(strings: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _hash_codes(codes: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
-    """(N, W) uint32 -> (N,) uint64 polynomial hash of each row (wrapping arithmetic)."""
-    n, w = codes.shape
-    out = np.empty(n, dtype=np.uint64)
+def _hash_rows(codes: np.ndarray, rows: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
+    """(N, W) uint32, (M,) int64 -> (M,) uint64 polynomial hash of rows ``rows`` of ``codes``
+    (``h = h * 1_000_003 + code point``, wrapping), read in place."""
+    w = codes.shape[1]
+    out = np.empty(len(rows), dtype=np.uint64)
     mult = np.uint64(1_000_003)
-    for i in range(n):
+    for k in range(len(rows)):
+        r = rows[k]
         h = np.uint64(0)
         for j in range(w):
-            h = h * mult + np.uint64(codes[i, j])
-        out[i] = h
+            h = h * mult + np.uint64(codes[r, j])
+        out[k] = h
     return out
 
 
-def _string_hash(strings: np.ndarray) -> np.ndarray:
-    """(N,) uint64 polynomial hash of fixed-width unicode strings (twin: tests/test_waymo_tracking_metric.py)."""
-    return _hash_codes(_codes(strings))
+def _string_hash(codes: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(M,) uint64 polynomial hash of the strings ``codes[rows]`` ((N, W) uint32 code points,
+    (M,) int64 rows; twin: tests/test_waymo_tracking_metric.py)."""
+    return _hash_rows(codes, rows)
+
+
+def _table_weights(width: int) -> np.ndarray:
+    """(W,) uint32 odd weights of :func:`_first_keys`' hash (a fixed seed: runs agree)."""
+    return np.random.default_rng(0x7AB1E).integers(0, 1 << 32, width, dtype=np.uint32) | np.uint32(1)
 
 
 @njit(cache=True)
-def _new_keys(order: np.ndarray, h: np.ndarray, seq: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, bool]:  # pragma: no cover - numba
-    """Rows in ``order`` (sorted by (seq, hash)): whether each starts a new (seq, hash) key, and
-    whether two different strings share a key (a hash collision)."""
-    n = len(order)
-    new = np.ones(n, dtype=np.bool_)
-    collision = False
-    for k in range(1, n):
-        a, b = order[k - 1], order[k]
-        if h[a] == h[b] and seq[a] == seq[b]:
-            new[k] = False
-            for j in range(codes.shape[1]):
-                if codes[a, j] != codes[b, j]:
-                    collision = True
+def _first_keys(weights: np.ndarray, codes: np.ndarray, rows: np.ndarray,
+                seq_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - numba
+    """Number the distinct (sequence, string) keys of the strings ``codes[rows]`` ((N, W) uint32
+    code points, (M,) int64 rows, read in place): an open-addressing hash table per sequence,
+    sequence ``s`` holding positions ``seq_rows[s]:seq_rows[s+1]`` ((S+1,) int64).
+
+    Returns ``key`` (M,) int64, keys numbered in order of first appearance, sequence after
+    sequence; ``first`` (D,) int64 the position of each key's first row; ``key_off`` (S+1,) int64,
+    the keys of sequence ``s`` being ``key_off[s]:key_off[s+1]``. The table's hash is the weighted
+    sum of the code points mod 2^32 (``weights`` (W,) uint32): independent 32-bit products the
+    compiler vectorises. Exact whatever the weights (all zero: every row collides): a hit
+    compares the code points."""
+    m, w = len(rows), codes.shape[1]
+    key = np.empty(m, dtype=np.int64)
+    first = np.empty(m, dtype=np.int64)  # at most a key per row; only the front is ever touched
+    key_hash = np.empty(m, dtype=np.uint32)
+    key_off = np.zeros(len(seq_rows), dtype=np.int64)
+    longest = 0
+    for s in range(len(seq_rows) - 1):
+        longest = max(longest, seq_rows[s + 1] - seq_rows[s])
+    table = np.empty(4 * longest + 2, dtype=np.int64)  # one, reused: a power of 2 >= 2 * rows fits
+    fib = np.uint32(0x9E3779B9)  # Fibonacci hashing: the product's top bits mix all of h
+    n_keys = 0
+    for s in range(len(seq_rows) - 1):
+        lo, hi = seq_rows[s], seq_rows[s + 1]
+        bits = 1
+        while (1 << bits) < 2 * (hi - lo):  # at most half full: short probes
+            bits += 1
+        mask = (1 << bits) - 1
+        table[:mask + 1] = -1
+        for k in range(lo, hi):
+            r = rows[k]
+            h = np.uint32(0)
+            for j in range(w):  # numba widens uint32 arithmetic to 64 bits: truncated at each step
+                h = np.uint32(h + np.uint32(codes[r, j] * weights[j]))
+            slot = np.int64(np.uint32(h * fib) >> np.uint32(32 - bits))
+            while True:
+                t = table[slot]
+                if t < 0:  # a new key
+                    table[slot] = n_keys
+                    first[n_keys] = k
+                    key_hash[n_keys] = h
+                    key[k] = n_keys
+                    n_keys += 1
                     break
-    return new, collision
+                if key_hash[t] == h:
+                    r0 = rows[first[t]]
+                    diff = np.uint32(0)
+                    for j in range(w):  # no early exit: a loop the compiler vectorises
+                        diff |= codes[r0, j] ^ codes[r, j]
+                    if diff == 0:
+                        key[k] = t
+                        break
+                slot = (slot + 1) & mask
+        key_off[s + 1] = n_keys
+    return key, first[:n_keys].copy(), key_off
+
+
+def _dense_ids_of_rows(ids: np.ndarray, rows: np.ndarray, seq_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dense_ids` of the strings ``ids[rows]`` ((N,) unicode, (M,) int64), sequence ``s``
+    holding positions ``seq_rows[s]:seq_rows[s+1]`` ((S+1,) int64): ``(oid (M,) int64, n_ids (S,))``.
+
+    The numbers are those of sorting the keys by (sequence, polynomial hash), or by (sequence,
+    string) when two strings of a sequence share that hash; only the (D,) distinct keys (their
+    first rows) are hashed so and sorted."""
+    codes = _codes(ids)
+    key, first, key_off = _first_keys(_table_weights(codes.shape[1]), codes, rows, seq_rows)
+    n_ids = np.diff(key_off)
+    key_seq = np.repeat(np.arange(len(n_ids), dtype=np.int64), n_ids)
+    h = _string_hash(codes, rows[first])
+    srt = np.lexsort((h, key_seq))  # keys stay grouped by sequence
+    if ((h[srt][1:] == h[srt][:-1]) & (key_seq[srt][1:] == key_seq[srt][:-1])).any():  # a hash collision
+        srt = np.lexsort((ids[rows[first]], key_seq))
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[srt] = np.arange(len(first), dtype=np.int64) - key_off[key_seq]
+    return rank[key], n_ids
 
 
 def dense_ids(seq: np.ndarray, ids: np.ndarray, n_seq: int) -> tuple[np.ndarray, np.ndarray]:
     """Dense integer ids per sequence: ``(oid (N,) int64 in 0 .. n_ids[s] - 1, n_ids (S,))``.
 
     Equal (sequence, id string) pairs get equal numbers, different ones different numbers (the
-    strings are hashed, then checked: on a hash collision the strings are sorted instead)."""
+    strings are hashed into a table per sequence that compares them on a hit)."""
     n = len(ids)
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(n_seq, dtype=np.int64)
     seq = np.ascontiguousarray(seq, dtype=np.int64)
     ids = ids if ids.dtype.kind == "U" else ids.astype(str)  # once: the code-point views below are free
-    h = _string_hash(ids)
-    order = np.lexsort((h, seq))
-    new, collision = _new_keys(order, h, seq, _codes(ids))
-    ss = seq[order]
-    if collision:  # fall back to the strings themselves
-        order = np.lexsort((ids, seq))
-        ss, idv = seq[order], ids[order]
-        new = np.ones(n, dtype=bool)
-        new[1:] = (idv[1:] != idv[:-1]) | (ss[1:] != ss[:-1])
-    rank = np.cumsum(new) - 1  # global dense number in (sequence, key) order
-    n_ids = np.bincount(ss[new], minlength=n_seq).astype(np.int64)
-    base = np.concatenate([[0], np.cumsum(n_ids)])[:-1]
+    order = np.argsort(seq, kind="stable")  # the rows of each sequence together, in input order
+    seq_rows = np.concatenate([[0], np.cumsum(np.bincount(seq, minlength=n_seq))]).astype(np.int64)
+    oid_sorted, n_ids = _dense_ids_of_rows(ids, order, seq_rows)
     oid = np.empty(n, dtype=np.int64)
-    oid[order] = rank - base[ss]
+    oid[order] = oid_sorted
     return oid, n_ids
+
+
+@njit(cache=True)
+def _group_rows(frame_offsets: np.ndarray, fpos: np.ndarray, shard: np.ndarray, n_cls: int,
+                n_blocks: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - numba
+    """The kept rows grouped by block ``fpos[frame] * n_cls + shard``, input order kept in a block
+    (a stable counting sort: two passes, no comparison sort).
+
+    ``frame_offsets`` (F+1,) int64 the rows of each file frame; ``fpos`` (F,) int64 its position;
+    ``shard`` (N,) int64 each row's shard in 0 .. n_cls - 1, -1 = not kept. Returns ``rows`` (M,)
+    int64 and ``off`` (n_blocks+1,) int64, block ``b`` holding ``rows[off[b]:off[b+1]]``."""
+    off = np.zeros(n_blocks + 1, dtype=np.int64)
+    for f in range(len(fpos)):
+        base = fpos[f] * n_cls + 1
+        for r in range(frame_offsets[f], frame_offsets[f + 1]):
+            if shard[r] >= 0:
+                off[base + shard[r]] += 1
+    for b in range(n_blocks):
+        off[b + 1] += off[b]
+    fill = off[:-1].copy()
+    rows = np.empty(off[n_blocks], dtype=np.int64)
+    for f in range(len(fpos)):
+        base = fpos[f] * n_cls
+        for r in range(frame_offsets[f], frame_offsets[f + 1]):
+            if shard[r] >= 0:
+                b = base + shard[r]
+                rows[fill[b]] = r
+                fill[b] += 1
+    return rows, off
+
+
+@njit(cache=True)
+def _first_repeat(off: np.ndarray, oid: np.ndarray, n_ids: int) -> int:  # pragma: no cover - numba
+    """Position of the row to report for an id twice in one block (``off`` (B+1,) int64 blocks,
+    ``oid`` (M,) int64 ids in 0 .. n_ids - 1), -1 if none: in the first block holding a repeat,
+    the second row of the smallest repeated id (what sorting by (block, id) reports first)."""
+    seen = np.full(n_ids, -1, dtype=np.int64)  # the block an id was last seen in
+    for b in range(len(off) - 1):
+        repeat = False
+        for k in range(off[b], off[b + 1]):
+            repeat |= seen[oid[k]] == b
+            seen[oid[k]] = b
+        if repeat:
+            for k in range(off[b], off[b + 1]):
+                seen[oid[k]] = -2  # not met yet in this pass
+            best, at = n_ids, -1
+            for k in range(off[b], off[b + 1]):
+                o = oid[k]
+                if seen[o] == -2:
+                    seen[o] = -3  # met once
+                elif seen[o] == -3:
+                    seen[o] = -4  # its second row: later ones are not
+                    if o < best:
+                        best, at = o, k
+            return at
+    return -1
 
 
 def has_track_ids(ds: Dataset) -> bool:
@@ -246,29 +374,22 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
     frame_union = {"gt": inverse[:gt.num_frames], "pred": inverse[gt.num_frames:]}
 
     def side(ds: Dataset, keep: np.ndarray, types: np.ndarray, role: str):
-        fpos = pos[frame_union[role]]
-        box_pos = np.repeat(fpos, np.diff(ds.frame_offsets))
-        rows = np.flatnonzero(keep)
-        shard = cls_of_type[types[rows]]
+        shard = np.where(keep, cls_of_type[types], -1)
         if breakdown == "range":
-            shard = 3 * shard + _range_bin(ds)[rows]
-        block = box_pos[rows] * n_cls + shard
-        rows = rows[np.argsort(block, kind="stable")]
-        block = np.sort(block, kind="stable")
-        off = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_frames * n_cls))]).astype(np.int64)
-        seq = f_seq[order][box_pos[rows]] if len(rows) else np.zeros(0, np.int64)
-        oid, n_ids = dense_ids(seq, ds.boxes["track_id"][rows], len(seq_names))
-        return rows, off, oid, n_ids, block
+            shard = np.where(keep, 3 * shard + _range_bin(ds), -1)
+        rows, off = _group_rows(np.asarray(ds.frame_offsets, dtype=np.int64), pos[frame_union[role]], shard, n_cls,
+                                n_frames * n_cls)
+        # Frames are in sequence order, so each sequence's rows are one run of the grouped rows.
+        oid, n_ids = _dense_ids_of_rows(ds.boxes["track_id"], rows, off[seq_off * n_cls])
+        return rows, off, oid, n_ids
 
-    g_rows, g_off, g_oid, seq_gids, g_block = side(gt, g_keep, g_type, "gt")
-    p_rows, p_off, p_oid, seq_pids, _ = side(pred, p_keep, p_type, "pred")
+    g_rows, g_off, g_oid, seq_gids = side(gt, g_keep, g_type, "gt")
+    p_rows, p_off, p_oid, seq_pids = side(pred, p_keep, p_type, "pred")
     # The op refuses (LOG(FATAL)) two GT with one id in a frame's class shard.
     if len(g_rows) > 1:
-        key = g_block * (int(g_oid.max()) + 1) + g_oid
-        srt = np.argsort(key, kind="stable")
-        dup = np.flatnonzero(key[srt][1:] == key[srt][:-1])
-        if len(dup):
-            row = int(g_rows[srt[dup[0] + 1]])
+        at = _first_repeat(g_off, g_oid, int(g_oid.max()) + 1)
+        if at >= 0:
+            row = int(g_rows[at])
             raise InputError(gt_path, f"track id '{gt.boxes['track_id'][row]}' twice in one frame", field="track_id", row=row)
     if difficulty_rule == "op":
         g_level = np.zeros(len(g_rows), dtype=np.int8)
