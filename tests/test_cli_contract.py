@@ -477,6 +477,26 @@ def test_an_error_raised_while_handling_ctrl_c_is_the_interrupt(monkeypatch, cap
         cli.main(["score", "a", "b"])
 
 
+def test_console_entry_asks_numpy_for_small_pages_unless_the_environment_says(tmp_path):
+    # the first touch of transparent huge pages costs several times that of small pages on the
+    # virtual machines measured; the console script opts out before NumPy is imported
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import sys\n"
+        "from fpeval import cli\n"
+        "assert 'numpy' not in sys.modules\n"
+        "def show():\n"
+        "    import numpy\n"
+        "    print(numpy._core.multiarray._get_madvise_hugepage())\n"
+        "cli.main = show\n"
+        "cli.entry()\n")
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"} | {"PYTHONPATH": str(ROOT)}
+    for extra, want in [({}, "False"), ({"NUMPY_MADVISE_HUGEPAGE": "1"}, "True")]:
+        proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env | extra, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.strip() == want, extra
+
+
 def test_console_entry_exits_promptly_with_the_exit_handlers_run_and_output_flushed(tmp_path):
     # entry() ends with os._exit after the command: the exit handlers must still run, non-daemon
     # threads be waited for, buffered output reach a file, and sys.exit's codes keep their meaning

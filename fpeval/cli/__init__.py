@@ -56,7 +56,13 @@ def entry() -> None:
     kernels loaded that teardown (LLVM's and the modules') costs 0.1-0.3 s, a fifth of a
     small ``fpeval score``. Threads are ended and waited for first, as Python does. An
     unexpected exception (a bug) takes the normal way out, its traceback printed.
+
+    NumPy is told not to ask for transparent huge pages (unless the user's environment says
+    otherwise; before NumPy is imported): a command's big arrays are written once or twice,
+    and on the virtual machines measured the first touch of huge pages cost 3-9x that of small
+    pages (1 GB: 1.6-4.3 s against 0.47 s), a quarter of a large ``fpeval score``.
     """
+    os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
     try:
         main()
     except SystemExit as exc:
