@@ -656,11 +656,20 @@ def _check_poses(path: str | None, name: str, poses: np.ndarray) -> None:
                           field=name, row=row)
     rot = poses[:, :3, :3]
     err = np.abs(np.einsum("kji,kjl->kil", rot, rot) - np.eye(3)).max(axis=(1, 2))
-    bad = (err > POSE_ORTHONORMAL_TOL) | (np.linalg.det(rot) <= 0)
+    det = _det3(rot)
+    bad = (err > POSE_ORTHONORMAL_TOL) | (det <= 0)
     if bad.any():
         row = _first_bad(bad)
         raise FormatError(path, f"not a rigid transform: the rotation block is not a rotation (max |R^T R - I| = {err[row]:.3g}, "
-                                f"det = {np.linalg.det(rot[row]):.6g}; tolerance {POSE_ORTHONORMAL_TOL:g})", field=name, row=row)
+                                f"det = {det[row]:.6g}; tolerance {POSE_ORTHONORMAL_TOL:g})", field=name, row=row)
+
+
+def _det3(m: np.ndarray) -> np.ndarray:
+    """(K,) determinants of (K, 3, 3) matrices by cofactors: no LAPACK call, whose BLAS threads
+    would spin on the cores the rest of the command needs."""
+    return (m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
+            - m[:, 0, 1] * (m[:, 1, 0] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 0])
+            + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]))
 
 
 def _check_unit_quaternions(path: str | None, name: str, q: np.ndarray, given: np.ndarray) -> None:

@@ -113,6 +113,32 @@ def test_validation_names_file_field_and_row(tmp_path, changes, field, row):
     assert str(err).startswith(f"{path}: {field}")
 
 
+def _pose_with(rot: np.ndarray, row: int):
+    def change(poses):
+        poses = poses.copy()
+        poses[row, :3, :3] = rot
+        return poses
+    return change
+
+
+@pytest.mark.parametrize("rot, words", [
+    (np.diag([1.0, 1.0, -1.0]), "det = -1;"),  # orthonormal but a reflection
+    (np.diag([1.0, 1.02, 1.0]), "max |R^T R - I| = 0.0404, det = 1.02;"),
+])
+def test_poses_must_be_rotations(tmp_path, rot, words):
+    path = _corrupt(tmp_path, ego_pose=_pose_with(rot, 3))
+    with pytest.raises(FormatError) as info:
+        dataset.load(path)
+    assert info.value.field == "ego_pose" and info.value.row == 3
+    assert words in str(info.value)
+
+
+def test_pose_determinants_equal_lapack():
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(500, 3, 3))
+    np.testing.assert_allclose(dataset._det3(m), np.linalg.det(m), rtol=1e-12, atol=1e-12)
+
+
 def test_prediction_scores_must_be_finite(tmp_path):
     gt = small_gt()
     pred = synthetic_predictions(gt, SceneSpec(frames=5, seed=3))
