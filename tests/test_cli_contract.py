@@ -479,19 +479,21 @@ def test_an_error_raised_while_handling_ctrl_c_is_the_interrupt(monkeypatch, cap
 
 def test_console_entry_asks_numpy_for_small_pages_unless_the_environment_says(tmp_path):
     # the first touch of transparent huge pages costs several times that of small pages on the
-    # virtual machines measured; the console script opts out before NumPy is imported
+    # virtual machines measured, and idle OpenBLAS threads spin; the console script sets both
+    # before NumPy is imported, unless the user's environment does
     script = tmp_path / "run.py"
     script.write_text(
         "import sys\n"
         "from fpeval import cli\n"
         "assert 'numpy' not in sys.modules\n"
         "def show():\n"
-        "    import numpy\n"
-        "    print(numpy._core.multiarray._get_madvise_hugepage())\n"
+        "    import os, numpy\n"
+        "    print(numpy._core.multiarray._get_madvise_hugepage(), os.environ['OPENBLAS_THREAD_TIMEOUT'])\n"
         "cli.main = show\n"
         "cli.entry()\n")
-    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"} | {"PYTHONPATH": str(ROOT)}
-    for extra, want in [({}, "False"), ({"NUMPY_MADVISE_HUGEPAGE": "1"}, "True")]:
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMPY_MADVISE_HUGEPAGE", "OPENBLAS_THREAD_TIMEOUT")}
+    env |= {"PYTHONPATH": str(ROOT)}
+    for extra, want in [({}, "False 4"), ({"NUMPY_MADVISE_HUGEPAGE": "1", "OPENBLAS_THREAD_TIMEOUT": "28"}, "True 28")]:
         proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env | extra, timeout=60)
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout.strip() == want, extra

@@ -57,12 +57,15 @@ def entry() -> None:
     small ``fpeval score``. Threads are ended and waited for first, as Python does. An
     unexpected exception (a bug) takes the normal way out, its traceback printed.
 
-    NumPy is told not to ask for transparent huge pages (unless the user's environment says
-    otherwise; before NumPy is imported): a command's big arrays are written once or twice,
-    and on the virtual machines measured the first touch of huge pages cost 3-9x that of small
-    pages (1 GB: 1.6-4.3 s against 0.47 s), a quarter of a large ``fpeval score``.
+    Two settings for NumPy, made before it is imported and only where the user's environment
+    does not set them: no transparent huge pages (a command's big arrays are written once or
+    twice, and on the virtual machines measured the first touch of huge pages cost 3-9x that
+    of small pages, 1 GB: 1.6-4.3 s against 0.47 s, a quarter of a large ``fpeval score``);
+    OpenBLAS's idle threads sleep at once instead of spinning (each process spent ~0.1 s of
+    the other core spinning at NumPy's import; fpeval's sgemms run single-threaded anyway).
     """
     os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+    os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")  # 2**4 cycles, OpenBLAS's least
     try:
         main()
     except SystemExit as exc:
