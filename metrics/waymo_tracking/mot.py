@@ -155,6 +155,16 @@ def _borrowed_buffers(buffers):
             borrowed(above))
 
 
+@njit(cache=True)
+def _group_buffers(n_cut, n_fields):
+    """Scratch of :func:`_cutoff_groups`: per-cutoff difference sums (counts, cost), one frame's
+    counts and cost, and the groups: leader flags, the linked list of leaders, the differing
+    entries of each leader from the previous one, split marks."""
+    return (np.zeros((n_cut + 1, n_fields), np.int64), np.zeros(n_cut + 1, np.float64), np.zeros(n_fields, np.int64),
+            np.zeros(1, np.float64), np.zeros(n_cut + 1, np.bool_), np.zeros(n_cut + 1, np.int64),
+            np.zeros(n_cut + 1, np.int64), np.zeros(n_cut + 1, np.int64), np.zeros(n_cut + 1, np.bool_))
+
+
 @njit(cache=True, inline="always")
 def _frame(k, row, prev_row, next_row, run, f, ga, gb, pa, pb, boxes, gt_pd, pd_gt, n_diff, buffers, out, cost, ci):
     """One frame block (GT rows ga:gb, predictions pa:pb, frame stamp f already in g_stamp) of
@@ -277,11 +287,12 @@ def _frame(k, row, prev_row, next_row, run, f, ga, gb, pa, pb, boxes, gt_pd, pd_
 
 @njit(cache=True)
 def _cutoff_groups(s, c, n_cls, n_cut, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou,
-                   e_w, levels, gt_pd, pd_gt, buffers, counts, cost):
+                   e_w, levels, gt_pd, pd_gt, buffers, group_buffers, counts, cost):
     """The MOTs of sequence s, class c at every cutoff, run by groups of cutoffs with equal
     mappings (module docstring). counts (K, 3 + 2L) and cost (K,) receive the result.
 
-    gt_pd (K, n_gid) / pd_gt (K, n_pid) int64: the mapping of each group, in its leader's row.
+    gt_pd (K, n_gid) / pd_gt (K, n_pid) int64: the mapping of each group, in its leader's row;
+    buffers: :func:`_buffers`, group_buffers: :func:`_group_buffers` (the caller holds both).
     """
     boxes = _box_arrays(g_oid, g_level, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w, levels)
     bufs = _borrowed_buffers(buffers)
@@ -291,16 +302,18 @@ def _cutoff_groups(s, c, n_cls, n_cut, seq_off, g_off, g_oid, g_level, p_off, p_
     newg_stamp[:] = -1
     seq_off, g_off, p_off, p_kmax = borrowed(seq_off), borrowed(g_off), borrowed(p_off), borrowed(p_kmax)
     g_oid, gt_pd, pd_gt, counts, cost = borrowed(g_oid), borrowed(gt_pd), borrowed(pd_gt), borrowed(counts), borrowed(cost)
+    d_counts, d_cost, frame_counts, frame_cost, is_lead, lead_next, lead_prev, n_diff, split = group_buffers
+    d_counts, d_cost, frame_counts, frame_cost = borrowed(d_counts), borrowed(d_cost), borrowed(frame_counts), borrowed(frame_cost)
+    is_lead, lead_next, lead_prev, n_diff, split = (borrowed(is_lead), borrowed(lead_next), borrowed(lead_prev), borrowed(n_diff),
+                                                    borrowed(split))
     n_fields = counts.shape[1]
-    d_counts = np.zeros((n_cut + 1, n_fields), dtype=np.int64)  # per-cutoff sums as differences
-    d_cost = np.zeros(n_cut + 1, dtype=np.float64)
-    frame_counts = np.zeros(n_fields, dtype=np.int64)
-    frame_cost = np.zeros(1, dtype=np.float64)
-    is_lead = np.zeros(n_cut + 1, dtype=np.bool_)
-    lead_next = np.full(n_cut + 1, n_cut, dtype=np.int64)
-    lead_prev = np.full(n_cut + 1, -1, dtype=np.int64)
-    n_diff = np.zeros(n_cut + 1, dtype=np.int64)  # leader k: entries differing from the previous leader's
-    split = np.zeros(n_cut + 1, dtype=np.bool_)
+    d_counts[:, :] = 0  # per-cutoff sums as differences
+    d_cost[:] = 0.0
+    is_lead[:] = False
+    lead_next[:] = n_cut
+    lead_prev[:] = -1
+    n_diff[:] = 0  # leader k: entries differing from the previous leader's
+    split[:] = False
     is_lead[0] = True
     gt_pd[0, :] = -1
     pd_gt[0, :] = -1
@@ -382,7 +395,9 @@ def _one_cutoff(s, k, n_cls, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kma
     boxes = _box_arrays(g_oid, g_level, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w, levels)
     bufs = _borrowed_buffers(buffers)
     g_stamp = bufs[2]
-    n_diff = np.zeros(1, dtype=np.int64)
+    seq_off, g_off, p_off, g_oid = borrowed(seq_off), borrowed(g_off), borrowed(p_off), borrowed(g_oid)
+    gt_pd, pd_gt, counts, cost = borrowed(gt_pd), borrowed(pd_gt), borrowed(counts), borrowed(cost)
+    n_diff = gt_pd[0, :1]  # unused: one MOT has no neighbouring groups (rows -1)
     tick = 0
     for c in range(n_cls):
         gt_pd[0, :] = -1
@@ -428,11 +443,12 @@ def mot_counts(n_cls, n_cut, seq_off, seq_gids, seq_pids, g_off, g_oid, g_level,
     for s in prange(n_seq):
         n_gid, n_pid = max(seq_gids[s], 1), max(seq_pids[s], 1)
         buffers = _buffers(n_gid, n_pid, max_p, max_g, n_lv)
+        group_buffers = _group_buffers(n_cut, N_FIXED + 2 * n_lv)
         gt_pd = np.empty((n_cut, n_gid), dtype=np.int64)
         pd_gt = np.empty((n_cut, n_pid), dtype=np.int64)
         for c in range(n_cls):
             _cutoff_groups(s, c, n_cls, n_cut, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g,
-                           e_iou, e_w, levels, gt_pd, pd_gt, buffers, counts[s, c], cost[s, c])
+                           e_iou, e_w, levels, gt_pd, pd_gt, buffers, group_buffers, counts[s, c], cost[s, c])
     return counts, cost
 
 
