@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fpeval import __version__, filetype
+from fpeval import __version__, filetype, zipmember
 from fpeval.atomic import atomic_output
 from fpeval.errors import FormatError, InputError
 
@@ -844,7 +844,7 @@ def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:
         info = zf.getinfo(name + ".npy")
     except KeyError:
         return np.frombuffer(zf.read(name), dtype=np.uint8)
-    with zf.open(info) as fp:
+    with zipmember.open_member(zf, info) as fp:
         shape, fortran, dtype = _npy_header(fp)
         if dtype.hasobject:
             raise ValueError("an object array (fpeval files hold none; they are never unpickled)")
@@ -860,6 +860,8 @@ def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:
                 if not n:
                     raise EOFError(f"member {name}: {len(raw) - got} bytes missing")
                 got += n
+        while fp.read(_READ_CHUNK):  # bytes after the array (np.save writes none): read for the CRC check
+            pass
     return arr.reshape(shape[::-1]).transpose() if fortran else arr.reshape(shape)
 
 

@@ -16,7 +16,8 @@ import pytest
 import fpeval
 
 LEAVES = ("fpeval.dataset", "fpeval.errors", "fpeval.atomic", "fpeval.quaternion", "fpeval.filetype", "fpeval.jsonio",
-          "fpeval.cache", "fpeval.protocol_data", "fpeval.torchpickle", "fpeval.det3d_boxes", "fpeval.lsap")
+          "fpeval.cache", "fpeval.protocol_data", "fpeval.torchpickle", "fpeval.det3d_boxes", "fpeval.lsap",
+          "fpeval.zipmember")
 
 
 def _modules() -> dict[str, Path]:
