@@ -44,6 +44,10 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   "$venv/bin/python" -m pip install -q -e ".[test]"
   echo "$want" > "$stamp"
 fi
+# Byte-compile the checkout as pip compiles a regular install: with PYTHONDONTWRITEBYTECODE set
+# (usual in containers) the editable install would compile every module it imports at every
+# start, 0.1-0.15 s of each command. Only stale files are rewritten.
+"$venv/bin/python" -m compileall -q -j 0 fpeval metrics converters > /dev/null
 bash scripts/setup_oracles.sh
 "$venv/bin/ruff" check .
 if [ -n "${FPEVAL_TEST_JOBS:-}" ] && "$venv/bin/python" -c "import xdist" 2>/dev/null; then
