@@ -123,7 +123,9 @@ class WaymoTrackingProtocol(WaymoProtocol):
         with ThreadPoolExecutor(max_workers=2) as pool:
             gt_future = pool.submit(self.load_gt, gt, options)
             pred_future = pool.submit(self.load_pred, preds, None, options)
-            warmup.load(["waymo", "waymo_tracking"])  # the metric's kernels, here while the files are read
+            # the metric's kernels, here while the files are read (its warm-up loads the candidate
+            # pairs and IoU it shares with the detection metric; the rest of that group is unused)
+            warmup.load(["waymo_tracking"])
             return pred_future.result(), gt_future.result()
 
     def slim_predictions(self, preds: Dataset) -> Dataset:
