@@ -208,3 +208,39 @@ def test_the_varint_kernel_matches_the_python_reader():
         assert wire._varint(np.frombuffer(bytes(enc[:-1]) or b"\x80", np.uint8), 0, len(enc) - 1)[1] == -1
     with pytest.raises(WireError, match="longer than 10 bytes"):
         varint(b"\xff" * 11, 0)
+
+
+def _per_frame_counts_twin(gt, pred):
+    """The plain version: a dict from frame id to row."""
+    extra = [f for f in pred.frame_id.tolist() if f not in set(gt.frame_id.tolist())]
+    ids = gt.frame_id.tolist() + extra
+    row = {f: i for i, f in enumerate(ids)}
+    out = {}
+    for side, ds in (("gt", gt), ("pred", pred)):
+        counts = np.zeros(len(ids), dtype=np.int64)
+        for f, n in zip(ds.frame_id.tolist(), np.diff(ds.frame_offsets).tolist(), strict=True):
+            counts[row[f]] += n
+        out[side] = counts
+    return ids, out
+
+
+def test_per_frame_counts_equal_their_twin_for_shared_missing_extra_and_reordered_frames():
+    from fpeval.dataset import concatenate
+    from fpeval.protocols.base import per_frame_counts
+    from fpeval.synthetic import SceneSpec, synthetic_ground_truth, synthetic_predictions
+
+    gt = synthetic_ground_truth(SceneSpec(frames=12, seed=2))
+    pred = synthetic_predictions(gt, SceneSpec(frames=12, seed=3))
+    other = synthetic_predictions(synthetic_ground_truth(SceneSpec(frames=3, seed=9)), SceneSpec(frames=3, seed=4))
+    rng = np.random.default_rng(0)
+    frame = [pred.select_frames(np.arange(12) == i) for i in range(12)]
+    cases = {"same frames": pred, "some missing": pred.select_frames(rng.random(12) < 0.6),
+             "reordered": concatenate([frame[i] for i in rng.permutation(12)]),
+             "extra frames": concatenate([pred.select_frames(np.arange(12) % 2 == 0), other])}
+    for name, p in cases.items():
+        got = per_frame_counts(gt, p)
+        ids, want = _per_frame_counts_twin(gt, p)
+        assert got["frame_id"].tolist() == ids, name
+        for side in ("gt", "pred"):
+            assert got[side].dtype == np.int64 and got[side].tolist() == want[side].tolist(), (name, side)
+        assert (len(ids) > gt.num_frames) == (name == "extra frames")

@@ -627,15 +627,16 @@ def unreported_classes_note(pred: Dataset, reported: tuple[str, ...] | list[str]
 def per_frame_counts(gt: Dataset, pred: Dataset) -> dict[str, np.ndarray]:
     """Box counts per frame over the union of both sides' frames (GT frames first)."""
     gt_ids = gt.frame_id
-    extra = np.setdiff1d(pred.frame_id, gt_ids)
-    extra = pred.frame_id[np.isin(pred.frame_id, extra)]  # keep the predictions' order
+    if np.array_equal(pred.frame_id, gt_ids):  # the usual case: the predictions of the GT's frames, in order
+        return {"frame_id": gt_ids, "gt": np.diff(gt.frame_offsets).astype(np.int64),
+                "pred": np.diff(pred.frame_offsets).astype(np.int64)}
+    extra = pred.frame_id[~np.isin(pred.frame_id, gt_ids)]  # in the predictions' order
     ids = np.concatenate([gt_ids, extra]) if len(extra) else gt_ids
-    row = {fid: i for i, fid in enumerate(ids.tolist())}
+    order = np.argsort(ids, kind="stable")  # frame ids are unique on each side, hence in the union
 
     def counts(ds: Dataset) -> np.ndarray:
         out = np.zeros(len(ids), dtype=np.int64)
-        rows = np.fromiter((row[f] for f in ds.frame_id.tolist()), dtype=np.int64, count=ds.num_frames)
-        np.add.at(out, rows, np.diff(ds.frame_offsets))
+        out[order[np.searchsorted(ids[order], ds.frame_id)]] = np.diff(ds.frame_offsets)
         return out
 
     return {"frame_id": ids, "gt": counts(gt), "pred": counts(pred)}
