@@ -488,6 +488,8 @@ def test_console_entry_asks_numpy_for_small_pages_unless_the_environment_says(tm
         "assert 'numpy' not in sys.modules\n"
         "def show():\n"
         "    import os, numpy\n"
+        "    import gc\n"
+        "    assert gc.get_threshold()[0] == 20000, gc.get_threshold()  # fewer collections of numba's objects\n"
         "    print(numpy._core.multiarray._get_madvise_hugepage(), os.environ['OPENBLAS_THREAD_TIMEOUT'])\n"
         "cli.main = show\n"
         "cli.entry()\n")

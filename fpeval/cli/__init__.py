@@ -8,6 +8,7 @@ parses its arguments, calls library functions and prints. Library errors of type
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import sys
 import threading
@@ -66,6 +67,10 @@ def entry() -> None:
     """
     os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
     os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")  # 2**4 cycles, OpenBLAS's least
+    # Importing numba and loading its cached kernels makes hundreds of thousands of objects that
+    # live to the end: with the default youngest-generation threshold (700) the cyclic collector
+    # walked them hundreds of times, 0.1 s of a small `fpeval score` (0.74 -> 0.62 s).
+    gc.set_threshold(20_000, *gc.get_threshold()[1:])
     try:
         main()
     except SystemExit as exc:
