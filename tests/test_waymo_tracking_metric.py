@@ -274,9 +274,9 @@ def test_gathered_boxes_equal_their_twin():
         want[:, 0:3] = gt.center[rows]
         want[:, 3:6] = gt.size[rows]
         want[:, 6] = gt.yaw[rows]
-        got = data._boxes32(gt, rows)
-        assert got.dtype == np.float32 and got.shape == (len(rows), 7)
-        np.testing.assert_array_equal(got, want)
+        got = data._op_boxes(gt, rows)
+        assert got.dtype == np.float64 and got.shape == (len(rows), 7)  # float32 values, widened
+        np.testing.assert_array_equal(got, want.astype(np.float64))
 
 
 def _kernel_args(inputs, cfg):

@@ -31,7 +31,7 @@ class TrackingInputs:
     ``g_off[b]:g_off[b+1]`` and prediction rows ``p_off[b]:p_off[b+1]``. Frames are in sequence
     order then timestamp order; sequence ``s`` has frames ``seq_off[s]:seq_off[s+1]``.
 
-    Boxes (N, 7) float32 [x, y, z, l, w, h, heading]; ``g_oid`` / ``p_oid`` dense per-sequence
+    Boxes (N, 7) float64 [x, y, z, l, w, h, heading] holding float32 values (what the op gets); ``g_oid`` / ``p_oid`` dense per-sequence
     track ids (0 .. ``seq_gids[s]`` - 1); ``g_level`` (G,) int8 the tracking difficulty (0 =
     unset, as the op has it: a miss at every level).
     """
@@ -92,20 +92,22 @@ def _types(ds: Dataset, path: str | None) -> np.ndarray:
 
 @njit(cache=True)
 def _gather_boxes(center: np.ndarray, size: np.ndarray, yaw: np.ndarray, rows: np.ndarray) -> np.ndarray:  # pragma: no cover - numba
-    """(N, 3), (N, 3), (N,) float64 columns, (M,) int64 rows -> (M, 7) float32 [x, y, z, l, w, h,
-    heading] of those rows (rounded to nearest, as ``astype``), in one pass with no float64 copy."""
-    out = np.empty((len(rows), 7), dtype=np.float32)
+    """(N, 3), (N, 3), (N,) float64 columns, (M,) int64 rows -> (M, 7) [x, y, z, l, w, h, heading]
+    of those rows rounded to float32 (to nearest, as ``astype``; what the op receives) and held
+    in float64, the IoU kernels' type, in one pass."""
+    out = np.empty((len(rows), 7), dtype=np.float64)
     for k in range(len(rows)):
         r = rows[k]
         for j in range(3):
-            out[k, j] = center[r, j]
-            out[k, 3 + j] = size[r, j]
-        out[k, 6] = yaw[r]
+            out[k, j] = np.float32(center[r, j])
+            out[k, 3 + j] = np.float32(size[r, j])
+        out[k, 6] = np.float32(yaw[r])
     return out
 
 
-def _boxes32(ds: Dataset, rows: np.ndarray) -> np.ndarray:
-    """(M, 7) float32 boxes of ``rows`` ((M,) int64) of ``ds`` (twin: tests/test_waymo_tracking_metric.py)."""
+def _op_boxes(ds: Dataset, rows: np.ndarray) -> np.ndarray:
+    """(M, 7) float64 boxes of ``rows`` ((M,) int64) of ``ds``, float32 values (twin:
+    tests/test_waymo_tracking_metric.py)."""
     c = np.ascontiguousarray  # no copy of a file's columns; one compiled layout for the kernel
     return _gather_boxes(c(ds.center), c(ds.size), c(ds.yaw), c(rows, dtype=np.int64))
 
@@ -409,8 +411,8 @@ def prepare(gt: Dataset, pred: Dataset, config: TrackingConfig | None = None, di
     }
     return TrackingInputs(
         n_classes=n_cls, seq_names=seq_names, seq_off=seq_off, seq_gids=seq_gids, seq_pids=seq_pids, frame_ids=frame_ids,
-        g_box=_boxes32(gt, g_rows), g_type=g_type[g_rows], g_oid=g_oid, g_level=g_level, g_off=g_off,
-        p_box=_boxes32(pred, p_rows), p_type=p_type[p_rows], p_score=score[p_rows].astype(np.float32),
+        g_box=_op_boxes(gt, g_rows), g_type=g_type[g_rows], g_oid=g_oid, g_level=g_level, g_off=g_off,
+        p_box=_op_boxes(pred, p_rows), p_type=p_type[p_rows], p_score=score[p_rows].astype(np.float32),
         p_nlz=(np.zeros(len(p_rows), bool) if nlz is None else nlz[p_rows].astype(bool)), p_oid=p_oid, p_off=p_off,
         counts=counts, g_rows=g_rows, p_rows=p_rows,
     )

@@ -85,7 +85,7 @@ def _edges(inputs: TrackingInputs, cfg: TrackingConfig, workers: int):
     n_blocks = len(inputs.p_off) - 1
     blk_p = np.repeat(np.arange(n_blocks), np.diff(inputs.p_off))
     blk_g = np.repeat(np.arange(n_blocks), np.diff(inputs.g_off))
-    p_box, g_box = inputs.p_box.astype(np.float64), inputs.g_box.astype(np.float64)
+    p_box, g_box = inputs.p_box, inputs.g_box  # float64 already (float32 values)
     cand_p, cand_g = candidate_pairs(p_box, blk_p % n_cls if n_cls else blk_p, inputs.p_off,
                                      g_box, blk_g % n_cls if n_cls else blk_g, inputs.g_off, workers)
     iou32 = iou_3d_indexed(p_box, g_box, cand_p, cand_g, workers).astype(np.float32)
