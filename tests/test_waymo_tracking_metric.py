@@ -350,3 +350,35 @@ def test_a_threshold_below_one_half_runs_one_mot_per_cutoff_and_equals_the_twin(
                                           err_msg=f"{name} L{level} {key}")
     ious = _edges(inputs, cfg, 0)[2]
     assert (ious < 0.5).any()  # pairs the default config could not match
+
+
+def test_the_warm_ups_call_the_kernels_with_the_types_of_a_real_score(monkeypatch):
+    """The MOT kernels run on threads from Python: the warm-ups must call them with the argument
+    types of a real call, or the first score compiles after all."""
+    import importlib
+    from dataclasses import replace
+
+    import numba
+
+    from fpeval.metrics.waymo_tracking import mot
+
+    evaluate_module = importlib.import_module("fpeval.metrics.waymo_tracking.evaluate")  # the package exports evaluate()
+    seen: dict[str, list] = {}
+    for name in ("_sequences_by_groups", "_sequences_per_cutoff"):
+        kernel = getattr(mot, name)
+
+        def spy(*args, _kernel=kernel, _name=name):
+            seen.setdefault(_name, []).append(tuple(numba.typeof(a) for a in args))
+            return _kernel(*args)
+        monkeypatch.setattr(mot, name, spy)
+    evaluate_module.warm_up()
+    evaluate_module.warm_up_per_cutoff()
+    warm = {name: set(types) for name, types in seen.items()}
+    assert set(warm) == {"_sequences_by_groups", "_sequences_per_cutoff"}
+    seen.clear()
+    gt, _ = synthetic_segments(SegmentSpec(segments=3, frames=8, objects=5, seed=2))
+    tp = tracked_predictions(gt, seed=2)
+    cfg = load_config()
+    for config in (cfg, replace(cfg, iou_thresholds=(0.0, 0.3, 0.3, 0.3, 0.3))):
+        evaluate_inputs(prepare(gt, tp, config), config, workers=2)
+    assert {name: set(types) for name, types in seen.items()} == warm

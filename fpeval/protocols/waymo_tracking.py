@@ -67,11 +67,11 @@ class WaymoTrackingProtocol(WaymoProtocol):
     pictures = "fpeval.protocols.waymo_tracking:tracking_pictures"
     report_options = {}
     kernels = (
-        KernelGroup("waymo_tracking", "Waymo tracking metric (the op's MOT per sequence, class and cutoff)",
+        KernelGroup("waymo_tracking", "Waymo tracking metric (the op's MOT per sequence and class, cutoffs grouped)",
                     ("fpeval.metrics.waymo_tracking.mot", "fpeval.metrics.waymo_tracking.data"),
-                    ("fpeval.metrics.waymo_tracking.evaluate:warm_up",), 12.0),
+                    ("fpeval.metrics.waymo_tracking.evaluate:warm_up",), 28.0),
         KernelGroup("waymo_tracking_per_cutoff", "Waymo tracking metric, one MOT per cutoff (IoU thresholds below 0.5)",
-                    ("fpeval.metrics.waymo_tracking.mot",), ("fpeval.metrics.waymo_tracking.evaluate:warm_up_per_cutoff",), 20.0),
+                    ("fpeval.metrics.waymo_tracking.mot",), ("fpeval.metrics.waymo_tracking.evaluate:warm_up_per_cutoff",), 9.0),
         KernelGroup("waymo_track", "Waymo tracker (FastPillars' greedy frame loop)", ("fpeval.tracking.waymo",),
                     ("fpeval.tracking.waymo:warm_up",), 3.0),
     )

@@ -110,18 +110,9 @@ def evaluate_inputs(inputs: TrackingInputs, config: TrackingConfig | None = None
     # then exact in any order); a custom config below that runs one MOT per cutoff, as the op.
     shared = float(cfg.thresholds32()[cfg.reported_type_ids()].min(initial=1.0)) >= 0.5
     kernel = mot.mot_counts if shared else mot.mot_counts_per_cutoff
-    if workers:
-        import numba
-
-        previous = numba.get_num_threads()
-        numba.set_num_threads(min(workers, numba.config.NUMBA_NUM_THREADS))
-    try:
-        counts, cost = kernel(inputs.n_classes, len(cutoffs), inputs.seq_off, inputs.seq_gids, inputs.seq_pids,
-                              inputs.g_off, inputs.g_oid, inputs.g_level.astype(np.int64), inputs.p_off, inputs.p_oid,
-                              p_kmax, inputs.p_nlz, ep_off, e_g, e_iou, e_w, levels)
-    finally:
-        if workers:
-            numba.set_num_threads(previous)
+    counts, cost = kernel(inputs.n_classes, len(cutoffs), inputs.seq_off, inputs.seq_gids, inputs.seq_pids, inputs.g_off,
+                          inputs.g_oid, inputs.g_level.astype(np.int64), inputs.p_off, inputs.p_oid, p_kmax, inputs.p_nlz,
+                          ep_off, e_g, e_iou, e_w, levels, workers)
     total = counts.sum(axis=0)  # (C, K, fields): integers, any order
     cost_total = np.zeros(cost.shape[1:], dtype=np.float64)
     for s in range(cost.shape[0]):  # merged in sequence order, as the op (exact with thresholds >= 0.5)
@@ -189,8 +180,11 @@ def warm_up_per_cutoff() -> None:
 
 
 def _warm_mot(kernel) -> None:
+    """One sequence of one empty frame: the kernels run (and so load or compile) once."""
     empty = np.zeros(0, dtype=np.int64)
-    kernel(1, 1, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64), empty, empty, np.zeros(1, np.int64), empty, empty,
-           np.zeros(0, bool), np.zeros(1, np.int64), empty, np.zeros(0, np.float32), empty, np.ones(1, np.int64))
+    one, two = np.zeros(1, np.int64), np.zeros(2, np.int64)
+    kernel(1, 1, np.array([0, 1]), one, one, two, empty, empty, two, empty, empty, np.zeros(0, bool), np.zeros(1, np.int64),
+           empty, np.zeros(0, np.float32), empty, np.ones(1, np.int64), 1)
+
 
 __all__ = ["METRICS", "TYPE_NAMES", "TrackingResult", "evaluate", "evaluate_inputs", "to_metrics", "warm_up"]

@@ -32,7 +32,7 @@ per-cutoff driver keeps the sum in frame order.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from fpeval.borrowed import borrowed
 from fpeval.metrics.matching import max_weight_matching
@@ -394,7 +394,10 @@ def _one_cutoff(s, k, n_cls, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kma
     (the op's way; cost summed in frame order)."""
     boxes = _box_arrays(g_oid, g_level, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w, levels)
     bufs = _borrowed_buffers(buffers)
-    g_stamp = bufs[2]
+    pd_stamp, g_stamp, newg_stamp = bufs[0], bufs[2], bufs[3]
+    pd_stamp[:] = -1  # the stamps below count from 1 again: none may survive from another cutoff
+    g_stamp[:] = -1
+    newg_stamp[:] = -1
     seq_off, g_off, p_off, g_oid = borrowed(seq_off), borrowed(g_off), borrowed(p_off), borrowed(g_oid)
     gt_pd, pd_gt, counts, cost = borrowed(gt_pd), borrowed(pd_gt), borrowed(counts), borrowed(cost)
     n_diff = gt_pd[0, :1]  # unused: one MOT has no neighbouring groups (rows -1)
@@ -424,23 +427,12 @@ def _largest_blocks(p_off, g_off):
     return max_p, max_g
 
 
-@njit(cache=True, parallel=True)
-def mot_counts(n_cls, n_cut, seq_off, seq_gids, seq_pids, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz,
-               ep_off, e_g, e_iou, e_w, levels):
-    """Counts (S, C, K, 3 + 2L) int64 [FP, MISMATCH, MATCH, misses per level, objects per level]
-    and the MOTP cost (S, C, K) float64, per sequence, class and cutoff, by groups of cutoffs
-    (exact when every IoU of a pair that can match is >= 0.5, see the module docstring).
-
-    p_kmax: (P,) int64 the last cutoff index a prediction passes (-1: none); ep_off: (P+1,) CSR
-    of the can-match pairs by prediction, e_g / e_iou (float32) / e_w (quantised) per pair;
-    levels: (L,) int64 difficulty levels.
-    """
-    n_seq = seq_off.shape[0] - 1
+@njit(cache=True, nogil=True)
+def _sequences_by_groups(lo, hi, n_cls, n_cut, seq_off, seq_gids, seq_pids, g_off, g_oid, g_level, p_off, p_oid, p_kmax,
+                         p_nlz, ep_off, e_g, e_iou, e_w, levels, max_p, max_g, counts, cost):
+    """:func:`mot_counts` of sequences lo..hi-1 into counts / cost (one thread's share)."""
     n_lv = levels.shape[0]
-    max_p, max_g = _largest_blocks(p_off, g_off)
-    counts = np.zeros((n_seq, n_cls, n_cut, N_FIXED + 2 * n_lv), dtype=np.int64)
-    cost = np.zeros((n_seq, n_cls, n_cut), dtype=np.float64)
-    for s in prange(n_seq):
+    for s in range(lo, hi):
         n_gid, n_pid = max(seq_gids[s], 1), max(seq_pids[s], 1)
         buffers = _buffers(n_gid, n_pid, max_p, max_g, n_lv)
         group_buffers = _group_buffers(n_cut, N_FIXED + 2 * n_lv)
@@ -449,30 +441,86 @@ def mot_counts(n_cls, n_cut, seq_off, seq_gids, seq_pids, g_off, g_oid, g_level,
         for c in range(n_cls):
             _cutoff_groups(s, c, n_cls, n_cut, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g,
                            e_iou, e_w, levels, gt_pd, pd_gt, buffers, group_buffers, counts[s, c], cost[s, c])
-    return counts, cost
 
 
-@njit(cache=True, parallel=True)
-def mot_counts_per_cutoff(n_cls, n_cut, seq_off, seq_gids, seq_pids, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz,
-                          ep_off, e_g, e_iou, e_w, levels):
-    """:func:`mot_counts` with one MOT per (sequence, cutoff), as the op runs them (any IoU
-    threshold: the cost summed in frame order)."""
-    n_seq = seq_off.shape[0] - 1
+@njit(cache=True, nogil=True)
+def _sequences_per_cutoff(lo, hi, n_cls, n_cut, seq_off, seq_gids, seq_pids, g_off, g_oid, g_level, p_off, p_oid, p_kmax,
+                          p_nlz, ep_off, e_g, e_iou, e_w, levels, max_p, max_g, counts, cost):
+    """:func:`mot_counts_per_cutoff` of sequences lo..hi-1 into counts / cost."""
     n_lv = levels.shape[0]
-    max_p, max_g = _largest_blocks(p_off, g_off)
-    counts = np.zeros((n_seq, n_cls, n_cut, N_FIXED + 2 * n_lv), dtype=np.int64)
-    cost = np.zeros((n_seq, n_cls, n_cut), dtype=np.float64)
-    for t in prange(n_seq * n_cut):
-        s = t // n_cut
-        k = t % n_cut
+    for s in range(lo, hi):
         n_gid, n_pid = max(seq_gids[s], 1), max(seq_pids[s], 1)
         buffers = _buffers(n_gid, n_pid, max_p, max_g, n_lv)
+        gt_pd = np.empty((1, n_gid), dtype=np.int64)
+        pd_gt = np.empty((1, n_pid), dtype=np.int64)
         cnt = np.zeros((n_cls, N_FIXED + 2 * n_lv), dtype=np.int64)
         cst = np.zeros(n_cls, dtype=np.float64)
-        _one_cutoff(s, k, n_cls, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w,
-                    levels, np.empty((1, n_gid), dtype=np.int64), np.empty((1, n_pid), dtype=np.int64), buffers, cnt, cst)
-        for c in range(n_cls):
-            cost[s, c, k] = cst[c]
-            for j in range(N_FIXED + 2 * n_lv):
-                counts[s, c, k, j] = cnt[c, j]
+        for k in range(n_cut):
+            cnt[:, :] = 0
+            cst[:] = 0.0
+            _one_cutoff(s, k, n_cls, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w,
+                        levels, gt_pd, pd_gt, buffers, cnt, cst)
+            for c in range(n_cls):
+                cost[s, c, k] = cst[c]
+                for j in range(N_FIXED + 2 * n_lv):
+                    counts[s, c, k, j] = cnt[c, j]
+
+
+def _on_threads(kernel, n_cls: int, n_cut: int, seq_off: np.ndarray, g_off: np.ndarray, p_off: np.ndarray, n_levels: int,
+                args: tuple, workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Run ``kernel`` over ranges of sequences of about equal box counts on ``workers`` threads
+    (0: one per core; numba's ``parallel=True`` would do the same at twice the first compile)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from fpeval.metrics.waymo.measurements import BLOCKS_PER_THREAD, _threads
+
+    n_seq = len(seq_off) - 1
+    counts = np.zeros((n_seq, n_cls, n_cut, N_FIXED + 2 * n_levels), dtype=np.int64)
+    cost = np.zeros((n_seq, n_cls, n_cut), dtype=np.float64)
+    max_p, max_g = _largest_blocks(p_off, g_off)
+    threads = _threads(workers)
+    frame_rows = np.asarray(g_off[seq_off * n_cls] + p_off[seq_off * n_cls], dtype=np.float64)  # rows before each sequence
+    n_ranges = max(1, min(n_seq, threads * BLOCKS_PER_THREAD)) if threads > 1 else 1
+    cuts = np.searchsorted(frame_rows, np.linspace(0, frame_rows[-1], n_ranges + 1)[1:-1], side="left")
+    edges = np.unique(np.concatenate([[0], cuts, [n_seq]]))
+    ranges = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+
+    def run(r: tuple[int, int]) -> None:
+        kernel(r[0], r[1], n_cls, n_cut, seq_off, *args, max_p, max_g, counts, cost)
+
+    if threads == 1 or len(ranges) <= 1:
+        for r in ranges:
+            run(r)
+    else:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(run, ranges))
     return counts, cost
+
+
+def mot_counts(n_cls: int, n_cut: int, seq_off: np.ndarray, seq_gids: np.ndarray, seq_pids: np.ndarray, g_off: np.ndarray,
+               g_oid: np.ndarray, g_level: np.ndarray, p_off: np.ndarray, p_oid: np.ndarray, p_kmax: np.ndarray,
+               p_nlz: np.ndarray, ep_off: np.ndarray, e_g: np.ndarray, e_iou: np.ndarray, e_w: np.ndarray,
+               levels: np.ndarray, workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Counts (S, C, K, 3 + 2L) int64 [FP, MISMATCH, MATCH, misses per level, objects per level]
+    and the MOTP cost (S, C, K) float64, per sequence, class and cutoff, by groups of cutoffs
+    (exact when every IoU of a pair that can match is >= 0.5, see the module docstring).
+
+    p_kmax: (P,) int64 the last cutoff index a prediction passes (-1: none); ep_off: (P+1,) CSR
+    of the can-match pairs by prediction, e_g / e_iou (float32) / e_w (quantised) per pair;
+    levels: (L,) int64 difficulty levels. Sequences are shared out to ``workers`` threads (0:
+    one per core); the result does not depend on it.
+    """
+    return _on_threads(_sequences_by_groups, n_cls, n_cut, seq_off, g_off, p_off, len(levels),
+                       (seq_gids, seq_pids, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w,
+                        levels), workers)
+
+
+def mot_counts_per_cutoff(n_cls: int, n_cut: int, seq_off: np.ndarray, seq_gids: np.ndarray, seq_pids: np.ndarray,
+                          g_off: np.ndarray, g_oid: np.ndarray, g_level: np.ndarray, p_off: np.ndarray, p_oid: np.ndarray,
+                          p_kmax: np.ndarray, p_nlz: np.ndarray, ep_off: np.ndarray, e_g: np.ndarray, e_iou: np.ndarray,
+                          e_w: np.ndarray, levels: np.ndarray, workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`mot_counts` with one MOT per (sequence, cutoff), as the op runs them (any IoU
+    threshold: the cost summed in frame order)."""
+    return _on_threads(_sequences_per_cutoff, n_cls, n_cut, seq_off, g_off, p_off, len(levels),
+                       (seq_gids, seq_pids, g_off, g_oid, g_level, p_off, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w,
+                        levels), workers)
