@@ -735,7 +735,7 @@ def _check_no_control(path: str | None, name: str, arr: np.ndarray) -> None:
     """No control characters (C0, DEL, C1) in a unicode column; NUL padding is not content."""
     if not arr.size or arr.dtype.itemsize == 0:
         return
-    arr = np.ascontiguousarray(arr)
+    arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("="))  # a big-endian column's code points too
     cp = arr.view(np.uint32).reshape(len(arr), -1)
     if _no_control_characters(arr, cp):  # the clean case; the rows below only when one is bad
         return

@@ -217,6 +217,18 @@ def test_code_points_beyond_unicode_are_found_in_big_endian_columns(tmp_path):
         dataset.load(path)
 
 
+def test_control_characters_are_found_in_big_endian_columns(tmp_path):
+    def big_endian(a):
+        b = a.astype(">U8")
+        b.view(">u4").reshape(len(b), -1)[5, 1] = 0x07  # BEL
+        return b
+    path = _corrupt(tmp_path, track_id=big_endian)
+    with pytest.raises(FormatError, match="track_id row 5: control character"):
+        dataset.load(path)
+    clean = _corrupt(tmp_path, track_id=lambda a: a.astype(">U8"))
+    assert dataset.load(clean).num_boxes > 5  # a clean big-endian column loads
+
+
 def _control_rows_twin(cp: np.ndarray) -> np.ndarray:
     """(N, W) uint32 -> (N,) bool: the per-row mask of dataset._check_no_control's slow path."""
     ctrl = ((cp >= 1) & (cp < 0x20)) | ((cp >= 0x7F) & (cp < 0xA0))
