@@ -7,8 +7,9 @@ unencrypted member straight from the archive's file with the faster module and c
 and CRC as ``zipfile`` does; anything else (another method, encryption, an archive with no file
 name) is left to ``zipfile.ZipFile.open``.
 
-Errors are the ones ``zipfile`` raises for a damaged member: ``zipfile.BadZipFile`` (bad local
-header, CRC mismatch), ``EOFError`` (data missing), ``ValueError`` (a corrupt deflate stream).
+A damaged member raises ``zipfile.BadZipFile`` (bad local header, CRC mismatch) or
+``ValueError`` (a corrupt deflate stream); one whose data ends early reads short, as a file
+does (the reader of the array then says how many bytes are missing).
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ from typing import Any
 
 _LOCAL_HEADER = struct.Struct("<4s22xHH")  # signature, then name and extra field lengths
 _LOCAL_MAGIC = b"PK\x03\x04"
-_CHUNK = 1 << 18  # compressed bytes read at a time
-_OUT_CHUNK = 1 << 20  # inflated bytes per call: the temporary stays small enough for malloc to reuse
+_CHUNK = 1 << 16  # compressed bytes inflated at a time (at most ~66 MB out, deflate's 1032:1)
+_OUT_CHUNK = 1 << 20  # bytes per piece of read(): a header may claim any length
 
 
 def inflater() -> ModuleType:
@@ -54,6 +55,7 @@ class MemberStream:
         self._inflate = z.decompressobj(-15) if info.compress_type == zipfile.ZIP_DEFLATED else None
         self._pos = 0
         self._crc = 0
+        self._pending = memoryview(b"")  # inflated bytes not yet handed out
 
     def __enter__(self) -> MemberStream:
         return self
@@ -67,50 +69,65 @@ class MemberStream:
     def tell(self) -> int:
         return self._pos
 
-    def read(self, n: int) -> bytes:
-        buf = bytearray(max(0, min(n, self._info.file_size - self._pos)))
-        got = self.readinto(buf)
-        return bytes(buf[:got])
+    def read(self, n: int = -1) -> bytes:
+        """Up to ``n`` bytes (all that is left when n < 0); fewer only at the member's end."""
+        left = self._info.file_size - self._pos if n is None or n < 0 else min(n, self._info.file_size - self._pos)
+        parts = []
+        while left > 0:
+            buf = bytearray(min(left, _OUT_CHUNK))  # bounded: a header may claim any length
+            got = self.readinto(buf)
+            if not got:
+                break
+            parts.append(bytes(buf[:got]))
+            left -= got
+        return b"".join(parts)
 
     def readinto(self, buf: Any) -> int:
-        """Fill ``buf`` as far as the member goes; returns the bytes written (0 at its end)."""
+        """Fill ``buf`` as far as the member goes; the bytes written (0 at its end)."""
         view = memoryview(buf).cast("B")
         want = min(len(view), self._info.file_size - self._pos)
         got = 0
         while got < want:
             n = self._next(view[got:want])
             if n == 0:
-                raise EOFError(f"member {self._info.filename}: {self._info.file_size - self._pos} bytes missing")
+                break
             got += n
         return got
 
     def _next(self, out: memoryview) -> int:
-        """Some bytes into ``out`` (stored: read straight in; deflated: inflated), CRC updated."""
+        """Some bytes into ``out`` (stored: read straight in; deflated: from the inflated chunk),
+        the CRC updated; 0 at the end of the data."""
         if self._inflate is None:
             n = self._raw.readinto(out[:self._left]) or 0
             self._left -= n
             chunk = out[:n]
         else:
-            while True:
-                data = self._inflate.unconsumed_tail
-                if not data and self._left > 0:
-                    data = self._raw.read(min(self._left, _CHUNK))
-                    self._left = self._left - len(data) if data else 0  # a short file: the member ends here
-                try:  # with no input left this still drains what zlib holds back
-                    chunk = self._inflate.decompress(data, min(len(out), _OUT_CHUNK))
-                except self._z.error as exc:
-                    raise ValueError(f"member {self._info.filename}: corrupt deflate data ({exc})") from None
-                if chunk:
-                    break
-                if not data:
-                    return 0
-            n = len(chunk)
+            if not len(self._pending) and not self._refill():
+                return 0
+            n = min(len(out), len(self._pending))
+            chunk = self._pending[:n]
             out[:n] = chunk
+            self._pending = self._pending[n:]
         self._pos += n
         self._crc = self._z.crc32(chunk, self._crc)
         if self._pos == self._info.file_size and self._crc != self._info.CRC:
             raise zipfile.BadZipFile(f"bad CRC-32 for member {self._info.filename}")
         return n
+
+    def _refill(self) -> bool:
+        """Inflate the next compressed chunk whole (no output limit: a limit makes zlib copy
+        the unread input at every call); False when no more comes."""
+        while self._left > 0:
+            data = self._raw.read(min(self._left, _CHUNK))
+            self._left = self._left - len(data) if data else 0  # a short file: the member ends here
+            try:
+                chunk = self._inflate.decompress(data)
+            except self._z.error as exc:
+                raise ValueError(f"member {self._info.filename}: corrupt deflate data ({exc})") from None
+            if chunk:
+                self._pending = memoryview(chunk)
+                return True
+        return False
 
 
 def open_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> Any:

@@ -102,5 +102,22 @@ def test_a_bad_local_header_and_a_truncated_archive(tmp_path):
     with zipfile.ZipFile(path) as zf:
         stream = zipmember.open_member(zf, zf.getinfo("text"))
     path.write_bytes(path.read_bytes()[: info.header_offset + 100_000])  # the data ends early
-    with stream, pytest.raises(EOFError, match="bytes missing"):
-        _read_all(stream)
+    with stream:  # reads short, as a file does; fpeval.dataset then names the missing bytes
+        assert 0 < len(_read_all(stream)) < info.file_size
+
+
+def test_a_member_that_inflates_far_reads_in_linear_time(tmp_path):
+    # zeros deflate ~1000:1: inflating with an output limit made zlib copy the unread input at
+    # every call (quadratic; the mutation fuzzer waited minutes on such a member)
+    path = _archive(tmp_path / "z.zip", {"zeros": bytes(300_000_000)})
+    import time
+
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("zeros")
+        t0 = time.perf_counter()
+        with zipmember.open_member(zf, info) as stream:
+            total = 0
+            while piece := stream.read(4096):  # small reads, as a header parser makes
+                total += len(piece)
+        assert total == info.file_size
+    assert time.perf_counter() - t0 < 20
