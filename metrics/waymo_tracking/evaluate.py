@@ -157,7 +157,7 @@ def evaluate(gt: Dataset, pred: Dataset, config: TrackingConfig | str | None = N
 
 def warm_up() -> None:
     """Load (or compile) the kernels, e.g. in a thread while files are read."""
-    from fpeval.metrics.iou import iou_3d_aligned, iou_3d_indexed
+    from fpeval.metrics.iou import iou_3d_indexed
     from fpeval.metrics.waymo.measurements import candidate_pairs, quantized_weight
     from fpeval.metrics.waymo_tracking import data
 
@@ -169,8 +169,7 @@ def warm_up() -> None:
     box = np.array([[10.0, 0.0, 1.0, 4.0, 2.0, 1.5, 0.0]], dtype=np.float32)
     one = np.zeros(1, dtype=np.int64)
     candidate_pairs(box.astype(np.float64), one, np.array([0, 1]), box.astype(np.float64), one, np.array([0, 1]), 1)
-    quantized_weight(np.asarray(iou_3d_aligned(box, box), dtype=np.float64).astype(np.float32), 1000000)
-    iou_3d_indexed(box, box, one, one, 1)
+    quantized_weight(iou_3d_indexed(box, box, one, one, 1).astype(np.float32), 1000000)
     _warm_mot(mot.mot_counts)
 
 

@@ -166,6 +166,24 @@ def _group_buffers(n_cut, n_fields):
 
 
 @njit(cache=True, inline="always")
+def _reset_stamps(bufs):
+    """Clear the per-id stamps of :func:`_buffers` (the callers' stamps count from 1 again)."""
+    bufs[0][:] = -1  # pd_stamp
+    bufs[2][:] = -1  # g_stamp
+    bufs[3][:] = -1  # newg_stamp
+
+
+@njit(cache=True, inline="always")
+def _open_block(f, c, n_cls, g_off, p_off, g_oid, g_stamp, frame):
+    """(ga, gb, pa, pb) of frame f's block of class c, its GT ids stamped with ``frame``."""
+    b = f * n_cls + c
+    ga, gb, pa, pb = g_off[b], g_off[b + 1], p_off[b], p_off[b + 1]
+    for g in range(ga, gb):
+        g_stamp[g_oid[g]] = frame
+    return ga, gb, pa, pb
+
+
+@njit(cache=True, inline="always")
 def _frame(k, row, prev_row, next_row, run, f, ga, gb, pa, pb, boxes, gt_pd, pd_gt, n_diff, buffers, out, cost, ci):
     """One frame block (GT rows ga:gb, predictions pa:pb, frame stamp f already in g_stamp) of
     the MOT at cutoff k whose mapping M_{t-1} is ``gt_pd[row]`` / ``pd_gt[row]`` (updated to M_t
@@ -296,10 +314,8 @@ def _cutoff_groups(s, c, n_cls, n_cut, seq_off, g_off, g_oid, g_level, p_off, p_
     """
     boxes = _box_arrays(g_oid, g_level, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w, levels)
     bufs = _borrowed_buffers(buffers)
-    pd_stamp, g_stamp, newg_stamp = bufs[0], bufs[2], bufs[3]
-    pd_stamp[:] = -1  # the stamps below count from 1 again: none may survive from another class
-    g_stamp[:] = -1
-    newg_stamp[:] = -1
+    _reset_stamps(bufs)  # none may survive from another class
+    g_stamp = bufs[2]
     seq_off, g_off, p_off, p_kmax = borrowed(seq_off), borrowed(g_off), borrowed(p_off), borrowed(p_kmax)
     g_oid, gt_pd, pd_gt, counts, cost = borrowed(g_oid), borrowed(gt_pd), borrowed(pd_gt), borrowed(counts), borrowed(cost)
     d_counts, d_cost, frame_counts, frame_cost, is_lead, lead_next, lead_prev, n_diff, split = group_buffers
@@ -319,14 +335,11 @@ def _cutoff_groups(s, c, n_cls, n_cut, seq_off, g_off, g_oid, g_level, p_off, p_
     pd_gt[0, :] = -1
     tick = 0
     for f in range(seq_off[s], seq_off[s + 1]):
-        b = f * n_cls + c
-        ga, gb, pa, pb = g_off[b], g_off[b + 1], p_off[b], p_off[b + 1]
+        frame = tick + 1
+        ga, gb, pa, pb = _open_block(f, c, n_cls, g_off, p_off, g_oid, g_stamp, frame)
         if pb == pa and gb == ga:
             continue
-        tick += 1
-        frame = tick
-        for g in range(ga, gb):
-            g_stamp[g_oid[g]] = frame
+        tick = frame
         n_split = 0
         for p in range(pa, pb):  # the subset changes between cutoffs kk - 1 and kk
             kk = p_kmax[p] + 1
@@ -394,10 +407,8 @@ def _one_cutoff(s, k, n_cls, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kma
     (the op's way; cost summed in frame order)."""
     boxes = _box_arrays(g_oid, g_level, p_oid, p_kmax, p_nlz, ep_off, e_g, e_iou, e_w, levels)
     bufs = _borrowed_buffers(buffers)
-    pd_stamp, g_stamp, newg_stamp = bufs[0], bufs[2], bufs[3]
-    pd_stamp[:] = -1  # the stamps below count from 1 again: none may survive from another cutoff
-    g_stamp[:] = -1
-    newg_stamp[:] = -1
+    _reset_stamps(bufs)  # none may survive from another cutoff
+    g_stamp = bufs[2]
     seq_off, g_off, p_off, g_oid = borrowed(seq_off), borrowed(g_off), borrowed(p_off), borrowed(g_oid)
     gt_pd, pd_gt, counts, cost = borrowed(gt_pd), borrowed(pd_gt), borrowed(counts), borrowed(cost)
     n_diff = gt_pd[0, :1]  # unused: one MOT has no neighbouring groups (rows -1)
@@ -406,15 +417,11 @@ def _one_cutoff(s, k, n_cls, seq_off, g_off, g_oid, g_level, p_off, p_oid, p_kma
         gt_pd[0, :] = -1
         pd_gt[0, :] = -1
         for f in range(seq_off[s], seq_off[s + 1]):
-            b = f * n_cls + c
-            ga, gb, pa, pb = g_off[b], g_off[b + 1], p_off[b], p_off[b + 1]
+            frame = tick + 1
+            ga, gb, pa, pb = _open_block(f, c, n_cls, g_off, p_off, g_oid, g_stamp, frame)
             if pb == pa and gb == ga:
                 continue
-            tick += 1
-            frame = tick
-            for g in range(ga, gb):
-                g_stamp[g_oid[g]] = frame
-            tick += 1
+            tick = frame + 1
             _frame(k, 0, -1, -1, tick, frame, ga, gb, pa, pb, boxes, gt_pd, pd_gt, n_diff, bufs, counts[c], cost, c)
 
 
